@@ -30,8 +30,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from idem_yade import breakage, grains  # noqa: E402
-from idem_yade.particle import ImageParticle  # noqa: E402
+from idem_yade.breakage import breaker as breakage  # noqa: E402
+from idem_yade.particles import grains  # noqa: E402
+from idem_yade.particles.particle import ImageParticle  # noqa: E402
 
 VOXEL = 1e-5  # m
 TARGETS = {64: 0.3, 128: 3.0}

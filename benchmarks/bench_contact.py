@@ -27,12 +27,13 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from idem_yade import grains  # noqa: E402
-from idem_yade.contact import ContactModel, ContactParams, _contact_kernel  # noqa: E402
-from idem_yade.frames import random_quat  # noqa: E402
-from idem_yade.particle import ImageParticle  # noqa: E402
-from idem_yade.scene import Scene  # noqa: E402
-from idem_yade.standalone import Engine  # noqa: E402
+from idem_yade.particles import grains  # noqa: E402
+from idem_yade.mechanics._contact_kernel import _contact_kernel  # noqa: E402
+from idem_yade.mechanics.contact import ContactModel, ContactParams  # noqa: E402
+from idem_yade.particles.frames import random_quat  # noqa: E402
+from idem_yade.particles.particle import ImageParticle  # noqa: E402
+from idem_yade.mechanics.scene import Scene  # noqa: E402
+from idem_yade.mechanics.integrator import Engine  # noqa: E402
 
 VOXEL = 12.5e-6  # m: 60 voxels across a 0.75 mm grain
 DIAMETER_VOX = 60
@@ -53,7 +54,7 @@ def build_stack(seed=0):
         model.add_body(k, p)
     pos = np.zeros((3, 3))
     # bottom grain: lowest node OVERLAP below z = 0
-    from idem_yade.frames import quat_to_matrix
+    from idem_yade.particles.frames import quat_to_matrix
 
     rot = quat_to_matrix(quats)
     z_low = [(p.nodes @ r.T)[:, 2].min() for p, r in zip(parts, rot)]
@@ -200,8 +201,8 @@ def _turn(a, b):
 
 def collision_table():
     """Contact duration of a head-on impact of two 0.75 mm spheres (60 voxels), Table-1 springs."""
-    from idem_yade.frames import matrix_to_quat, quat_to_matrix
-    from idem_yade.scene import Material
+    from idem_yade.particles.frames import matrix_to_quat, quat_to_matrix
+    from idem_yade.mechanics.scene import Material
 
     sphere = ImageParticle.from_mask(grains.sphere(DIAMETER_VOX), VOXEL, density=2650.0)
     node, normal = _support_node(sphere)

@@ -18,8 +18,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numba  # noqa: E402
 
-from idem_yade import field  # noqa: E402
-from idem_yade.particle import ImageParticle  # noqa: E402
+from idem_yade.particles import field  # noqa: E402
+from idem_yade.particles.particle import ImageParticle  # noqa: E402
 
 
 def _best_of(fn, repeat):

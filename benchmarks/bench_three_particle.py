@@ -23,8 +23,8 @@ sys.path.insert(0, ROOT)
 
 
 def run_standalone(params, out):
-    from idem_yade.analysis import load_timeseries
-    from idem_yade.experiments import setup_from_dict
+    from idem_yade.results.analysis import load_timeseries
+    from idem_yade.experiments.setups import setup_from_dict
     from idem_yade.simulation import run_standalone as run
 
     setup = setup_from_dict("three-particle", params)
@@ -37,7 +37,7 @@ def run_standalone(params, out):
 
 
 def run_yade(params, out):
-    from idem_yade.analysis import load_timeseries
+    from idem_yade.results.analysis import load_timeseries
 
     args = [f"{k}={v}" for k, v in params.items()] + [f"out={out}", "progress_seconds=60"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -77,7 +77,7 @@ def main(argv=None):
         print(f"{engine:<12}{r['wall']:>9.1f}{r.get('contact', float('nan')):>11.1f}{r.get('breakage', float('nan')):>12.1f}"
               f"{r.get('output', float('nan')):>10.1f}{r['breakages']:>8d}{r['grains']:>8d}{r['peak']:>9.1f}")
     print("target: under 180 s per engine")
-    from idem_yade.analysis import breakage_summary
+    from idem_yade.results.analysis import breakage_summary
 
     for engine, _ in rows:
         s = breakage_summary(os.path.join(base, engine))

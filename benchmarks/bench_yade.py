@@ -6,7 +6,7 @@ by a plain Python)::
     yade -n -x benchmarks/bench_yade.py [--steps N] [--repeat R] [--grain-voxels G]
     /usr/bin/python3 benchmarks/bench_yade.py [...]
 
-The scene is the paper's three-particle set-up (idem_yade.experiments, Table 1
+The scene is the paper's three-particle set-up (idem_yade.experiments.setups, Table 1
 parameters, dt = 1 ns, 48 voxels across a grain by default) brought into load: the
 standalone engine first runs it (top wall at 2 m/s) until the top and bottom walls
 both carry more than 5 N, then both engines start from that same state. The engines
@@ -41,9 +41,9 @@ except ImportError:  # a plain Python: run this file under yade
 import numpy as np  # noqa: E402
 from yade import O  # noqa: E402
 
-from idem_yade.experiments import ThreeParticleSetup  # noqa: E402
-from idem_yade.standalone import Engine  # noqa: E402
-from idem_yade.yade_host import YadeHost  # noqa: E402
+from idem_yade.experiments.setups import ThreeParticleSetup  # noqa: E402
+from idem_yade.mechanics.integrator import Engine  # noqa: E402
+from idem_yade.hosts.yade_host import YadeHost  # noqa: E402
 
 
 def main(argv):

@@ -1,9 +1,40 @@
 """idem_yade: graph-based 3D breakage of image-based particles for YADE.
 
-The package follows the data's way (DESIGN.md §2): ``grains`` (voxel masks) →
-``field`` (signed distance) → ``particle`` (ImageParticle) → ``contact`` → ``stress`` →
-``fracture`` → ``fragment``; ``standalone`` and ``yade_host`` run simulations;
-``output``, ``analysis`` and ``plots`` record and show them. Units are SI throughout.
+The package follows the data's way (DESIGN.md §2), one subpackage per stage:
+
+- :mod:`idem_yade.particles` — voxel masks → signed distance field → :class:`ImageParticle`;
+- :mod:`idem_yade.mechanics` — scene, node-to-surface contacts, Newton–Euler motion;
+- :mod:`idem_yade.breakage` — stress, criterion, Boussinesq field, Dijkstra, fracture
+  sheets, fragments (:func:`break_particle`);
+- :mod:`idem_yade.experiments` — the paper's set-ups;
+- :mod:`idem_yade.hosts` — the standalone engine and YADE, as hosts of Algorithm 1;
+- :mod:`idem_yade.results` — HDF5 time series, VTK, analysis, plots;
+- :mod:`idem_yade.simulation` (Algorithm 1 and :func:`run`), :mod:`idem_yade.ensemble`
+  (Dask), :mod:`idem_yade.cli` (the ``idem-yade`` command).
+
+Units are SI throughout; quaternions are (w, x, y, z), body → world.
 """
 
 __version__ = "0.1.0"
+
+from .breakage import BreakageConfig, BreakResult, break_particle
+from .experiments import SingleSphereSetup, ThreeParticleSetup, setup_from_dict
+from .particles import ImageParticle, angular_grain, ellipsoid, load_mask, save_mask, sphere
+from .simulation import Simulation, run
+
+__all__ = [
+    "ImageParticle",
+    "sphere",
+    "ellipsoid",
+    "angular_grain",
+    "load_mask",
+    "save_mask",
+    "break_particle",
+    "BreakageConfig",
+    "BreakResult",
+    "ThreeParticleSetup",
+    "SingleSphereSetup",
+    "setup_from_dict",
+    "run",
+    "Simulation",
+]

@@ -1,4 +1,4 @@
-"""The ``idem-yade`` command: ``run`` an experiment, ``sweep`` orientations, ``plot`` outputs.
+"""The ``idem-yade`` command: ``run`` an experiment, ``sweep`` orientations, ``plot`` outputs, ``demo`` the method.
 
 Contract: a thin argparse front end; each subcommand calls one library function, prints
 progress for people and returns a process exit code (0 success, 1 a failure of the
@@ -19,7 +19,7 @@ __all__ = ["main", "build_parser"]
 # ---------------------------------------------------------------------------
 
 def _cmd_plot(args):
-    from . import plots
+    from .results import plots
 
     for out in args.out_dirs:
         paths = plots.plot_all(out)
@@ -48,14 +48,14 @@ def _default_out(scene):
 
 
 def _cmd_run(args):
-    out = args.out if args.out is not None else _default_out(args.scene)
-    if args.engine == "yade":
-        return _run_yade(args, out)
-    from .experiments import setup_from_dict
-    from .plots import plot_all
-    from .simulation import run_standalone
+    from .experiments.setups import setup_from_dict
+    from .results.plots import plot_all
+    from .simulation import run_standalone, run_yade
 
+    out = args.out if args.out is not None else _default_out(args.scene)
     setup = setup_from_dict(args.scene, _params(args.param))
+    if args.engine == "yade":
+        return run_yade(setup, out, overwrite=args.overwrite, n_steps=args.steps)
     print(f"idem-yade run {args.scene} (standalone engine): {setup.n_steps:,} steps of {setup.dt:g} s, "
           f"top wall to {setup.target_displacement * 1e3:g} mm, σ_B = {setup.strength / 1e6:g} MPa → {out}", flush=True)
     sim = run_standalone(setup, out, overwrite=args.overwrite, n_steps=args.steps)
@@ -66,23 +66,12 @@ def _cmd_run(args):
     return 0
 
 
-def _run_yade(args, out):
-    import shutil
-    import subprocess
+def _cmd_demo(args):
+    from .results.fracture_demo import demo_figure
 
-    yade = shutil.which("yade")
-    if yade is None:
-        raise FileNotFoundError("the 'yade' executable is not on PATH (apt-get install yade, or bash tools/setup.sh)")
-    script = Path(__file__).resolve().parents[1] / "yade_scripts" / _SCRIPTS[args.scene]
-    cmd = [yade, "-n", "-x", str(script), "--out", str(out)]
-    if args.overwrite:
-        cmd.append("--overwrite")
-    if args.steps is not None:
-        cmd += ["--steps", str(args.steps)]
-    for name, value in args.param:
-        cmd += [f"--{name.replace('_', '-')}", str(value)]
-    print("running:", " ".join(cmd), flush=True)
-    return subprocess.call(cmd)
+    png = demo_figure(args.out, size=args.size, seed=args.seed)
+    print(f"fracture demo: {png}")
+    return 0
 
 
 def _cmd_sweep(args):
@@ -140,6 +129,15 @@ def build_parser():
     w.add_argument("--scheduler", default=None, help="address of a running Dask scheduler (instead of a local cluster)")
     w.add_argument("--overwrite", action="store_true")
     w.set_defaults(func=_cmd_sweep)
+
+    d = sub.add_parser("demo", help="draw the fracture method on one grain (stress, path, sheets, fragments)",
+                       description="Break one angular grain under three loads and draw the steps of the method "
+                                   "on sections: the Boussinesq stress (log scale), the Dijkstra path, the sheet "
+                                   "and the fragments.")
+    d.add_argument("out", type=Path, metavar="PNG")
+    d.add_argument("--size", type=int, default=48, help="voxels across the grain")
+    d.add_argument("--seed", type=int, default=3, help="seed of the grain's shape")
+    d.set_defaults(func=_cmd_demo)
     return parser
 
 

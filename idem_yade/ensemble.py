@@ -17,8 +17,8 @@ log = logging.getLogger(__name__)
 
 def run_member(scene, params, out_dir, n_steps=None, overwrite=False):
     """Run one member (in a worker process); returns ``(out_dir, n_breakages)``."""
-    from .experiments import setup_from_dict
-    from .plots import plot_all
+    from .experiments.setups import setup_from_dict
+    from .results.plots import plot_all
     from .simulation import run_standalone
 
     setup = setup_from_dict(scene, params)
@@ -58,7 +58,7 @@ def orientation_study(scene, out_dir, *, seeds, params=None, n_steps=None, worke
     Writes ``out_dir/orientation_<seed>/`` per run and ``out_dir/orientation_study.png``
     (shape-descriptor distributions over the runs); returns the PNG's path.
     """
-    from .plots import plot_orientation_study
+    from .results.plots import plot_orientation_study
 
     seeds = [int(s) for s in seeds]
     if not seeds:

@@ -1,11 +1,11 @@
 """Algorithm 1 around any host: step, check breakage, replace broken grains, record (DESIGN.md §5–7).
 
 Contract: :class:`Simulation` drives a *host* — the standalone engine
-(:class:`StandaloneHost`) or YADE (:class:`idem_yade.yade_host.YadeSimHost`) — through
+(:class:`~idem_yade.hosts.standalone.StandaloneHost`) or YADE (:class:`idem_yade.hosts.yade_host.YadeSimHost`) — through
 one loop that is the same for both: advance to the next check or output step, record a
 snapshot, check every grain in contact against its strength and replace the broken ones
 by their fragments (carrying strength, parent and generation forward), and report
-progress. A host implements the small :class:`Host` protocol; everything else here is
+progress. A host implements the small :class:`~idem_yade.hosts.base.Host` protocol; everything else here is
 shared, so the two engines break grains and write outputs identically.
 """
 
@@ -16,39 +16,25 @@ import math
 import sys
 import time as _time
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
-from . import breakage as _bk
-from .frames import matrix_to_quat, quat_to_matrix
+from .breakage import breaker as _bk
+from .hosts.standalone import StandaloneHost
+from .particles.frames import matrix_to_quat, quat_to_matrix
 
 __all__ = [
-    "BodyView",
     "BreakEvent",
-    "Host",
-    "HostBase",
-    "StandaloneHost",
     "Simulation",
     "breakage_config",
+    "print_progress",
+    "run",
     "run_params",
     "run_standalone",
+    "run_yade",
 ]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class BodyView:
-    """What breakage needs of one grain at a check (world frame, SI)."""
-
-    id: int
-    particle: object
-    pos: np.ndarray
-    quat: np.ndarray
-    vel: np.ndarray
-    angvel: np.ndarray
-    meta: dict
 
 
 @dataclass(frozen=True)
@@ -67,201 +53,12 @@ class BreakEvent:
     result: object  # breakage.BreakResult
 
 
-class Host(Protocol):
-    """What :class:`Simulation` needs from an engine."""
-
-    step: int
-    time: float
-    top_wall: int | None
-
-    def wall_state(self):
-        """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force received (W, 3))`` in id order."""
-
-    def advance(self, n: int, *, want_details: bool) -> None:
-        """Run ``n`` steps; keep contact details of the last one if ``want_details``."""
-
-    def contacts(self):
-        """:class:`~idem_yade.contact.ContactResult` of the last step (with details)."""
-
-    def bodies(self) -> list:
-        """:class:`BodyView` of every grain, current state."""
-
-    def replace(self, parent_id: int, fragments: list) -> list:
-        """Remove ``parent_id``, add the fragments (dicts: particle, pos, quat, vel, angvel, meta); return new ids."""
-
-    def snapshot(self):
-        """:class:`~idem_yade.output.Snapshot` of the current state."""
-
-    def particles(self) -> dict:
-        """``{id: ImageParticle}`` of the current grains."""
-
-
 def breakage_config(setup, **overrides):
-    """The :class:`~idem_yade.breakage.BreakageConfig` of an experiment setup."""
+    """The :class:`~idem_yade.breakage.breaker.BreakageConfig` of an experiment setup."""
     kw = dict(strength=setup.strength, weibull_m=setup.weibull_modulus,
               min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)))
     kw.update(overrides)
     return _bk.BreakageConfig(**kw)
-
-
-# ---------------------------------------------------------------------------------------
-# snapshots from plain arrays (both hosts use this)
-# ---------------------------------------------------------------------------------------
-
-
-def make_snapshot(*, step, time, views, wall_ids, wall_pos, wall_normal, wall_vel, wall_force,
-                  top_wall, bottom_wall, contacts, initial):
-    """Build an :class:`~idem_yade.output.Snapshot` from body views, walls and contacts.
-
-    ``initial`` is a dict with ``ids``, ``pos``, ``mass`` of the original grains.
-    ``contacts`` is a ContactResult with details, or None.
-    """
-    from .output import Snapshot
-
-    ids = np.array([v.id for v in views], dtype=np.int64)
-    pairs = np.zeros((0, 2), dtype=np.int64)
-    cwall = np.zeros(0, dtype=bool)
-    cforce = np.zeros((0, 3))
-    cpoint = np.zeros((0, 3))
-    if contacts is not None and contacts.has_details:
-        wall_set = set(int(w) for w in wall_ids)
-        rows_p, rows_w, rows_f, rows_x = [], [], [], []
-        for v in views:
-            try:
-                pt = contacts.patches(v.id)
-            except KeyError:
-                continue
-            for k in range(pt.n):
-                other = int(pt.other[k])
-                is_wall = bool(pt.is_wall[k]) or other in wall_set
-                if not is_wall and other < v.id:
-                    continue  # each grain pair once, from its smaller id
-                rows_p.append((v.id, other))
-                rows_w.append(is_wall)
-                rows_f.append(pt.force[k])
-                rows_x.append(pt.point[k])
-        if rows_p:
-            pairs = np.array(rows_p, dtype=np.int64)
-            cwall = np.array(rows_w, dtype=bool)
-            cforce = np.array(rows_f)
-            cpoint = np.array(rows_x)
-    return Snapshot(
-        step=int(step),
-        time=float(time),
-        ids=ids,
-        original_ids=np.array([v.meta.get("original", v.id) for v in views], dtype=np.int64),
-        parent_ids=np.array([v.meta.get("parent", -1) for v in views], dtype=np.int64),
-        generation=np.array([v.meta.get("generation", 0) for v in views], dtype=np.int64),
-        mass=np.array([v.particle.mass for v in views]),
-        inertia=np.array([v.particle.inertia for v in views]).reshape(-1, 3),
-        pos=np.array([v.pos for v in views]).reshape(-1, 3),
-        quat=np.array([v.quat for v in views]).reshape(-1, 4),
-        vel=np.array([v.vel for v in views]).reshape(-1, 3),
-        angvel=np.array([v.angvel for v in views]).reshape(-1, 3),
-        strength=np.array([v.meta.get("strength", np.nan) for v in views], dtype=np.float64),
-        initial_ids=initial["ids"],
-        initial_pos=initial["pos"],
-        initial_mass=initial["mass"],
-        wall_ids=np.asarray(wall_ids, dtype=np.int64),
-        wall_pos=np.asarray(wall_pos, dtype=np.float64).reshape(-1, 3),
-        wall_normal=np.asarray(wall_normal, dtype=np.float64).reshape(-1, 3),
-        wall_force=np.asarray(wall_force, dtype=np.float64).reshape(-1, 3),
-        wall_vel=np.asarray(wall_vel, dtype=np.float64).reshape(-1, 3),
-        top_wall=top_wall,
-        bottom_wall=bottom_wall,
-        contact_pairs=pairs,
-        contact_wall=cwall,
-        contact_force=cforce,
-        contact_point=cpoint,
-    )
-
-
-# ---------------------------------------------------------------------------------------
-# the standalone host
-# ---------------------------------------------------------------------------------------
-
-
-class HostBase:
-    """What every host shares: the snapshot, from its ``bodies()``, ``wall_state()`` and ``contacts()``.
-
-    A subclass sets ``top_wall``, ``bottom_wall`` and ``_initial`` (:func:`_initial_of`).
-    """
-
-    def snapshot(self):
-        ids, pos, normal, vel, force = self.wall_state()
-        return make_snapshot(
-            step=self.step, time=self.time, views=self.bodies(), wall_ids=ids, wall_pos=pos,
-            wall_normal=normal, wall_vel=vel, wall_force=force, top_wall=self.top_wall,
-            bottom_wall=self.bottom_wall, contacts=self.contacts(), initial=self._initial,
-        )
-
-
-class StandaloneHost(HostBase):
-    """:class:`Host` over :class:`idem_yade.standalone.Engine` and its :class:`~idem_yade.scene.Scene`."""
-
-    def __init__(self, scene, *, top_wall=None, bottom_wall=None, **engine_kwargs):
-        from .standalone import Engine
-
-        self.scene = scene
-        self.engine = Engine(scene, **engine_kwargs)
-        walls = sorted(scene.walls)
-        self.top_wall = walls[1] if top_wall is None and len(walls) > 1 else top_wall
-        self.bottom_wall = walls[0] if bottom_wall is None and walls else bottom_wall
-        self._initial = _initial_of(self.bodies())
-
-    @property
-    def step(self):
-        return self.scene.step
-
-    @property
-    def time(self):
-        return self.scene.time
-
-    def advance(self, n, *, want_details):
-        self.engine.step(int(n), want_details=want_details)
-
-    def contacts(self):
-        return self.engine.last_contacts
-
-    def bodies(self):
-        self.engine.sync()
-        return [
-            BodyView(b.id, b.particle, b.pos.copy(), b.quat.copy(), b.vel.copy(), b.angvel.copy(), b.meta)
-            for b in self.scene.bodies.values()
-        ]
-
-    def particles(self):
-        return {b.id: b.particle for b in self.scene.bodies.values()}
-
-    def replace(self, parent_id, fragments):
-        self.engine.sync()
-        new = self.scene.replace_body(parent_id, fragments)
-        return [b.id for b in new]
-
-    def wall_state(self):
-        walls = [self.scene.walls[i] for i in sorted(self.scene.walls)]
-        res = self.engine.last_contacts
-        force = np.zeros((len(walls), 3))
-        if res is not None:
-            index = {int(w): k for k, w in enumerate(res.wall_ids)}
-            for k, w in enumerate(walls):
-                if w.id in index:
-                    force[k] = res.wall_force[index[w.id]]
-        return (
-            [w.id for w in walls],
-            np.array([w.point for w in walls]).reshape(-1, 3),
-            np.array([w.normal for w in walls]).reshape(-1, 3),
-            np.array([w.velocity for w in walls]).reshape(-1, 3),
-            force,
-        )
-
-
-def _initial_of(views):
-    return {
-        "ids": np.array([v.meta.get("original", v.id) for v in views], dtype=np.int64),
-        "pos": np.array([v.pos for v in views]).reshape(-1, 3),
-        "mass": np.array([v.particle.mass for v in views]),
-    }
 
 
 # ---------------------------------------------------------------------------------------
@@ -281,7 +78,7 @@ class Simulation:
         None: no breakage.
     check_every, output_every : int
         Steps between breakage checks and between time-series rows.
-    recorder : idem_yade.output.Recorder or None
+    recorder : idem_yade.results.output.Recorder or None
     progress : callable(dict) or None
         Called about every ``progress_seconds`` with step, time, n_steps, top-wall
         displacement and force, grain count, steps/s.
@@ -457,7 +254,7 @@ def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=No
 
     ``n_steps`` overrides the setup's (a short run).
     """
-    from .output import Recorder
+    from .results.output import Recorder
 
     scene = setup.build()
     host = StandaloneHost(scene, **engine_kwargs)
@@ -472,3 +269,61 @@ def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=No
         )
         sim.run()
     return sim
+
+
+#: The YADE script of each experiment, in ``yade_scripts/``.
+YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py"}
+
+
+def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=()):
+    """Run an experiment setup in YADE (``yade -n -x yade_scripts/<experiment>.py``); return its exit code.
+
+    Every parameter of ``setup`` that differs from its class's default is passed as
+    ``--name value``; ``extra`` adds more script arguments. Raises FileNotFoundError when
+    the ``yade`` executable is not on PATH.
+    """
+    import dataclasses
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    yade = shutil.which("yade")
+    if yade is None:
+        raise FileNotFoundError("the 'yade' executable is not on PATH (apt-get install yade, or bash tools/setup.sh)")
+    script = Path(__file__).resolve().parents[1] / "yade_scripts" / YADE_SCRIPTS[setup.name]
+    cmd = [yade, "-n", "-x", str(script), "--out", str(out_dir)]
+    if overwrite:
+        cmd.append("--overwrite")
+    if n_steps is not None:
+        cmd += ["--steps", str(int(n_steps))]
+    for f in dataclasses.fields(setup):
+        value = getattr(setup, f.name)
+        if f.name == "name" or value == f.default:
+            continue
+        text = " ".join(repr(float(v)) for v in value) if isinstance(value, tuple) else str(value)
+        cmd += [f"--{f.name}={text}"]
+    cmd += [str(a) for a in extra]
+    print("running:", " ".join(cmd), flush=True)
+    return subprocess.call(cmd)
+
+
+def run(setup, out_dir, *, engine="standalone", overwrite=False, n_steps=None, progress=True):
+    """Run an experiment setup and write ``out_dir`` (``timeseries.h5``, ``vtk/``); the one front door.
+
+    Parameters
+    ----------
+    setup : ThreeParticleSetup or SingleSphereSetup
+        The experiment (:mod:`idem_yade.experiments`).
+    out_dir : str or Path
+        The output folder; it must not exist unless ``overwrite``.
+    engine : {"standalone", "yade"}
+        ``"standalone"`` runs here and returns the :class:`Simulation`; ``"yade"`` runs
+        the experiment's script in the ``yade`` executable and returns its exit code.
+    n_steps : int or None
+        Stop after this many steps (a short run); None: the setup's full run.
+    """
+    if engine == "standalone":
+        return run_standalone(setup, out_dir, overwrite=overwrite, progress=progress, n_steps=n_steps)
+    if engine == "yade":
+        return run_yade(setup, out_dir, overwrite=overwrite, n_steps=n_steps)
+    raise ValueError(f"engine must be 'standalone' or 'yade', got {engine!r}")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from idem_yade import analysis as an
+from idem_yade.results import analysis as an
 
 
 def _wxyz(rot):
@@ -151,7 +151,7 @@ def test_readers_refuse_a_directory_without_run(tmp_path):
 
 
 def test_readers_round_trip(tmp_path):
-    from idem_yade.output import Recorder, Snapshot
+    from idem_yade.results.output import Recorder, Snapshot
 
     with Recorder(tmp_path / "o", params={"mu": 0.4, "name": "tiny"}, vtk_every=None, shapes=False) as rec:
         for k in range(3):

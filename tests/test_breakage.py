@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from idem_yade import breakage as bk
-from idem_yade import fracture as fr
-from idem_yade import fragment as fg
-from idem_yade import grains
-from idem_yade.particle import ImageParticle
+from idem_yade.breakage import breaker as bk
+from idem_yade.breakage import fracture as fr
+from idem_yade.breakage import fragment as fg
+from idem_yade.particles import grains
+from idem_yade.particles.particle import ImageParticle
 
 H = 1e-5
 RHO = 2650.0

@@ -1,20 +1,16 @@
-"""Node-to-surface contacts (idem_yade.contact): the law, its numpy reference, action = reaction, details, errors."""
+"""Node-to-surface contacts (idem_yade.mechanics.contact): the law, its numpy reference, action = reaction, details, errors."""
 
 import math
 
 import numpy as np
 import pytest
 
-from idem_yade import grains
-from idem_yade.contact import (
-    ContactModel,
-    ContactModelNumpy,
-    ContactParams,
-    _spring,
-    critical_timestep,
-)
-from idem_yade.frames import matrix_to_quat, quat_from_axis_angle, quat_multiply, quat_to_matrix, random_quat
-from idem_yade.particle import ImageParticle
+from idem_yade.particles import grains
+from idem_yade.mechanics.contact_numpy import ContactModelNumpy
+from idem_yade.mechanics._contact_kernel import _spring
+from idem_yade.mechanics.contact import ContactModel, ContactParams, critical_timestep
+from idem_yade.particles.frames import matrix_to_quat, quat_from_axis_angle, quat_multiply, quat_to_matrix, random_quat
+from idem_yade.particles.particle import ImageParticle
 
 H = 1e-3 / 24  # m: a 1 mm sphere is 24 voxels across
 
@@ -416,8 +412,8 @@ def test_fast_path_equals_compute(angular):
 def test_temporal_culling_is_exact_along_a_real_trajectory():
     """Skipping nodes that cannot have reached the other body changes no force: a loaded,
     tumbling three-grain run gives the same forces, step for step, with culling on and off."""
-    from idem_yade.experiments import ThreeParticleSetup
-    from idem_yade.standalone import Engine
+    from idem_yade.experiments.setups import ThreeParticleSetup
+    from idem_yade.mechanics.integrator import Engine
 
     runs = []
     for cull in (True, False):

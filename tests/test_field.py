@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from idem_yade import field
+from idem_yade.particles import field
 
 
 def _ball(diameter_vox, pad=2):

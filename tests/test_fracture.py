@@ -7,8 +7,9 @@ import pytest
 from scipy import ndimage
 from skimage.graph import MCP_Geometric
 
-from idem_yade import fracture as fr
-from idem_yade import grains
+from idem_yade.breakage import fracture as fr
+from idem_yade.results import fracture_demo
+from idem_yade.particles import grains
 
 H = 1e-5  # voxel size, m
 
@@ -337,5 +338,5 @@ def test_sheet_input_errors():
 
 def test_demo_writes_a_picture(tmp_path):
     out = tmp_path / "demo.png"
-    assert fr.main(["--demo", str(out), "--size", "32"]) == 0
+    assert fracture_demo.main(["--demo", str(out), "--size", "32"]) == 0
     assert out.stat().st_size > 10_000

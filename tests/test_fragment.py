@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from idem_yade import fracture as fr
-from idem_yade import fragment as fg
-from idem_yade import grains
-from idem_yade.particle import ImageParticle
+from idem_yade.breakage import fracture as fr
+from idem_yade.breakage import fragment as fg
+from idem_yade.particles import grains
+from idem_yade.particles.particle import ImageParticle
 
 H = 1e-5
 STRUCT26 = np.ones((3, 3, 3), dtype=bool)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from idem_yade import frames
+from idem_yade.particles import frames
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Tests of idem_yade.grains: analytic masks, the angular-grain generator, loaders."""
+"""Tests of idem_yade.particles.grains: analytic masks, the angular-grain generator, loaders."""
 
 import math
 import re
@@ -9,7 +9,8 @@ import pytest
 import tifffile
 from scipy import ndimage
 
-from idem_yade import grains, shape
+from idem_yade.particles import grains
+from idem_yade.particles import shape
 
 CONN26 = np.ones((3, 3, 3), dtype=bool)
 

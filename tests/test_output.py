@@ -16,9 +16,9 @@ import meshio
 import numpy as np
 import pytest
 
-from idem_yade import analysis
-from idem_yade.output import Recorder, Snapshot
-from idem_yade.particle import ImageParticle
+from idem_yade.results import analysis
+from idem_yade.results.output import Recorder, Snapshot
+from idem_yade.particles.particle import ImageParticle
 
 ROOT = Path(__file__).resolve().parents[1]
 VOXEL = 3.0e-5  # m
@@ -294,7 +294,7 @@ _KILL_SCRIPT = textwrap.dedent(
     """
     import sys
     sys.path.insert(0, {root!r})
-    from idem_yade.output import Recorder, Snapshot
+    from idem_yade.results.output import Recorder, Snapshot
     rec = Recorder({out!r}, params={{"dt": 1e-9}}, vtk_every=None, shapes=False)
     for k in range(5):
         s = Snapshot(step=k, time=k * 1e-9, ids=[0, 1], original_ids=[0, 1], parent_ids=[-1, -1],

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from idem_yade.particle import ImageParticle
+from idem_yade.particles.particle import ImageParticle
 
 H = 1.0e-5  # 10 µm voxels
 RHO = 2650.0

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from idem_yade import cli, plots
+from idem_yade import cli
+from idem_yade.results import plots
 from test_output import fake_run  # the fake simulation of the output tests (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,7 +37,7 @@ def test_caption_states_the_parameters():
 
 
 def test_plot_all_refuses_a_run_without_rows(tmp_path):
-    from idem_yade.output import Recorder
+    from idem_yade.results.output import Recorder
 
     Recorder(tmp_path / "empty", params={}).close()
     with pytest.raises(ValueError, match="no output step"):

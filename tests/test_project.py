@@ -59,7 +59,7 @@ def test_setup_is_idempotent_here():
 
 def test_package_importable_from_repo_root_by_debian_python():
     res = subprocess.run(
-        ["/usr/bin/python3", "-c", "import idem_yade, idem_yade.particle; print(idem_yade.__version__)"],
+        ["/usr/bin/python3", "-c", "import idem_yade, idem_yade.particles.particle; print(idem_yade.__version__)"],
         cwd=ROOT, capture_output=True, text=True,
     )
     assert res.returncode == 0, res.stderr

@@ -1,4 +1,4 @@
-"""Tests of idem_yade.shape against analytic shapes (Eqs. 17-20)."""
+"""Tests of idem_yade.particles.shape against analytic shapes (Eqs. 17-20)."""
 
 import dataclasses
 import math
@@ -7,7 +7,8 @@ import re
 import numpy as np
 import pytest
 
-from idem_yade import grains, shape
+from idem_yade.particles import grains
+from idem_yade.particles import shape
 
 H = 2.0e-5  # voxel size (m) used where units matter
 

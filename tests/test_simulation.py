@@ -17,9 +17,10 @@ import meshio
 import numpy as np
 import pytest
 
-from idem_yade import analysis
-from idem_yade.experiments import SingleSphereSetup, ThreeParticleSetup, setup_from_dict
-from idem_yade.simulation import StandaloneHost, Simulation, breakage_config, run_standalone
+from idem_yade.results import analysis
+from idem_yade.experiments.setups import SingleSphereSetup, ThreeParticleSetup, setup_from_dict
+from idem_yade.hosts.standalone import StandaloneHost
+from idem_yade.simulation import Simulation, breakage_config, run_standalone
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,7 +74,7 @@ def test_outputs_open_in_h5py_meshio_and_plots_are_written(sphere_run):
     last = meshio.read(vtus[-1])
     assert last.points.shape[1] == 3 and any(c.type == "triangle" for c in last.cells)
     assert (out / "vtk" / "grains.pvd").read_text().count("<DataSet") == len(vtus)
-    from idem_yade.plots import plot_all
+    from idem_yade.results.plots import plot_all
 
     pngs = plot_all(out)
     names = {p.name for p in pngs}

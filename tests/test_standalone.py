@@ -8,12 +8,12 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.spatial import ConvexHull
 
-from idem_yade import grains
-from idem_yade.contact import ContactParams
-from idem_yade.frames import matrix_to_quat, quat_multiply, quat_to_matrix, random_quat
-from idem_yade.particle import ImageParticle
-from idem_yade.scene import Material, Scene
-from idem_yade.standalone import Engine, _integrate_kernel, integrate, integrate_numpy
+from idem_yade.particles import grains
+from idem_yade.mechanics.contact import ContactParams
+from idem_yade.particles.frames import matrix_to_quat, quat_multiply, quat_to_matrix, random_quat
+from idem_yade.particles.particle import ImageParticle
+from idem_yade.mechanics.scene import Material, Scene
+from idem_yade.mechanics.integrator import Engine, _integrate_kernel, integrate, integrate_numpy
 
 H = 1e-3 / 24  # m: a 1 mm sphere is 24 voxels across
 G = 9.81
@@ -529,7 +529,7 @@ def test_fixed_body_moves_kinematically(sphere):
 
 def test_smaller_bodies_mid_run_warn_about_the_time_step(sphere, caplog):
     """Fragments lower the critical step; mid-run that is logged, not raised (the run goes on)."""
-    from idem_yade.contact import critical_timestep
+    from idem_yade.mechanics.contact import critical_timestep
 
     scene = Scene(dt=0.9 * critical_timestep([sphere], 7e6, 7e6))
     a = scene.add_body(sphere)
@@ -540,7 +540,7 @@ def test_smaller_bodies_mid_run_warn_about_the_time_step(sphere, caplog):
         if a.id in eng.scene.bodies:
             eng.scene.replace_body(a.id, [dict(particle=tiny)])
 
-    with caplog.at_level("WARNING", logger="idem_yade.standalone"):
+    with caplog.at_level("WARNING", logger="idem_yade.mechanics.integrator"):
         assert engine.run(10, callback=hook, every=5, progress=False) == 10
     assert "above the critical time step" in caplog.text
     assert engine.dt_critical < scene.dt

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from idem_yade import grains
-from idem_yade.particle import ImageParticle
-from idem_yade.stress import (
+from idem_yade.particles import grains
+from idem_yade.particles.particle import ImageParticle
+from idem_yade.breakage.stress import (
     CRITERIA,
     StressState,
     criterion_met,

@@ -1,4 +1,4 @@
-"""YADE hosts the simulation (idem_yade.yade_host, issue 5).
+"""YADE hosts the simulation (idem_yade.hosts.yade_host, issue 5).
 
 Every test here runs a helper script of tests/yade_cases/ under ``yade -n -x`` (the
 only way to import yade) and asserts on the JSON it writes. Without a ``yade``
@@ -163,7 +163,7 @@ def _standalone_run(n_steps, n_force, every):
         from _scenes import kicked_three_particle
     finally:
         sys.path.remove(str(CASES))
-    from idem_yade.standalone import Engine
+    from idem_yade.mechanics.integrator import Engine
 
     setup, scene = kicked_three_particle()
     engine = Engine(scene)

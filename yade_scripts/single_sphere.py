@@ -11,7 +11,7 @@ Run it:
     yade-batch table.txt yade_scripts/single_sphere.py
 
 Parameters (``name=value`` arguments, or columns of a yade-batch table; see
-``idem_yade.experiments.SingleSphereSetup`` and ``idem_yade.yade_host.SCRIPT_OPTIONS``):
+``idem_yade.experiments.setups.SingleSphereSetup`` and ``idem_yade.yade_run.SCRIPT_OPTIONS``):
 strength (45 MPa), density, kn, ks, mu, weibull_modulus, dt, damping, gravity,
 top_velocity, target_displacement, grain_voxels, breakage, check_every, output_every,
 vtk_every, diameter; out, overwrite, max_steps, shape, progress_seconds, summary,
@@ -26,6 +26,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.yade_host import run_script  # noqa: E402
+from idem_yade.yade_run import run_script  # noqa: E402
 
 simulation = run_script("single_sphere", sys.argv[1:])

@@ -12,7 +12,7 @@ Run it:
     yade-batch table.txt yade_scripts/three_particle.py          # one run per table line
 
 Parameters (``name=value`` arguments, or columns of a yade-batch table; see
-``idem_yade.experiments.ThreeParticleSetup`` and ``idem_yade.yade_host.SCRIPT_OPTIONS``):
+``idem_yade.experiments.setups.ThreeParticleSetup`` and ``idem_yade.yade_run.SCRIPT_OPTIONS``):
 strength, density, kn, ks, mu, weibull_modulus, dt, damping, gravity, top_velocity,
 target_displacement, grain_voxels, breakage, check_every, output_every, vtk_every, box,
 n_grains, diameter, diameter_spread, angularity, elongation, grain_seed,
@@ -31,6 +31,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.yade_host import run_script  # noqa: E402
+from idem_yade.yade_run import run_script  # noqa: E402
 
 simulation = run_script("three_particle", sys.argv[1:])

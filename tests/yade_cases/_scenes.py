@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from idem_yade.experiments import ThreeParticleSetup
+from idem_yade.experiments.setups import ThreeParticleSetup
 
 #: Initial velocities (m/s) and angular velocities (rad/s) of the three grains of
 #: :func:`kicked_three_particle`, so that grain–grain, grain–wall and frictional

@@ -14,10 +14,10 @@ import numpy as np  # noqa: E402
 import yade  # noqa: E402
 from yade import O, Vector3  # noqa: E402
 
-from idem_yade import grains  # noqa: E402
-from idem_yade.frames import quat_from_axis_angle, quat_to_matrix  # noqa: E402
-from idem_yade.particle import ImageParticle  # noqa: E402
-from idem_yade.yade_host import level_set_shape, particle_body, wall_body  # noqa: E402
+from idem_yade.particles import grains  # noqa: E402
+from idem_yade.particles.frames import quat_from_axis_angle, quat_to_matrix  # noqa: E402
+from idem_yade.particles.particle import ImageParticle  # noqa: E402
+from idem_yade.hosts.yade_host import level_set_shape, particle_body, wall_body  # noqa: E402
 
 res = {}
 d_vox = 16

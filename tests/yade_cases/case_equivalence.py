@@ -20,7 +20,7 @@ import yade  # noqa: E402
 from yade import O  # noqa: E402
 
 from _scenes import kicked_three_particle  # noqa: E402
-from idem_yade.yade_host import YadeHost  # noqa: E402
+from idem_yade.hosts.yade_host import YadeHost  # noqa: E402
 
 n_steps, n_force, every = (int(a) for a in sys.argv[2:5]) if len(sys.argv) > 4 else (3000, 1000, 100)
 

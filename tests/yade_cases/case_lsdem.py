@@ -19,11 +19,11 @@ import numpy as np  # noqa: E402
 import yade  # noqa: E402
 from yade import O, Vector3  # noqa: E402
 
-from idem_yade import grains  # noqa: E402
-from idem_yade.contact import ContactParams  # noqa: E402
-from idem_yade.frames import random_quat  # noqa: E402
-from idem_yade.particle import ImageParticle  # noqa: E402
-from idem_yade.yade_host import YadeHost  # noqa: E402
+from idem_yade.particles import grains  # noqa: E402
+from idem_yade.mechanics.contact import ContactParams  # noqa: E402
+from idem_yade.particles.frames import random_quat  # noqa: E402
+from idem_yade.particles.particle import ImageParticle  # noqa: E402
+from idem_yade.hosts.yade_host import YadeHost  # noqa: E402
 
 d_vox = int(sys.argv[2]) if len(sys.argv) > 2 else 24
 h = 0.75e-3 / d_vox

@@ -17,11 +17,11 @@ import _common  # noqa: E402
 import numpy as np  # noqa: E402
 from yade import O  # noqa: E402
 
-from idem_yade import grains  # noqa: E402
-from idem_yade.contact import ContactParams  # noqa: E402
-from idem_yade.frames import matrix_to_quat, quat_from_axis_angle, quat_to_matrix  # noqa: E402
-from idem_yade.particle import ImageParticle  # noqa: E402
-from idem_yade.yade_host import YadeHost  # noqa: E402
+from idem_yade.particles import grains  # noqa: E402
+from idem_yade.mechanics.contact import ContactParams  # noqa: E402
+from idem_yade.particles.frames import matrix_to_quat, quat_from_axis_angle, quat_to_matrix  # noqa: E402
+from idem_yade.particles.particle import ImageParticle  # noqa: E402
+from idem_yade.hosts.yade_host import YadeHost  # noqa: E402
 
 d_vox = 16
 h = 0.75e-3 / d_vox

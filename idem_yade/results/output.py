@@ -36,12 +36,12 @@ to a :class:`Recorder`; it records breakage events with
       ``sigma_T`` (Pa), ``n_couples``, ``mechanism`` (utf-8 string).
     - ``shapes``: one row per grain id, computed once when the grain first appears
       (Fig. 21): ``id``, ``step``, ``original_id``, ``parent_id``, ``generation``,
-      ``mass``, the descriptors of :data:`idem_yade.analysis.SHAPE_FIELDS`,
+      ``mass``, the descriptors of :data:`idem_yade.results.analysis.SHAPE_FIELDS`,
       ``principal_axes`` (3, m), ``equivalent_diameter`` (m).
 
     Euler angles (``euler``) are those of the **material rotation since the start** of
     the heaviest grain descended from each original grain, in the extrinsic x-y-z
-    convention of :func:`idem_yade.analysis.euler_angles`: a fragment inherits the
+    convention of :func:`idem_yade.results.analysis.euler_angles`: a fragment inherits the
     rotation its parent had undergone when it was last recorded, so the curves start at
     0 and stay continuous through breakage (a fragment's principal frame differs from
     its parent's). ``largest_quat`` is that grain's raw orientation.
@@ -116,8 +116,8 @@ class Snapshot:
     Arrays are converted (and made read-only) on construction; a wrong shape raises
     ``ValueError`` naming the field. G grains, O original grains, W walls, C contacts.
 
-    Grains
-    ------
+    Parameters
+    ----------
     step : int
     time : float, s
     ids : (G,) int — body ids (never reused)
@@ -132,15 +132,12 @@ class Snapshot:
     angvel : (G, 3) rad/s, world frame
     strength : (G,) Pa or None — current σ_B of each grain (NaN if None)
 
-    Originals (None → taken from the first recorded snapshot, which must then hold only originals)
-    ---------
-    initial_ids : (O,) int
+    initial_ids : (O,) int — the original grains (None → taken from the first recorded
+        snapshot, which must then hold only originals)
     initial_pos : (O, 3) m — their centroids at t = 0
     initial_mass : (O,) kg
 
-    Walls (plane walls; all None → no walls)
-    -----
-    wall_ids : (W,) int
+    wall_ids : (W,) int — plane walls (all the wall fields None → no walls)
     wall_pos : (W, 3) m — a point of each plane
     wall_normal : (W, 3) — unit normal pointing into the domain
     wall_force : (W, 3) N — force the wall receives from the grains
@@ -149,9 +146,7 @@ class Snapshot:
     top_displacement : float or None — m, travel of the top wall into the domain since
         the start; None → from the top wall's positions (first recorded step = 0)
 
-    Contacts (None → no contacts)
-    --------
-    contact_pairs : (C, 2) int — body ids; for grain-wall contacts the second is the wall
+    contact_pairs : (C, 2) int — body ids (the contact fields None → no contacts); for grain-wall contacts the second is the wall
     contact_wall : (C,) bool — True for grain-wall contacts
     contact_force : (C, 3) N — force on the first body (the second gets its opposite)
     contact_point : (C, 3) m
@@ -460,7 +455,7 @@ class Recorder:
         Minimum number of steps between two time-series rows / VTK frames; the first
         snapshot is always written. ``vtk_every=None`` writes no VTK.
     shapes : bool
-        Compute the shape descriptors of every new grain id (``idem_yade.shape``,
+        Compute the shape descriptors of every new grain id (``idem_yade.particles.shape``,
         once per id) into the ``shapes`` table.
     domain : ((3,), (3,)) or None
         Box (m) that the wall quads span; default ``params["domain"]``, else the
@@ -795,7 +790,7 @@ class Recorder:
                 f"no particle for grain id {gid}: pass particles={{id: ImageParticle}} (or descriptors) to record()"
             )
         try:
-            from . import shape
+            from ..particles import shape
         except ImportError:  # shape module not available: the volume at least
             return {"volume": float(p.volume)}
         try:

@@ -1,7 +1,7 @@
 """The paper's experiments as host-independent scenes (DESIGN.md §6, paper §3).
 
 Contract: a frozen ``*Setup`` holds every parameter of one experiment in SI units (with
-Table 1 defaults) and builds a :class:`~idem_yade.scene.Scene` that the standalone
+Table 1 defaults) and builds a :class:`~idem_yade.mechanics.scene.Scene` that the standalone
 engine and the YADE host run alike. Nothing here integrates anything.
 
 - :class:`ThreeParticleSetup`: three angular grains of mean diameter 0.75 mm stacked in a
@@ -23,10 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import grains
-from .frames import matrix_to_quat, quat_to_matrix, random_quat
-from .particle import ImageParticle
-from .scene import Material, Scene
+from ..particles import grains
+from ..particles.frames import matrix_to_quat, quat_to_matrix, random_quat
+from ..particles.particle import ImageParticle
+from ..mechanics.scene import Material, Scene
 
 __all__ = ["ThreeParticleSetup", "SingleSphereSetup", "place_on_top", "setup_from_dict", "convert_param"]
 
@@ -86,7 +86,7 @@ class _Common:
         """(n,) σ_B of the original grains, Pa: ``strength`` each, or Weibull draws of scale
         ``strength`` and modulus ``weibull_modulus`` if ``random_strength``."""
         if self.random_strength:
-            from .stress import sample_weibull_strength
+            from ..breakage.stress import sample_weibull_strength
 
             return sample_weibull_strength(self.strength, self.weibull_modulus, int(n), seed=self.strength_seed)
         return np.full(int(n), float(self.strength))

@@ -1,7 +1,7 @@
 """Figures of a run (the paper's Figs. 11, 15-19, 21) and of an orientation study (Figs. 22-23), as PNG files.
 
-Contract: every function reads what :class:`idem_yade.output.Recorder` wrote (through
-:mod:`idem_yade.analysis`) and writes PNGs; nothing here runs or changes a
+Contract: every function reads what :class:`idem_yade.results.output.Recorder` wrote (through
+:mod:`idem_yade.results.analysis`) and writes PNGs; nothing here runs or changes a
 simulation. Figures are built on :class:`matplotlib.figure.Figure` with the Agg
 canvas, so no GUI backend and no pyplot global state are involved. Each figure's
 title states the run's parameters (σ_B, K, μ, dt, loading rate) read from the

@@ -1,9 +1,9 @@
 """Quantities of the paper's figures (Figs. 11, 15-19, 21): pure functions over numpy arrays, and readers of a run's outputs.
 
 Contract: the functions in the first part take plain arrays in SI units (the fields
-of an :class:`idem_yade.output.Snapshot`) and return numbers or arrays; they never
+of an :class:`idem_yade.results.output.Snapshot`) and return numbers or arrays; they never
 touch files. The readers (``load_*``) open ``<out>/timeseries.h5`` as written by
-:class:`idem_yade.output.Recorder` and return plain dicts of numpy arrays, so a
+:class:`idem_yade.results.output.Recorder` and return plain dicts of numpy arrays, so a
 plot or a notebook needs nothing of the engines.
 
 Conventions:
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import frames as _frames
-from . import shape as _shape
+from ..particles import frames as _frames
+from ..particles import shape as _shape
 
 __all__ = [
     "quat_to_matrix",
@@ -65,7 +65,7 @@ __all__ = [
 TIMESERIES_NAME = "timeseries.h5"
 
 #: Shape descriptors stored per grain (Eqs. 17-20), in the order of the ``/shapes`` table:
-#: the scalar fields of :class:`idem_yade.shape.ShapeDescriptors`.
+#: the scalar fields of :class:`idem_yade.particles.shape.ShapeDescriptors`.
 SHAPE_FIELDS = tuple(f.name for f in dataclasses.fields(_shape.ShapeDescriptors) if f.name != "principal_axes")
 
 
@@ -120,7 +120,7 @@ def quat_to_matrix(quat):
     return r[0] if single else r
 
 
-# one implementation of quaternion algebra in the package: idem_yade.frames
+# one implementation of quaternion algebra in the package: idem_yade.particles.frames
 quat_multiply = _frames.quat_multiply
 quat_conjugate = _frames.quat_conjugate
 
@@ -408,7 +408,7 @@ def load_params(out_dir):
 def load_timeseries(out_dir):
     """One row per output step: a dict of arrays (``step``, ``time``, ``top_force``, ...).
 
-    See :class:`idem_yade.output.Recorder` for the columns and their units.
+    See :class:`idem_yade.results.output.Recorder` for the columns and their units.
     """
     with _open(out_dir) as f:
         return _read_table(f["series"]) if "series" in f else {}

@@ -1,6 +1,6 @@
 """The breakage entry point the engines call: stress criterion, then fracture surfaces and fragments (paper §2.2, Algorithm 1).
 
-Contract: :func:`break_particle` takes one :class:`~idem_yade.particle.ImageParticle`
+Contract: :func:`break_particle` takes one :class:`~idem_yade.particles.particle.ImageParticle`
 with its world pose and velocities and the forces on it (plain arrays, world frame, SI)
 and returns a frozen :class:`BreakResult`: either ``broken=False`` with the reason, or
 the fragments (new particles placed in the world), the sheets and paths, the stresses
@@ -8,7 +8,7 @@ and the mechanism. It never changes its inputs. :func:`check_criterion` is the c
 part alone (stress and criterion), for the engines to call on every check interval.
 
 The stages and how each is read are in DESIGN.md §5; the algorithms live in
-:mod:`idem_yade.stress`, :mod:`idem_yade.fracture` and :mod:`idem_yade.fragment`.
+:mod:`idem_yade.breakage.stress`, :mod:`idem_yade.breakage.fracture` and :mod:`idem_yade.breakage.fragment`.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ class BreakageConfig:
     Attributes
     ----------
     criterion : {"both", "tresca", "von_mises", "either"}
-        Breakage rule (:func:`idem_yade.stress.criterion_met`); "both" is the paper's.
+        Breakage rule (:func:`idem_yade.breakage.stress.criterion_met`); "both" is the paper's.
     strength : float
         σ_B, Pa (Table 1: 100 MPa; 45 MPa in the validation).
     weibull_m : float

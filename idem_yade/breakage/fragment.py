@@ -2,7 +2,7 @@
 
 Contract: a split never removes or duplicates a voxel — every voxel of the parent gets
 exactly one fragment label, so the fragments' voxel counts (and masses) add up to the
-parent's exactly. Labels live on the box of a :class:`~idem_yade.fracture.GrainVoxels`
+parent's exactly. Labels live on the box of a :class:`~idem_yade.breakage.fracture.GrainVoxels`
 (0 = background, 1..n = fragments). New particles share the parent's grid frame, and
 are placed in the world by the parent's pose; what leaves this module is in SI units,
 world frame for poses and velocities.
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .particle import ImageParticle
+from ..particles.particle import ImageParticle
 from .stress import size_effect_strength
 
 __all__ = [

@@ -195,7 +195,7 @@ class ImageParticle:
             particle is the sigma used.
         curvature_correction : bool
             Remove the shrinkage that smoothing causes on curved surfaces
-            (:func:`idem_yade.field.smooth`). Off by default: the correction sharpens
+            (:func:`idem_yade.particles.field.smooth`). Off by default: the correction sharpens
             edges again and can push the edge of one fragment into its sibling where a
             fracture surface meets the grain's surface, while plain smoothing only ever
             rounds edges inwards (a sphere of R voxels shrinks by sigma²/R voxels).

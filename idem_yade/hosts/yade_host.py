@@ -3,11 +3,11 @@
 Contract: this is the only module of ``idem_yade`` that imports ``yade``; it can only be
 imported inside the ``yade`` executable (YADE 2023.02a, Debian). YADE owns the bodies,
 the time integration (``NewtonIntegrator``, with its local damping), the walls' motion,
-the GUI and its tools; :mod:`idem_yade.contact` computes every contact. Units are SI;
+the GUI and its tools; :mod:`idem_yade.mechanics.contact` computes every contact. Units are SI;
 YADE's conventions are converted here only:
 
 - a grain is an **aspherical** body whose state is the world placement of its
-  :class:`~idem_yade.particle.ImageParticle` (``state.pos`` = centroid,
+  :class:`~idem_yade.particles.particle.ImageParticle` (``state.pos`` = centroid,
   ``state.ori`` = body → world, ``state.inertia`` = principal moments, and
   ``state.angMom`` set with ``state.angVel``, which YADE needs, DESIGN.md §9);
 - its shape is a :class:`yade.wrapper.LevelSet` made from ``-D`` (YADE's fields are
@@ -22,13 +22,12 @@ YADE's conventions are converted here only:
   as usual.
 
 :class:`YadeSimHost` is the YADE side of :class:`idem_yade.simulation.Simulation`
-(breakage, outputs); :func:`run_script` is what the scripts in ``yade_scripts/`` run,
-with parameters from ``name=value`` arguments and ``yade-batch`` tables
-(:func:`script_params`).
+(breakage, outputs); :func:`idem_yade.yade_run.run_script` is what the scripts in
+``yade_scripts/`` run.
 
 Step order (both ways): our contact step reads the states left by the previous
 ``NewtonIntegrator`` pass, writes forces, then ``NewtonIntegrator`` integrates; the
-standalone engine (:mod:`idem_yade.standalone`) is built to the same order.
+standalone engine (:mod:`idem_yade.mechanics.integrator`) is built to the same order.
 """
 
 from __future__ import annotations
@@ -47,12 +46,12 @@ import yade
 from yade import wrapper as _yw
 from yade import Quaternion as _Quaternion, Vector3 as _Vector3, Vector3i as _Vector3i
 
-from . import field as _field
-from .contact import ContactModel, ContactParams, ContactResult
-from .frames import check_quat, quat_to_matrix
-from .particle import ImageParticle
-from .scene import _vec3
-from .simulation import HostBase
+from ..particles import field as _field
+from ..mechanics.contact import ContactModel, ContactParams, ContactResult
+from ..particles.frames import check_quat, quat_to_matrix
+from ..particles.particle import ImageParticle
+from ..mechanics.scene import _vec3
+from .base import BodyView, HostBase, initial_of
 
 __all__ = [
     "YadeHost",
@@ -61,9 +60,6 @@ __all__ = [
     "level_set_shape",
     "particle_body",
     "wall_body",
-    "script_params",
-    "run_script",
-    "SCRIPT_OPTIONS",
 ]
 
 log = logging.getLogger(__name__)
@@ -71,7 +67,7 @@ log = logging.getLogger(__name__)
 _chain = itertools.chain.from_iterable
 
 #: The contact step without a ContactResult uses ContactModel's kernel entry and its
-#: force buffers, as :mod:`idem_yade.standalone` does; the public
+#: force buffers, as :mod:`idem_yade.mechanics.integrator` does; the public
 #: :meth:`ContactModel.compute` is used when any of these is missing (checked once the
 #: model has packed its bodies).
 _FAST_ATTRS = ("_run_kernel", "_dirty", "_force", "_torque", "_wall_force", "_info", "_pairs", "_fpar", "_F64_0x3")
@@ -436,7 +432,7 @@ class YadeHost:
 
     @classmethod
     def from_scene(cls, scene, params=None, *, shape="levelset", label=None):
-        """A host holding a copy of ``scene`` (an :class:`idem_yade.scene.Scene`).
+        """A host holding a copy of ``scene`` (an :class:`idem_yade.mechanics.scene.Scene`).
 
         Bodies and walls are appended to ``O.bodies`` in increasing scene id, so into an
         empty ``O.bodies`` they keep their scene ids. ``dt``, ``damping``, ``gravity``
@@ -552,7 +548,7 @@ class YadeHost:
     def add_hook(self, fn, *, every=1, details=True):
         """Call ``fn(host, result)`` after every ``every``-th step (breakage checks hang here).
 
-        As in the standalone engine (:meth:`idem_yade.standalone.Engine.run`): after
+        As in the standalone engine (:meth:`idem_yade.mechanics.integrator.Engine.run`): after
         step ``s`` with ``(s + 1) % every == 0`` has been integrated, ``fn`` gets the
         host, with YADE's states up to date, and the :class:`ContactResult` of that step,
         which then keeps its node details (``result.node_forces(id)``,
@@ -745,17 +741,17 @@ class YadeHost:
 
 
 class YadeSimHost(HostBase):
-    """The :class:`idem_yade.simulation.Host` protocol over a :class:`YadeHost` (YADE's ``O``).
+    """The :class:`idem_yade.hosts.base.Host` protocol over a :class:`YadeHost` (YADE's ``O``).
 
     :class:`idem_yade.simulation.Simulation` runs its loop (advance, record, check
     breakage, replace) over this exactly as over
-    :class:`idem_yade.simulation.StandaloneHost`. The scene is copied into ``O.bodies``
+    :class:`idem_yade.hosts.standalone.StandaloneHost`. The scene is copied into ``O.bodies``
     (:meth:`YadeHost.from_scene`, so YADE ids = scene ids in an empty ``O``) and the
     engines are installed; ``advance`` runs :meth:`YadeHost.run`.
 
     Parameters
     ----------
-    scene : idem_yade.scene.Scene
+    scene : idem_yade.mechanics.scene.Scene
     params : ContactParams or None
     shape : {"levelset", "none"}
         Grain shapes in YADE (for the 3D view).
@@ -764,15 +760,13 @@ class YadeSimHost(HostBase):
     """
 
     def __init__(self, scene, *, params=None, shape="levelset", top_wall=None, bottom_wall=None):
-        from .simulation import _initial_of
-
         self.host, self.ids = YadeHost.from_scene(scene, params, shape=shape)
         self.shape = shape
         self.host.install()
         walls = sorted(self.host.walls)
         self.top_wall = walls[1] if top_wall is None and len(walls) > 1 else top_wall
         self.bottom_wall = walls[0] if bottom_wall is None and walls else bottom_wall
-        self._initial = _initial_of(self.bodies())
+        self._initial = initial_of(self.bodies())
         self._top_start = None
         if self.top_wall is not None:
             self._top_start = np.array(O.bodies[self.top_wall].state.pos.__getinitargs__())
@@ -799,8 +793,6 @@ class YadeSimHost(HostBase):
         return self.host.last
 
     def bodies(self):
-        from .simulation import BodyView
-
         pos, quat, vel, angvel = self.host.states()
         h = self.host
         return [BodyView(i, h.particles[i], pos[k], quat[k], vel[k], angvel[k], h.meta[i])
@@ -821,235 +813,3 @@ class YadeSimHost(HostBase):
         force = np.array([self.host.wall_force(i) for i in ids]).reshape(-1, 3)
         normal = np.array([self.host.walls[i] for i in ids]).reshape(-1, 3)
         return ids, pos[rows], normal, vel[rows], force
-
-
-#: Options of the scripts in yade_scripts/ besides the experiment's own parameters
-#: (name: (default, meaning)); all can be given as ``name=value`` arguments or as columns
-#: of a ``yade-batch`` table.
-SCRIPT_OPTIONS = {
-    "out": ("out/{experiment}", "output directory (timeseries.h5, vtk/, plots/); empty: no outputs"),
-    "overwrite": (False, "replace an existing output directory"),
-    "max_steps": (0, "stop after this many steps (0: at the target displacement); alias steps"),
-    "shape": ("levelset", "grain shapes in YADE: 'levelset' (3D view) or 'none'"),
-    "progress_seconds": (5.0, "seconds of wall time between progress lines"),
-    "summary": ("", "JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
-    "summary_every": (100, "steps between summary rows"),
-}
-
-
-#: Other names of script options (the ``idem-yade run --engine yade`` command passes ``--steps``).
-_ALIASES = {"steps": "max_steps"}
-
-
-def _parse_args(argv, experiment, defaults):
-    """``name=value``, ``--name value``, ``--name=value`` and bare ``--flag`` (true) pairs; ``--help`` prints them."""
-    argv = [str(a) for a in argv]
-    out = []
-    k = 0
-    while k < len(argv):
-        arg = argv[k]
-        k += 1
-        if arg in ("-h", "--help", "help"):
-            print(_usage(experiment, defaults))
-            raise SystemExit(0)
-        flag = arg.startswith("--")
-        key, sep, value = arg.lstrip("-").partition("=")
-        key = key.strip().replace("-", "_")
-        key = _ALIASES.get(key, key)
-        if not sep:
-            if not flag:
-                raise ValueError(f"arguments are name=value or --name value, got {arg!r}")
-            if k < len(argv) and not argv[k].startswith("--"):
-                value = argv[k]
-                k += 1
-            else:
-                value = "true"
-        if key not in defaults:
-            raise ValueError(f"unknown parameter {key!r} for {experiment}; known: {', '.join(sorted(defaults))}")
-        out.append((key, value))
-    return out
-
-
-def _usage(experiment, defaults):
-    lines = [f"parameters of {experiment} (name=value or --name value; also columns of a yade-batch table):"]
-    for key in defaults:
-        meaning = SCRIPT_OPTIONS[key][1] if key in SCRIPT_OPTIONS else "see idem_yade.experiments"
-        lines.append(f"  {key:<22} {defaults[key]!r:<14} {meaning}")
-    return "\n".join(lines)
-
-
-def script_params(experiment, argv=()):
-    """The experiment setup and script options of a ``yade`` script run.
-
-    Precedence: the defaults of the experiment (:mod:`idem_yade.experiments`) and of
-    :data:`SCRIPT_OPTIONS` < a ``yade-batch`` table line (``utils.readParamsFromTable``,
-    which also records them in ``O.tags``) < arguments in ``argv`` (``name=value``,
-    ``--name value``, ``--name=value``, a bare ``--flag`` meaning true; ``--help`` prints
-    the list and exits).
-
-    Returns ``(setup, options)``; ValueError names an unknown parameter and lists the
-    known ones.
-    """
-    import dataclasses
-
-    from .experiments import _SETUPS, convert_param, setup_from_dict
-
-    try:
-        cls = _SETUPS[experiment]
-    except KeyError:
-        raise ValueError(f"unknown experiment {experiment!r}; known: {sorted(_SETUPS)}") from None
-    fields = {f.name: f.default for f in dataclasses.fields(cls) if f.name != "name"}
-    defaults = dict(fields)
-    defaults.update({k: v[0] for k, v in SCRIPT_OPTIONS.items()})
-    yade.utils.readParamsFromTable(noTableOk=True, **defaults)
-    from yade.params import table
-
-    values = {k: getattr(table, k) for k in defaults}
-    for key, value in _parse_args(argv, experiment, defaults):
-        values[key] = value
-    setup = setup_from_dict(experiment, {k: values[k] for k in fields})
-    options = {k: convert_param(k, values[k], SCRIPT_OPTIONS[k][0]) for k in SCRIPT_OPTIONS}
-    if options["shape"] not in ("levelset", "none"):
-        raise ValueError(f"shape must be 'levelset' or 'none', got {options['shape']!r}")
-    return setup, options
-
-
-class _Summary:
-    """Rows of a script's JSON summary, taken by a host hook every ``every`` steps.
-
-    A second hook, every step, sums the work the top wall does on the grains
-    (``-F_wall · v_wall dt``), the energy the kinetic energy must stay below.
-    """
-
-    def __init__(self, sim_host, every):
-        self.sim_host = sim_host
-        self.rows = []
-        self.work = 0.0
-        host = sim_host.host
-        self._top_row = host.wall_ids.index(sim_host.top_wall)
-        self._top_vel = np.array(O.bodies[sim_host.top_wall].state.vel.__getinitargs__())
-        host.add_hook(self._work, every=1, details=False)
-        host.add_hook(self._row, every=every, details=False)
-        self._row(host, None)
-
-    def _work(self, host, result):
-        if result is not None:
-            self.work -= float(result.wall_force[self._top_row] @ self._top_vel) * O.dt
-
-    def _row(self, host, result):
-        ids, pos, normal, vel, force = self.sim_host.wall_state()
-        top = ids.index(self.sim_host.top_wall)
-        bottom = ids.index(self.sim_host.bottom_wall)
-        gpos, gquat, gvel, gangvel = host.states()
-        lo, hi, depth = [], [], 0.0
-        for k, i in enumerate(host.ids):
-            nodes = gpos[k] + host.particles[i].nodes @ quat_to_matrix(gquat[k]).T
-            lo.append(nodes.min(axis=0).tolist())
-            hi.append(nodes.max(axis=0).tolist())
-            behind = -((nodes[:, None, :] - pos[None, :, :]) * normal[None, :, :]).sum(axis=2)
-            depth = max(depth, float(behind.max()))
-        self.rows.append(dict(
-            step=O.iter, time=O.time,
-            top_displacement=self.sim_host.top_displacement(),
-            top_force=float(np.dot(-force[top], normal[top])),
-            bottom_force=float(np.dot(-force[bottom], normal[bottom])),
-            kinetic_energy=host.kinetic_energy(), top_work=self.work,
-            grains=len(host.ids), centroid=gpos.tolist(), nodes_min=lo, nodes_max=hi,
-            wall_pos=pos.tolist(), max_wall_penetration=depth,
-            finite=bool(np.all(np.isfinite(gpos)) and np.all(np.isfinite(gvel)) and np.all(np.isfinite(gangvel))),
-        ))
-
-
-def _gui():
-    """True when yade runs with its GUI (``yade script.py`` on a display, not ``-n``)."""
-    try:
-        import yade.runtime as rt
-
-        return (not rt.opts.nogui) and bool(rt.hasDisplay)
-    except (ImportError, AttributeError):
-        return False
-
-
-def run_script(experiment, argv=()):
-    """Run one of the paper's experiments in YADE, as the scripts in yade_scripts/ do.
-
-    Reads the parameters (:func:`script_params`), builds the scene
-    (:mod:`idem_yade.experiments`), copies it into YADE (:class:`YadeSimHost`) and runs
-    :class:`idem_yade.simulation.Simulation` to the target displacement (or
-    ``max_steps``), with breakage if the setup's ``breakage`` is on, printing progress
-    lines (step, time, top-wall displacement and force, grains, steps/s). Returns the
-    Simulation. With YADE's GUI (``yade script.py`` on a display) the run goes on in a
-    thread and the 3D view opens; otherwise (``yade -n -x``, ``yade-batch``) this returns
-    when the run is done.
-    """
-    from . import simulation as _sim
-
-    setup, opt = script_params(experiment, argv)
-    opt["out"] = str(opt["out"] or "").format(experiment=experiment)
-    t0 = time.perf_counter()
-    scene = setup.build()
-    params = ContactParams.from_material(scene.material, mu_wall=getattr(setup, "walls_mu", None))
-    sim_host = YadeSimHost(scene, params=params, shape=opt["shape"])
-    t_build = time.perf_counter() - t0
-    n_steps = setup.n_steps if opt["max_steps"] <= 0 else min(setup.n_steps, opt["max_steps"])
-    print(f"[idem_yade] {experiment}: {len(scene.bodies)} grains, {len(scene.walls)} walls, dt = {setup.dt:.3g} s, "
-          f"top wall {setup.top_velocity:g} m/s, {n_steps:,} steps to "
-          f"{n_steps * setup.dt * setup.top_velocity * 1e3:.4g} mm; breakage {'on' if setup.breakage else 'off'}; "
-          f"scene built in {t_build:.1f} s", flush=True)
-    summary = _Summary(sim_host, opt["summary_every"]) if opt["summary"] else None
-    config = _sim.breakage_config(setup) if setup.breakage else None
-    recorder = None
-    if opt["out"]:
-        from .output import Recorder
-
-        p = _sim.run_params(setup, "yade")
-        recorder = Recorder(opt["out"], params=p, overwrite=opt["overwrite"], h5_every=setup.output_every,
-                            vtk_every=setup.vtk_every)
-
-    def progress(info):
-        _sim.print_progress(dict(info, top_displacement=sim_host.top_displacement()))
-
-    sim = _sim.Simulation(sim_host, n_steps, config=config, check_every=setup.check_every,
-                          output_every=setup.output_every, recorder=recorder,
-                          progress=progress, progress_seconds=opt["progress_seconds"])
-
-    def finish():
-        t1 = time.perf_counter()
-        try:
-            sim.run()
-        finally:
-            if recorder is not None:
-                recorder.close()
-        wall = time.perf_counter() - t1
-        print(f"[idem_yade] done: {O.iter:,} steps in {wall:.1f} s ({O.iter / max(wall, 1e-9):,.0f} steps/s), "
-              f"{len(sim.events)} breakages, {len(sim_host.host.ids)} grains", flush=True)
-        t = sim.timings
-        print(f"[idem_yade] time split: contact+integration {t['contact']:.2f} s, breakage {t['breakage']:.2f} s, "
-              f"output {t['output']:.2f} s", flush=True)
-        if opt["out"]:
-            from .plots import plot_all
-
-            paths = plot_all(opt["out"])
-            print(f"[idem_yade] {len(paths)} figures in {os.path.join(opt['out'], 'plots')}", flush=True)
-        if summary is not None:
-            import json
-
-            with open(opt["summary"], "w") as fh:
-                json.dump(dict(experiment=experiment, params=setup.to_dict(), n_steps=n_steps, rows=summary.rows,
-                               box=list(getattr(setup, "box", ())), events=len(sim.events), seconds=wall),
-                          fh, indent=1)
-
-    if _gui():
-        # with the 3D view: run in a thread, so the view and YADE's prompt stay live
-        import threading
-
-        try:
-            import yade.qt
-
-            yade.qt.View()
-        except Exception as exc:  # the view is a convenience; the run goes on without it
-            log.warning("could not open YADE's 3D view: %s", exc)
-        threading.Thread(target=finish, name="idem_yade run", daemon=True).start()
-    else:
-        finish()
-    return sim

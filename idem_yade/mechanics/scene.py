@@ -1,11 +1,11 @@
 """A host-independent scene: image-based bodies, plane walls, one material, gravity, time step, damping.
 
 Contract: a :class:`Scene` is plain data in SI units; it runs nothing. The standalone
-engine (:mod:`idem_yade.standalone`) and the YADE host read it the same way.
+engine (:mod:`idem_yade.mechanics.integrator`) and the YADE host read it the same way.
 
 - Bodies and walls draw their ids from **one** counter: an id names exactly one body or
   one wall and is never reused after removal (like YADE's body ids).
-- A body's state is the world placement of an :class:`~idem_yade.particle.ImageParticle`:
+- A body's state is the world placement of an :class:`~idem_yade.particles.particle.ImageParticle`:
   ``world = pos + R(quat) @ body`` with ``quat = (w, x, y, z)`` unit, body → world
   (body frame = the particle's principal frame); ``vel`` of the centroid and ``angvel``
   in the **world** frame.
@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .frames import check_quat, quat_to_matrix
-from .particle import ImageParticle
+from ..particles.frames import check_quat, quat_to_matrix
+from ..particles.particle import ImageParticle
 
 __all__ = ["Material", "Wall", "Body", "Scene"]
 

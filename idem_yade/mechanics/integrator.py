@@ -1,11 +1,11 @@
-"""The standalone engine: contacts + a Newton–Euler integrator for a :class:`~idem_yade.scene.Scene`, without YADE.
+"""The standalone engine: contacts + a Newton–Euler integrator for a :class:`~idem_yade.mechanics.scene.Scene`, without YADE.
 
 Contract: :class:`Engine` advances a scene with the same step as YADE's
 ``NewtonIntegrator`` (2023.02a, ``exactAsphericalRot=True``, ``dampGravity=True``), so
 the two hosts give the same trajectories:
 
 1. forces and torques at step n from positions/orientations at n and the mid-step
-   velocities n − ½ (:meth:`ContactModel.compute <idem_yade.contact.ContactModel.compute>`),
+   velocities n − ½ (:meth:`ContactModel.compute <idem_yade.mechanics.contact.ContactModel.compute>`),
    plus gravity and each body's constant external force/torque;
 2. translation (leapfrog): ``a = F/m + g``, then YADE's local damping per component
    ``a_i ← a_i (1 − λ sign(a_i (v_i + ½ dt a_i)))``, ``v += a dt``, ``x += v dt``;
@@ -31,7 +31,7 @@ import numba
 import numpy as np
 
 from .contact import ContactModel, ContactParams
-from .frames import quat_to_matrix
+from ..particles.frames import quat_to_matrix
 from .scene import Scene
 
 __all__ = ["Engine", "integrate", "integrate_numpy"]
@@ -164,14 +164,14 @@ def integrate(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, t
 
 def _dotq(w, q):
     """YADE's DotQ: q ⊗ (0, w) / 2 for body-frame angular velocities ``w`` (B, 3)."""
-    from .frames import quat_multiply
+    from ..particles.frames import quat_multiply
 
     return 0.5 * quat_multiply(q, np.concatenate([np.zeros((w.shape[0], 1)), w], axis=1))
 
 
 def integrate_numpy(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
     """Plain-numpy reference of :func:`integrate` (same arguments, same effect)."""
-    from .frames import quat_from_axis_angle, quat_multiply
+    from ..particles.frames import quat_from_axis_angle, quat_multiply
 
     gravity = np.asarray(gravity, dtype=np.float64)
     free = ~np.asarray(fixed, dtype=bool)
@@ -227,7 +227,7 @@ class Engine:
         fragments lower it); then it only logs a warning, it does not stop the run.
     contact_nodes : int or None
         Nodes per body assumed in contact for the critical time step
-        (see :func:`idem_yade.contact.critical_timestep`); None → all nodes.
+        (see :func:`idem_yade.mechanics.contact.critical_timestep`); None → all nodes.
     allow_overlap : bool
         Start even if bodies overlap each other or walls deeper than
         ``overlap_tolerance`` (otherwise ValueError naming the pairs and depths).

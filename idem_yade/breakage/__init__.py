@@ -1,0 +1,39 @@
+"""Breakage: a loaded particle in, its fragments out (paper §2.2, Eqs. 10–16).
+
+Contract: :func:`break_particle` takes one :class:`~idem_yade.particles.ImageParticle`,
+its world placement (position m, rotation body → world, velocities) and the contact
+patches that load it (points m and forces N, world frame). It checks the stress
+criterion and, if the grain fails, returns a :class:`BreakResult`: the fracture sheets
+and the fragments as new particles on the parent's voxel size, each with its world
+placement, velocity, Weibull-scaled strength (Pa) and mass (kg). The fragments' voxels
+add up to the parent's exactly. Nothing here moves a body or touches a host.
+
+Modules, in the order of the method:
+
+- :mod:`~idem_yade.breakage.stress` — particle stress, Tresca, von Mises, the criterion,
+  the Weibull size effect (Eqs. 10–12, 16).
+- :mod:`~idem_yade.breakage.fracture` — coupling, the Boussinesq field (Eq. 13), the
+  inverted cost, Dijkstra, the fracture sheet (Eq. 14).
+- :mod:`~idem_yade.breakage.fragment` — side codes, set operations (Eq. 15),
+  26-connected labelling, new particles.
+- :mod:`~idem_yade.breakage.breaker` — :func:`break_particle`, the front door.
+
+``python3 -m idem_yade.breakage --demo out.png`` draws the method on one grain
+(:mod:`idem_yade.results.fracture_demo`).
+"""
+
+from .breaker import STAGES, BreakageConfig, BreakResult, CriterionCheck, break_particle, check_criterion
+from .fragment import Fragment
+from .stress import StressState, stress_state
+
+__all__ = [
+    "break_particle",
+    "check_criterion",
+    "BreakageConfig",
+    "BreakResult",
+    "CriterionCheck",
+    "Fragment",
+    "StressState",
+    "stress_state",
+    "STAGES",
+]

@@ -1,0 +1,13 @@
+"""Experiments: the paper's set-ups as parameter dataclasses that build a scene.
+
+Contract: a setup is a frozen dataclass of physical parameters in SI units (Table 1
+defaults: stiffness N/m, strength Pa, density kg/m³, sizes m, speeds m/s, the time step
+s) and a few counts (voxels across a grain, steps between checks and outputs).
+``setup.build()`` returns a :class:`~idem_yade.mechanics.Scene` with the grains and walls
+placed without overlap in the world frame. :func:`setup_from_dict` builds one by name
+from text values (command line, ``yade-batch`` tables) and names any bad parameter.
+"""
+
+from .setups import SingleSphereSetup, ThreeParticleSetup, convert_param, place_on_top, setup_from_dict
+
+__all__ = ["ThreeParticleSetup", "SingleSphereSetup", "setup_from_dict", "convert_param", "place_on_top"]

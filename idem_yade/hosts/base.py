@@ -1,0 +1,158 @@
+"""What every host of Algorithm 1 shares: the body view, the host protocol and the snapshot.
+
+Contract: a *host* is an engine that moves bodies and computes contacts — the standalone
+engine (:class:`idem_yade.hosts.standalone.StandaloneHost`) or YADE
+(:class:`idem_yade.hosts.yade_host.YadeSimHost`). It implements the small :class:`Host`
+protocol; :class:`HostBase` turns its ``bodies()``, ``wall_state()`` and ``contacts()``
+into an :class:`~idem_yade.results.output.Snapshot` (world frame, SI) the same way for
+both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..results.output import Snapshot
+
+__all__ = ["BodyView", "Host", "HostBase", "make_snapshot", "initial_of"]
+
+
+@dataclass(frozen=True)
+class BodyView:
+    """What breakage needs of one grain at a check (world frame, SI)."""
+
+    id: int
+    particle: object
+    pos: np.ndarray
+    quat: np.ndarray
+    vel: np.ndarray
+    angvel: np.ndarray
+    meta: dict
+
+
+class Host(Protocol):
+    """What :class:`Simulation` needs from an engine."""
+
+    step: int
+    time: float
+    top_wall: int | None
+
+    def wall_state(self):
+        """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force received (W, 3))`` in id order."""
+
+    def advance(self, n: int, *, want_details: bool) -> None:
+        """Run ``n`` steps; keep contact details of the last one if ``want_details``."""
+
+    def contacts(self):
+        """:class:`~idem_yade.mechanics.contact.ContactResult` of the last step (with details)."""
+
+    def bodies(self) -> list:
+        """:class:`BodyView` of every grain, current state."""
+
+    def replace(self, parent_id: int, fragments: list) -> list:
+        """Remove ``parent_id``, add the fragments (dicts: particle, pos, quat, vel, angvel, meta); return new ids."""
+
+    def snapshot(self):
+        """:class:`~idem_yade.results.output.Snapshot` of the current state."""
+
+    def particles(self) -> dict:
+        """``{id: ImageParticle}`` of the current grains."""
+
+
+# ---------------------------------------------------------------------------------------
+# snapshots from plain arrays (both hosts use this)
+# ---------------------------------------------------------------------------------------
+
+
+def make_snapshot(*, step, time, views, wall_ids, wall_pos, wall_normal, wall_vel, wall_force,
+                  top_wall, bottom_wall, contacts, initial):
+    """Build an :class:`~idem_yade.results.output.Snapshot` from body views, walls and contacts.
+
+    ``initial`` is a dict with ``ids``, ``pos``, ``mass`` of the original grains.
+    ``contacts`` is a ContactResult with details, or None.
+    """
+
+    ids = np.array([v.id for v in views], dtype=np.int64)
+    pairs = np.zeros((0, 2), dtype=np.int64)
+    cwall = np.zeros(0, dtype=bool)
+    cforce = np.zeros((0, 3))
+    cpoint = np.zeros((0, 3))
+    if contacts is not None and contacts.has_details:
+        wall_set = set(int(w) for w in wall_ids)
+        rows_p, rows_w, rows_f, rows_x = [], [], [], []
+        for v in views:
+            try:
+                pt = contacts.patches(v.id)
+            except KeyError:
+                continue
+            for k in range(pt.n):
+                other = int(pt.other[k])
+                is_wall = bool(pt.is_wall[k]) or other in wall_set
+                if not is_wall and other < v.id:
+                    continue  # each grain pair once, from its smaller id
+                rows_p.append((v.id, other))
+                rows_w.append(is_wall)
+                rows_f.append(pt.force[k])
+                rows_x.append(pt.point[k])
+        if rows_p:
+            pairs = np.array(rows_p, dtype=np.int64)
+            cwall = np.array(rows_w, dtype=bool)
+            cforce = np.array(rows_f)
+            cpoint = np.array(rows_x)
+    return Snapshot(
+        step=int(step),
+        time=float(time),
+        ids=ids,
+        original_ids=np.array([v.meta.get("original", v.id) for v in views], dtype=np.int64),
+        parent_ids=np.array([v.meta.get("parent", -1) for v in views], dtype=np.int64),
+        generation=np.array([v.meta.get("generation", 0) for v in views], dtype=np.int64),
+        mass=np.array([v.particle.mass for v in views]),
+        inertia=np.array([v.particle.inertia for v in views]).reshape(-1, 3),
+        pos=np.array([v.pos for v in views]).reshape(-1, 3),
+        quat=np.array([v.quat for v in views]).reshape(-1, 4),
+        vel=np.array([v.vel for v in views]).reshape(-1, 3),
+        angvel=np.array([v.angvel for v in views]).reshape(-1, 3),
+        strength=np.array([v.meta.get("strength", np.nan) for v in views], dtype=np.float64),
+        initial_ids=initial["ids"],
+        initial_pos=initial["pos"],
+        initial_mass=initial["mass"],
+        wall_ids=np.asarray(wall_ids, dtype=np.int64),
+        wall_pos=np.asarray(wall_pos, dtype=np.float64).reshape(-1, 3),
+        wall_normal=np.asarray(wall_normal, dtype=np.float64).reshape(-1, 3),
+        wall_force=np.asarray(wall_force, dtype=np.float64).reshape(-1, 3),
+        wall_vel=np.asarray(wall_vel, dtype=np.float64).reshape(-1, 3),
+        top_wall=top_wall,
+        bottom_wall=bottom_wall,
+        contact_pairs=pairs,
+        contact_wall=cwall,
+        contact_force=cforce,
+        contact_point=cpoint,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+class HostBase:
+    """What every host shares: the snapshot, from its ``bodies()``, ``wall_state()`` and ``contacts()``.
+
+    A subclass sets ``top_wall``, ``bottom_wall`` and ``_initial`` (:func:`initial_of`).
+    """
+
+    def snapshot(self):
+        ids, pos, normal, vel, force = self.wall_state()
+        return make_snapshot(
+            step=self.step, time=self.time, views=self.bodies(), wall_ids=ids, wall_pos=pos,
+            wall_normal=normal, wall_vel=vel, wall_force=force, top_wall=self.top_wall,
+            bottom_wall=self.bottom_wall, contacts=self.contacts(), initial=self._initial,
+        )
+
+
+def initial_of(views):
+    """Ids, positions and masses of the original grains, from their body views."""
+    return {
+        "ids": np.array([v.meta.get("original", v.id) for v in views], dtype=np.int64),
+        "pos": np.array([v.pos for v in views]).reshape(-1, 3),
+        "mass": np.array([v.particle.mass for v in views]),
+    }

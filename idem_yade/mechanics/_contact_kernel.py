@@ -1,0 +1,413 @@
+"""The numba kernel of the contact step: every node of every candidate pair, in one call.
+
+Private to :mod:`idem_yade.mechanics.contact`, which packs the arrays this reads and
+unpacks what it writes; the law it implements is stated there. The plain-numpy
+reference is :class:`idem_yade.mechanics.contact_numpy.ContactModelNumpy`; the tests compare
+the two.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from ..particles.field import OUTSIDE, trilinear_point
+
+# status codes of the kernel
+_OK = 0
+_REBUILD = 1
+_BAD_BODY = 2
+_BAD_WALL = 3
+
+# columns of the packed per-body arrays
+# bint: node_start, node_end, cluster_start, cluster_end, field_offset, nx, ny, nz
+# bflt: goff (3) = centroid - field_origin (grid frame), inv_h, lipschitz, radius
+_NO_STAMP = -(2**62)
+
+
+@numba.njit(cache=True, inline="always")
+def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks, mu, dt):
+    """Force of one node spring (normal Eq. 5 + tangential with history, Eq. 6, Coulomb cap)."""
+    fn = kn * delta
+    tx = 0.0
+    ty = 0.0
+    tz = 0.0
+    if stamp[h] == step - 1:
+        tx = hist[h, 0]
+        ty = hist[h, 1]
+        tz = hist[h, 2]
+        mag0 = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if mag0 > 0.0:
+            # Eq. 6: turn the history into the new tangent plane, keeping its magnitude
+            d = tx * nx + ty * ny + tz * nz
+            tx -= d * nx
+            ty -= d * ny
+            tz -= d * nz
+            mag1 = math.sqrt(tx * tx + ty * ty + tz * tz)
+            if mag1 > 0.0:
+                s = mag0 / mag1
+                tx *= s
+                ty *= s
+                tz *= s
+    vn = vx * nx + vy * ny + vz * nz
+    kdt = ks * dt
+    tx -= kdt * (vx - vn * nx)
+    ty -= kdt * (vy - vn * ny)
+    tz -= kdt * (vz - vn * nz)
+    cap = mu * fn
+    mag = math.sqrt(tx * tx + ty * ty + tz * tz)
+    if mag > cap:
+        s = cap / mag
+        tx *= s
+        ty *= s
+        tz *= s
+    if update:
+        hist[h, 0] = tx
+        hist[h, 1] = ty
+        hist[h, 2] = tz
+        stamp[h] = step
+    return fn * nx + tx, fn * ny + ty, fn * nz + tz
+
+
+@numba.njit(cache=True, inline="always")
+def _record(rec_int, rec_flt, counters, owner, other, kind, fx, fy, fz, px, py, pz, nx, ny, nz, depth):
+    """Keep one node spring for the details (owner body, other body or wall, kind 0/1,
+    force on the owner, world point, normal, overlap); counts past the buffer's end."""
+    k = counters[2]
+    if k < rec_int.shape[0]:
+        rec_int[k, 0] = owner
+        rec_int[k, 1] = other
+        rec_int[k, 2] = kind
+        rec_flt[k, 0] = fx
+        rec_flt[k, 1] = fy
+        rec_flt[k, 2] = fz
+        rec_flt[k, 3] = px
+        rec_flt[k, 4] = py
+        rec_flt[k, 5] = pz
+        rec_flt[k, 6] = nx
+        rec_flt[k, 7] = ny
+        rec_flt[k, 8] = nz
+        rec_flt[k, 9] = depth
+    counters[2] = k + 1
+
+
+@numba.njit(cache=True)
+def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+                   pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
+                   force, torque, rec_int, rec_flt, counters, maxov, cull, travel, recheck):
+    """Nodes of body j in the field of body i; springs act on j (+F) and i (-F).
+
+    Temporal culling (``cull``): ``travel`` bounds how far any node of j has moved in
+    i's frame since the pair list was built. A node found outside i at depth -d, when
+    the bound was t0, is skipped while the bound now is below d / lip − t0: it has moved
+    by at most t0 + t < d / lip since, so it cannot have reached i's surface.
+    """
+    # world -> i-grid (index units): f = inv_h (A_i R_i^T (p - x_i) + goff_i)
+    inv_h = bflt[i, 3]
+    lip = bflt[i, 4]
+    rad_i = bflt[i, 5]
+    m = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            m[r, c] = axes[i, r, 0] * rot[i, c, 0] + axes[i, r, 1] * rot[i, c, 1] + axes[i, r, 2] * rot[i, c, 2]
+    tm = np.empty((3, 3))  # j-body -> i-grid index
+    for r in range(3):
+        for c in range(3):
+            tm[r, c] = inv_h * (m[r, 0] * rot[j, 0, c] + m[r, 1] * rot[j, 1, c] + m[r, 2] * rot[j, 2, c])
+    dx = pos[j, 0] - pos[i, 0]
+    dy = pos[j, 1] - pos[i, 1]
+    dz = pos[j, 2] - pos[i, 2]
+    t0 = inv_h * (m[0, 0] * dx + m[0, 1] * dy + m[0, 2] * dz + bflt[i, 0])
+    t1 = inv_h * (m[1, 0] * dx + m[1, 1] * dy + m[1, 2] * dz + bflt[i, 1])
+    t2 = inv_h * (m[2, 0] * dx + m[2, 1] * dy + m[2, 2] * dz + bflt[i, 2])
+    # i-grid gradient -> world: R_i A_i^T
+    g = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            g[r, c] = rot[i, r, 0] * axes[i, c, 0] + rot[i, r, 1] * axes[i, c, 1] + rot[i, r, 2] * axes[i, c, 2]
+    nx_ = bint[i, 5]
+    ny_ = bint[i, 6]
+    nz_ = bint[i, 7]
+    off = bint[i, 4]
+    fld = pool[off : off + nx_ * ny_ * nz_].reshape((nx_, ny_, nz_))
+    rj = rot[j]
+    node0 = bint[j, 0]
+    n_query = 0
+    n_contact = 0
+    for c in range(bint[j, 2], bint[j, 3]):
+        cx = cl[c, 0]
+        cy = cl[c, 1]
+        cz = cl[c, 2]
+        cr = cl[c, 3]
+        # cluster centre relative to x_i (world) against i's bounding sphere
+        wx = rj[0, 0] * cx + rj[0, 1] * cy + rj[0, 2] * cz + dx
+        wy = rj[1, 0] * cx + rj[1, 1] * cy + rj[1, 2] * cz + dy
+        wz = rj[2, 0] * cx + rj[2, 1] * cy + rj[2, 2] * cz + dz
+        reach = rad_i + cr
+        if wx * wx + wy * wy + wz * wz > reach * reach:
+            continue
+        fx = tm[0, 0] * cx + tm[0, 1] * cy + tm[0, 2] * cz + t0
+        fy = tm[1, 0] * cx + tm[1, 1] * cy + tm[1, 2] * cz + t1
+        fz = tm[2, 0] * cx + tm[2, 1] * cy + tm[2, 2] * cz + t2
+        dc, _, _, _ = trilinear_point(fld, 0.0, 0.0, 0.0, 1.0, fx, fy, fz)
+        n_query += 1
+        if dc != OUTSIDE and dc + lip * cr < 0.0:
+            continue  # no node of the cluster can be inside i (|∇D| <= lip)
+        for n in range(cl_node[c, 0], cl_node[c, 1]):
+            h = hbase + (n - node0)
+            if cull and travel < recheck[h]:
+                continue  # cannot have reached i since it was last found outside
+            bx = nodes[n, 0]
+            by = nodes[n, 1]
+            bz = nodes[n, 2]
+            fx = tm[0, 0] * bx + tm[0, 1] * by + tm[0, 2] * bz + t0
+            fy = tm[1, 0] * bx + tm[1, 1] * by + tm[1, 2] * bz + t1
+            fz = tm[2, 0] * bx + tm[2, 1] * by + tm[2, 2] * bz + t2
+            d, gx, gy, gz = trilinear_point(fld, 0.0, 0.0, 0.0, 1.0, fx, fy, fz)
+            n_query += 1
+            if not d > 0.0:
+                if cull:
+                    # outside the grid box the padding (>= 3 voxels of background) is a
+                    # margin of more than one voxel; inside it, |∇D| <= lip
+                    recheck[h] = (1.0 / inv_h if d == OUTSIDE else -d / lip) - travel
+                continue
+            # Eq. 1: n = -grad D_i / |grad D_i|, outward of i, in the world frame
+            ux = -(g[0, 0] * gx + g[0, 1] * gy + g[0, 2] * gz)
+            uy = -(g[1, 0] * gx + g[1, 1] * gy + g[1, 2] * gz)
+            uz = -(g[2, 0] * gx + g[2, 1] * gy + g[2, 2] * gz)
+            un = math.sqrt(ux * ux + uy * uy + uz * uz)
+            if un == 0.0:
+                continue
+            ux /= un
+            uy /= un
+            uz /= un
+            # node in the world, lever arms from both centroids
+            ajx = rj[0, 0] * bx + rj[0, 1] * by + rj[0, 2] * bz
+            ajy = rj[1, 0] * bx + rj[1, 1] * by + rj[1, 2] * bz
+            ajz = rj[2, 0] * bx + rj[2, 1] * by + rj[2, 2] * bz
+            aix = ajx + dx
+            aiy = ajy + dy
+            aiz = ajz + dz
+            # Eq. 7: velocity of j's material point relative to i's at the node
+            vx = (vel[j, 0] + angvel[j, 1] * ajz - angvel[j, 2] * ajy) - (vel[i, 0] + angvel[i, 1] * aiz - angvel[i, 2] * aiy)
+            vy = (vel[j, 1] + angvel[j, 2] * ajx - angvel[j, 0] * ajz) - (vel[i, 1] + angvel[i, 2] * aix - angvel[i, 0] * aiz)
+            vz = (vel[j, 2] + angvel[j, 0] * ajy - angvel[j, 1] * ajx) - (vel[i, 2] + angvel[i, 0] * aiy - angvel[i, 1] * aix)
+            fx, fy, fz = _spring(hist, stamp, h, step, update, ux, uy, uz, d, vx, vy, vz, kn, ks, mu, dt)
+            force[j, 0] += fx
+            force[j, 1] += fy
+            force[j, 2] += fz
+            force[i, 0] -= fx
+            force[i, 1] -= fy
+            force[i, 2] -= fz
+            # Eqs. 8-9: torques about each centroid
+            torque[j, 0] += ajy * fz - ajz * fy
+            torque[j, 1] += ajz * fx - ajx * fz
+            torque[j, 2] += ajx * fy - ajy * fx
+            torque[i, 0] -= aiy * fz - aiz * fy
+            torque[i, 1] -= aiz * fx - aix * fz
+            torque[i, 2] -= aix * fy - aiy * fx
+            n_contact += 1
+            if d > maxov[0]:
+                maxov[0] = d
+            if want_rec:
+                _record(rec_int, rec_flt, counters, j, i, 0, fx, fy, fz,
+                        pos[j, 0] + ajx, pos[j, 1] + ajy, pos[j, 2] + ajz, ux, uy, uz, d)
+    counters[0] += n_contact
+    counters[1] += n_query
+
+
+@numba.njit(cache=True)
+def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
+                   wall_normal, wall_pos, wall_vel, kn, ks, mu, dt, step, update, want_rec,
+                   force, torque, wall_force, rec_int, rec_flt, counters, maxov):
+    """Nodes of body a behind plane wall w; springs act on a (+F) and the wall (-F)."""
+    ra = rot[a]
+    nwx = wall_normal[w, 0]
+    nwy = wall_normal[w, 1]
+    nwz = wall_normal[w, 2]
+    # signed height of the centroid above the plane
+    s0 = (pos[a, 0] - wall_pos[w, 0]) * nwx + (pos[a, 1] - wall_pos[w, 1]) * nwy + (pos[a, 2] - wall_pos[w, 2]) * nwz
+    # plane normal in a's body frame: height of a body point b is s0 + nb . b
+    nbx = ra[0, 0] * nwx + ra[1, 0] * nwy + ra[2, 0] * nwz
+    nby = ra[0, 1] * nwx + ra[1, 1] * nwy + ra[2, 1] * nwz
+    nbz = ra[0, 2] * nwx + ra[1, 2] * nwy + ra[2, 2] * nwz
+    node0 = bint[a, 0]
+    n_query = 0
+    n_contact = 0
+    for c in range(bint[a, 2], bint[a, 3]):
+        n_query += 1
+        if s0 + nbx * cl[c, 0] + nby * cl[c, 1] + nbz * cl[c, 2] > cl[c, 3]:
+            continue
+        for n in range(cl_node[c, 0], cl_node[c, 1]):
+            bx = nodes[n, 0]
+            by = nodes[n, 1]
+            bz = nodes[n, 2]
+            n_query += 1
+            depth = -(s0 + nbx * bx + nby * by + nbz * bz)
+            if not depth > 0.0:
+                continue
+            ax = ra[0, 0] * bx + ra[0, 1] * by + ra[0, 2] * bz
+            ay = ra[1, 0] * bx + ra[1, 1] * by + ra[1, 2] * bz
+            az = ra[2, 0] * bx + ra[2, 1] * by + ra[2, 2] * bz
+            vx = vel[a, 0] + angvel[a, 1] * az - angvel[a, 2] * ay - wall_vel[w, 0]
+            vy = vel[a, 1] + angvel[a, 2] * ax - angvel[a, 0] * az - wall_vel[w, 1]
+            vz = vel[a, 2] + angvel[a, 0] * ay - angvel[a, 1] * ax - wall_vel[w, 2]
+            h = hbase + (n - node0)
+            fx, fy, fz = _spring(hist, stamp, h, step, update, nwx, nwy, nwz, depth, vx, vy, vz, kn, ks, mu, dt)
+            force[a, 0] += fx
+            force[a, 1] += fy
+            force[a, 2] += fz
+            torque[a, 0] += ay * fz - az * fy
+            torque[a, 1] += az * fx - ax * fz
+            torque[a, 2] += ax * fy - ay * fx
+            wall_force[w, 0] -= fx
+            wall_force[w, 1] -= fy
+            wall_force[w, 2] -= fz
+            n_contact += 1
+            if depth > maxov[0]:
+                maxov[0] = depth
+            if want_rec:
+                _record(rec_int, rec_flt, counters, a, w, 1, fx, fy, fz,
+                        pos[a, 0] + ax, pos[a, 1] + ay, pos[a, 2] + az, nwx, nwy, nwz, depth)
+    counters[0] += n_contact
+    counters[1] += n_query
+
+
+@numba.njit(cache=True)
+def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
+                    pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
+                    ref_pos, ref_quat, ref_wall, fpar, ipar,
+                    rot, force, torque, wall_force, rec_int, rec_flt, info, travel, recheck):
+    """One contact step over all candidate pairs; see ContactModel.compute.
+
+    ``fpar = (kn, ks, mu, mu_wall, dt, half_skin, max_overlap_out, -)``; ``ipar = (step,
+    update, want_rec, check_skin, temporal_culling)``; ``info`` (int64, 6) receives ``(status, bad_index,
+    n_contact, n_query, n_records, -)``; the largest overlap goes to ``fpar[6]``.
+    """
+    kn = fpar[0]
+    ks = fpar[1]
+    mu = fpar[2]
+    mu_wall = fpar[3]
+    dt = fpar[4]
+    half_skin = fpar[5]
+    step = ipar[0]
+    update = ipar[1] != 0
+    want_rec = ipar[2] != 0
+    check_skin = ipar[3] != 0
+    nb = pos.shape[0]
+    nw = wall_pos.shape[0]
+    info[0] = _OK
+    info[1] = -1
+    info[2] = 0
+    info[3] = 0
+    info[4] = 0
+    # state check and rotation matrices
+    for b in range(nb):
+        ok = True
+        for k in range(3):
+            if not (math.isfinite(pos[b, k]) and math.isfinite(vel[b, k]) and math.isfinite(angvel[b, k])):
+                ok = False
+        qw = quat[b, 0]
+        qx = quat[b, 1]
+        qy = quat[b, 2]
+        qz = quat[b, 3]
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if not (ok and math.isfinite(qn) and qn > 0.0):
+            info[0] = _BAD_BODY
+            info[1] = b
+            return
+        qw /= qn
+        qx /= qn
+        qy /= qn
+        qz /= qn
+        rot[b, 0, 0] = 1.0 - 2.0 * (qy * qy + qz * qz)
+        rot[b, 0, 1] = 2.0 * (qx * qy - qw * qz)
+        rot[b, 0, 2] = 2.0 * (qx * qz + qw * qy)
+        rot[b, 1, 0] = 2.0 * (qx * qy + qw * qz)
+        rot[b, 1, 1] = 1.0 - 2.0 * (qx * qx + qz * qz)
+        rot[b, 1, 2] = 2.0 * (qy * qz - qw * qx)
+        rot[b, 2, 0] = 2.0 * (qx * qz - qw * qy)
+        rot[b, 2, 1] = 2.0 * (qy * qz + qw * qx)
+        rot[b, 2, 2] = 1.0 - 2.0 * (qx * qx + qy * qy)
+    for w in range(nw):
+        for k in range(3):
+            if not (math.isfinite(wall_pos[w, k]) and math.isfinite(wall_vel[w, k])):
+                info[0] = _BAD_WALL
+                info[1] = w
+                return
+    # motion of each body since the pair list was built: displacement (3) and turn angle
+    mov = np.zeros((nb, 4))
+    # Verlet skin: has anything moved (nodes included, through rotation) by half the skin?
+    if check_skin:
+        for b in range(nb):
+            ddx = pos[b, 0] - ref_pos[b, 0]
+            ddy = pos[b, 1] - ref_pos[b, 1]
+            ddz = pos[b, 2] - ref_pos[b, 2]
+            # rotation angle between quat and ref_quat from the vector part of q ⊗ conj(q_ref)
+            qw = quat[b, 0]
+            qx = quat[b, 1]
+            qy = quat[b, 2]
+            qz = quat[b, 3]
+            pw = ref_quat[b, 0]
+            px = -ref_quat[b, 1]
+            py = -ref_quat[b, 2]
+            pz = -ref_quat[b, 3]
+            vx = qw * px + qx * pw + qy * pz - qz * py
+            vy = qw * py - qx * pz + qy * pw + qz * px
+            vz = qw * pz + qx * py - qy * px + qz * pw
+            sv = math.sqrt(vx * vx + vy * vy + vz * vz) / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            ang = 2.0 * math.asin(min(sv, 1.0))
+            mov[b, 0] = ddx
+            mov[b, 1] = ddy
+            mov[b, 2] = ddz
+            mov[b, 3] = ang
+            if math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) + bflt[b, 5] * ang > half_skin:
+                info[0] = _REBUILD
+                return
+        for w in range(nw):
+            d = ((wall_pos[w, 0] - ref_wall[w, 0]) * wall_normal[w, 0]
+                 + (wall_pos[w, 1] - ref_wall[w, 1]) * wall_normal[w, 1]
+                 + (wall_pos[w, 2] - ref_wall[w, 2]) * wall_normal[w, 2])
+            if abs(d) > half_skin:
+                info[0] = _REBUILD
+                return
+    force[:, :] = 0.0
+    torque[:, :] = 0.0
+    wall_force[:, :] = 0.0
+    counters = np.zeros(3, dtype=np.int64)
+    maxov = np.zeros(1)
+    cull = update and check_skin and ipar[4] != 0
+    for p in range(pairs.shape[0]):
+        a = pairs[p, 0]
+        b = pairs[p, 1]
+        hbase = pairs[p, 3]
+        if pairs[p, 2] == 0:
+            if cull:
+                # bound on how far any node of one has moved in the other's frame since
+                # the pair list was built (from the states, not the velocities):
+                # |Δx_b − Δx_a| + θ_b r_b + θ_a (separation + r_b), both directions
+                ddx = pos[b, 0] - pos[a, 0]
+                ddy = pos[b, 1] - pos[a, 1]
+                ddz = pos[b, 2] - pos[a, 2]
+                rel = math.sqrt((mov[b, 0] - mov[a, 0]) ** 2 + (mov[b, 1] - mov[a, 1]) ** 2 + (mov[b, 2] - mov[a, 2]) ** 2)
+                sep = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) + rel
+                ra = bflt[a, 5]
+                rb = bflt[b, 5]
+                travel[p] = rel + max(mov[b, 3] * rb + mov[a, 3] * (sep + rb), mov[a, 3] * ra + mov[b, 3] * (sep + ra))
+            # nodes of b in a, then nodes of a in b (Eq. 4 both ways)
+            _nodes_in_body(a, b, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+                           pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
+                           force, torque, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
+            _nodes_in_body(b, a, hbase + bint[b, 1] - bint[b, 0], bint, bflt, axes, nodes, cl, cl_node, pool,
+                           hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
+                           force, torque, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
+        else:
+            _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
+                           wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
+                           force, torque, wall_force, rec_int, rec_flt, counters, maxov)
+    info[2] = counters[0]
+    info[3] = counters[1]
+    info[4] = counters[2]
+    fpar[6] = maxov[0]
