@@ -266,8 +266,8 @@ class ThreeParticleSetup(_Common):
                 meta={"parent": -1, "generation": 0, "original": k, "strength": float(strengths[k])},
             )
         # walls: normals point into the box; the top wall starts on the stack (≤ box height)
-        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
-        scene.add_wall((0.0, 0.0, top), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity))
+        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
+        scene.add_wall((0.0, 0.0, top), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity), role="top")
         scene.add_wall((0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
         scene.add_wall((lx, 0.0, 0.0), (-1.0, 0.0, 0.0))
         scene.add_wall((0.0, 0.0, 0.0), (0.0, 1.0, 0.0))
@@ -305,8 +305,9 @@ class SingleSphereSetup(_Common):
         pos = np.array([0.0, 0.0, gap - lo[2]])
         scene.add_body(p, pos, meta={"parent": -1, "generation": 0, "original": 0,
                                      "strength": float(self.initial_strengths(1)[0])})
-        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
-        scene.add_wall((0.0, 0.0, pos[2] + hi[2] + gap), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity))
+        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
+        scene.add_wall((0.0, 0.0, pos[2] + hi[2] + gap), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity),
+                       role="top")
         return scene
 
 

@@ -39,6 +39,7 @@ class Host(Protocol):
     step: int
     time: float
     top_wall: int | None
+    bottom_wall: int | None
 
     def wall_state(self):
         """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force received (W, 3))`` in id order."""
@@ -60,6 +61,15 @@ class Host(Protocol):
 
     def particles(self) -> dict:
         """``{id: ImageParticle}`` of the current grains."""
+
+    def set_wall_velocity(self, id: int, velocity) -> None:
+        """Move wall ``id`` at ``velocity`` (3-vector, m/s) from the next step on (ends a servo)."""
+
+    def set_wall_target(self, id: int, force: float, *, max_speed: float, band: float | None = None):
+        """Drive wall ``id`` by a servo towards a compressive ``force`` (N), at most ``max_speed`` (m/s)."""
+
+    def wall_work(self) -> dict:
+        """``{wall id: work the wall has done on the grains since the start, J}``."""
 
 
 # ---------------------------------------------------------------------------------------

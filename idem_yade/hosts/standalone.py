@@ -22,9 +22,9 @@ class StandaloneHost(HostBase):
     def __init__(self, scene, *, top_wall=None, bottom_wall=None, **engine_kwargs):
         self.scene = scene
         self.engine = Engine(scene, **engine_kwargs)
-        walls = sorted(scene.walls)
-        self.top_wall = walls[1] if top_wall is None and len(walls) > 1 else top_wall
-        self.bottom_wall = walls[0] if bottom_wall is None and walls else bottom_wall
+        top, bottom = scene.loading_walls()  # the scene's named walls, else the legacy order
+        self.top_wall = top if top_wall is None else int(top_wall)
+        self.bottom_wall = bottom if bottom_wall is None else int(bottom_wall)
         self._initial = initial_of(self.bodies())
 
     @property
@@ -55,6 +55,18 @@ class StandaloneHost(HostBase):
         self.engine.sync()
         new = self.scene.replace_body(parent_id, fragments)
         return [b.id for b in new]
+
+    def set_wall_velocity(self, id, velocity):
+        """Move wall ``id`` at ``velocity`` (3-vector, m/s) from the next step on."""
+        self.engine.set_wall_velocity(id, velocity)
+
+    def set_wall_target(self, id, force, *, max_speed, band=None):
+        """Servo wall ``id`` towards a compressive ``force`` (N); see :meth:`Engine.set_wall_target`."""
+        return self.engine.set_wall_target(id, force, max_speed=max_speed, band=band)
+
+    def wall_work(self):
+        """``{wall id: work done on the grains since the start, J}``."""
+        return {int(i): float(w) for i, w in zip(self.engine.wall_ids, self.engine.wall_work)}
 
     def wall_state(self):
         walls = [self.scene.walls[i] for i in sorted(self.scene.walls)]

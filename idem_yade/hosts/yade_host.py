@@ -51,6 +51,7 @@ from ..mechanics.contact import ContactModel, ContactParams, ContactResult
 from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
 from ..mechanics.scene import _vec3
+from ..mechanics.servo import WallServo, servo_speed
 from .base import BodyView, HostBase, initial_of
 
 __all__ = [
@@ -358,6 +359,8 @@ class YadeHost:
         self._hooks_ran_at = -1
         self._engine = None
         self._newton = None
+        self._servos = {}  # wall id -> WallServo
+        self._work = {}  # wall id -> J
         self._sync()
         self.timing = False
         self.reset_timings()
@@ -459,6 +462,8 @@ class YadeHost:
 
     def _sync(self):
         """Rebuild the cached row order, YADE state objects and wall arrays after any change."""
+        if hasattr(self, "_work_arr"):  # the live work account survives the rebuild
+            self._work.update(zip(self._wall_list, self._work_arr.tolist()))
         self._ids = self.model.ids
         self._id_list = [int(i) for i in self._ids]
         self._states = [O.bodies[i].state for i in self._id_list]
@@ -485,8 +490,13 @@ class YadeHost:
         ws = self._wall_states
         self._wall_pos = np.array([s.pos.__getinitargs__() for s in ws], dtype=np.float64).reshape(len(ws), 3)
         self._wall_vel = np.array([s.vel.__getinitargs__() for s in ws], dtype=np.float64).reshape(len(ws), 3)
-        self._moving = [(r, s) for r, s in enumerate(ws) if np.any(self._wall_vel[r] != 0.0)]
+        self._servos = {i: sv for i, sv in self._servos.items() if i in self.walls}
+        self._servo_rows = [(self._wall_list.index(i), sv, np.asarray(self.walls[i], dtype=np.float64), ws[self._wall_list.index(i)])
+                            for i, sv in self._servos.items()]
+        servo_rows = {r for r, *_ in self._servo_rows}
+        self._moving = [(r, s) for r, s in enumerate(ws) if np.any(self._wall_vel[r] != 0.0) or r in servo_rows]
         self._wall_written = [True] * len(ws)
+        self._work_arr = np.array([self._work.get(i, 0.0) for i in self._wall_list], dtype=np.float64)
 
     def set_wall_velocity(self, id, velocity):
         """Set wall ``id``'s constant velocity (m/s) in YADE and in the host's wall cache."""
@@ -494,7 +504,30 @@ class YadeHost:
         if id not in self.walls:
             raise KeyError(f"no wall with YADE id {id} in this host (walls: {sorted(self.walls)})")
         O.bodies[id].state.vel = _Vector3(*_vec3("wall velocity", velocity).tolist())
+        self._servos.pop(id, None)
         self.refresh_walls()
+
+    def set_wall_target(self, id, force, *, max_speed, band=None):
+        """Drive wall ``id`` by a servo towards a compressive ``force`` (N) from the next step on.
+
+        As :meth:`idem_yade.mechanics.integrator.Engine.set_wall_target`: each step the wall's
+        ``state.vel`` is set along its normal to :func:`~idem_yade.mechanics.servo.servo_speed`
+        of the force it received (at most ``max_speed`` m/s, slowing within ``band`` N of
+        the target; default 5 % of ``force``), and ``NewtonIntegrator`` moves it.
+        Returns the :class:`~idem_yade.mechanics.servo.WallServo`.
+        """
+        id = int(id)
+        if id not in self.walls:
+            raise KeyError(f"no wall with YADE id {id} in this host (walls: {sorted(self.walls)})")
+        servo = force if isinstance(force, WallServo) else WallServo.make(force, max_speed=max_speed, band=band)
+        self._servos[id] = servo
+        self.refresh_walls()
+        return servo
+
+    def wall_work(self):
+        """``{wall id: work the wall has done on the grains since the host was made, J}``
+        (``Σ -f_wall · v_wall dt`` over our contact steps)."""
+        return {i: float(w) for i, w in zip(self._wall_list, self._work_arr)}
 
     @property
     def ids(self):
@@ -652,6 +685,15 @@ class YadeHost:
                 if nz or written[r]:
                     set_f(i, f)
                     written[r] = nz
+            if self._moving:
+                dt = O.dt
+                for r, servo, n, st in self._servo_rows:
+                    v = servo_speed(-float(wall_force[r] @ n), servo.force, servo.max_speed, servo.band) * n
+                    if np.any(v != wv[r]):
+                        st.vel = _Vector3(*v.tolist())
+                        wv[r] = v
+                # work of the walls on the grains: force at x_n times NewtonIntegrator's move to x_n+1
+                self._work_arr -= dt * np.einsum("ij,ij->i", wall_force, wv)
         elif timing:
             t2 = t3 = time.perf_counter()
         if timing:
@@ -756,16 +798,17 @@ class YadeSimHost(HostBase):
     shape : {"levelset", "none"}
         Grain shapes in YADE (for the 3D view).
     top_wall, bottom_wall : int or None
-        YADE ids; None → the second and first wall in id order (as ``StandaloneHost``).
+        YADE ids; None → the scene's :attr:`~idem_yade.mechanics.scene.Scene.top_wall` and
+        ``bottom_wall`` (else the second and first wall in id order, as ``StandaloneHost``).
     """
 
     def __init__(self, scene, *, params=None, shape="levelset", top_wall=None, bottom_wall=None):
         self.host, self.ids = YadeHost.from_scene(scene, params, shape=shape)
         self.shape = shape
         self.host.install()
-        walls = sorted(self.host.walls)
-        self.top_wall = walls[1] if top_wall is None and len(walls) > 1 else top_wall
-        self.bottom_wall = walls[0] if bottom_wall is None and walls else bottom_wall
+        top, bottom = scene.loading_walls()  # the scene's named walls, else the legacy order
+        self.top_wall = (None if top is None else self.ids[top]) if top_wall is None else int(top_wall)
+        self.bottom_wall = (None if bottom is None else self.ids[bottom]) if bottom_wall is None else int(bottom_wall)
         self._initial = initial_of(self.bodies())
         self._top_start = None
         if self.top_wall is not None:
@@ -804,6 +847,18 @@ class YadeSimHost(HostBase):
     def replace(self, parent_id, fragments):
         pieces = [dict(f, shape=self.shape) for f in fragments]
         return self.host.replace(parent_id, pieces)
+
+    def set_wall_velocity(self, id, velocity):
+        """Move wall ``id`` (YADE id) at ``velocity`` (3-vector, m/s) from the next step on."""
+        self.host.set_wall_velocity(id, velocity)
+
+    def set_wall_target(self, id, force, *, max_speed, band=None):
+        """Servo wall ``id`` towards a compressive ``force`` (N); see :meth:`YadeHost.set_wall_target`."""
+        return self.host.set_wall_target(id, force, max_speed=max_speed, band=band)
+
+    def wall_work(self):
+        """``{wall id: work done on the grains since the start, J}``."""
+        return self.host.wall_work()
 
     def wall_state(self):
         """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force (W, 3))`` of the walls, in id order."""

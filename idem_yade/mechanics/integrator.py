@@ -14,7 +14,9 @@ the two hosts give the same trajectories:
    ``T_i ← T_i (1 − λ sign(T_i ω_i))``, ``L_{n+½} = L_{n−½} + T dt``, the quaternion
    advanced with the body-frame angular velocity ``I⁻¹ Rᵀ L`` at n and at n + ½,
    ``ω = R_{n+1} I⁻¹ R_nᵀ L_{n+½}``; a free body keeps ``L`` exactly;
-4. walls move ``point += velocity dt``; ``time += dt``.
+4. walls move ``point += velocity dt`` (a servo-controlled wall first gets its velocity
+   for this step from the force it received, :mod:`idem_yade.mechanics.servo`); the work
+   each wall did on the grains is summed (:attr:`Engine.wall_work`); ``time += dt``.
 
 The integrator is one numba kernel (:func:`integrate`) with a plain-numpy reference
 (:func:`integrate_numpy`).
@@ -33,6 +35,7 @@ import numpy as np
 from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
+from .servo import WallServo, servo_speed
 
 __all__ = ["Engine", "integrate", "integrate_numpy"]
 
@@ -246,8 +249,15 @@ class Engine:
     wall_pos, wall_vel : (W, 3) float
     wall_force : (W, 3) float
         Force each wall received at the last step, N.
+    wall_work : (W,) float
+        Work each wall has done on the grains since the engine was made, J
+        (``Σ -f_wall · v_wall dt`` over the steps; rows follow ``wall_ids``).
     initial_overlaps : list of Overlap
         What the start-up check found (above the tolerance).
+
+    Walls are driven with :meth:`set_wall_velocity` (a constant velocity) or
+    :meth:`set_wall_target` (a servo towards a target force); either may be called
+    between steps, during a run.
     """
 
     def __init__(self, scene, *, params=None, allow_large_dt=False, contact_nodes=None,
@@ -264,6 +274,8 @@ class Engine:
         self._version = None
         self._result = None
         self._fast_result_valid = False
+        self._servos = {}  # wall id -> WallServo
+        self._work = {}  # wall id -> J, kept across repacks
         self._pack()
         if not scene.bodies:
             log.warning("scene has no bodies")
@@ -292,6 +304,8 @@ class Engine:
         """Read the scene into the packed arrays; sync the contact model's bodies and walls."""
         scene = self.scene
         model = self.model
+        if hasattr(self, "wall_work"):  # the live work account survives a repack
+            self._work.update(zip(self.wall_ids.tolist(), self.wall_work.tolist()))
         if self._version != scene.version:
             for i in model.ids.tolist():
                 if i not in scene.bodies or model.particle(i) is not scene.bodies[i].particle:
@@ -353,6 +367,10 @@ class Engine:
         self.wall_pos = np.array([w.point for w in walls], dtype=np.float64).reshape(len(walls), 3)
         self.wall_vel = np.array([w.velocity for w in walls], dtype=np.float64).reshape(len(walls), 3)
         self.wall_force = np.zeros((len(walls), 3))
+        self.wall_work = np.array([self._work.get(int(i), 0.0) for i in self.wall_ids], dtype=np.float64)
+        self._servos = {i: s for i, s in self._servos.items() if i in scene.walls}
+        self._servo_rows = [(int(np.flatnonzero(self.wall_ids == i)[0]), s, scene.walls[i].normal.copy())
+                            for i, s in self._servos.items()]
         self._force = np.zeros((nb, 3))
         self._torque = np.zeros((nb, 3))
         self._gravity = np.asarray(scene.gravity, dtype=np.float64).copy()
@@ -400,7 +418,57 @@ class Engine:
             b._angvel = self.angvel[s].copy()
             b.angmom = self.angmom[s].copy()
         for s, i in enumerate(self.wall_ids.tolist()):
-            scene.walls[i].point = self.wall_pos[s].copy()
+            w = scene.walls.get(i)
+            if w is None:
+                continue
+            w.point = self.wall_pos[s].copy()
+            w.velocity = self.wall_vel[s].copy()
+            self._work[i] = float(self.wall_work[s])
+
+    # ------------------------------------------------------------------ walls
+    def _wall_row(self, id):
+        hit = np.flatnonzero(self.wall_ids == int(id))
+        if hit.size == 0:
+            raise KeyError(f"no wall with id {id} (walls: {self.wall_ids.tolist()})")
+        return int(hit[0])
+
+    def set_wall_velocity(self, id, velocity):
+        """Move wall ``id`` at a constant ``velocity`` (3-vector, m/s) from the next step on.
+
+        Ends a servo control of that wall (:meth:`set_wall_target`).
+        """
+        if self.scene.version != self._version:
+            self._pack()
+        r = self._wall_row(id)
+        v = np.array(velocity, dtype=np.float64).reshape(-1)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"wall velocity must be a finite 3-vector in m/s, got {velocity!r}")
+        self._servos.pop(int(id), None)
+        self._servo_rows = [t for t in self._servo_rows if t[0] != r]
+        self.wall_vel[r] = v
+        self.scene.walls[int(id)].velocity = v.copy()
+
+    def set_wall_target(self, id, force, *, max_speed, band=None):
+        """Drive wall ``id`` by a servo towards a compressive ``force`` (N) from the next step on.
+
+        Each step the wall moves along its normal at
+        :func:`~idem_yade.mechanics.servo.servo_speed` of the force it received in that
+        step: at most ``max_speed`` (m/s), slowing within ``band`` (N; default 5 % of
+        ``force``) of the target. A stress σ on a wall of area A is the force σ A.
+        Returns the :class:`~idem_yade.mechanics.servo.WallServo`.
+        """
+        if self.scene.version != self._version:
+            self._pack()
+        r = self._wall_row(id)
+        servo = force if isinstance(force, WallServo) else WallServo.make(force, max_speed=max_speed, band=band)
+        self._servos[int(id)] = servo
+        self._servo_rows = [t for t in self._servo_rows if t[0] != r]
+        self._servo_rows.append((r, servo, self.scene.walls[int(id)].normal.copy()))
+        return servo
+
+    def wall_target(self, id):
+        """The :class:`~idem_yade.mechanics.servo.WallServo` driving wall ``id``, or None."""
+        return self._servos.get(int(id))
 
     # ------------------------------------------------------------------ stepping
     @property
@@ -419,6 +487,8 @@ class Engine:
         pos, quat, vel, angvel, angmom = self.pos, self.quat, self.vel, self.angvel, self.angmom
         wall_pos, wall_vel = self.wall_pos, self.wall_vel
         has_walls = wall_pos.shape[0] > 0
+        work = self.wall_work
+        servo_rows = self._servo_rows
         for k in range(n):
             details = want_details_last and k == n - 1
             if details:
@@ -437,6 +507,12 @@ class Engine:
             _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
                               force, torque, gravity, damping, dt)
             if has_walls:
+                wf = model._wall_force
+                for r, servo, n in servo_rows:
+                    v = servo_speed(-float(wf[r] @ n), servo.force, servo.max_speed, servo.band)
+                    wall_vel[r] = v * n
+                # work of the walls on the grains: force at x_n times the move to x_n+1
+                work -= dt * np.einsum("ij,ij->i", wf, wall_vel)
                 wall_pos += wall_vel * dt
             scene.step += 1
         scene.time += n * dt

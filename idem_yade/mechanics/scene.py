@@ -11,7 +11,12 @@ engine (:mod:`idem_yade.mechanics.integrator`) and the YADE host read it the sam
   in the **world** frame.
 - A wall is a plane through ``point`` with unit ``normal`` pointing to the side where
   the grains are; a node behind it (``(p - point) · normal < 0``) penetrates by that
-  depth. It moves at a constant prescribed ``velocity`` and is never pushed back.
+  depth. It moves at a prescribed ``velocity`` (which a host may change during a run,
+  e.g. a servo, :mod:`idem_yade.mechanics.servo`) and is never pushed back.
+- The scene names its loading walls explicitly: :attr:`Scene.top_wall` (the wall that
+  loads the grains) and :attr:`Scene.bottom_wall` (the base that carries them), set by
+  ``add_wall(..., role="top")`` or :meth:`Scene.set_loading_walls`; hosts read them
+  instead of guessing from the order of the walls.
 """
 
 from __future__ import annotations
@@ -239,6 +244,15 @@ class Scene:
         Time step, s (paper: 1e-9).
     damping : float
         YADE's local (non-viscous) damping coefficient λ in [0, 1) (YADE's default 0.2).
+
+    Attributes
+    ----------
+    top_wall, bottom_wall : int or None
+        Ids of the loading wall and of the base (None: not named; hosts then fall back
+        to the second and first wall in id order).
+    info : dict
+        Free metadata on how the scene was made (e.g. ``info["packing"]``, the
+        :class:`~idem_yade.experiments.packing.PackingReport` of a packed scene).
     """
 
     def __init__(self, *, material=None, gravity=(0.0, 0.0, 0.0), dt=1.0e-9, damping=0.2):
@@ -258,6 +272,9 @@ class Scene:
         self.version = 0  # incremented on every add/remove (engines repack on change)
         self._next_id = 0
         self._retired = set()  # ids of removed bodies and walls
+        self.top_wall = None
+        self.bottom_wall = None
+        self.info = {}
 
     # ------------------------------------------------------------------ ids
     def _new_id(self, id):
@@ -302,12 +319,36 @@ class Scene:
         return [self.add_body(**kw) for kw in particles_and_states]
 
     # ------------------------------------------------------------------ walls
-    def add_wall(self, point, normal, velocity=(0.0, 0.0, 0.0), *, id=None):
-        """Add a plane wall (normal towards the grains); returns its :class:`Wall`."""
+    def add_wall(self, point, normal, velocity=(0.0, 0.0, 0.0), *, id=None, role=None):
+        """Add a plane wall (normal towards the grains); returns its :class:`Wall`.
+
+        ``role="top"`` names it the loading wall (:attr:`top_wall`), ``role="bottom"``
+        the base (:attr:`bottom_wall`); None (default) neither.
+        """
+        if role not in (None, "top", "bottom"):
+            raise ValueError(f"wall role must be None, 'top' or 'bottom', got {role!r}")
         wall = Wall(self._new_id(id), point, normal, velocity)
         self.walls[wall.id] = wall
+        if role is not None:
+            setattr(self, f"{role}_wall", wall.id)
         self.version += 1
         return wall
+
+    def set_loading_walls(self, top=None, bottom=None):
+        """Name the loading wall (``top``) and the base (``bottom``) by wall id (None leaves one unchanged)."""
+        for role, wid in (("top", top), ("bottom", bottom)):
+            if wid is None:
+                continue
+            if int(wid) not in self.walls:
+                raise ValueError(f"{role} wall {wid!r} is not a wall of this scene (walls: {sorted(self.walls)})")
+            setattr(self, f"{role}_wall", int(wid))
+
+    def loading_walls(self):
+        """``(top, bottom)`` wall ids: the named ones, else the second and first wall in id order (or None)."""
+        walls = sorted(self.walls)
+        top = self.top_wall if self.top_wall is not None else (walls[1] if len(walls) > 1 else None)
+        bottom = self.bottom_wall if self.bottom_wall is not None else (walls[0] if walls else None)
+        return top, bottom
 
     def remove_wall(self, id):
         try:
@@ -315,6 +356,10 @@ class Scene:
             self._retired.add(wall.id)
         except KeyError:
             raise KeyError(f"no wall with id {id}") from None
+        if self.top_wall == wall.id:
+            self.top_wall = None
+        if self.bottom_wall == wall.id:
+            self.bottom_wall = None
         self.version += 1
         return wall
 
