@@ -36,7 +36,7 @@ def _cmd_plot(args):
 # run and sweep
 # ---------------------------------------------------------------------------
 
-_SCRIPTS = {"three-particle": "three_particle.py", "single-sphere": "single_sphere.py"}
+_SCRIPTS = {"three-particle": "three_particle.py", "single-sphere": "single_sphere.py", "oedometer": "oedometer.py"}
 
 
 def _params(pairs):
@@ -56,9 +56,18 @@ def _cmd_run(args):
     setup = setup_from_dict(args.scene, _params(args.param))
     if args.engine == "yade":
         return run_yade(setup, out, overwrite=args.overwrite, n_steps=args.steps)
-    print(f"idem-yade run {args.scene} (standalone engine): {setup.n_steps:,} steps of {setup.dt:g} s, "
-          f"top wall to {setup.target_displacement * 1e3:g} mm, σ_B = {setup.strength / 1e6:g} MPa → {out}", flush=True)
+    if setup.name == "oedometer":
+        print(f"idem-yade run oedometer (standalone engine): {setup.n_grains} grains ({setup.source}), porosity "
+              f"{setup.porosity:g}, {setup.loading} control, σ_B = {setup.strength / 1e6:g} MPa → {out}", flush=True)
+    else:
+        print(f"idem-yade run {args.scene} (standalone engine): {setup.n_steps:,} steps of {setup.dt:g} s, "
+              f"top wall to {setup.target_displacement * 1e3:g} mm, σ_B = {setup.strength / 1e6:g} MPa → {out}",
+              flush=True)
     sim = run_standalone(setup, out, overwrite=args.overwrite, n_steps=args.steps)
+    if setup.name == "oedometer":
+        if sim.packing is not None:
+            print(f"packing: {sim.packing.summary()}")
+        sim = sim.sim
     paths = plot_all(out)
     t = sim.timings
     print(f"done: {len(sim.events)} breakages; contact+integration {t['contact']:.1f} s, breakage {t['breakage']:.1f} s, "
@@ -105,9 +114,10 @@ def build_parser():
                    help="also plot the shape distributions over all given runs (Figs. 22-23) to PNG")
     p.set_defaults(func=_cmd_plot)
 
-    r = sub.add_parser("run", help="run one of the paper's experiments and plot it",
-                       description="Run the three-particle compression or the single-sphere crushing "
-                                   "(standalone engine, or YADE with --engine yade), then write the figures.")
+    r = sub.add_parser("run", help="run an experiment (the paper's, or an oedometer) and plot it",
+                       description="Run the three-particle compression, the single-sphere crushing or the "
+                                   "oedometric compression of a crushable pack (standalone engine, or YADE with "
+                                   "--engine yade), then write the figures.")
     r.add_argument("scene", choices=tuple(_SCRIPTS))
     r.add_argument("--out", type=Path, default=None, metavar="DIR", help="output directory (default out/<scene>)")
     r.add_argument("--engine", choices=("standalone", "yade"), default="standalone")

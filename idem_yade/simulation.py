@@ -32,6 +32,7 @@ __all__ = [
     "run_params",
     "run_standalone",
     "run_yade",
+    "run_oedometer",
 ]
 
 log = logging.getLogger(__name__)
@@ -256,6 +257,9 @@ def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=No
     """
     from .results.output import Recorder
 
+    if getattr(setup, "name", None) == "oedometer":
+        return run_oedometer(setup, out_dir, overwrite=overwrite, progress=progress, n_steps=n_steps, vtk=vtk,
+                             **engine_kwargs)
     scene = setup.build()
     host = StandaloneHost(scene, **engine_kwargs)
     params = run_params(setup, "standalone")
@@ -271,8 +275,35 @@ def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=No
     return sim
 
 
+def run_oedometer(setup, out_dir, *, overwrite=False, progress=True, n_steps=None, vtk=True, scene=None,
+                  **engine_kwargs):
+    """Pack (or load) an oedometer sample and run its loading programme in the standalone engine; write ``out_dir``.
+
+    ``setup`` is an :class:`~idem_yade.experiments.oedometer.OedometerSetup`; ``scene`` (a
+    packed scene, e.g. from ``setup.build()``) skips the packing; ``n_steps`` stops the
+    loading early. The time series gets the ``oedometer`` table
+    (:data:`idem_yade.loading.OEDOMETER_COLUMNS`). Returns the
+    :class:`~idem_yade.loading.OedometerRun` (``.rows``, ``.sim.events``, ``.packing``).
+    """
+    from .loading import OedometerRun, oedometer_params
+    from .results.output import Recorder
+
+    scene = setup.build() if scene is None else scene
+    host = StandaloneHost(scene, **engine_kwargs)
+    params = oedometer_params(setup, scene, run_params(setup, "standalone"))
+    with Recorder(out_dir, params=params, overwrite=overwrite, h5_every=setup.output_every,
+                  vtk_every=setup.vtk_every if vtk else None) as rec:
+        sim = Simulation(host, 0, config=breakage_config(setup) if setup.breakage else None,
+                         check_every=setup.check_every, output_every=setup.output_every, recorder=rec,
+                         progress=print_progress if progress else None)
+        run = OedometerRun(sim, setup, max_steps=n_steps)
+        run.packing = scene.info.get("packing")
+        run.run()
+    return run
+
+
 #: The YADE script of each experiment, in ``yade_scripts/``.
-YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py"}
+YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py", "oedometer": "oedometer.py"}
 
 
 def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=()):

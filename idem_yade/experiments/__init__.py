@@ -6,8 +6,16 @@ s) and a few counts (voxels across a grain, steps between checks and outputs).
 ``setup.build()`` returns a :class:`~idem_yade.mechanics.Scene` with the grains and walls
 placed without overlap in the world frame. :func:`setup_from_dict` builds one by name
 from text values (command line, ``yade-batch`` tables) and names any bad parameter.
+
+Modules: :mod:`~idem_yade.experiments.setups` (the paper's set-ups),
+:mod:`~idem_yade.experiments.oedometer` (a crushable pack in an oedometer, from a grading
+or a labelled CT image) and :mod:`~idem_yade.experiments.packing` (packing grains into a
+box without overlaps to a stated porosity).
 """
 
+from .oedometer import OedometerSetup, Stage
+from .packing import PackingReport, pack_box, settle_box
 from .setups import SingleSphereSetup, ThreeParticleSetup, convert_param, place_on_top, setup_from_dict
 
-__all__ = ["ThreeParticleSetup", "SingleSphereSetup", "setup_from_dict", "convert_param", "place_on_top"]
+__all__ = ["ThreeParticleSetup", "SingleSphereSetup", "OedometerSetup", "Stage", "PackingReport", "pack_box",
+           "settle_box", "setup_from_dict", "convert_param", "place_on_top"]

@@ -324,7 +324,8 @@ def setup_from_dict(name, params=None):
     try:
         cls = _SETUPS[name]
     except KeyError:
-        raise ValueError(f"unknown experiment {name!r}; known: three-particle, single-sphere") from None
+        known = ", ".join(sorted({k.replace("_", "-") for k in _SETUPS}))
+        raise ValueError(f"unknown experiment {name!r}; known: {known}") from None
     fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, value in (params or {}).items():

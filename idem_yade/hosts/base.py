@@ -65,7 +65,7 @@ class Host(Protocol):
     def set_wall_velocity(self, id: int, velocity) -> None:
         """Move wall ``id`` at ``velocity`` (3-vector, m/s) from the next step on (ends a servo)."""
 
-    def set_wall_target(self, id: int, force: float, *, max_speed: float, band: float | None = None):
+    def set_wall_target(self, id: int, force: float, *, max_speed: float, gain: float = 0.1):
         """Drive wall ``id`` by a servo towards a compressive ``force`` (N), at most ``max_speed`` (m/s)."""
 
     def wall_work(self) -> dict:

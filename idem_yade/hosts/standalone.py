@@ -35,6 +35,11 @@ class StandaloneHost(HostBase):
     def time(self):
         return self.scene.time
 
+    @property
+    def dt(self):
+        """The time step now, s."""
+        return self.scene.dt
+
     def advance(self, n, *, want_details):
         self.engine.step(int(n), want_details=want_details)
 
@@ -60,9 +65,9 @@ class StandaloneHost(HostBase):
         """Move wall ``id`` at ``velocity`` (3-vector, m/s) from the next step on."""
         self.engine.set_wall_velocity(id, velocity)
 
-    def set_wall_target(self, id, force, *, max_speed, band=None):
+    def set_wall_target(self, id, force, *, max_speed, gain=0.1):
         """Servo wall ``id`` towards a compressive ``force`` (N); see :meth:`Engine.set_wall_target`."""
-        return self.engine.set_wall_target(id, force, max_speed=max_speed, band=band)
+        return self.engine.set_wall_target(id, force, max_speed=max_speed, gain=gain)
 
     def wall_work(self):
         """``{wall id: work done on the grains since the start, J}``."""

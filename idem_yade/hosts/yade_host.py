@@ -507,19 +507,20 @@ class YadeHost:
         self._servos.pop(id, None)
         self.refresh_walls()
 
-    def set_wall_target(self, id, force, *, max_speed, band=None):
+    def set_wall_target(self, id, force, *, max_speed, gain=0.1):
         """Drive wall ``id`` by a servo towards a compressive ``force`` (N) from the next step on.
 
         As :meth:`idem_yade.mechanics.integrator.Engine.set_wall_target`: each step the wall's
         ``state.vel`` is set along its normal to :func:`~idem_yade.mechanics.servo.servo_speed`
-        of the force it received (at most ``max_speed`` m/s, slowing within ``band`` N of
-        the target; default 5 % of ``force``), and ``NewtonIntegrator`` moves it.
+        of the force it received and of its contact stiffness (at most ``max_speed`` m/s,
+        closing the fraction ``gain`` of the force error per step), and
+        ``NewtonIntegrator`` moves it.
         Returns the :class:`~idem_yade.mechanics.servo.WallServo`.
         """
         id = int(id)
         if id not in self.walls:
             raise KeyError(f"no wall with YADE id {id} in this host (walls: {sorted(self.walls)})")
-        servo = force if isinstance(force, WallServo) else WallServo.make(force, max_speed=max_speed, band=band)
+        servo = force if isinstance(force, WallServo) else WallServo(float(force), float(max_speed), float(gain))
         self._servos[id] = servo
         self.refresh_walls()
         return servo
@@ -687,8 +688,11 @@ class YadeHost:
                     written[r] = nz
             if self._moving:
                 dt = O.dt
+                kn = self.params.kn
+                nodes = m._info  # penetrating nodes per wall in info[6:]
                 for r, servo, n, st in self._servo_rows:
-                    v = servo_speed(-float(wall_force[r] @ n), servo.force, servo.max_speed, servo.band) * n
+                    v = servo_speed(-float(wall_force[r] @ n), servo.force, kn * float(nodes[6 + r]), dt,
+                                    servo.max_speed, servo.gain) * n
                     if np.any(v != wv[r]):
                         st.vel = _Vector3(*v.tolist())
                         wv[r] = v
@@ -829,6 +833,11 @@ class YadeSimHost(HostBase):
     def time(self):
         return O.time
 
+    @property
+    def dt(self):
+        """The time step now, s (``O.dt``)."""
+        return O.dt
+
     def advance(self, n, *, want_details):
         self.host.run(int(n), want_details=want_details)
 
@@ -852,9 +861,9 @@ class YadeSimHost(HostBase):
         """Move wall ``id`` (YADE id) at ``velocity`` (3-vector, m/s) from the next step on."""
         self.host.set_wall_velocity(id, velocity)
 
-    def set_wall_target(self, id, force, *, max_speed, band=None):
+    def set_wall_target(self, id, force, *, max_speed, gain=0.1):
         """Servo wall ``id`` towards a compressive ``force`` (N); see :meth:`YadeHost.set_wall_target`."""
-        return self.host.set_wall_target(id, force, max_speed=max_speed, band=band)
+        return self.host.set_wall_target(id, force, max_speed=max_speed, gain=gain)
 
     def wall_work(self):
         """``{wall id: work done on the grains since the start, J}``."""

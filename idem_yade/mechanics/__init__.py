@@ -14,11 +14,13 @@ Modules:
 - :mod:`~idem_yade.mechanics.contact` — broad phase, narrow phase, the contact law, the
   critical time step.
 - :mod:`~idem_yade.mechanics.integrator` — the standalone Newton–Euler engine.
+- :mod:`~idem_yade.mechanics.servo` — a wall servo-controlled to a target force.
 """
 
-from .contact import ContactModel, ContactParams, ContactPatches, ContactResult, critical_timestep
+from .contact import ContactModel, ContactParams, ContactPatches, ContactResult, coordination_number, critical_timestep
 from .integrator import Engine
 from .scene import Body, Material, Scene, Wall
+from .servo import WallServo
 
 __all__ = [
     "Scene",
@@ -30,5 +32,7 @@ __all__ = [
     "ContactResult",
     "ContactPatches",
     "critical_timestep",
+    "coordination_number",
     "Engine",
+    "WallServo",
 ]

@@ -283,8 +283,9 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     """One contact step over all candidate pairs; see ContactModel.compute.
 
     ``fpar = (kn, ks, mu, mu_wall, dt, half_skin, max_overlap_out, -)``; ``ipar = (step,
-    update, want_rec, check_skin, temporal_culling)``; ``info`` (int64, 6) receives ``(status, bad_index,
-    n_contact, n_query, n_records, -)``; the largest overlap goes to ``fpar[6]``.
+    update, want_rec, check_skin, temporal_culling)``; ``info`` (int64, 6 + W) receives ``(status, bad_index,
+    n_contact, n_query, n_records, -)`` and the penetrating nodes on each wall in ``info[6:]``; the largest
+    overlap goes to ``fpar[6]``.
     """
     kn = fpar[0]
     ks = fpar[1]
@@ -376,6 +377,7 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     force[:, :] = 0.0
     torque[:, :] = 0.0
     wall_force[:, :] = 0.0
+    info[6:] = 0
     counters = np.zeros(3, dtype=np.int64)
     maxov = np.zeros(1)
     cull = update and check_skin and ipar[4] != 0
@@ -404,9 +406,12 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                            hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
                            force, torque, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
         else:
+            c0 = counters[0]
             _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                            wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
                            force, torque, wall_force, rec_int, rec_flt, counters, maxov)
+            if info.shape[0] > 6 + b:
+                info[6 + b] += counters[0] - c0  # penetrating nodes on wall b (wall servos)
     info[2] = counters[0]
     info[3] = counters[1]
     info[4] = counters[2]

@@ -55,6 +55,7 @@ __all__ = [
     "NodeForces",
     "Overlap",
     "critical_timestep",
+    "coordination_number",
 ]
 
 log = logging.getLogger(__name__)
@@ -337,6 +338,12 @@ class ContactResult:
         hi = np.where(body, np.maximum(a, b), b)
         return np.unique(np.stack([lo, hi], axis=1).astype(np.int64), axis=0)
 
+    def coordination_number(self, *, mechanical=False):
+        """Grain–grain contacts per grain (walls left out); see :func:`coordination_number`."""
+        pairs = self.pairs()
+        walls = np.isin(pairs[:, 1], self.wall_ids)
+        return coordination_number(pairs, walls, self.ids.size, mechanical=mechanical)
+
 
 # =======================================================================================
 # per-body geometry prepared once
@@ -584,7 +591,7 @@ class ContactModel:
         self._torque = np.zeros((nb, 3))
         self._wall_force = np.zeros((nw, 3))
         self._ipar = np.zeros(5, dtype=np.int64)
-        self._info = np.zeros(6, dtype=np.int64)
+        self._info = np.zeros(6 + nw, dtype=np.int64)  # status..., then penetrating nodes per wall
         self._skin = self.params.skin
         if self._skin is None:
             self._skin = 0.1 * float(self._radius.min()) if nb else 1.0
@@ -862,6 +869,16 @@ class ContactModel:
         self._run_kernel(pos, quat, vel, angvel, wall_pos, wall_vel, float(dt), True, False)
         return self._force, self._torque, self._wall_force
 
+    def wall_contact_nodes(self):
+        """(W,) int: penetrating nodes on each wall at the last step (rows follow :attr:`wall_ids`).
+
+        With the node stiffness ``kn`` this is the wall's contact stiffness ``kn × count``,
+        which a servo-controlled wall needs (:mod:`idem_yade.mechanics.servo`).
+        """
+        if self._dirty:
+            return np.zeros(self._wall_ids.size, dtype=np.int64)
+        return self._info[6:6 + self._wall_ids.size].copy()
+
     def last_result(self):
         """:class:`ContactResult` (without details) of the last :meth:`compute` or :meth:`compute_forces`.
 
@@ -962,3 +979,47 @@ def critical_timestep(particles, kn, ks=None, *, contact_nodes=None):
         dt = min(dt, math.sqrt(m_eff / (2.0 * n * k)))
     return dt
 
+
+
+def coordination_number(pairs, is_wall, n_grains, *, mechanical=False):
+    """Mean number of grain–grain contacts per grain; contacts with walls are left out.
+
+    Parameters
+    ----------
+    pairs : (C, 2) int
+        Touching pairs (each pair once), as :meth:`ContactResult.pairs` or a snapshot's
+        ``contact_pairs``; for a grain–wall contact the second id is the wall.
+    is_wall : (C,) bool
+        True where the pair is a grain and a wall.
+    n_grains : int
+        Number of grains (those without any contact count too).
+    mechanical : bool
+        Thornton's (2000) mechanical coordination number ``(2 C − N1) / (N − N0 − N1)``:
+        grains with fewer than two grain contacts (rattlers, N0 with none and N1 with
+        one) are left out, with their contacts.
+
+    Returns
+    -------
+    float
+        ``2 C / N`` (or the mechanical one); 0 for no grains or no contacts.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    is_wall = np.asarray(is_wall, dtype=bool).reshape(-1)
+    if is_wall.shape[0] != pairs.shape[0]:
+        raise ValueError(f"is_wall has {is_wall.shape[0]} entries for {pairs.shape[0]} pairs")
+    n = int(n_grains)
+    if n < 0:
+        raise ValueError(f"n_grains must be >= 0, got {n_grains!r}")
+    gg = pairs[~is_wall]
+    if gg.size:
+        gg = np.unique(np.sort(gg, axis=1), axis=0)
+    c = gg.shape[0]
+    if n == 0 or c == 0:
+        return 0.0
+    if not mechanical:
+        return 2.0 * c / n
+    _, counts = np.unique(gg.ravel(), return_counts=True)
+    n1 = int(np.count_nonzero(counts == 1))
+    n0 = n - counts.size
+    rest = n - n0 - n1
+    return (2.0 * c - n1) / rest if rest > 0 else 0.0

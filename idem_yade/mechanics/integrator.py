@@ -448,19 +448,20 @@ class Engine:
         self.wall_vel[r] = v
         self.scene.walls[int(id)].velocity = v.copy()
 
-    def set_wall_target(self, id, force, *, max_speed, band=None):
+    def set_wall_target(self, id, force, *, max_speed, gain=0.1):
         """Drive wall ``id`` by a servo towards a compressive ``force`` (N) from the next step on.
 
         Each step the wall moves along its normal at
         :func:`~idem_yade.mechanics.servo.servo_speed` of the force it received in that
-        step: at most ``max_speed`` (m/s), slowing within ``band`` (N; default 5 % of
-        ``force``) of the target. A stress σ on a wall of area A is the force σ A.
-        Returns the :class:`~idem_yade.mechanics.servo.WallServo`.
+        step and of its contact stiffness (node stiffness × penetrating nodes): at most
+        ``max_speed`` (m/s), closing the fraction ``gain`` of the force error per step. A
+        stress σ on a wall of area A is the force σ A. Returns the
+        :class:`~idem_yade.mechanics.servo.WallServo`.
         """
         if self.scene.version != self._version:
             self._pack()
         r = self._wall_row(id)
-        servo = force if isinstance(force, WallServo) else WallServo.make(force, max_speed=max_speed, band=band)
+        servo = force if isinstance(force, WallServo) else WallServo(float(force), float(max_speed), float(gain))
         self._servos[int(id)] = servo
         self._servo_rows = [t for t in self._servo_rows if t[0] != r]
         self._servo_rows.append((r, servo, self.scene.walls[int(id)].normal.copy()))
@@ -489,6 +490,7 @@ class Engine:
         has_walls = wall_pos.shape[0] > 0
         work = self.wall_work
         servo_rows = self._servo_rows
+        kn = float(self.params.kn)
         for k in range(n):
             details = want_details_last and k == n - 1
             if details:
@@ -508,9 +510,12 @@ class Engine:
                               force, torque, gravity, damping, dt)
             if has_walls:
                 wf = model._wall_force
-                for r, servo, n in servo_rows:
-                    v = servo_speed(-float(wf[r] @ n), servo.force, servo.max_speed, servo.band)
-                    wall_vel[r] = v * n
+                if servo_rows:
+                    nodes = model._info  # penetrating nodes per wall in info[6:]
+                    for r, servo, n in servo_rows:
+                        v = servo_speed(-float(wf[r] @ n), servo.force, kn * float(nodes[6 + r]), dt,
+                                        servo.max_speed, servo.gain)
+                        wall_vel[r] = v * n
                 # work of the walls on the grains: force at x_n times the move to x_n+1
                 work -= dt * np.einsum("ij,ij->i", wf, wall_vel)
                 wall_pos += wall_vel * dt

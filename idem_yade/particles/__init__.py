@@ -15,12 +15,15 @@ Modules, in the order of the data's way:
 - :mod:`~idem_yade.particles.field` — signed EDT, smoothing, the trilinear kernel (numba)
   and its numpy reference.
 - :mod:`~idem_yade.particles.particle` — :class:`ImageParticle`.
+- :mod:`~idem_yade.particles.labels` — labelled images (a segmented CT scan): one grain
+  per label, placed where it was imaged.
 - :mod:`~idem_yade.particles.shape` — shape descriptors (Eqs. 17–20).
 - :mod:`~idem_yade.particles.frames` — quaternions (w, x, y, z; body → world) and
   rotation matrices.
 """
 
 from .grains import MASK_SUFFIXES, angular_grain, ellipsoid, load_mask, require_mask, save_mask, sphere
+from .labels import load_labels, particles_from_labels, save_labels
 from .particle import ImageParticle, as_binary_mask
 from .shape import ShapeDescriptors, describe
 
@@ -36,4 +39,7 @@ __all__ = [
     "MASK_SUFFIXES",
     "ShapeDescriptors",
     "describe",
+    "load_labels",
+    "save_labels",
+    "particles_from_labels",
 ]

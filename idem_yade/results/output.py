@@ -610,6 +610,37 @@ class Recorder:
             self._last_vtk = s.step
         return bool(do_h5 or do_vtk)
 
+    @property
+    def last_row_step(self):
+        """Step of the last ``series`` row written (None before the first)."""
+        return self._last_h5
+
+    def record_extra(self, group, row):
+        """Append one row to an experiment's own table ``group`` of the time series and flush.
+
+        ``row`` maps column names to scalars or fixed-shape arrays; the table is made at
+        the first call with those columns (float64 for floats, int64 for integers, the
+        trailing shape of each value) and every later row must have the same columns. An
+        experiment uses it for what only it measures (e.g. the oedometer's void ratio),
+        one row per ``series`` row, with the same ``step``.
+        """
+        self._check_open()
+        tables = self.__dict__.setdefault("_extra", {})
+        if group in ("series", "grains", "contacts", "events", "shapes"):
+            raise ValueError(f"record_extra: {group!r} is one of the recorder's own tables")
+        table = tables.get(group)
+        if table is None:
+            cols = {}
+            for name, v in row.items():
+                a = np.asarray(v)
+                kind = "i8" if np.issubdtype(a.dtype, np.integer) or a.dtype == bool else "f8"
+                cols[name] = (kind, a.shape)
+            table = tables[group] = _Table(self._file.create_group(group), cols, 256)
+        elif set(row) != set(table.columns):
+            raise KeyError(f"record_extra: {group!r} has columns {sorted(table.columns)}, got {sorted(row)}")
+        table.append({k: [v] for k, v in row.items()})
+        self._file.flush()
+
     def record_event(self, step, time, parent, fragments, masses, sigma_v, sigma_T, mechanism, *, n_couples=0):
         """Append a breakage event (DESIGN.md §5) to the ``events`` table and flush.
 

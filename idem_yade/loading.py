@@ -1,0 +1,299 @@
+"""The loading programme of an oedometer over any host: stages of strain or stress control, with breakage and outputs.
+
+Contract: :class:`OedometerRun` drives a packed sample (an
+:class:`~idem_yade.experiments.oedometer.OedometerSetup`'s scene, in the standalone
+engine or in YADE) through the setup's :class:`~idem_yade.experiments.oedometer.Stage`
+sequence. Each stage sets the top wall's control through the host's public calls
+(``set_wall_velocity`` for strain control, ``set_wall_target`` for a servo to a vertical
+stress) and runs Algorithm 1 (a :class:`idem_yade.simulation.Simulation` it is given:
+advance, record, check breakage, replace) one output interval at a time, until the stage's end (a strain
+reached, a stress held, a stress fallen to on unloading) or its step budget. Besides the
+run's ``series``, every output row writes one row of the ``oedometer`` table of the same
+``timeseries.h5`` (:data:`OEDOMETER_COLUMNS`): the quantities read off an oedometer test
+of crushable sand (:mod:`idem_yade.results.pack`). Units are SI.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time as _time
+
+import numpy as np
+
+from .results import pack as _pack
+
+__all__ = ["OedometerRun", "OEDOMETER_COLUMNS", "GRADING_SIZES", "oedometer_params"]
+
+log = logging.getLogger(__name__)
+
+#: Columns of the ``oedometer`` table (one row per ``series`` row), SI units.
+OEDOMETER_COLUMNS = {
+    "step": "step of the row (the same as the series row)",
+    "time": "s",
+    "stage": "index of the loading stage (setup.stages())",
+    "height": "sample height H, distance from the base to the top wall, m",
+    "axial_strain": "(H0 - H) / H0, compression positive",
+    "sigma_v": "vertical stress on the top wall, Pa",
+    "sigma_bottom": "vertical stress on the base, Pa",
+    "sigma_h": "mean horizontal stress on the side walls, Pa",
+    "void_ratio": "e = (A H - V_s) / V_s, V_s the solids' volume (grains + fines)",
+    "porosity": "1 - V_s / (A H)",
+    "coordination_number": "grain-grain contacts per grain (walls left out)",
+    "mechanical_coordination_number": "the same without rattlers (Thornton 2000)",
+    "top_velocity": "speed of the top wall into the sample, m/s",
+    "strain_rate": "top-wall speed / H, 1/s",
+    "inertial_number": "I = strain_rate d50 sqrt(rho / sigma_v) (quasi-static below ~1e-3)",
+    "kinetic_energy": "J",
+    "wall_work": "work of all walls on the grains since the start of the loading, J",
+    "kinetic_to_work": "kinetic_energy / wall_work",
+    "grain_count": "grains now",
+    "broken": "original grains broken so far",
+    "mass_grains": "kg",
+    "mass_fines": "kg, mass carried by fines (below the smallest resolvable fragment)",
+    "mass_initial": "kg",
+    "relative_breakage": "Einav's B_r (results.pack.relative_breakage)",
+    "d10": "m, by mass", "d50": "m, by mass", "d60": "m, by mass",
+    "grading": "cumulative mass fraction finer than each of the GRADING_SIZES (attribute), (S,)",
+}
+
+#: Number of sizes the grading curve is recorded at (log-spaced from the smallest
+#: resolvable fragment to the largest initial grain; stored as the ``sizes`` attribute).
+GRADING_SIZES = 48
+
+
+class _Recorder:
+    """The run's Recorder, with the oedometer row written after each ``series`` row."""
+
+    def __init__(self, recorder, run):
+        self.recorder = recorder
+        self.run = run
+
+    def wants(self, step):
+        return self.recorder.wants(step)
+
+    def record(self, snapshot, particles=None, **kw):
+        before = self.recorder.last_row_step
+        wrote = self.recorder.record(snapshot, particles, **kw)
+        if self.recorder.last_row_step != before:
+            self.recorder.record_extra("oedometer", self.run.measure(snapshot))
+        return wrote
+
+    def record_event(self, *a, **kw):
+        return self.recorder.record_event(*a, **kw)
+
+
+class OedometerRun:
+    """An oedometer's loading programme over a host (see the module docstring).
+
+    Parameters
+    ----------
+    sim : Simulation
+        Algorithm 1 over the host of the packed scene
+        (:class:`~idem_yade.hosts.standalone.StandaloneHost` or
+        :class:`~idem_yade.hosts.yade_host.YadeSimHost`, whose ``top_wall`` and
+        ``bottom_wall`` are the scene's), with its breakage config, cadences, recorder
+        and progress; :meth:`run` runs it one interval at a time (its ``n_steps`` is set
+        as it goes).
+    setup : OedometerSetup
+    max_steps : int or None
+        Stop the whole programme after this many steps (a short run).
+
+    Attributes
+    ----------
+    sim : Simulation
+        The Algorithm-1 loop (``sim.events``: the breakages).
+    rows : list of dict
+        The oedometer rows measured so far (as written to the ``oedometer`` table).
+    stage_ends : list of int
+        Index in :attr:`rows` of the last row of each finished stage.
+    """
+
+    def __init__(self, sim, setup, *, max_steps=None):
+        host = sim.host
+        self.host = host
+        self.setup = setup
+        self.stages = setup.stages()
+        self.max_steps = None if max_steps is None else int(max_steps)
+        ids, pos, normal, vel, force = host.wall_state()
+        self._walls = {int(i): k for k, i in enumerate(ids)}
+        if host.top_wall is None or host.bottom_wall is None:
+            raise ValueError("an oedometer needs its top and bottom walls named (Scene.top_wall, bottom_wall)")
+        side = [k for i, k in self._walls.items() if i not in (host.top_wall, host.bottom_wall)]
+        xs = sorted(float(pos[k, 0]) for k in side if abs(normal[k, 0]) > 0.5)
+        ys = sorted(float(pos[k, 1]) for k in side if abs(normal[k, 1]) > 0.5)
+        if len(xs) != 2 or len(ys) != 2:
+            raise ValueError("an oedometer needs four side walls, two normal to x and two normal to y")
+        self.area = (xs[1] - xs[0]) * (ys[1] - ys[0])
+        self._side = side
+        self._side_area = [(ys[1] - ys[0]) if abs(normal[k, 0]) > 0.5 else (xs[1] - xs[0]) for k in side]
+        self.height0 = self._height(pos, normal)
+        views = host.bodies()
+        self.mass_initial = float(sum(v.particle.mass for v in views))
+        self.density = float(setup.density)
+        self.solid_volume = self.mass_initial / self.density
+        d = _pack.equivalent_diameters([v.particle.mass for v in views], self.density)
+        m = np.array([v.particle.mass for v in views])
+        self.d50 = _pack.percentile_size(d, m, 0.5)
+        h = min(float(v.particle.voxel_size) for v in views)
+        vox = int(getattr(setup, "min_fragment_voxels", 64))
+        self.d_min = (6.0 * vox / math.pi) ** (1.0 / 3.0) * h
+        self.d_max = float(d.max())
+        self.sizes = np.exp(np.linspace(math.log(self.d_min), math.log(self.d_max * 1.05), GRADING_SIZES))
+        self.grading0 = _pack.grading_curve(d, m, self.sizes)
+        self._work0 = sum(host.wall_work().values())
+        self.rows = []
+        self.stage_ends = []
+        self.stage = 0
+        self.sim = sim
+        self._start = host.step
+        recorder = sim.recorder
+        self.recorder = recorder
+        if recorder is not None:
+            sim.recorder = _Recorder(recorder, self)
+            recorder._file.attrs["oedometer_grading_sizes"] = self.sizes
+            recorder._file.attrs["oedometer_area"] = self.area
+            recorder._file.attrs["oedometer_initial_height"] = self.height0
+            recorder._file.attrs["oedometer_solid_volume"] = self.solid_volume
+
+    # ------------------------------------------------------------------ geometry
+    def _height(self, pos, normal):
+        t, b = self._walls[self.host.top_wall], self._walls[self.host.bottom_wall]
+        return float((pos[t] - pos[b]) @ normal[b])
+
+    def vertical_stress(self):
+        """Stress the grains put on the top wall now, Pa (from the last step)."""
+        ids, pos, normal, vel, force = self.host.wall_state()
+        t = self._walls[self.host.top_wall]
+        return -float(force[t] @ normal[t]) / self.area
+
+    def axial_strain(self):
+        ids, pos, normal, vel, force = self.host.wall_state()
+        return (self.height0 - self._height(pos, normal)) / self.height0
+
+    # ------------------------------------------------------------------ measures
+    def measure(self, s):
+        """The ``oedometer`` row of a snapshot (see :data:`OEDOMETER_COLUMNS`)."""
+        w = {int(i): k for k, i in enumerate(s.wall_ids)}
+        t, b = w[self.host.top_wall], w[self.host.bottom_wall]
+        height = float((s.wall_pos[t] - s.wall_pos[b]) @ s.wall_normal[b])
+        sigma_v = -float(s.wall_force[t] @ s.wall_normal[t]) / self.area
+        sigma_b = -float(s.wall_force[b] @ s.wall_normal[b]) / self.area
+        side = [w[int(i)] for i in self._wall_ids_side()]
+        sigma_h = float(np.mean([-float(s.wall_force[k] @ s.wall_normal[k]) / (a * height)
+                                 for k, a in zip(side, self._side_area)])) if side else math.nan
+        speed = float(s.wall_vel[t] @ s.wall_normal[t])
+        rate = speed / height
+        from .mechanics.contact import coordination_number
+
+        z = coordination_number(s.contact_pairs, s.contact_wall, s.n_grains)
+        zm = coordination_number(s.contact_pairs, s.contact_wall, s.n_grains, mechanical=True)
+        from .results.analysis import kinetic_energy
+
+        ke = kinetic_energy(s.mass, s.inertia, s.quat, s.vel, s.angvel).total
+        work = sum(self.host.wall_work().values()) - self._work0
+        fines = self.fines_mass()
+        d = _pack.equivalent_diameters(s.mass, self.density)
+        grading = _pack.grading_curve(d, s.mass, self.sizes, fines_mass=fines)
+        br = _pack.relative_breakage(grading, self.grading0, self.sizes, d_max=self.d_max, d_min=self.d_min)
+        row = {
+            "step": int(s.step), "time": float(s.time), "stage": int(self.stage), "height": height,
+            "axial_strain": (self.height0 - height) / self.height0, "sigma_v": sigma_v, "sigma_bottom": sigma_b,
+            "sigma_h": sigma_h,
+            "void_ratio": _pack.void_ratio(self.solid_volume, self.area, height),
+            "porosity": _pack.porosity(self.solid_volume, self.area, height),
+            "coordination_number": z, "mechanical_coordination_number": zm,
+            "top_velocity": speed, "strain_rate": rate,
+            "inertial_number": _pack.inertial_number(rate, self.d50, self.density, sigma_v),
+            "kinetic_energy": ke, "wall_work": work, "kinetic_to_work": ke / work if work > 0.0 else math.nan,
+            "grain_count": int(s.n_grains),
+            "broken": int(np.unique(s.original_ids[s.parent_ids != -1]).size),
+            "mass_grains": float(s.mass.sum()), "mass_fines": fines, "mass_initial": self.mass_initial,
+            "relative_breakage": br,
+            "d10": _pack.percentile_size(d, s.mass, 0.1, fines_mass=fines),
+            "d50": _pack.percentile_size(d, s.mass, 0.5, fines_mass=fines),
+            "d60": _pack.percentile_size(d, s.mass, 0.6, fines_mass=fines),
+            "grading": grading,
+        }
+        self.rows.append(row)
+        return row
+
+    def _wall_ids_side(self):
+        ids = sorted(self._walls, key=self._walls.get)
+        return [ids[k] for k in self._side]
+
+    def fines_mass(self):
+        """Mass carried away as fines so far, kg (0 while fragments keep every voxel of their parent)."""
+        fines = getattr(self.host, "fines_mass", None)
+        return float(fines()) if callable(fines) else 0.0
+
+    # ------------------------------------------------------------------ the programme
+    def _apply(self, stage):
+        top = self.host.top_wall
+        ids, pos, normal, vel, force = self.host.wall_state()
+        n = normal[self._walls[top]]
+        if stage.kind == "strain":
+            self.host.set_wall_velocity(top, stage.velocity * n)
+        else:
+            self.host.set_wall_target(top, stage.stress * self.area, max_speed=stage.max_speed)
+
+    def _chunk(self, stage, done):
+        """Steps to the next output row, or to the end of a compression stage's strain."""
+        every = self.setup.output_every
+        step = self.host.step
+        n = every - step % every
+        if stage.kind == "strain" and stage.velocity > 0.0:
+            left = (stage.until_strain - self.axial_strain()) * self.height0 / (stage.velocity * self.host_dt())
+            n = min(n, max(1, int(math.ceil(left - 1e-9))))
+        n = min(n, stage.max_steps - done)
+        if self.max_steps is not None:
+            n = min(n, self._start + self.max_steps - step)
+        return max(n, 0)
+
+    def host_dt(self):
+        """The host's time step now, s."""
+        return float(self.host.dt)
+
+    def _finished(self, stage, done, calm):
+        if done >= stage.max_steps:
+            log.info("stage %r ends at its step budget (%d steps)", stage.label, stage.max_steps)
+            return True
+        if stage.kind == "strain":
+            if stage.velocity > 0.0:
+                return self.axial_strain() >= stage.until_strain - 1e-12
+            return self.vertical_stress() <= stage.until_stress
+        return calm >= 3
+
+    def run(self):
+        """Run every stage; returns the breakage events (``sim.events``)."""
+        t0 = _time.perf_counter()
+        sim = self.sim
+        for k, stage in enumerate(self.stages):
+            self.stage = k
+            self._apply(stage)
+            done = 0
+            calm = 0
+            log.info("oedometer stage %d: %s", k, stage.label)
+            while True:
+                n = self._chunk(stage, done)
+                if n <= 0:
+                    break
+                # Strategy: one Simulation over the whole programme, run one interval at a
+                # time (its n_steps counts from its start), so every stage shares Algorithm 1
+                sim.n_steps = self.host.step - self._start + n
+                sim.run()
+                done += n
+                if stage.kind == "stress":
+                    ok = abs(self.vertical_stress() - stage.stress) <= stage.tolerance * stage.stress
+                    calm = calm + 1 if ok else 0
+                if self._finished(stage, done, calm):
+                    break
+            self.stage_ends.append(len(self.rows) - 1)
+            if self.max_steps is not None and self.host.step - self._start >= self.max_steps:
+                break
+        if self.recorder is not None:
+            self.recorder._file.attrs["oedometer_stage_ends"] = np.array(self.stage_ends, dtype=np.int64)
+            self.recorder._file.attrs["oedometer_stage_labels"] = [s.label for s in self.stages]
+        log.info("oedometer: %d steps in %.1f s, %d breakages", self.host.step - self._start,
+                 _time.perf_counter() - t0, len(sim.events))
+        return sim.events
