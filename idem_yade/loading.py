@@ -297,3 +297,15 @@ class OedometerRun:
         log.info("oedometer: %d steps in %.1f s, %d breakages", self.host.step - self._start,
                  _time.perf_counter() - t0, len(sim.events))
         return sim.events
+
+
+def oedometer_params(setup, scene, params):
+    """The run parameters of an oedometer (HDF5 attributes, captions): ``params`` (the setup's) with the box and the packing."""
+    params = dict(params)
+    lo = np.min([w.point for w in scene.walls.values()], axis=0)
+    hi = np.max([w.point for w in scene.walls.values()], axis=0)
+    params["domain"] = [lo.tolist(), hi.tolist()]
+    rep = scene.info.get("packing")
+    if rep is not None:
+        params["packing"] = rep.as_dict()
+    return params

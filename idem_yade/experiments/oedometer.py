@@ -152,7 +152,7 @@ def grading_sizes(n, *, d50=None, uniformity=None, sieve_sizes=(), sieve_passing
     else:
         if d50 is None or uniformity is None:
             raise ValueError("give d50 and uniformity, or sieve_sizes and sieve_passing")
-        d50 = _positive("d50", d50)
+        d50 = _check_positive("d50", d50)
         cu = float(uniformity)
         if not (math.isfinite(cu) and cu >= 1.0):
             raise ValueError(f"uniformity (d60/d10) must be finite and >= 1, got {uniformity!r}")

@@ -456,7 +456,8 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
     while n_now > porosity + porosity_tolerance and mu > 0.0 and steps < max_steps:
         mu = 0.6 * mu if mu > 0.05 else 0.0
         engine.sync()
-        engine = Engine(scene, params=_material_params(material, stiffness=ps, friction=mu), allow_overlap=True)
+        engine = Engine(scene, params=_material_params(material, stiffness=ps, friction=mu), allow_overlap=True,
+                        overlap_tolerance=math.inf)
         box_ = _Box(engine)
         more, n_now = _settle(box_, v_s, seating_stress, seating_speed, budget, chunk, sides=True)
         steps += more
@@ -480,7 +481,8 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
     scene.damping = float(damping)
     scene.gravity = np.array([0.0, 0.0, -float(gravity)])
     # the overlaps left are those of the real contacts under the real loads (phase 3)
-    engine = Engine(scene, params=_material_params(material, walls_mu=walls_mu), allow_overlap=True)
+    engine = Engine(scene, params=_material_params(material, walls_mu=walls_mu), allow_overlap=True,
+                    overlap_tolerance=math.inf)
     box_ = _Box(engine)
     more, _ = _settle(box_, v_s, seating_stress, seating_speed, budget, chunk, sides=False)
     steps += more

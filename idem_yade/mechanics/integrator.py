@@ -512,10 +512,10 @@ class Engine:
                 wf = model._wall_force
                 if servo_rows:
                     nodes = model._info  # penetrating nodes per wall in info[6:]
-                    for r, servo, n in servo_rows:
-                        v = servo_speed(-float(wf[r] @ n), servo.force, kn * float(nodes[6 + r]), dt,
+                    for r, servo, nrm in servo_rows:
+                        v = servo_speed(-float(wf[r] @ nrm), servo.force, kn * float(nodes[6 + r]), dt,
                                         servo.max_speed, servo.gain)
-                        wall_vel[r] = v * n
+                        wall_vel[r] = v * nrm
                 # work of the walls on the grains: force at x_n times the move to x_n+1
                 work -= dt * np.einsum("ij,ij->i", wf, wall_vel)
                 wall_pos += wall_vel * dt
