@@ -210,3 +210,18 @@ def test_scripts_benchmarks_and_yade_cases_import_real_names():
                         if sub not in mods and pkg is not None and not hasattr(pkg, a.name):
                             bad.append(f"{path.name}: {node.module}.{a.name}")
     assert not bad, bad
+
+
+def test_demo_entry_points_write_the_figure(tmp_path):
+    # the fracture demo moved to results/ (it made fracture and breakage import each
+    # other); both ways to call it still write a picture
+    from idem_yade import cli
+
+    png = tmp_path / "demo_cli.png"
+    assert cli.main(["demo", str(png), "--size", "24"]) == 0
+    assert png.stat().st_size > 10_000
+    png2 = tmp_path / "demo_m.png"
+    out = subprocess.run([sys.executable, "-m", "idem_yade.breakage", "--demo", str(png2), "--size", "24"],
+                         capture_output=True, text=True, cwd=PKG.parent, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert png2.stat().st_size > 10_000
