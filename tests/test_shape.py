@@ -36,16 +36,29 @@ def sphere40():
     return shape.describe(grains.sphere(40), H)
 
 
-def test_sphere_volume_area_sphericity(sphere40):
+def test_sphere_by_the_papers_definitions(sphere40):
+    """A ball (Eqs. 17-20): elongation 1, aspect ratio 1, roughness 3/R within 3 %, sphericity 1 within 3 %."""
     r = 20.0 * H
     assert abs(sphere40.volume / (4.0 / 3.0 * math.pi * r ** 3) - 1.0) < 0.01
     assert abs(sphere40.surface_area / (4.0 * math.pi * r ** 2) - 1.0) < 0.03
+    assert 1.0 <= sphere40.elongation < 1.01
+    assert 1.0 <= sphere40.aspect_ratio < 1.02
+    assert abs(sphere40.roughness / (3.0 / r) - 1.0) < 0.03
     assert 0.97 < sphere40.sphericity <= 1.0
-    assert abs(sphere40.roughness - 1.0) < 0.01
+    # the other descriptors, under their own names
+    assert abs(sphere40.hull_area_ratio - 1.0) < 0.01
     assert 0.99 < sphere40.convexity <= 1.0
-    assert abs(sphere40.aspect_ratio - 1.0) < 0.02
-    assert sphere40.elongation < 1.01 and sphere40.flatness < 1.01
+    assert sphere40.elongation_li < 1.01 and sphere40.flatness < 1.01
     np.testing.assert_allclose(sphere40.principal_axes, 40.0 * H, rtol=0.01)
+    np.testing.assert_allclose(sphere40.box_sides, 40.0 * H, rtol=0.02)
+
+
+@pytest.mark.parametrize("diameter", [24, 40])
+def test_roughness_of_a_ball_is_3_over_r_at_any_resolution(diameter):
+    """Eq. 18 is in 1/m: the same ball (R = 0.4 mm) imaged at 24 or 40 voxels gives 3/R within 3 %."""
+    radius = 0.4e-3
+    rough = shape.roughness(grains.sphere(diameter), 2.0 * radius / diameter)
+    assert abs(rough * radius / 3.0 - 1.0) < 0.03
 
 
 def test_raw_mesh_overestimates_sphere_area():
@@ -56,22 +69,26 @@ def test_raw_mesh_overestimates_sphere_area():
 
 @pytest.mark.parametrize("seed", [None, 0, 1])
 def test_two_to_one_ellipsoid_elongation(seed):
+    """A 2:1:1 prolate spheroid, in any orientation: elongation (Eq. 17) 2, aspect ratio (Eq. 19) 2."""
     rotation = None if seed is None else _rotation(seed)
     mask = grains.ellipsoid((24, 12, 12), rotation=rotation)
     d = shape.describe(mask, H)
     assert abs(d.elongation / 2.0 - 1.0) < 0.03
+    assert abs(d.elongation_li / 2.0 - 1.0) < 0.03  # L/I = L/S here: I = S
     assert abs(d.flatness - 1.0) < 0.03
-    assert abs(d.aspect_ratio / 0.5 - 1.0) < 0.05
+    assert abs(d.aspect_ratio / 2.0 - 1.0) < 0.05
     np.testing.assert_allclose(d.principal_axes, np.array([48, 24, 24]) * H, rtol=0.03)
     assert d.sphericity < 0.95  # analytic value for a 2:1:1 prolate spheroid: 0.93
 
 
 def test_ellipsoid_axes_match_functions():
+    """A 20:15:8 ellipsoid: Eq. 17 is L/S = 2.5; L/I and I/S are the extra descriptors."""
     mask = grains.ellipsoid((20, 15, 8), rotation=_rotation(3))
     semi, axes = shape.principal_semi_axes(mask, H)
     np.testing.assert_allclose(semi, np.array([20, 15, 8]) * H, rtol=0.03)
     np.testing.assert_allclose(axes.T @ axes, np.eye(3), atol=1e-12)
-    assert abs(shape.elongation(mask, H) - 20 / 15) < 0.03
+    assert abs(shape.elongation(mask, H) / (20 / 8) - 1.0) < 0.05
+    assert abs(shape.elongation_li(mask, H) - 20 / 15) < 0.03
     assert abs(shape.flatness(mask, H) - 15 / 8) < 0.05
 
 
@@ -81,17 +98,22 @@ def test_cube_convexity_and_aspect_ratio(seed):
     mask = _box((15, 15, 15), rotation)
     d = shape.describe(mask, H)
     assert 0.97 < d.convexity <= 1.0
-    assert abs(d.aspect_ratio - 1.0) < 0.02
-    assert abs(d.roughness - 1.0) < 0.01
+    assert 1.0 <= d.aspect_ratio < 1.02
+    assert abs(d.hull_area_ratio - 1.0) < 0.01
+    # roughness of a cube of side a = 30 voxels: 6 a² / a³ = 6 / a, less the area its edges
+    # lose to the smoothing (one-sided: measured 5.8 % at 30 voxels, 4 % at 40)
+    assert -0.08 < d.roughness * 30.0 * H / 6.0 - 1.0 < 0.0
 
 
 @pytest.mark.parametrize("seed", [None, 0])
-def test_box_aspect_ratio(seed):
-    # Sides 48 : 24 : 12 (rotation-invariant, axes along the principal axes).
+def test_three_two_one_box(seed):
+    """Sides 36 : 24 : 12, in any orientation: elongation (Eq. 17) 3 and aspect ratio (Eq. 19) 3."""
     rotation = None if seed is None else _rotation(seed)
-    d = shape.describe(_box((24, 12, 6), rotation), H)
-    assert abs(d.aspect_ratio / 0.25 - 1.0) < 0.05
-    assert abs(d.elongation - 2.0) < 0.03 and abs(d.flatness - 2.0) < 0.03
+    d = shape.describe(_box((18, 12, 6), rotation), H)
+    assert abs(d.elongation / 3.0 - 1.0) < 0.03
+    assert abs(d.aspect_ratio / 3.0 - 1.0) < 0.03
+    assert abs(d.elongation_li / 1.5 - 1.0) < 0.03 and abs(d.flatness / 2.0 - 1.0) < 0.03
+    np.testing.assert_allclose(d.box_sides, np.array([36, 24, 12]) * H, rtol=0.05)
 
 
 def test_l_shape_convexity():
@@ -110,7 +132,7 @@ def test_pitted_sphere_is_rough():
         pit = np.linalg.norm(idx - 20.0 * u / np.linalg.norm(u), axis=1) <= 4.0
         mask[pit.reshape(mask.shape)] = False
     d = shape.describe(mask, H)
-    assert d.roughness > 1.03  # measured 1.07
+    assert d.hull_area_ratio > 1.03  # measured 1.07
     assert d.convexity < 0.95  # measured 0.91
 
 
@@ -119,17 +141,33 @@ def test_units_scale_and_ratios_do_not():
     a, b = shape.describe(mask, 1.0), shape.describe(mask, H)
     assert math.isclose(b.volume, a.volume * H ** 3, rel_tol=1e-12)
     assert math.isclose(b.surface_area, a.surface_area * H ** 2, rel_tol=1e-12)
-    for name in ("sphericity", "elongation", "flatness", "aspect_ratio", "roughness", "convexity"):
+    assert math.isclose(b.roughness, a.roughness / H, rel_tol=1e-12)  # Eq. 18 is in 1/m
+    for name in ("sphericity", "elongation", "aspect_ratio", "elongation_li", "flatness", "convexity",
+                 "hull_area_ratio"):
         assert math.isclose(getattr(a, name), getattr(b, name), rel_tol=1e-12)
 
 
 def test_single_functions_agree_with_describe():
     mask = grains.angular_grain(24, angularity=1.0, seed=2)
     d = shape.describe(mask, H)
-    for fn in (shape.volume, shape.surface_area, shape.sphericity, shape.elongation,
-               shape.flatness, shape.aspect_ratio, shape.roughness, shape.convexity):
+    for fn in (shape.volume, shape.surface_area, shape.sphericity, shape.elongation, shape.roughness,
+               shape.aspect_ratio, shape.elongation_li, shape.flatness, shape.convexity, shape.hull_area_ratio):
         assert math.isclose(fn(mask, H), getattr(d, fn.__name__), rel_tol=1e-12)
+    np.testing.assert_allclose(shape.bounding_box_sides(mask, H), d.box_sides, rtol=1e-12)
     assert set(d.as_dict()) == {f.name for f in dataclasses.fields(d)}
+    assert shape.SCALAR_FIELDS == tuple(k for k, v in d.as_dict().items() if not isinstance(v, list))
+
+
+def test_paper_descriptors_are_the_papers_formulas():
+    """Eqs. 17-20 from the descriptors' own parts: L/S, A/V, max/min box side, (36 pi V^2)^(1/3)/A."""
+    d = shape.describe(grains.angular_grain(28, angularity=0.8, elongation=1.4, seed=4), H)
+    assert math.isclose(d.elongation, d.principal_axes[0] / d.principal_axes[2], rel_tol=1e-12)
+    assert math.isclose(d.roughness, d.surface_area / d.volume, rel_tol=1e-12)
+    assert math.isclose(d.aspect_ratio, d.box_sides[0] / d.box_sides[2], rel_tol=1e-12)
+    assert d.elongation >= d.elongation_li >= 1.0 and d.aspect_ratio >= 1.0
+    # Eq. 20 with the mesh volume, which is within 2 % of the voxel volume for this grain
+    eq20 = (36.0 * math.pi * d.volume ** 2) ** (1.0 / 3.0) / d.surface_area
+    assert abs(d.sphericity / eq20 - 1.0) < 0.02
 
 
 def test_descriptors_are_frozen(sphere40):

@@ -1,9 +1,19 @@
 """Shape descriptors: each takes a 3-D boolean voxel mask and its voxel size (m), returns SI values.
 
-The descriptors are those of the paper's shape analysis (Eqs. 17-20): volume, surface
-area, sphericity, elongation, flatness, aspect ratio, roughness and convexity.
-:func:`describe` computes them all from one surface mesh; the single-value functions
-are conveniences that each build what they need.
+The paper's four (§3, Eqs. 17-20), under the paper's names and by its definitions:
+
+- ``elongation`` (Eq. 17): largest over smallest principal axis, L / S (>= 1);
+- ``roughness`` (Eq. 18): surface area over volume, A / V (1/m);
+- ``aspect_ratio`` (Eq. 19): longest over shortest side of the bounding box (>= 1);
+- ``sphericity`` (Eq. 20): (36 pi V²)^(1/3) / A (<= 1, 1 for a ball);
+
+and, under names of their own (not the paper's): ``elongation_li`` (L / I, the
+elongation of Zingg's form diagram), ``flatness`` (I / S), ``convexity`` (volume over
+convex-hull volume) and ``hull_area_ratio`` (area over convex-hull area, a measure of
+surface texture). The paper's roughness has units: it is the specific surface, so a
+smaller grain of the same form is "rougher" (a ball: 3 / R); that is why it rises as
+grains break (its Fig. 21). :func:`describe` computes them all from one surface mesh;
+the single-value functions are conveniences that each build what they need.
 
 Conventions (shared by all functions):
 
@@ -19,14 +29,15 @@ Conventions (shared by all functions):
   covariance eigenvalues ``lambda``: long L = 2a, intermediate I = 2b, short S = 2c.
 - Ratios that compare a body with itself (sphericity, convexity) use the volume
   enclosed by the surface mesh, so that they keep their bounds (<= 1) exactly; the
-  reported ``volume`` is the voxel count times ``voxel_size**3``.
+  reported ``volume`` is the voxel count times ``voxel_size**3``, and ``roughness`` is
+  ``surface_area / volume`` of the reported values.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from scipy import ndimage
@@ -42,12 +53,16 @@ __all__ = [
     "surface_area",
     "sphericity",
     "elongation",
-    "flatness",
-    "aspect_ratio",
     "roughness",
+    "aspect_ratio",
+    "elongation_li",
+    "flatness",
     "convexity",
+    "hull_area_ratio",
     "principal_semi_axes",
+    "bounding_box_sides",
     "DEFAULT_SIGMA",
+    "SCALAR_FIELDS",
 ]
 
 #: Gaussian smoothing (voxels) of the mask before marching cubes.
@@ -60,7 +75,10 @@ _DEGENERATE_RTOL = 0.02
 
 @dataclass(frozen=True)
 class ShapeDescriptors:
-    """Shape of one grain (paper Eqs. 17-20); lengths in m, areas in m², volumes in m³.
+    """Shape of one grain; lengths in m, areas in m², volumes in m³.
+
+    The paper's Eqs. 17-20 are ``elongation``, ``roughness``, ``aspect_ratio`` and
+    ``sphericity``; the others are extra descriptors under names of their own.
 
     Attributes
     ----------
@@ -69,41 +87,54 @@ class ShapeDescriptors:
     surface_area : float
         Area of the marching-cubes surface (m²).
     sphericity : float
-        Eq. 20, ``pi^(1/3) (6 V)^(2/3) / A`` with the mesh volume; 1 for a ball, < 1
-        otherwise.
+        Eq. 20, ``(36 pi V²)^(1/3) / A`` with the volume enclosed by the mesh; 1 for a
+        ball, < 1 otherwise.
     elongation : float
-        Eq. 17, L / I (long over intermediate principal axis), >= 1.
-    flatness : float
-        I / S (intermediate over short principal axis), >= 1.
-    aspect_ratio : float
-        Eq. 19, shortest over longest side of the bounding box aligned with the
-        principal axes, in (0, 1].
+        Eq. 17, largest over smallest principal axis, L / S (>= 1).
     roughness : float
-        Eq. 18, surface area over the area of its convex hull: 1 for a convex body
-        (to about 0.5 % from the mesh), above 1 for a dented or textured surface.
+        Eq. 18, ``surface_area / volume`` (1/m): 3 / R for a ball of radius R.
+    aspect_ratio : float
+        Eq. 19, longest over shortest side of the bounding box aligned with the principal
+        axes (>= 1).
+    elongation_li : float
+        Not the paper's: L / I, long over intermediate principal axis (>= 1).
+    flatness : float
+        Not the paper's: I / S, intermediate over short principal axis (>= 1).
     convexity : float
-        Mesh volume over convex-hull volume, in (0, 1] (1 if convex).
+        Not the paper's: mesh volume over convex-hull volume, in (0, 1] (1 if convex).
+    hull_area_ratio : float
+        Not the paper's: surface area over the area of its convex hull; 1 for a convex
+        body (to about 0.5 % from the mesh), above 1 for a dented or textured surface.
     principal_axes : ndarray, shape (3,)
         Equivalent-ellipsoid axis lengths L >= I >= S (full lengths, m).
+    box_sides : ndarray, shape (3,)
+        Sides of the principal-axis bounding box, longest first (m).
     """
 
     volume: float
     surface_area: float
     sphericity: float
     elongation: float
-    flatness: float
-    aspect_ratio: float
     roughness: float
+    aspect_ratio: float
+    elongation_li: float
+    flatness: float
     convexity: float
+    hull_area_ratio: float
     principal_axes: np.ndarray
+    box_sides: np.ndarray
 
     def as_dict(self):
-        """The descriptors as a plain dict of floats (``principal_axes`` as a list)."""
-        d = {k: float(getattr(self, k)) for k in (
-            "volume", "surface_area", "sphericity", "elongation", "flatness",
-            "aspect_ratio", "roughness", "convexity")}
-        d["principal_axes"] = [float(x) for x in self.principal_axes]
+        """The descriptors as a plain dict of floats (``principal_axes``, ``box_sides`` as lists)."""
+        d = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = [float(x) for x in v] if isinstance(v, np.ndarray) else float(v)
         return d
+
+
+#: Names of the scalar descriptors of :class:`ShapeDescriptors`, in field order.
+SCALAR_FIELDS = tuple(f.name for f in fields(ShapeDescriptors) if f.name not in ("principal_axes", "box_sides"))
 
 
 # ---------------------------------------------------------------------------
@@ -246,7 +277,7 @@ def _bounding_box_sides(mesh, semi_axes, axes):
 # ---------------------------------------------------------------------------
 
 def describe(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
-    """All shape descriptors of a grain mask from one surface mesh (Eqs. 17-20).
+    """All shape descriptors of a grain mask from one surface mesh (Eqs. 17-20 and others).
 
     Parameters
     ----------
@@ -267,16 +298,21 @@ def describe(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
     semi, axes = _principal(m)
     sides = _bounding_box_sides(mesh, semi, axes)
     hull = mesh.hull
+    vol = float(np.count_nonzero(m)) * h ** 3
+    area = mesh.area * h ** 2
     return ShapeDescriptors(
-        volume=float(np.count_nonzero(m)) * h ** 3,
-        surface_area=mesh.area * h ** 2,
+        volume=vol,
+        surface_area=area,
         sphericity=_sphericity(mesh.volume, mesh.area),
-        elongation=float(semi[0] / semi[1]),
+        elongation=float(semi[0] / semi[2]),
+        roughness=area / vol,
+        aspect_ratio=float(sides[0] / sides[-1]),
+        elongation_li=float(semi[0] / semi[1]),
         flatness=float(semi[1] / semi[2]),
-        aspect_ratio=float(sides[-1] / sides[0]),
-        roughness=float(mesh.area / hull.area),
         convexity=float(mesh.volume / hull.volume),
+        hull_area_ratio=float(mesh.area / hull.area),
         principal_axes=2.0 * semi * h,
+        box_sides=sides * h,
     )
 
 
@@ -314,7 +350,7 @@ def surface_area(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
 
 
 def sphericity(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
-    """Sphericity, Eq. 20: ``pi^(1/3) (6 V)^(2/3) / A`` (dimensionless, <= 1).
+    """Sphericity, Eq. 20: ``(36 pi V²)^(1/3) / A`` (dimensionless, <= 1).
 
     ``V`` and ``A`` are the volume enclosed by and the area of the surface mesh (so
     that the isoperimetric bound holds exactly); 1 for a ball.
@@ -344,10 +380,21 @@ def principal_semi_axes(mask, voxel_size):
 
 
 def elongation(mask, voxel_size):
-    """Elongation, Eq. 17: L / I, long over intermediate principal axis (>= 1).
+    """Elongation, Eq. 17: largest over smallest principal axis, L / S (>= 1).
 
-    Axes from the principal moments of inertia of the voxels (equivalent ellipsoid,
-    see :func:`principal_semi_axes`); independent of ``voxel_size``.
+    The axes are those of the equivalent ellipsoid (the principal moments of inertia of
+    the voxels, see :func:`principal_semi_axes`); independent of ``voxel_size``. For
+    L / I (the elongation of Zingg's diagram) see :func:`elongation_li`.
+    """
+    m, _ = _check(mask, voxel_size)
+    semi, _ = _principal(m)
+    return float(semi[0] / semi[2])
+
+
+def elongation_li(mask, voxel_size):
+    """L / I, long over intermediate principal axis (>= 1); not the paper's Eq. 17.
+
+    Axes as in :func:`elongation`; independent of ``voxel_size``.
     """
     m, _ = _check(mask, voxel_size)
     semi, _ = _principal(m)
@@ -355,7 +402,7 @@ def elongation(mask, voxel_size):
 
 
 def flatness(mask, voxel_size):
-    """Flatness: I / S, intermediate over short principal axis (>= 1).
+    """Flatness: I / S, intermediate over short principal axis (>= 1); not one of the paper's.
 
     Axes as in :func:`elongation`; independent of ``voxel_size``.
     """
@@ -364,23 +411,45 @@ def flatness(mask, voxel_size):
     return float(semi[1] / semi[2])
 
 
-def aspect_ratio(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
-    """Aspect ratio, Eq. 19: shortest over longest side of the oriented bounding box.
+def bounding_box_sides(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
+    """Sides of the grain's oriented bounding box (m), longest first, shape (3,).
 
     The box is aligned with the principal axes of inertia and encloses the surface
     mesh. Where principal moments coincide within 2 % (cubes, balls, square prisms)
     those axes are arbitrary; the box is then the smallest-volume one among the
-    principal frame and frames flush with the hull's largest facets. In (0, 1].
+    principal frame and frames flush with the hull's largest facets.
     """
-    m, _ = _check(mask, voxel_size)
+    m, h = _check(mask, voxel_size)
     mesh = _Mesh(m, _check_sigma(sigma))
     semi, axes = _principal(m)
-    sides = _bounding_box_sides(mesh, semi, axes)
-    return float(sides[-1] / sides[0])
+    return _bounding_box_sides(mesh, semi, axes) * h
+
+
+def aspect_ratio(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
+    """Aspect ratio, Eq. 19: longest over shortest side of the bounding box (>= 1).
+
+    The box is :func:`bounding_box_sides`'s (principal axes, searched where the
+    principal moments are degenerate); independent of ``voxel_size``.
+    """
+    sides = bounding_box_sides(mask, voxel_size, sigma=sigma)
+    return float(sides[0] / sides[-1])
 
 
 def roughness(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
-    """Roughness, Eq. 18: surface area over the area of its convex hull.
+    """Roughness, Eq. 18: surface area over volume (1/m), ``A / V``.
+
+    ``A`` is the marching-cubes area (:func:`surface_area`), ``V`` the voxel volume
+    (:func:`volume`). It is the specific surface: 3 / R for a ball of radius R, so it
+    grows as a grain breaks into smaller pieces as well as when its surface gets more
+    irregular. For a dimensionless measure of texture see :func:`hull_area_ratio`.
+    """
+    m, h = _check(mask, voxel_size)
+    mesh = _Mesh(m, _check_sigma(sigma))
+    return mesh.area * h ** 2 / (float(np.count_nonzero(m)) * h ** 3)
+
+
+def hull_area_ratio(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
+    """Surface area over the area of its convex hull (dimensionless); not the paper's Eq. 18.
 
     Both from the marching-cubes surface (hull of its vertices,
     ``scipy.spatial.ConvexHull``). It is 1 for a convex body (to about 0.5 %: the mesh
@@ -395,7 +464,7 @@ def roughness(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
 
 
 def convexity(mask, voxel_size, *, sigma=DEFAULT_SIGMA):
-    """Convexity: volume enclosed by the surface over its convex-hull volume (<= 1).
+    """Convexity: volume enclosed by the surface over its convex-hull volume (<= 1); not one of the paper's.
 
     Hull of the marching-cubes vertices (``scipy.spatial.ConvexHull``); 1 for a convex
     body.

@@ -19,7 +19,6 @@ Conventions:
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -64,9 +63,10 @@ __all__ = [
 #: File name of the HDF5 time series inside an output directory.
 TIMESERIES_NAME = "timeseries.h5"
 
-#: Shape descriptors stored per grain (Eqs. 17-20), in the order of the ``/shapes`` table:
-#: the scalar fields of :class:`idem_yade.particles.shape.ShapeDescriptors`.
-SHAPE_FIELDS = tuple(f.name for f in dataclasses.fields(_shape.ShapeDescriptors) if f.name != "principal_axes")
+#: Shape descriptors stored per grain, in the order of the ``/shapes`` table: the scalar
+#: fields of :class:`idem_yade.particles.shape.ShapeDescriptors` (the paper's Eqs. 17-20 are
+#: ``elongation``, ``roughness``, ``aspect_ratio`` and ``sphericity``).
+SHAPE_FIELDS = _shape.SCALAR_FIELDS
 
 
 # ---------------------------------------------------------------------------

@@ -36,8 +36,11 @@ to a :class:`Recorder`; it records breakage events with
       ``sigma_T`` (Pa), ``n_couples``, ``mechanism`` (utf-8 string).
     - ``shapes``: one row per grain id, computed once when the grain first appears
       (Fig. 21): ``id``, ``step``, ``original_id``, ``parent_id``, ``generation``,
-      ``mass``, the descriptors of :data:`idem_yade.results.analysis.SHAPE_FIELDS`,
-      ``principal_axes`` (3, m), ``equivalent_diameter`` (m).
+      ``mass``, the descriptors of :data:`idem_yade.results.analysis.SHAPE_FIELDS` (the
+      paper's Eqs. 17-20 under its names: ``elongation`` L/S, ``roughness`` A/V in 1/m,
+      ``aspect_ratio`` >= 1, ``sphericity``; and ``elongation_li``, ``flatness``,
+      ``convexity``, ``hull_area_ratio``), ``principal_axes`` (3, m), ``box_sides`` (3,
+      m), ``equivalent_diameter`` (m).
 
     Euler angles (``euler``) are those of the **material rotation since the start** of
     the heaviest grain descended from each original grain, in the extrinsic x-y-z
@@ -356,7 +359,7 @@ _SHAPE_COLUMNS = dict(
     {"id": ("i8", ()), "step": ("i8", ()), "original_id": ("i8", ()), "parent_id": ("i8", ()),
      "generation": ("i8", ()), "mass": ("f8", ())},
     **{k: ("f8", ()) for k in SHAPE_FIELDS},
-    principal_axes=("f8", (3,)), equivalent_diameter=("f8", ()),
+    principal_axes=("f8", (3,)), box_sides=("f8", (3,)), equivalent_diameter=("f8", ()),
 )
 
 
@@ -773,8 +776,8 @@ class Recorder:
             rows["mass"].append(s.mass[k])
             for name in SHAPE_FIELDS:
                 rows[name].append(float(d.get(name, math.nan)))
-            axes = d.get("principal_axes", (math.nan,) * 3)
-            rows["principal_axes"].append(np.asarray(axes, dtype=np.float64).reshape(3))
+            for name in ("principal_axes", "box_sides"):
+                rows[name].append(np.asarray(d.get(name, (math.nan,) * 3), dtype=np.float64).reshape(3))
             vol = d.get("volume", math.nan)
             rows["equivalent_diameter"].append((6.0 * vol / math.pi) ** (1.0 / 3.0) if vol > 0 else math.nan)
             self._shape_done.add(gid)
