@@ -96,12 +96,89 @@ def test_kinetic_energy_of_a_known_state():
         an.kinetic_energy(m, inertia[:1], q, v, w)
 
 
-def test_mass_fractions():
-    f = an.mass_fractions([1.0, 2.0, 1.0], 6.0)
-    assert (f.min, f.mean, f.max) == pytest.approx((1 / 6, 2 / 9, 1 / 3))
-    assert math.isnan(an.mass_fractions([], 1.0).mean)
+def test_mass_fractions_are_per_original_grain():
+    """Fig. 15: m_grain / m_(its original grain); the share of the total is a separate quantity."""
+    # originals 7 (6 kg, broken into 1, 2, 3 kg) and 9 (2 kg, unbroken)
+    mass, orig = [1.0, 2.0, 3.0, 2.0], [7, 7, 7, 9]
+    per = an.grain_mass_fractions(mass, orig, [9, 7], [2.0, 6.0])
+    np.testing.assert_allclose(per, [1 / 6, 1 / 3, 1 / 2, 1.0], rtol=1e-15)
+    f = an.mass_fractions(mass, orig, [9, 7], [2.0, 6.0])
+    assert (f.min, f.mean, f.max) == pytest.approx((1 / 6, (1 / 6 + 1 / 3 + 1 / 2 + 1) / 4, 1.0))
+    share = an.mass_shares(mass, 8.0)
+    assert (share.min, share.mean, share.max) == pytest.approx((1 / 8, 1 / 4, 3 / 8))
+    assert math.isnan(an.mass_fractions([], [], [9], [2.0]).mean)
+    assert math.isnan(an.mass_shares([], 1.0).mean)
     with pytest.raises(ValueError, match="initial_total_mass"):
-        an.mass_fractions([1.0], 0.0)
+        an.mass_shares([1.0], 0.0)
+    with pytest.raises(ValueError, match=r"original ids \[5\]"):
+        an.grain_mass_fractions([1.0], [5], [9, 7], [2.0, 6.0])
+    with pytest.raises(ValueError, match="initial_mass of original 9"):
+        an.grain_mass_fractions([1.0], [9], [9], [0.0])
+
+
+def breakage_run(out):
+    """A short standalone three-particle run that breaks grains (about 2 s): its output directory.
+
+    16-voxel grains, σ_B = 20 MPa, the top wall at 5 m/s: three to four breakages in
+    24,000 steps of 1 ns, a VTK frame every 4,000 steps and one after the first breakage.
+    """
+    from idem_yade.experiments.setups import ThreeParticleSetup
+    from idem_yade.simulation import run_standalone
+
+    setup = ThreeParticleSetup(grain_voxels=16, strength=20e6, top_velocity=5.0, output_every=500,
+                               vtk_every=4000, check_every=100)
+    sim = run_standalone(setup, out, progress=False, n_steps=24000)
+    assert len(sim.events) >= 2, "the run meant to break grains did not"
+    return out
+
+
+@pytest.fixture(scope="module")
+def broken_run(tmp_path_factory):
+    return breakage_run(tmp_path_factory.mktemp("broken") / "run")
+
+
+def test_fragments_of_an_original_add_up_to_one_at_every_step(broken_run):
+    """The paper's mass fractions of one original grain's pieces sum to 1 at every output row."""
+    run = an.load_run(broken_run)
+    g = run.grains
+    assert run.events["step"].size >= 2 and np.unique(g["original_id"]).size == 3
+    n_checked = 0
+    for step in run.series["step"]:
+        rows = an.rows_at_step(g, step)
+        for o in np.unique(rows["original_id"]):
+            frac = rows["mass_fraction"][rows["original_id"] == o]
+            assert frac.sum() == pytest.approx(1.0, rel=1e-12), (step, o)
+            n_checked += 1
+        # the series' mean is the mean of those fractions (not 1 / grain count)
+        k = int(np.flatnonzero(run.series["step"] == step)[0])
+        assert run.series["mass_fraction_mean"][k] == pytest.approx(rows["mass_fraction"].mean(), rel=1e-12)
+        assert run.series["mass_share_mean"][k] == pytest.approx(1.0 / rows["id"].size, rel=1e-12)
+    assert n_checked >= 3 * run.n_rows
+    # breakage lowered the mean fraction below 1 and the smallest piece is a fraction of its original
+    assert run.series["mass_fraction_mean"][0] == 1.0 and run.series["mass_fraction_mean"][-1] < 1.0
+    assert run.series["mass_fraction_min"][-1] < 0.8
+
+
+def test_rotation_increments_compose_to_the_cumulative_rotation(rotations):
+    """Fig. 17 a-c: the per-row increments, applied in turn, rebuild the cumulative rotation."""
+    path = rotations[:6]
+    e = path.as_euler("xyz")[:, None, :]  # (T, 1, 3)
+    inc = an.rotation_increments(e)
+    assert np.isnan(inc[0]).all()
+    rebuilt = path[0]
+    for k in range(1, 6):
+        rebuilt = Rotation.from_euler("xyz", inc[k, 0]) * rebuilt
+        np.testing.assert_allclose(rebuilt.as_matrix(), path[k].as_matrix(), atol=1e-9)
+    # a steady spin of 0.01 rad about z per row: increments (0, 0, 0.01), mean |angle| 0.01 / 3
+    spin = np.stack([np.zeros(5), np.zeros(5), 0.01 * np.arange(5)], axis=1)
+    np.testing.assert_allclose(an.rotation_increments(spin)[1:], [[0, 0, 0.01]] * 4, atol=1e-12)
+    np.testing.assert_allclose(an.mean_rotation_increment(spin)[1:], 0.01 / 3, atol=1e-12)
+    # a NaN row (no grain) gives NaN increments on both sides of it
+    spin[2] = np.nan
+    assert np.isnan(an.rotation_increments(spin)[2:4]).all() and np.isfinite(an.rotation_increments(spin)[4]).all()
+    with pytest.raises(ValueError, match="shape"):
+        an.rotation_increments(np.zeros((4, 2)))
+    assert an.PAPER_AXIS_NAMES == {"x": "roll", "y": "yaw", "z": "pitch"}
 
 
 def test_displacement_of_original_material():

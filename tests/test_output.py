@@ -256,8 +256,13 @@ def test_h5_derived_columns(run_dir):
     m_total = parts[0].mass + parts[1].mass
     # mass is conserved by the fake split and the fractions are relative to the initial total
     np.testing.assert_allclose(ts["mass_total"], m_total, rtol=1e-12)
-    np.testing.assert_allclose(ts["mass_fraction_mean"][:6], 0.5, rtol=1e-12)
-    np.testing.assert_allclose(ts["mass_fraction_mean"][6:], 1.0 / 3.0, rtol=1e-12)
+    # the paper's mass fraction (m / m_original): 1 and 1, then two halves and 1
+    np.testing.assert_allclose(ts["mass_fraction_mean"][:6], 1.0, rtol=1e-12)
+    np.testing.assert_allclose(ts["mass_fraction_mean"][6:], 2.0 / 3.0, rtol=1e-12)
+    np.testing.assert_allclose(ts["mass_fraction_max"], 1.0, rtol=1e-12)
+    # the share of the total initial mass: 1/2 each, then 1 / grain count
+    np.testing.assert_allclose(ts["mass_share_mean"][:6], 0.5, rtol=1e-12)
+    np.testing.assert_allclose(ts["mass_share_mean"][6:], 1.0 / 3.0, rtol=1e-12)
     # mean contact force over grain-grain contacts only
     f = np.asarray(fed["top_force"])
     np.testing.assert_allclose(ts["mean_contact_force"][:6], f[:6], rtol=1e-12)

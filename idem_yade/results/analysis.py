@@ -9,11 +9,19 @@ plot or a notebook needs nothing of the engines.
 Conventions:
 
 - Quaternions are ``(w, x, y, z)``, body → world (YADE's ``state.ori``).
-- Euler angles (Fig. 17) default to **extrinsic x-y-z** (roll α about world x, then
-  pitch β about world y, then yaw γ about world z: ``R = Rz(γ) Ry(β) Rx(α)``;
-  scipy's ``Rotation.as_euler("xyz")``), radians. This convention is regular near the
+- Euler angles (Fig. 17) default to **extrinsic x-y-z**: α about world x, then β about
+  world y, then γ about world z, ``R = Rz(γ) Ry(β) Rx(α)`` (scipy's
+  ``Rotation.as_euler("xyz")``), radians. This convention is regular near the
   identity, where every grain starts. ``convention="zxz"`` gives the proper Euler
   angles ``R = Rz(φ) Rx(θ) Rz(ψ)`` (scipy's ``"ZXZ"``), singular at θ = 0.
+- The paper's names of the three rotations (its discussion of Fig. 17: "around its Y
+  axis (yaw)", "the pitch direction (Z axis)") are roll about x, **yaw about y** and
+  **pitch about z**, z being the loading axis: :data:`PAPER_AXIS_NAMES`. They are not
+  the aerospace names (pitch about y, yaw about z); the plots give both the axis and
+  the paper's name.
+- Mass fraction (Fig. 15) is the paper's, ``m_grain / m_(its original grain)``
+  (:func:`grain_mass_fractions`); the share of the total initial mass,
+  ``m_grain / sum(m_original)``, is a separate quantity (:func:`mass_shares`).
 - Angular velocities are in the world frame; principal inertia in the body frame.
 """
 
@@ -37,7 +45,12 @@ __all__ = [
     "KineticEnergy",
     "kinetic_energy",
     "MassFractions",
+    "grain_mass_fractions",
     "mass_fractions",
+    "mass_shares",
+    "rotation_increments",
+    "mean_rotation_increment",
+    "PAPER_AXIS_NAMES",
     "original_displacements",
     "mean_displacement",
     "largest_descendants",
@@ -59,6 +72,10 @@ __all__ = [
     "BreakageSummary",
     "breakage_summary",
 ]
+
+#: The paper's names of the rotations about the world x, y and z axes (Fig. 17; z is the
+#: loading axis). Its text calls the rotation about Y yaw and the one about Z pitch.
+PAPER_AXIS_NAMES = {"x": "roll", "y": "yaw", "z": "pitch"}
 
 #: File name of the HDF5 time series inside an output directory.
 TIMESERIES_NAME = "timeseries.h5"
@@ -145,7 +162,12 @@ def euler_angles(quat, *, convention="xyz"):
     if convention not in ("xyz", "zxz"):
         raise ValueError(f"convention must be 'xyz' or 'zxz', got {convention!r}")
     single = np.asarray(quat).ndim == 1
-    r = quat_to_matrix(np.atleast_2d(quat))
+    out = _euler_of_matrices(quat_to_matrix(np.atleast_2d(quat)), convention)
+    return out[0] if single else out
+
+
+def _euler_of_matrices(r, convention):
+    """(N, 3) Euler angles of (N, 3, 3) rotation matrices (see :func:`euler_angles`)."""
     eps = 1e-9
     out = np.empty((r.shape[0], 3))
     if convention == "xyz":
@@ -164,7 +186,66 @@ def euler_angles(quat, *, convention="xyz"):
         psi_lock = np.where(c > 0.0, np.arctan2(r[:, 1, 0], r[:, 0, 0]), np.arctan2(-r[:, 1, 0], r[:, 0, 0]))
         psi = np.where(lock, psi_lock, np.arctan2(r[:, 2, 0], r[:, 2, 1]))
         out[:, 0], out[:, 1], out[:, 2] = phi, theta, psi
-    return out[0] if single else out
+    return out
+
+
+def rotation_increments(euler):
+    """Rotation of each grain between consecutive output rows (Fig. 17 a-c), as Euler angles.
+
+    Parameters
+    ----------
+    euler : (T, O, 3) or (T, 3) array
+        Cumulative rotations since the start in the extrinsic x-y-z convention of
+        :func:`euler_angles` (the ``euler`` column of the time series), rad; NaN rows
+        (no grain) are allowed.
+
+    Returns
+    -------
+    (T, O, 3) or (T, 3) float64
+        Row k holds the x-y-z angles (α, β, γ) of the world-frame increment
+        ``R_k R_(k-1)^T``; row 0, and rows next to a NaN row, are NaN. For the small
+        rotations of one output interval these are the rotation vector's components.
+    """
+    e = np.asarray(euler, dtype=np.float64)
+    if e.ndim not in (2, 3) or e.shape[-1] != 3:
+        raise ValueError(f"euler must have shape (T, O, 3) or (T, 3), got {e.shape}")
+    single = e.ndim == 2
+    e = e[:, None, :] if single else e
+    t, o, _ = e.shape
+    out = np.full(e.shape, np.nan)
+    if t >= 2:
+        ok = np.all(np.isfinite(e[1:]), axis=-1) & np.all(np.isfinite(e[:-1]), axis=-1)
+        if ok.any():
+            a, b = e[1:][ok], e[:-1][ok]
+            r1, r0 = _rot_xyz(a), _rot_xyz(b)
+            inc = np.einsum("nij,nkj->nik", r1, r0)  # R_k R_(k-1)^T
+            out[1:][ok] = _euler_of_matrices(inc, "xyz")
+    return out[:, 0, :] if single else out
+
+
+def _rot_xyz(angles):
+    """(N, 3, 3) ``Rz(γ) Ry(β) Rx(α)`` of (N, 3) extrinsic x-y-z angles."""
+    a, b, g = angles[:, 0], angles[:, 1], angles[:, 2]
+    ca, sa, cb, sb, cg, sg = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(g), np.sin(g)
+    r = np.empty((angles.shape[0], 3, 3))
+    r[:, 0, 0] = cg * cb
+    r[:, 0, 1] = cg * sb * sa - sg * ca
+    r[:, 0, 2] = cg * sb * ca + sg * sa
+    r[:, 1, 0] = sg * cb
+    r[:, 1, 1] = sg * sb * sa + cg * ca
+    r[:, 1, 2] = sg * sb * ca - cg * sa
+    r[:, 2, 0] = -sb
+    r[:, 2, 1] = cb * sa
+    r[:, 2, 2] = cb * ca
+    return r
+
+
+def mean_rotation_increment(euler):
+    """The paper's "average rotation in each time step" (Fig. 17 a-c), rad: ``mean(|Δα|, |Δβ|, |Δγ|)``.
+
+    ``euler`` as in :func:`rotation_increments`; returns (T, O) or (T,), NaN in row 0.
+    """
+    return np.mean(np.abs(rotation_increments(euler)), axis=-1)
 
 
 # ---------------------------------------------------------------------------
@@ -214,27 +295,79 @@ def kinetic_energy(mass, inertia, quat, vel, angvel):
 
 @dataclass(frozen=True)
 class MassFractions:
-    """Grain mass over the initial total mass (Fig. 15): min, mean, max over grains."""
+    """Min, mean and max over the grains of a mass ratio (Fig. 15); NaN without grains."""
 
     min: float
     mean: float
     max: float
 
+    @classmethod
+    def of(cls, values):
+        """The min, mean and max of an array of ratios (NaNs if it is empty)."""
+        v = np.asarray(values, dtype=np.float64)
+        if v.size == 0:
+            return cls(math.nan, math.nan, math.nan)
+        return cls(float(v.min()), float(v.mean()), float(v.max()))
 
-def mass_fractions(mass, initial_total_mass):
-    """Min, mean and max of ``mass / initial_total_mass`` over the grains (Fig. 15).
 
-    With three equal originals the mean starts at 1/3 and the max falls as the largest
-    grain breaks. NaNs when there is no grain.
+def grain_mass_fractions(mass, original_ids, initial_ids, initial_mass):
+    """The paper's mass fraction of every grain (Fig. 15): ``m_grain / m_(its original grain)``.
+
+    Parameters
+    ----------
+    mass : (G,) kg
+    original_ids : (G,) int
+        Root ancestor of each grain (an original grain's own id).
+    initial_ids : (O,) int
+        The original grains.
+    initial_mass : (O,) kg
+        Their masses at the start (> 0).
+
+    Returns
+    -------
+    (G,) float64
+        1 for an unbroken original; the fractions of one original's fragments add up to
+        1 as long as no mass leaves the grains.
+    """
+    m = _rows("mass", mass, None)
+    orig = _rows("original_ids", original_ids, None, np.int64)
+    ids0 = _rows("initial_ids", initial_ids, None, np.int64)
+    m0 = _rows("initial_mass", initial_mass, None)
+    _same_length(mass=m, original_ids=orig)
+    _same_length(initial_ids=ids0, initial_mass=m0)
+    if np.any(~np.isfinite(m0)) or np.any(m0 <= 0.0):
+        bad = int(np.flatnonzero(~np.isfinite(m0) | (m0 <= 0.0))[0])
+        raise ValueError(f"initial_mass of original {int(ids0[bad])} must be finite and > 0 kg, got {m0[bad]!r}")
+    if m.size == 0:
+        return np.zeros(0)
+    order = np.argsort(ids0, kind="stable")
+    k = np.clip(np.searchsorted(ids0[order], orig), 0, max(ids0.size - 1, 0))
+    if ids0.size == 0 or np.any(ids0[order][k] != orig):
+        unknown = sorted(set(orig.tolist()) - set(ids0.tolist()))
+        raise ValueError(f"original ids {unknown[:5]} of some grains are not among the initial ids")
+    return m / m0[order][k]
+
+
+def mass_fractions(mass, original_ids, initial_ids, initial_mass):
+    """Min, mean and max of the paper's mass fraction over the grains (Fig. 15).
+
+    See :func:`grain_mass_fractions`. With three unbroken originals all three are 1; the
+    mean falls as grains break (the paper: by more than 70 % at the end of its run).
+    """
+    return MassFractions.of(grain_mass_fractions(mass, original_ids, initial_ids, initial_mass))
+
+
+def mass_shares(mass, initial_total_mass):
+    """Min, mean and max of ``mass / initial_total_mass`` over the grains: the share of the total.
+
+    Not the paper's mass fraction (:func:`mass_fractions`): with three equal originals the
+    mean share starts at 1/3 and is always 1 / grain count while no mass is lost.
     """
     m = _rows("mass", mass, None)
     total = float(initial_total_mass)
     if not math.isfinite(total) or total <= 0.0:
         raise ValueError(f"initial_total_mass must be finite and > 0 kg, got {initial_total_mass!r}")
-    if m.size == 0:
-        return MassFractions(math.nan, math.nan, math.nan)
-    f = m / total
-    return MassFractions(float(f.min()), float(f.mean()), float(f.max()))
+    return MassFractions.of(m / total)
 
 
 def original_displacements(mass, pos, original_ids, initial_ids, initial_pos):

@@ -18,7 +18,8 @@ to a :class:`Recorder`; it records breakage events with
       ``top_force``/``bottom_force`` (N, compressive force the grains put on the wall,
       ``-F·n``), ``top_force_vec``/``bottom_force_vec`` (3, N), ``wall_pos``/``wall_force``
       (W, 3), ``grain_count``, ``mass_total`` (kg), ``mass_fraction_min/mean/max``
-      (grain mass / initial total mass, Fig. 15), ``mean_displacement`` (m) and
+      (the paper's mass fraction, grain mass / mass of its original grain, Fig. 15),
+      ``mass_share_min/mean/max`` (grain mass / initial total mass), ``mean_displacement`` (m) and
       ``original_displacement`` (O, 3) (Fig. 16), ``kinetic_energy``,
       ``kinetic_energy_translational``, ``kinetic_energy_rotational`` (J, Fig. 16),
       ``euler`` (O, 3, rad, Fig. 17), ``largest_id`` (O,), ``largest_quat`` (O, 4),
@@ -27,8 +28,9 @@ to a :class:`Recorder`; it records breakage events with
       ``grain_offset``, ``contact_offset``, ``contact_count`` (row ranges in the long
       tables).
     - ``grains``: per-grain state, a long table: ``step``, ``id``, ``original_id``,
-      ``parent_id``, ``generation``, ``mass``, ``pos`` (3), ``quat`` (4), ``vel`` (3),
-      ``angvel`` (3), ``strength`` (Pa, NaN if not given).
+      ``parent_id``, ``generation``, ``mass``, ``mass_fraction`` (mass / mass of its
+      original grain), ``pos`` (3), ``quat`` (4), ``vel`` (3), ``angvel`` (3),
+      ``strength`` (Pa, NaN if not given).
     - ``contacts``: the contact network (Fig. 19), a long table: ``step``, ``pair``
       (2), ``wall`` (bool), ``force`` (3, N), ``point`` (3, m).
     - ``events``: one row per breakage event: ``step``, ``time``, ``parent``,
@@ -344,7 +346,8 @@ class _Table:
 
 _GRAIN_COLUMNS = {
     "step": ("i8", ()), "id": ("i8", ()), "original_id": ("i8", ()), "parent_id": ("i8", ()),
-    "generation": ("i8", ()), "mass": ("f8", ()), "pos": ("f8", (3,)), "quat": ("f8", (4,)),
+    "generation": ("i8", ()), "mass": ("f8", ()), "mass_fraction": ("f8", ()), "pos": ("f8", (3,)),
+    "quat": ("f8", (4,)),
     "vel": ("f8", (3,)), "angvel": ("f8", (3,)), "strength": ("f8", ()),
 }
 _CONTACT_COLUMNS = {
@@ -372,6 +375,7 @@ def _series_columns(n_orig, n_wall):
         "wall_pos": ("f8", w + (3,)), "wall_force": ("f8", w + (3,)),
         "grain_count": ("i8", ()), "mass_total": ("f8", ()),
         "mass_fraction_min": ("f8", ()), "mass_fraction_mean": ("f8", ()), "mass_fraction_max": ("f8", ()),
+        "mass_share_min": ("f8", ()), "mass_share_mean": ("f8", ()), "mass_share_max": ("f8", ()),
         "mean_displacement": ("f8", ()), "original_displacement": ("f8", o + (3,)),
         "kinetic_energy": ("f8", ()), "kinetic_energy_translational": ("f8", ()),
         "kinetic_energy_rotational": ("f8", ()),
@@ -706,9 +710,11 @@ class Recorder:
             self._write_shapes(s, particles, descriptors)
         grain_offset, contact_offset = self._grains.n, self._contacts.n
         step_col = np.full(g, s.step, dtype=np.int64)
+        fractions = _an.grain_mass_fractions(s.mass, s.original_ids, ids0, m0)
         self._grains.append({
             "step": step_col, "id": s.ids, "original_id": s.original_ids, "parent_id": s.parent_ids,
-            "generation": s.generation, "mass": s.mass, "pos": s.pos, "quat": s.quat, "vel": s.vel,
+            "generation": s.generation, "mass": s.mass, "mass_fraction": fractions, "pos": s.pos, "quat": s.quat,
+            "vel": s.vel,
             "angvel": s.angvel, "strength": s.strength,
         })
         self._contacts.append({
@@ -724,7 +730,8 @@ class Recorder:
             top_disp = float(np.dot(s.wall_pos[k] - self._top0, s.wall_normal[k]))
         else:
             top_disp = math.nan
-        mf = _an.mass_fractions(s.mass, float(m0.sum()))
+        mf = _an.MassFractions.of(fractions)
+        share = _an.mass_shares(s.mass, float(m0.sum()))
         disp = _an.original_displacements(s.mass, s.pos, s.original_ids, ids0, pos0)
         dn = np.linalg.norm(disp, axis=1)
         ke = _an.kinetic_energy(s.mass, s.inertia, s.quat, s.vel, s.angvel)
@@ -748,6 +755,7 @@ class Recorder:
             "wall_pos": [s.wall_pos], "wall_force": [s.wall_force],
             "grain_count": [g], "mass_total": [float(s.mass.sum())],
             "mass_fraction_min": [mf.min], "mass_fraction_mean": [mf.mean], "mass_fraction_max": [mf.max],
+            "mass_share_min": [share.min], "mass_share_mean": [share.mean], "mass_share_max": [share.max],
             "mean_displacement": [float(np.nanmean(dn)) if np.isfinite(dn).any() else math.nan],
             "original_displacement": [disp],
             "kinetic_energy": [ke.total], "kinetic_energy_translational": [ke.translational],
