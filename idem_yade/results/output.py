@@ -55,10 +55,14 @@ to a :class:`Recorder`; it records breakage events with
     One XML unstructured grid (binary, zlib) per VTK frame: the marching-cubes surface
     of every grain (triangles, cached per grain id, placed by pos/quat) and each wall
     as a quad spanning the domain box. Cell data: ``body_id``, ``parent_id``,
-    ``generation``, ``original_id``, ``kind`` (0 grain, 1 wall), ``velocity``,
+    ``generation``, ``original_id``, ``kind`` (0 grain, 1 wall), ``fracture`` (1 for a
+    fragment's triangles on fracture faces: more than a voxel inside its original
+    grain, whose grid frame every fragment shares), ``velocity``,
     ``angular_velocity``; point data: ``velocity`` (rigid-body velocity of the
     vertex). ``grains.pvd`` (rewritten atomically after each frame) lists the frames
-    with ``timestep`` = time in s.
+    with ``timestep`` = time in s. Besides every ``vtk_every`` steps, a frame is
+    written at the first record after the first breakage event, so that the first
+    fracture is in the series (the renderings of :mod:`idem_yade.results.render` show it).
 """
 
 from __future__ import annotations
@@ -516,7 +520,9 @@ class Recorder:
         self._material = {}     # id -> B with material rotation M(t) = q(t) ⊗ B
         self._material_now = {}  # id -> M at its last sight
         self._shape_done = set()
-        self._meshes = {}       # id -> (particle, verts_body, faces)
+        self._meshes = {}       # id -> (particle, verts_body, faces, fracture flags)
+        self._deep = {}         # original id -> (bool mask: > 1 voxel inside it, field origin, voxel size)
+        self._vtk_after_break = False  # a VTK frame is due after the first breakage event
         self._frames = []
         self._closed = False
 
@@ -572,7 +578,8 @@ class Recorder:
 
     def wants(self, step):
         """Whether :meth:`record` at ``step`` would write anything (so the engine can skip building a snapshot)."""
-        return self._due(self._last_h5, self.h5_every, step) or self._due(self._last_vtk, self.vtk_every, step)
+        return (self._due(self._last_h5, self.h5_every, step) or self._due(self._last_vtk, self.vtk_every, step)
+                or (self._vtk_after_break and step != self._last_vtk))
 
     # ------------------------------------------------------------------ recording
     def record(self, snapshot, particles=None, *, descriptors=None, force=False):
@@ -606,7 +613,8 @@ class Recorder:
         # force=True never writes the same step twice (e.g. a final call at a step just written)
         do_h5 = (force and s.step != self._last_h5) or self._due(self._last_h5, self.h5_every, s.step)
         do_vtk = self.vtk_every is not None and (
-            (force and s.step != self._last_vtk) or self._due(self._last_vtk, self.vtk_every, s.step))
+            ((force or self._vtk_after_break) and s.step != self._last_vtk)
+            or self._due(self._last_vtk, self.vtk_every, s.step))
         if do_h5 or do_vtk:
             self._prune(s)
         if do_h5:
@@ -615,6 +623,7 @@ class Recorder:
         if do_vtk:
             self._write_vtk(s, particles)
             self._last_vtk = s.step
+            self._vtk_after_break = False
         return bool(do_h5 or do_vtk)
 
     def record_event(self, step, time, parent, fragments, masses, sigma_v, sigma_T, mechanism, *, n_couples=0):
@@ -640,6 +649,8 @@ class Recorder:
             raise ValueError("record_event: a breakage event needs at least one fragment")
         if not isinstance(mechanism, str):
             raise TypeError(f"record_event: mechanism must be a str, got {mechanism!r}")
+        if self.vtk_every is not None and self._events.n == 0:
+            self._vtk_after_break = True  # the first fracture gets a VTK frame at the next record
         self._events.append({
             "step": [int(step)], "time": [float(time)], "parent": [int(parent)], "n_fragments": [frag.size],
             "fragments": [frag], "masses": [m], "sigma_v": [float(sigma_v)], "sigma_T": [float(sigma_T)],
@@ -810,16 +821,42 @@ class Recorder:
             log.warning("shape descriptors of grain %d failed (%s); stored as NaN", gid, exc)
             return {"volume": float(p.volume)}
 
-    def _mesh(self, gid, particles):
+    def _mesh(self, gid, original_id, particles):
+        """Body-frame surface of grain ``gid`` and its per-triangle fracture flags (cached per id)."""
         p = None if particles is None else particles.get(gid)
         if p is None:
             raise ValueError(f"no particle for grain id {gid}: VTK frames need particles={{id: ImageParticle}}")
         cached = self._meshes.get(gid)
         if cached is None or cached[0] is not p:
             verts, faces = p.surface_mesh(frame="body")
-            cached = (p, np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64))
+            verts = np.asarray(verts, dtype=np.float64)
+            faces = np.asarray(faces, dtype=np.int64)
+            cached = (p, verts, faces, self._fracture_flags(p, gid, original_id, verts, faces))
             self._meshes[gid] = cached
-        return cached[1], cached[2]
+        return cached[1], cached[2], cached[3]
+
+    def _fracture_flags(self, p, gid, original_id, verts, faces):
+        """1 for the triangles of a fragment that lie more than a voxel inside its original grain.
+
+        Strategy: every fragment is built on its original grain's grid frame (the
+        parent's, recursively), so a face centre in the fragment's grid frame indexes the
+        original's voxels directly; the original's "deep" mask (smoothed field > one
+        voxel) is kept from its first frame, one byte per voxel.
+        """
+        flags = np.zeros(faces.shape[0], dtype=np.int64)
+        if gid == original_id:
+            if gid not in self._deep:
+                self._deep[gid] = (np.asarray(p.field > p.voxel_size), np.asarray(p.field_origin), p.voxel_size)
+            return flags
+        deep = self._deep.get(int(original_id))
+        if deep is None or deep[2] != p.voxel_size or faces.shape[0] == 0:
+            return flags  # the original was never seen (e.g. the first frame already had fragments)
+        mask, origin, h = deep
+        centres = p.body_to_grid(verts[faces].mean(axis=1))
+        idx = np.rint((centres - origin) / h).astype(np.int64)
+        ok = np.all((idx >= 0) & (idx < np.array(mask.shape)), axis=1)
+        flags[ok] = mask[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+        return flags
 
     def _domain_box(self, s, particles):
         if self._box is None:
@@ -838,11 +875,11 @@ class Recorder:
         vtk_dir.mkdir(exist_ok=True)
         rot = _an.quat_to_matrix(s.quat) if s.n_grains else np.zeros((0, 3, 3))
         points, tris, pvel = [], [], []
-        cd = {k: [] for k in ("body_id", "parent_id", "generation", "original_id", "kind")}
+        cd = {k: [] for k in ("body_id", "parent_id", "generation", "original_id", "kind", "fracture")}
         cvel, cang = [], []
         n_pts = 0
         for k, gid in enumerate(s.ids.tolist()):
-            verts, faces = self._mesh(gid, particles)
+            verts, faces, fracture = self._mesh(gid, int(s.original_ids[k]), particles)
             world = s.pos[k] + verts @ rot[k].T
             points.append(world)
             tris.append(faces + n_pts)
@@ -852,6 +889,7 @@ class Recorder:
             for name, v in (("body_id", gid), ("parent_id", s.parent_ids[k]), ("generation", s.generation[k]),
                             ("original_id", s.original_ids[k]), ("kind", 0)):
                 cd[name].append(np.full(nf, v, dtype=np.int64))
+            cd["fracture"].append(fracture)
             cvel.append(np.broadcast_to(s.vel[k], (nf, 3)))
             cang.append(np.broadcast_to(s.angvel[k], (nf, 3)))
         cells = []
@@ -874,7 +912,8 @@ class Recorder:
             blocks.append({
                 "body_id": s.wall_ids.astype(np.int64), "parent_id": np.full(nw, -1, dtype=np.int64),
                 "generation": np.zeros(nw, dtype=np.int64), "original_id": np.full(nw, -1, dtype=np.int64),
-                "kind": np.ones(nw, dtype=np.int64), "velocity": s.wall_vel.copy(),
+                "kind": np.ones(nw, dtype=np.int64), "fracture": np.zeros(nw, dtype=np.int64),
+                "velocity": s.wall_vel.copy(),
                 "angular_velocity": np.zeros((nw, 3)),
             })
         if not cells:
