@@ -5,8 +5,9 @@ Contract: a :class:`Recorder` takes snapshots (world frame, SI) and writes
 breakage events; flushed as it goes) and ``<out>/vtk/`` (a triangle surface per grain
 per snapshot and a ``.pvd`` series for ParaView). :mod:`~idem_yade.results.analysis`
 reads them back as numpy arrays in SI units; :mod:`~idem_yade.results.plots` draws the
-paper's figures into ``<out>/plots/``; :mod:`~idem_yade.results.fracture_demo` draws
-the method on one grain.
+paper's figures into ``<out>/plots/``; :mod:`~idem_yade.results.render` draws 3D
+renderings of the grains there (off-screen, VTK); :mod:`~idem_yade.results.fracture_demo`
+draws the method on one grain.
 """
 
 from .analysis import breakage_summary, load_events, load_run, load_timeseries

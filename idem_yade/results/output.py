@@ -521,7 +521,7 @@ class Recorder:
         self._material_now = {}  # id -> M at its last sight
         self._shape_done = set()
         self._meshes = {}       # id -> (particle, verts_body, faces, fracture flags)
-        self._deep = {}         # original id -> (bool mask: > 1 voxel inside it, field origin, voxel size)
+        self._deep = {}         # original id -> (its field as float32, field origin, voxel size)
         self._vtk_after_break = False  # a VTK frame is due after the first breakage event
         self._frames = []
         self._closed = False
@@ -836,26 +836,27 @@ class Recorder:
         return cached[1], cached[2], cached[3]
 
     def _fracture_flags(self, p, gid, original_id, verts, faces):
-        """1 for the triangles of a fragment that lie more than a voxel inside its original grain.
+        """1 for the triangles of a fragment whose centre lies more than a voxel inside its original grain.
 
         Strategy: every fragment is built on its original grain's grid frame (the
-        parent's, recursively), so a face centre in the fragment's grid frame indexes the
-        original's voxels directly; the original's "deep" mask (smoothed field > one
-        voxel) is kept from its first frame, one byte per voxel.
+        parent's, recursively), so a face centre in the fragment's grid frame is a point
+        of the original's field; that field is kept (float32) from the original's first
+        frame and read by trilinear interpolation.
         """
+        from scipy import ndimage
+
         flags = np.zeros(faces.shape[0], dtype=np.int64)
         if gid == original_id:
             if gid not in self._deep:
-                self._deep[gid] = (np.asarray(p.field > p.voxel_size), np.asarray(p.field_origin), p.voxel_size)
+                self._deep[gid] = (np.asarray(p.field, dtype=np.float32), np.asarray(p.field_origin), p.voxel_size)
             return flags
         deep = self._deep.get(int(original_id))
         if deep is None or deep[2] != p.voxel_size or faces.shape[0] == 0:
             return flags  # the original was never seen (e.g. the first frame already had fragments)
-        mask, origin, h = deep
-        centres = p.body_to_grid(verts[faces].mean(axis=1))
-        idx = np.rint((centres - origin) / h).astype(np.int64)
-        ok = np.all((idx >= 0) & (idx < np.array(mask.shape)), axis=1)
-        flags[ok] = mask[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+        field, origin, h = deep
+        coords = ((p.body_to_grid(verts[faces].mean(axis=1)) - origin) / h).T
+        depth = ndimage.map_coordinates(field, coords, order=1, mode="constant", cval=-1.0)
+        flags[depth > h] = 1
         return flags
 
     def _domain_box(self, s, particles):

@@ -11,7 +11,6 @@ title states the run's parameters (σ_B, K, μ, dt, loading rate) read from the
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
 from . import analysis as _an
+from ._format import caption, num as _num, prefix as _prefix
 from .analysis import SHAPE_FIELDS
 
 __all__ = ["plot_all", "plot_orientation_study", "PLOT_NAMES", "caption"]
@@ -50,72 +50,6 @@ _SHAPE_LABELS = {
     "convexity": "convexity",
 }
 _SHAPE_PLOTTED = ("sphericity", "elongation", "flatness", "aspect_ratio", "roughness", "convexity")
-
-# parameter names accepted for the caption, first match wins
-_ALIASES = {
-    "sigma_B": ("sigma_B", "sigma_b", "strength", "sigmaB"),
-    "kn": ("kn", "K", "K_n", "stiffness", "k_n"),
-    "mu": ("mu", "friction", "friction_coefficient"),
-    "dt": ("dt", "time_step", "timestep"),
-    "loading_rate": ("loading_rate", "wall_velocity", "rate", "top_velocity"),
-}
-
-
-# ---------------------------------------------------------------------------
-# formatting helpers
-# ---------------------------------------------------------------------------
-
-_PREFIXES = ((1e9, "G"), (1e6, "M"), (1e3, "k"), (1.0, ""), (1e-3, "m"), (1e-6, "µ"), (1e-9, "n"), (1e-12, "p"))
-
-
-def _prefix(values, unit, *, allowed=None):
-    """Scale and label for ``values`` in ``unit`` so the largest magnitude is in [1, 1000)."""
-    v = np.abs(np.asarray(values, dtype=np.float64))
-    v = v[np.isfinite(v) & (v > 0)]
-    top = float(v.max()) if v.size else 1.0
-    choices = [p for p in _PREFIXES if allowed is None or p[1] in allowed]
-    for scale, p in choices:
-        if top >= scale * (1.0 - 1e-12):
-            return 1.0 / scale, f"{p}{unit}"
-    scale, p = choices[-1]
-    return 1.0 / scale, f"{p}{unit}"
-
-
-def _num(value, unit):
-    """'45 MPa', '7×10⁶ N/m', '1×10⁻⁹ s': a short human form of an SI value."""
-    v = float(value)
-    if unit in ("Pa",):
-        f, u = _prefix([v], unit)
-        return f"{v * f:.3g} {u}"
-    if v != 0.0 and (abs(v) >= 1e4 or abs(v) < 1e-2):
-        e = int(math.floor(math.log10(abs(v))))
-        m = v / 10**e
-        sup = str(e).translate(str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹"))
-        mant = f"{m:.3g}"
-        body = f"10{sup}" if mant == "1" else f"{mant}×10{sup}"
-        return f"{body} {unit}".strip()
-    return f"{v:.3g} {unit}".strip()
-
-
-def _param(params, key):
-    for k in _ALIASES[key]:
-        if k in params and isinstance(params[k], (int, float)) and not isinstance(params[k], bool):
-            return float(params[k])
-    return None
-
-
-def caption(params):
-    """One line stating a run's parameters: ``σ_B = 45 MPa, K = 7×10⁶ N/m, μ = 0.4, ...``."""
-    parts = []
-    for key, label, unit in (("sigma_B", "σ_B", "Pa"), ("kn", "K", "N/m"), ("mu", "μ", ""),
-                             ("dt", "dt", "s"), ("loading_rate", "loading rate", "m/s")):
-        v = _param(params, key)
-        if v is not None:
-            parts.append(f"{label} = {_num(v, unit)}")
-    name = params.get("name") or params.get("scene") or params.get("scenario")
-    head = f"{name}: " if isinstance(name, str) else ""
-    return head + (", ".join(parts) if parts else "parameters not recorded")
-
 
 def _figure(title, params, *, ncols=1, nrows=1, size=(7.0, 4.5), sharex=False, **kw):
     fig = Figure(figsize=size, layout="constrained")
@@ -493,18 +427,26 @@ _FIGURES = (
 )
 
 
-def plot_all(out_dir):
-    """Write every figure of a run to ``<out_dir>/plots/*.png`` (see :data:`PLOT_NAMES`).
+def plot_all(out_dir, *, renderings=True):
+    """Write every figure of a run to ``<out_dir>/plots/*.png`` (see :data:`PLOT_NAMES`), then its 3D renderings.
+
+    The renderings (``render_start.png``, ``render_first_fracture.png``,
+    ``render_end.png``: :func:`idem_yade.results.render.render_run`) need the run's VTK
+    series; without one, or without an X display or Xvfb to draw on (logged as a
+    warning), only the figures are written.
 
     Parameters
     ----------
     out_dir : str or Path
         A run's output directory (holding ``timeseries.h5``).
+    renderings : bool, keyword-only
+        Also write the 3D renderings.
 
     Returns
     -------
     list of Path
-        The PNG files written.
+        The PNG files written: the figures in :data:`PLOT_NAMES` order, then the
+        renderings.
 
     Raises
     ------
@@ -521,6 +463,13 @@ def plot_all(out_dir):
     for name, fn in _FIGURES:
         written.append(fn(run, plots / name))
         log.info("wrote %s", plots / name)
+    if renderings:
+        from . import render
+
+        try:
+            written.extend(render.render_run(out_dir))
+        except render.RenderUnavailable as exc:
+            log.warning("no 3D renderings of %s: %s", out_dir, exc)
     return written
 
 
