@@ -1,5 +1,6 @@
 """Plots and the ``idem-yade plot`` command, on a small fake run."""
 
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -56,6 +57,24 @@ def test_orientation_study(tmp_path):
     assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 10_000
     with pytest.raises(ValueError, match="labels"):
         plots.plot_orientation_study(dirs, tmp_path / "x.png", labels=["one"])
+
+
+def test_pdf_with_standard_error_of_a_uniform_sample():
+    """Fig. 23's density estimate: 1 on [0, 1) for a uniform sample, within its own standard error."""
+    import numpy as np
+
+    x = np.random.default_rng(3).uniform(0.0, 1.0, 4000)
+    edges = np.linspace(0.0, 1.0, 11)
+    dens, err = plots.pdf_with_standard_error(np.r_[x, np.nan], edges)
+    assert np.sum(dens * np.diff(edges)) == pytest.approx(1.0, rel=1e-12)  # a density (NaN dropped)
+    # binomial standard error of a bin holding p = 0.1 of n = 4000 samples, over a width of 0.1
+    np.testing.assert_allclose(err, np.sqrt(dens * 0.1 * (1 - dens * 0.1) / 4000) / 0.1, rtol=1e-12)
+    assert abs(err.mean() - math.sqrt(0.1 * 0.9 / 4000) / 0.1) < 0.01
+    assert np.all(np.abs(dens - 1.0) < 4.0 * err)  # 4 sigma: holds for this seed and any reasonable one
+    with pytest.raises(ValueError, match="increasing"):
+        plots.pdf_with_standard_error(x, [0.0, 0.0])
+    with pytest.raises(ValueError, match="finite"):
+        plots.pdf_with_standard_error([np.nan], edges)
 
 
 def test_cli_plot(run_dir, capsys):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.collections import LineCollection
+from matplotlib.lines import Line2D
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
@@ -22,7 +23,7 @@ from . import analysis as _an
 from ._format import caption, num as _num, prefix as _prefix
 from .analysis import SHAPE_FIELDS
 
-__all__ = ["plot_all", "plot_orientation_study", "PLOT_NAMES", "caption"]
+__all__ = ["plot_all", "plot_orientation_study", "pdf_with_standard_error", "PLOT_NAMES", "caption"]
 
 log = logging.getLogger(__name__)
 
@@ -39,17 +40,23 @@ PLOT_NAMES = {
 }
 
 _DPI = 130
+#: Descriptor -> (label, factor from SI to the plotted unit). The first six are the paper's
+#: Figs. 21 and 23 (Eqs. 17-20, surface area and volume); the others are ours.
 _SHAPE_LABELS = {
-    "volume": "volume",
-    "surface_area": "surface area",
-    "sphericity": "sphericity (Eq. 20)",
-    "elongation": "elongation L/I (Eq. 17)",
-    "flatness": "flatness I/S",
-    "aspect_ratio": "aspect ratio (Eq. 19)",
-    "roughness": "roughness (Eq. 18)",
-    "convexity": "convexity",
+    "aspect_ratio": ("aspect ratio, max/min box side (Eq. 19)", 1.0),
+    "elongation": ("elongation L/S (Eq. 17)", 1.0),
+    "roughness": ("roughness A/V (Eq. 18), 1/mm", 1e-3),
+    "sphericity": ("sphericity (Eq. 20)", 1.0),
+    "surface_area": ("surface area, mm²", 1e6),
+    "volume": ("volume, mm³", 1e9),
+    "elongation_li": ("L/I (not the paper's)", 1.0),
+    "flatness": ("flatness I/S (not the paper's)", 1.0),
+    "convexity": ("convexity V/V_hull (not the paper's)", 1.0),
+    "hull_area_ratio": ("area / hull area (not the paper's)", 1.0),
 }
-_SHAPE_PLOTTED = ("sphericity", "elongation", "flatness", "aspect_ratio", "roughness", "convexity")
+#: The six panels of Figs. 21 and 23, in the paper's Fig. 23 order.
+_SHAPE_PLOTTED = ("aspect_ratio", "elongation", "roughness", "sphericity", "surface_area", "volume")
+
 
 def _figure(title, params, *, ncols=1, nrows=1, size=(7.0, 4.5), sharex=False, **kw):
     fig = Figure(figsize=size, layout="constrained")
@@ -145,8 +152,8 @@ def _plot_count_mass(run, path):
     a.step(x, s["mass_fraction_mean"], where="post", color="k", label="mean")
     a.step(x, s["mass_fraction_min"], where="post", color="tab:blue", label="min")
     _mark_events(a, ex, label=False)
-    a.set_ylabel("grain mass / initial total mass")
-    a.set_ylim(0.0, min(1.05, max(0.1, 1.15 * float(np.nanmax(s["mass_fraction_max"])))))
+    a.set_ylabel("mass fraction\n(grain mass / mass of its original grain)")
+    a.set_ylim(0.0, 1.08)
     a.set_xlabel(xl)
     a.grid(alpha=0.3)
     a.legend(loc="best", fontsize=8)
@@ -183,35 +190,65 @@ def _plot_disp_energy(run, path):
     return _save(fig, path)
 
 
+def _fig17_grains(run, limit=6):
+    """Columns of ``series/euler`` to draw, bottom grain first, and their labels (at most ``limit``)."""
+    originals = np.atleast_1d(np.asarray(run.attrs.get("original_ids", []))).astype(np.int64)
+    z0 = np.asarray(run.attrs.get("original_initial_pos", np.zeros((originals.size, 3))), dtype=float).reshape(-1, 3)
+    order = np.argsort(z0[:, 2], kind="stable") if z0.shape[0] == originals.size else np.arange(originals.size)
+    if order.size > limit:
+        order = order[np.unique(np.rint(np.linspace(0, order.size - 1, limit)).astype(int))]
+    names = ("bottom", "middle", "top") if originals.size == 3 else None
+    labels = [f"{names[k]} grain ({int(originals[o])})" if names else f"grain {int(originals[o])}"
+              for k, o in enumerate(order)]
+    return order, labels, originals.size
+
+
 def _plot_euler(run, path):
     s = run.series
     x, xl = _xaxis(s)
-    fig, ax = _figure("Rotation of the largest piece of each original grain (Fig. 17)", run.params, nrows=3,
-                      sharex=True, size=(7.0, 7.0))
-    originals = run.attrs.get("original_ids", [])
-    originals = np.atleast_1d(np.asarray(originals))
     eul = s.get("euler")
+    order, labels, n_orig = _fig17_grains(run)
+    rows = max(1, len(order))
+    every = run.params.get("output_every")
+    per = f"per output interval ({int(every):,} steps)" if isinstance(every, (int, float)) else "per output interval"
+    more = f"; {len(order)} of {n_orig} original grains" if n_orig > len(order) else ""
+    fig, ax = _figure("Rotation of each original grain (Fig. 17): (a-c) per step, (d-f) since the start" + more,
+                      run.params, nrows=rows, ncols=2, sharex=True, size=(10.0, 1.2 + 2.3 * rows))
     ex = _event_x(run, x)
-    names = ("α (about x)", "β (about y)", "γ (about z)")
-    for c in range(3):
-        a = ax[c, 0]
-        if eul is None or eul.size == 0:
-            _empty(a, "no grains")
+    names = [f"{c} about {axis} (paper: {_an.PAPER_AXIS_NAMES[axis]})" for c, axis in zip("αβγ", "xyz")]
+    colours = ("tab:blue", "tab:orange", "tab:green")
+    for r in range(rows):
+        left, right = ax[r, 0], ax[r, 1]
+        if eul is None or eul.size == 0 or not len(order):
+            _empty(left, "no grains")
+            _empty(right, "no grains")
             continue
-        for o in range(eul.shape[1]):
-            e = eul[:, o, c]
-            ok = np.isfinite(e)
-            y = np.full_like(e, np.nan)
-            y[ok] = np.degrees(np.unwrap(e[ok]))
-            label = f"grain {int(originals[o])}" if o < originals.size else f"grain {o}"
-            a.plot(x, y, lw=1.3, label=label)
-        _mark_events(a, ex, label=False)
-        a.set_ylabel(f"{names[c]} (°)")
-        a.grid(alpha=0.3)
-        _min_span(a, 2.0)
-    ax[0, 0].legend(loc="best", fontsize=8, ncol=min(4, max(1, len(originals))))
-    ax[0, 0].set_title("extrinsic x-y-z Euler angles of the material rotation since the start", fontsize=8)
+        o = order[r]
+        e = eul[:, o, :]
+        inc = np.degrees(_an.rotation_increments(e))
+        for c in range(3):
+            left.plot(x, inc[:, c], lw=0.8, color=colours[c], alpha=0.8)
+        left.plot(x, np.degrees(_an.mean_rotation_increment(e)), lw=1.8, color="k",
+                  label="mean of |Δα|, |Δβ|, |Δγ|")
+        for c in range(3):
+            ok = np.isfinite(e[:, c])
+            y = np.full(e.shape[0], np.nan)
+            y[ok] = np.degrees(np.unwrap(e[ok, c]))
+            right.plot(x, y, lw=1.4, color=colours[c], label=names[c])
+        for a in (left, right):
+            _mark_events(a, ex, label=False)
+            a.grid(alpha=0.3)
+        left.set_ylabel(f"{labels[r]}\n{per} (°)", fontsize=8)
+        right.set_ylabel("since the start (°)", fontsize=8)
+        _min_span(left, 0.2)
+        _min_span(right, 2.0)
+    if eul is not None and eul.size and len(order):
+        ax[0, 0].legend(loc="upper left", fontsize=7)
+        ax[0, 1].legend(loc="upper left", fontsize=7)
+        ax[0, 0].set_title("per step: thin lines Δα, Δβ, Δγ (colours as on the right)", fontsize=8)
+        ax[0, 1].set_title("extrinsic x-y-z Euler angles of the material rotation", fontsize=8)
     ax[-1, 0].set_xlabel(xl)
+    ax[-1, 1].set_xlabel(xl)
     return _save(fig, path)
 
 
@@ -353,27 +390,31 @@ def _shape_per_step(run):
 def _plot_shape_evolution(run, path):
     s = run.series
     x, xl = _xaxis(s)
-    fig, ax = _figure("Shape descriptors of the grains (Fig. 21): mass-weighted mean and range", run.params,
-                      nrows=2, ncols=3, sharex=True, size=(10.0, 6.0))
+    fig, ax = _figure("Shape descriptors of the grains (Fig. 21): mean over grains, mass-weighted mean and range",
+                      run.params, nrows=2, ncols=3, sharex=True, size=(10.5, 6.0))
     _, per, masses = _shape_per_step(run)
     ex = _event_x(run, x)
     for i, name in enumerate(_SHAPE_PLOTTED):
         a = ax[i // 3, i % 3]
-        a.set_title(_SHAPE_LABELS[name], fontsize=9)
+        label, factor = _SHAPE_LABELS[name]
+        a.set_title(label, fontsize=9)
         a.grid(alpha=0.3)
         if per is None:
             _empty(a, "no shape descriptors")
             continue
-        mean, lo, hi = (np.full(x.size, np.nan) for _ in range(3))
+        mean, wmean, lo, hi = (np.full(x.size, np.nan) for _ in range(4))
         for k, (v, m) in enumerate(zip(per[name], masses)):
             ok = np.isfinite(v)
             if ok.any():
-                mean[k] = np.average(v[ok], weights=m[ok])
-                lo[k], hi[k] = v[ok].min(), v[ok].max()
+                v = v[ok] * factor
+                mean[k] = v.mean()
+                wmean[k] = np.average(v, weights=m[ok])
+                lo[k], hi[k] = v.min(), v.max()
         a.fill_between(x, lo, hi, step="post", color="tab:blue", alpha=0.2, lw=0, label="min–max")
-        a.step(x, mean, where="post", color="tab:blue", lw=1.5, label="mass-weighted mean")
+        a.step(x, mean, where="post", color="tab:blue", lw=1.6, label="mean over grains (the paper's)")
+        a.step(x, wmean, where="post", color="k", lw=1.0, ls="--", label="mass-weighted mean")
         _mark_events(a, ex, label=False)
-        _min_span(a, 0.05)
+        _min_span(a, 0.05 * max(1.0, float(np.nanmax(np.abs(mean))) if np.isfinite(mean).any() else 1.0))
         if i // 3 == 1:
             a.set_xlabel(xl)
     ax[0, 0].legend(loc="best", fontsize=7)
@@ -382,16 +423,17 @@ def _plot_shape_evolution(run, path):
 
 def _plot_shape_distributions(run, path):
     fig, ax = _figure("Shape descriptors of the grains at the start and at the end (Fig. 21)", run.params,
-                      nrows=2, ncols=3, size=(10.0, 6.0))
+                      nrows=2, ncols=3, size=(10.5, 6.0))
     _, per, _ = _shape_per_step(run)
     for i, name in enumerate(_SHAPE_PLOTTED):
         a = ax[i // 3, i % 3]
-        a.set_xlabel(_SHAPE_LABELS[name], fontsize=9)
+        label, factor = _SHAPE_LABELS[name]
+        a.set_xlabel(label, fontsize=9)
         a.grid(alpha=0.3)
         if per is None:
             _empty(a, "no shape descriptors")
             continue
-        first, last = per[name][0], per[name][-1]
+        first, last = per[name][0] * factor, per[name][-1] * factor
         first, last = first[np.isfinite(first)], last[np.isfinite(last)]
         both = np.concatenate([first, last])
         if not both.size:
@@ -399,9 +441,10 @@ def _plot_shape_distributions(run, path):
             continue
         lo, hi = float(both.min()), float(both.max())
         pad = 0.05 * (hi - lo)
-        if hi - lo < 0.05:  # a narrow spread is shown at a readable scale
+        narrow = 0.05 * max(abs(lo), abs(hi), 1e-12) if factor != 1.0 else 0.05
+        if hi - lo < narrow:  # a narrow spread is shown at a readable scale
             mid = 0.5 * (lo + hi)
-            lo, hi, pad = mid - 0.025, mid + 0.025, 0.0
+            lo, hi, pad = mid - 0.5 * narrow, mid + 0.5 * narrow, 0.0
         bins = np.linspace(lo - pad, hi + pad, 13)
         a.hist(first, bins=bins, color="0.5", alpha=0.6)
         a.hist(last, bins=bins, histtype="step", color="tab:red", lw=1.8)
@@ -488,8 +531,46 @@ def _run_label(run, out_dir):
     return Path(out_dir).name
 
 
+def pdf_with_standard_error(values, bins):
+    """Histogram estimate of a probability density and its standard error per bin (Fig. 23).
+
+    Parameters
+    ----------
+    values : (n,) array
+        Samples (NaNs are dropped).
+    bins : (k + 1,) array
+        Increasing bin edges.
+
+    Returns
+    -------
+    density : (k,) float64
+        ``c_i / (n w_i)``, ``c_i`` the count in bin i of width ``w_i``: integrates to 1
+        over the bins (values outside them are counted in ``n``).
+    stderr : (k,) float64
+        ``sqrt(p_i (1 - p_i) / n) / w_i`` with ``p_i = c_i / n``: the standard error of
+        the density when the n samples are independent (binomial counts).
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    v = v[np.isfinite(v)]
+    edges = np.asarray(bins, dtype=np.float64)
+    if edges.ndim != 1 or edges.size < 2 or np.any(np.diff(edges) <= 0):
+        raise ValueError(f"bins must be at least two increasing edges, got {edges.tolist()}")
+    if v.size == 0:
+        raise ValueError("pdf_with_standard_error needs at least one finite value")
+    counts, _ = np.histogram(v, bins=edges)
+    w = np.diff(edges)
+    p = counts / v.size
+    return p / w, np.sqrt(p * (1.0 - p) / v.size) / w
+
+
 def plot_orientation_study(out_dirs, out_png, *, labels=None):
-    """Distributions of the final grains' shape descriptors over several runs (Figs. 22-23).
+    """Probability densities of the final grains' shape descriptors over several runs (Fig. 23).
+
+    The final grains of all runs are pooled; each panel is the histogram estimate of the
+    density of one descriptor (the paper's six: aspect ratio, elongation, roughness,
+    sphericity, surface area, volume) with error bars of one standard error
+    (:func:`pdf_with_standard_error`), and a rug of each run's values in its own colour
+    (Fig. 22's runs side by side).
 
     Parameters
     ----------
@@ -513,33 +594,45 @@ def plot_orientation_study(out_dirs, out_png, *, labels=None):
     runs = [_an.load_run(d) for d in dirs]
     names = list(labels) if labels is not None else [_run_label(r, d) for r, d in zip(runs, dirs)]
     finals = []
-    counts = []
     for r in runs:
         _, per, _ = _shape_per_step(r)
         finals.append(None if per is None else {k: v[-1][np.isfinite(v[-1])] for k, v in per.items()})
-        counts.append(int(r.series["grain_count"][-1]) if r.n_rows else 0)
+    n_grains = sum(0 if f is None else f["volume"].size for f in finals)
     common = {k: v for k, v in runs[0].params.items() if all(rr.params.get(k) == v for rr in runs)}
-    fig, ax = _figure(f"Orientation study (Figs. 22–23): shape of the final grains over {len(runs)} runs",
-                      common, nrows=2, ncols=3, size=(11.0, 6.5))
-    pos = np.arange(1, len(runs) + 1)
-    rng = np.random.default_rng(0)  # horizontal jitter of the points only
+    fig, ax = _figure(f"Orientation study (Fig. 23): probability density of the final grains' shape, "
+                      f"{len(runs)} runs, {n_grains} grains", common, nrows=2, ncols=3, size=(11.0, 7.0))
+    run_colours = [f"C{k % 10}" for k in range(len(runs))]
     for i, name in enumerate(_SHAPE_PLOTTED):
         a = ax[i // 3, i % 3]
-        a.set_title(_SHAPE_LABELS[name], fontsize=9)
-        a.grid(alpha=0.3, axis="y")
-        data = [np.zeros(0) if f is None else f[name] for f in finals]
-        if not any(d.size for d in data):
+        label, factor = _SHAPE_LABELS[name]
+        a.set_xlabel(label, fontsize=9)
+        a.grid(alpha=0.3)
+        data = [np.zeros(0) if f is None else f[name] * factor for f in finals]
+        pooled = np.concatenate(data) if data else np.zeros(0)
+        if pooled.size == 0:
             _empty(a, "no shape descriptors")
             continue
-        keep = [k for k, d in enumerate(data) if d.size]
-        a.boxplot([data[k] for k in keep], positions=pos[keep], widths=0.55, showfliers=False,
-                  medianprops={"color": "tab:red"})
-        for k in keep:
-            a.plot(pos[k] + rng.uniform(-0.12, 0.12, data[k].size), data[k], "o", ms=3, color="k", alpha=0.5)
-        a.set_xticks(pos)
-        a.set_xticklabels([f"{n}\n({c} grains)" for n, c in zip(names, counts)] if i // 3 == 1
-                          else [""] * len(runs), fontsize=7, rotation=0)
-        a.set_xlim(0.4, len(runs) + 0.6)
-        _min_span(a, 0.05)
+        lo, hi = float(pooled.min()), float(pooled.max())
+        if hi - lo <= 1e-9 * max(abs(lo), abs(hi), 1e-300):
+            lo, hi = lo - 0.05 * max(abs(lo), 1e-12), hi + 0.05 * max(abs(hi), 1e-12)
+        n_bins = int(np.clip(np.ceil(np.sqrt(pooled.size)), 4, 15))
+        edges = np.linspace(lo, hi, n_bins + 1)
+        dens, err = pdf_with_standard_error(pooled, edges)
+        centres = 0.5 * (edges[:-1] + edges[1:])
+        a.bar(centres, dens, width=np.diff(edges), color="0.75", edgecolor="0.35", lw=0.6)
+        a.errorbar(centres, dens, yerr=err, fmt="none", ecolor="k", elinewidth=1.0, capsize=2.5)
+        top = float(np.max(dens + err))
+        for k, d in enumerate(data):  # rug: each run's grains, in its colour
+            a.plot(d, np.full(d.size, -0.06 * (k + 1) * top), "|", color=run_colours[k], ms=7, mew=1.5)
+        a.set_ylim(-0.06 * (len(data) + 1) * top, 1.1 * top)
+        a.set_yticks([t for t in a.get_yticks() if 0.0 <= t <= 1.1 * top])  # no density ticks under the rugs
+        a.axhline(0.0, color="0.3", lw=0.6)
+        if i % 3 == 0:
+            a.set_ylabel("probability density")
+    handles = [Line2D([], [], color=c, marker="|", ls="none", ms=9, mew=1.5, label=f"{n}") for c, n in
+               zip(run_colours, names)]
+    ax[0, 0].legend(handles=handles, loc="upper right", fontsize=7, title="runs (rugs)", title_fontsize=7)
+    fig.supxlabel("bars: density of the final grains of all runs, error bars ±1 standard error; "
+                  "rugs under each panel: each run's grains", fontsize=8, color="0.3")
     out = Path(out_png)
     return _save(fig, out)
