@@ -24,7 +24,8 @@ from .hosts.yade_host import O, YadeSimHost
 from .mechanics.contact import ContactParams
 from .particles.frames import quat_to_matrix
 
-__all__ = ["script_params", "run_script", "SCRIPT_OPTIONS"]
+__all__ = ["script_params", "run_script", "open_view", "hide_facing_walls", "save_view", "SCRIPT_OPTIONS",
+           "VIEW_DIRECTIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +40,12 @@ SCRIPT_OPTIONS = {
     "progress_seconds": (5.0, "seconds of wall time between progress lines"),
     "summary": ("", "JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
     "summary_every": (100, "steps between summary rows"),
+    "view": ("xz", "YADE's 3D view: 'xz' (side view along +y, Fig. 14), 'yz' (along -x, Fig. 13) or 'free'"),
+    "snapshot": ("", "with the GUI: save the 3D view as this image file at the end of the run"),
 }
+
+#: Camera of the 3D view per ``view`` option: (view direction, up vector).
+VIEW_DIRECTIONS = {"xz": ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), "yz": ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))}
 
 
 #: Other names of script options (the ``idem-yade run --engine yade`` command passes ``--steps``).
@@ -116,6 +122,8 @@ def script_params(experiment, argv=()):
     options = {k: convert_param(k, values[k], SCRIPT_OPTIONS[k][0]) for k in SCRIPT_OPTIONS}
     if options["shape"] not in ("levelset", "none"):
         raise ValueError(f"shape must be 'levelset' or 'none', got {options['shape']!r}")
+    if options["view"] not in (*VIEW_DIRECTIONS, "free"):
+        raise ValueError(f"view must be one of {[*VIEW_DIRECTIONS, 'free']}, got {options['view']!r}")
     return setup, options
 
 
@@ -175,6 +183,82 @@ def _gui():
         return False
 
 
+def _scene_box(scene, setup):
+    """(lo, hi) world box of the experiment, m: the setup's ``box`` if it has one, else the grains' extent."""
+    box = getattr(setup, "box", None)
+    if box is not None:
+        return np.zeros(3), np.asarray(box, dtype=np.float64)
+    lo = np.min([b.pos - b.particle.bounding_radius for b in scene.bodies.values()], axis=0)
+    hi = np.max([b.pos + b.particle.bounding_radius for b in scene.bodies.values()], axis=0)
+    pad = 0.1 * float(np.max(hi - lo))
+    return lo - pad, hi + pad
+
+
+def open_view(which, box, walls=None):
+    """Open YADE's 3D view looking at ``box`` ((lo, hi), m) from a side (``which`` in :data:`VIEW_DIRECTIONS`).
+
+    ``"xz"``: along +y, x to the right, z up (the paper's Fig. 14); ``"yz"``: along
+    -x, y to the right (Fig. 13); ``"free"``: YADE's own default camera. Orthographic,
+    fitted to the box. ``walls`` ({YADE id: unit normal}): the walls that face the
+    camera are hidden (:func:`hide_facing_walls`). Returns the view.
+    """
+    import yade.qt
+
+    view = yade.qt.View()
+    if which != "free":
+        direction, up = VIEW_DIRECTIONS[which]
+        view.viewDir = direction
+        view.upVector = up
+        view.ortho = True
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in box)
+        pad = 0.04 * (hi - lo)
+        view.fitAABB(tuple((lo - pad).tolist()), tuple((hi + pad).tolist()))
+        hide_facing_walls(walls, direction)
+    return view
+
+
+def hide_facing_walls(walls, direction):
+    """Hide, in the 3D view, the walls whose normal is along the view ``direction``.
+
+    YADE draws a wall as a grid of lines across the scene, which would cover the grains;
+    the walls seen edge-on (the plates in a side view) stay, as lines. YADE's renderer
+    forgets hidden bodies when ``O.bodies`` changes (a breakage), so this is called
+    again after each output step.
+    """
+    import yade.qt
+
+    renderer = yade.qt.Renderer()
+    for wid, normal in (walls or {}).items():
+        if abs(float(np.dot(normal, direction))) > 0.9:
+            renderer.hideBody(int(wid))
+
+
+def save_view(view, path, *, timeout=30.0):
+    """Save the 3D view to ``path`` (format from its extension) and return True once written.
+
+    YADE's ``GLViewer.saveSnapshot`` only asks for the next frame to be saved (as JPEG,
+    whatever the name); this waits for it and converts it (Pillow).
+    """
+    from PIL import Image
+
+    path = os.path.abspath(path)
+    raw = path + ".snapshot"
+    if os.path.exists(raw):
+        os.unlink(raw)
+    view.saveSnapshot(raw)
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if os.path.exists(raw) and os.path.getsize(raw) > 0:
+            time.sleep(0.3)  # let the writer finish
+            with Image.open(raw) as im:
+                im.convert("RGB").save(path)
+            os.unlink(raw)
+            return True
+        time.sleep(0.1)
+    log.warning("the 3D view was not saved to %s within %.0f s", path, timeout)
+    return False
+
+
 def run_script(experiment, argv=()):
     """Run one of the paper's experiments in YADE, as the scripts in yade_scripts/ do.
 
@@ -184,8 +268,9 @@ def run_script(experiment, argv=()):
     ``max_steps``), with breakage if the setup's ``breakage`` is on, printing progress
     lines (step, time, top-wall displacement and force, grains, steps/s). Returns the
     Simulation. With YADE's GUI (``yade script.py`` on a display) the run goes on in a
-    thread and the 3D view opens; otherwise (``yade -n -x``, ``yade-batch``) this returns
-    when the run is done.
+    thread and the 3D view opens (a side view, :func:`open_view`; grains coloured by
+    their original grain); ``snapshot=FILE`` saves it at the end. Otherwise (``yade -n
+    -x``, ``yade-batch``) this returns when the run is done.
     """
     setup, opt = script_params(experiment, argv)
     opt["out"] = str(opt["out"] or "").format(experiment=experiment)
@@ -234,6 +319,9 @@ def run_script(experiment, argv=()):
 
             paths = plot_all(opt["out"])
             print(f"[idem_yade] {len(paths)} figures in {os.path.join(opt['out'], 'plots')}", flush=True)
+        if opt["snapshot"] and view is not None:
+            if save_view(view, opt["snapshot"]):
+                print(f"[idem_yade] 3D view saved to {opt['snapshot']}", flush=True)
         if summary is not None:
             import json
 
@@ -242,14 +330,17 @@ def run_script(experiment, argv=()):
                                box=list(getattr(setup, "box", ())), events=len(sim.events), seconds=wall),
                           fh, indent=1)
 
+    view = None
     if _gui():
         # with the 3D view: run in a thread, so the view and YADE's prompt stay live
         import threading
 
         try:
-            import yade.qt
-
-            yade.qt.View()
+            view = open_view(opt["view"], _scene_box(scene, setup), sim_host.host.walls)
+            if opt["view"] != "free":
+                direction = VIEW_DIRECTIONS[opt["view"]][0]
+                sim_host.host.add_hook(lambda host, result: hide_facing_walls(host.walls, direction),
+                                       every=setup.output_every, details=False)
         except Exception as exc:  # the view is a convenience; the run goes on without it
             log.warning("could not open YADE's 3D view: %s", exc)
         threading.Thread(target=finish, name="idem_yade run", daemon=True).start()

@@ -11,7 +11,7 @@ import pytest
 
 from idem_yade.particles import grains
 from idem_yade.particles.particle import ImageParticle
-from idem_yade.results import analysis, plots, render
+from idem_yade.results import analysis, palette, plots, render
 from test_analysis import breakage_run  # a short standalone run with breakages (tests/ is on sys.path)
 
 H = 2.0e-5  # voxel size, m
@@ -76,9 +76,18 @@ def test_views_and_bad_input(two_spheres):
         render.render(scene, size=(8, 8))
     with pytest.raises(ValueError, match="faces index"):
         render.Surface(np.zeros((3, 3)), [[0, 1, 3]], 0, None)
-    with pytest.raises(ValueError, match="original_id"):
-        render.grain_colour(-1)
-    assert render.grain_colour(3) != render.grain_colour(4)
+
+
+def test_palette_is_matplotlibs_tab10_then_its_light_tab20_colours():
+    from matplotlib import colormaps
+
+    for k in range(10):
+        assert palette.grain_colour(k) == pytest.approx(colormaps["tab10"](k)[:3], abs=1e-12)
+        assert palette.grain_colour(10 + k) == pytest.approx(colormaps["tab20"](2 * k + 1)[:3], abs=1e-12)
+    assert palette.grain_colour(23) == palette.grain_colour(3)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="original_id"):
+            palette.grain_colour(bad)
 
 
 def test_no_display_starts_a_private_xvfb(two_spheres, monkeypatch):
@@ -106,7 +115,7 @@ def test_run_renderings_at_start_first_fracture_and_end(broken_run):
         assert img.shape[1] > 2 * img.shape[0]  # three views side by side
         # the three originals' colours are all in the picture
         for o in range(3):
-            c = np.rint(255.0 * np.array(render.grain_colour(o))).astype(int)
+            c = np.rint(255.0 * np.array(palette.grain_colour(o))).astype(int)
             assert np.any(np.all(np.abs(img - c) < 40, axis=2)), (p.name, o)
     # the frame right after the first breakage is in the VTK series, with fracture faces on fragments only
     frames = render._frames(broken_run)

@@ -51,6 +51,7 @@ from ..mechanics.contact import ContactModel, ContactParams, ContactResult
 from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
 from ..mechanics.scene import _vec3
+from ..results.palette import grain_colour
 from .base import BodyView, HostBase, initial_of
 
 __all__ = [
@@ -58,6 +59,8 @@ __all__ = [
     "YadeSimHost",
     "HostTimings",
     "level_set_shape",
+    "levelset_mass_properties",
+    "YADE_NONDIAGONAL_LIMIT",
     "particle_body",
     "wall_body",
 ]
@@ -88,22 +91,97 @@ def _check_particle(particle):
 # =======================================================================================
 
 
-def level_set_shape(particle, *, spacing=None, margin=2.0, color=None):
-    """A YADE ``LevelSet`` shape of ``particle`` in its body frame, for display.
+#: YADE's limit on the non-diagonality of a LevelSet's own inertia (``LevelSet::init``,
+#: which prints "<ERROR> ... local frame is non-inertial" above it) and the share of it
+#: that :func:`level_set_shape` allows itself before it refines the grid.
+YADE_NONDIAGONAL_LIMIT = 5.0e-3
+_NONDIAGONAL_TARGET = 0.6 * YADE_NONDIAGONAL_LIMIT
 
-    The particle's smoothed field ``D`` (> 0 inside) is resampled by trilinear
-    interpolation on a regular grid of the **body** frame (origin at the centroid, axes
-    along the principal axes; x-first nested lists, as YADE wants) and handed to YADE as
-    ``-D``; the shape's surface nodes are the particle's own nodes (body frame). Grid
-    points beyond the particle's field box (at least its padding outside the grain) get
-    ``D`` at the nearest point of the box minus the distance to it.
+
+def levelset_mass_properties(phi, spacing, *, smear=None):
+    """Volume, centre and inertia that YADE 2023.02a's ``LevelSet::init`` computes from a grid.
+
+    A plain-numpy replica of YADE's quadrature, so that a shape can be checked before
+    YADE sees it: every grid cell is weighted by a smeared Heaviside of ``phi`` at its
+    lowest corner (``phiRef = sqrt(3/4) spacing / smearCoeff``) and placed at its
+    centre; the inertia is about the volume's centre, in the grid's axes.
+
+    Parameters
+    ----------
+    phi : (nx, ny, nz) float array
+        YADE's distance field (negative inside), x-first, on a grid whose point (0, 0, 0)
+        sits at ``-spacing * (n - 1) / 2`` (centred, as :func:`level_set_shape` builds it).
+    spacing : float
+        Grid spacing, m.
+    smear : float or None
+        ``LevelSet.smearCoeff``; None → YADE's default (read from a fresh LevelSet).
+
+    Returns
+    -------
+    volume : float
+        m³.
+    centre : (3,) float64
+        m, in the grid's axes about the grid's centre.
+    inertia : (3, 3) float64
+        Volume-weighted (m⁵), about ``centre``.
+    nondiagonality : float
+        ``|I - diag(I)| / |diag(I)|`` (Frobenius norms): what YADE compares with
+        :data:`YADE_NONDIAGONAL_LIMIT`.
+    """
+    phi = np.asarray(phi, dtype=np.float64)
+    h = float(spacing)
+    if smear is None:
+        smear = float(_yw.LevelSet().smearCoeff)
+    cells = phi[:-1, :-1, :-1]
+    ref = math.sqrt(0.75) * h / smear if smear != 0.0 else 0.0
+    x = -cells / ref if ref > 0.0 else np.zeros_like(cells)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        smeared = 0.5 * (1.0 + x + np.sin(math.pi * x) / math.pi)
+    dv = np.where(np.abs(cells) < ref, smeared, np.where(cells <= 0.0, 1.0, 0.0)) * h ** 3
+    idx = np.nonzero(dv > 0.0)
+    w = dv[idx]
+    half = (np.array(phi.shape) - 1) / 2.0
+    pts = h * (np.stack(idx, axis=1) - half + 0.5)
+    vol = float(w.sum())
+    centre = (pts * w[:, None]).sum(axis=0) / vol
+    r = pts - centre
+    second = np.einsum("n,ni,nj->ij", w, r, r)
+    inertia = np.trace(second) * np.eye(3) - second
+    diag = np.diag(np.diag(inertia))
+    return vol, centre, inertia, float(np.linalg.norm(inertia - diag) / np.linalg.norm(diag))
+
+
+def level_set_shape(particle, *, spacing=None, margin=2.0, color=None):
+    """A YADE ``LevelSet`` shape of ``particle`` in its principal (body) frame, for display.
+
+    The field handed to YADE is minus the signed distance of the particle's **voxels**
+    (:func:`idem_yade.particles.field.signed_distance` of its mask, not smoothed),
+    resampled by trilinear interpolation on a regular grid of the body frame (origin at
+    the centroid, axes along the principal axes of the voxels; x-first nested lists, as
+    YADE wants). The shape's surface nodes are the particle's own nodes (body frame).
+
+    Why the voxels and not the smoothed field ``D`` the contacts use: YADE computes the
+    shape's volume, centre and inertia from the grid (:func:`levelset_mass_properties`
+    replicates it) and reports a frame that is not principal for them ("<ERROR>
+    LevelSet ... local frame is non-inertial" above a non-diagonality of 0.005). The
+    body's principal frame is that of its voxels, and the smoothing rounds a fragment's
+    sharp fracture edges away unevenly (5-45 % of the volume of a fragment of a 12-24
+    voxel grain), so the smoothed shape's axes are not the voxels' (non-diagonality up
+    to 0.04 over 60 such fragments; 0.006-0.008 for the fragments of the fracture demo
+    at 24 voxels, which YADE reported). The voxels' own signed distance keeps the volume
+    within 1-4 % and the axes within 0.0066 at the voxel spacing h. Where that is above
+    0.003 the voxels are split into k³ sub-voxels (k = 2, 3, 4; zero level on the voxel
+    faces, corners cut over h/k only) on a grid of spacing h/k: k = 2 brought all 70
+    grains and fragments tried to 0.003 or less (volume within 2 %). The contact surface
+    (smoothed) and this one differ by less than a voxel.
 
     Parameters
     ----------
     particle : ImageParticle
     spacing : float or None, keyword-only
-        Grid spacing, m; None → the particle's voxel size (finer for a grain only a few
-        voxels thick).
+        Grid spacing, m; None → the particle's voxel size, refined as said above (and
+        for a grain only a few voxels thick). A given spacing is used as it is, on the
+        voxels' signed distance without sub-voxels.
     margin : float
         Grid points beyond the grain's extent along each body axis, in units of
         ``spacing`` (>= 1, so the surface is closed).
@@ -116,11 +194,10 @@ def level_set_shape(particle, *, spacing=None, margin=2.0, color=None):
 
     Notes
     -----
-    YADE computes its own ``LevelSet.volume()``/``center()`` from the grid (its centre
-    comes out half a spacing off the origin); they are not used: mass, centroid and
-    inertia come from the particle's voxels. Cost here: about 5 ms for a 20-voxel
-    grain (31×27×27 grid) and 0.15 s for a 75-voxel one (101×83×77), mostly the
-    resampling (docs/yade.md).
+    YADE's ``LevelSet.volume()``/``center()`` are not used: mass, centroid and inertia
+    come from the particle's voxels (its centre comes out half a spacing off the origin,
+    by its quadrature). Cost here: about 5 ms for a 20-voxel grain (31×27×27 grid) and
+    0.15 s for a 75-voxel one (101×83×77), mostly the resampling (docs/yade.md).
     """
     particle = _check_particle(particle)
     h = particle.voxel_size if spacing is None else float(spacing)
@@ -131,42 +208,77 @@ def level_set_shape(particle, *, spacing=None, margin=2.0, color=None):
         raise ValueError(f"margin must be >= 1 grid spacing, got {margin!r}")
     # Strategy: a grid symmetric about the centroid (index n_a is the origin), so the
     # shape's frame is exactly the body frame YADE integrates. A grain so thin that its
-    # inside spans fewer than 3 grid planes along an axis (a chip) is resampled finer,
-    # up to 4 times: YADE sizes its bounding box from the inside grid points.
+    # inside spans fewer than 3 grid planes along an axis (a chip) is resampled finer:
+    # YADE sizes its bounding box from the inside grid points. The field is the signed
+    # distance of the voxels, each split into k³ sub-voxels (zero level on the voxel
+    # faces, corners cut over h/k only), on a grid of spacing h/k: k grows until YADE's
+    # own inertia check passes with a margin.
     extent = np.abs(particle.voxel_centres("body")).max(axis=0) + 0.5 * math.sqrt(3.0) * particle.voxel_size
-    for _ in range(3):
-        phi, n = _resample_minus_d(particle, h, extent, margin)
-        inside = np.nonzero(phi <= 0.0)
-        if spacing is not None or all(np.unique(ix).size >= 3 for ix in inside):
+    for k in (1, 2, 3, 4):
+        step = h / k
+        field, origin, field_h = _voxel_distance(particle, k)
+        phi, n = _resample_minus_d(particle, field, origin, field_h, step, extent, margin)
+        if spacing is not None:
             break
-        h *= 0.5
+        inside = np.nonzero(phi <= 0.0)
+        if any(np.unique(ix).size < 3 for ix in inside) and k < 4:
+            continue
+        ratio = levelset_mass_properties(phi, step)[3]
+        if ratio <= _NONDIAGONAL_TARGET:
+            break
+        if k == 4 and ratio > YADE_NONDIAGONAL_LIMIT:
+            log.warning("LevelSet of a %d-voxel grain: non-diagonal inertia %.4f at spacing h/4 "
+                        "(YADE's limit %.3g); YADE will report it", particle.n_voxels, ratio,
+                        YADE_NONDIAGONAL_LIMIT)
     ls_grid = _yw.RegularGrid(
-        min=_Vector3(*(-h * n).tolist()), nGP=_Vector3i(*(int(k) for k in 2 * n + 1)), spacing=h
+        min=_Vector3(*(-step * n).tolist()), nGP=_Vector3i(*(int(k) for k in 2 * n + 1)), spacing=step
     )
     nodes = particle.nodes.tolist()
     shape = _yw.LevelSet(lsGrid=ls_grid, distField=phi.tolist(), surfNodes=nodes, nSurfNodes=len(nodes))
     if color is not None:
         shape.color = _Vector3(*_vec3("color", color).tolist())
+    # YADE checks a LevelSet lazily, when something first asks for its volume or centre
+    # (the 3D view drawing it, for one); ask now, so that any report comes at creation
+    shape.volume()
     return shape
 
 
-def _resample_minus_d(particle, h, extent, margin):
-    """``-D`` of ``particle`` on the body-frame grid of spacing ``h`` (x-first array) and its half-sizes ``n``."""
+def _voxel_distance(particle, k=1):
+    """Signed distance (m, > 0 inside) of the particle's voxels, each split into ``k``³ sub-voxels, unsmoothed.
+
+    Returns ``(field, origin, spacing)``: the field on a grid of spacing ``h / k`` whose
+    index (0, 0, 0) sits at grid-frame ``origin`` (m), the centre of the first
+    sub-voxel of the particle's padded field grid.
+    """
+    pad, h = particle.pad, particle.voxel_size
+    core = np.ascontiguousarray(particle.mask[pad:-pad, pad:-pad, pad:-pad])
+    if k > 1:
+        core = np.repeat(np.repeat(np.repeat(core, k, axis=0), k, axis=1), k, axis=2)
+    raw = _field.signed_distance(core, h / k, pad=pad * k)
+    origin = particle.field_origin + h * (-0.5 + 0.5 / k)
+    return np.ascontiguousarray(raw), origin, h / k
+
+
+def _resample_minus_d(particle, field, origin, field_h, h, extent, margin):
+    """``-field`` (> 0 inside, on a grid of spacing ``field_h`` from grid-frame ``origin``) on the body-frame grid of spacing ``h``.
+
+    Returns the x-first array and its half-sizes ``n``. Grid points beyond the field's
+    box (at least its padding outside the grain) get the value at the nearest point of
+    the box minus the distance to it (continuous at the box, still outside).
+    """
     n = np.ceil(extent / h + margin).astype(np.int64)
     axes = [h * np.arange(-k, k + 1) for k in n]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    d, _ = particle.distance(grid)
-    beyond = d < -1e29  # field.OUTSIDE: outside the particle's field box
+    pg = particle.body_to_grid(grid)
+    d, _ = _field.trilinear(field, origin, field_h, pg)
+    beyond = d < -1e29  # field.OUTSIDE: outside the field's box
     if np.any(beyond):
-        # continue the field past its box: D at the nearest point of the box minus the
-        # distance to it (continuous at the box, still negative: the box is padded)
-        pg = particle.body_to_grid(grid[beyond])
-        eps = 1e-6 * particle.voxel_size
-        lo = particle.field_origin + eps
-        hi = particle.field_origin + particle.voxel_size * (np.array(particle.field.shape) - 1) - eps
-        near = np.clip(pg, lo, hi)
-        dn, _ = _field.trilinear(particle.field, particle.field_origin, particle.voxel_size, near)
-        d[beyond] = dn - np.linalg.norm(pg - near, axis=1)
+        eps = 1e-6 * field_h
+        lo = origin + eps
+        hi = origin + field_h * (np.array(field.shape) - 1) - eps
+        near = np.clip(pg[beyond], lo, hi)
+        dn, _ = _field.trilinear(field, origin, field_h, near)
+        d[beyond] = dn - np.linalg.norm(pg[beyond] - near, axis=1)
     return (-d).reshape(tuple(int(k) for k in 2 * n + 1)), n
 
 
@@ -437,9 +549,11 @@ class YadeHost:
         Bodies and walls are appended to ``O.bodies`` in increasing scene id, so into an
         empty ``O.bodies`` they keep their scene ids. ``dt``, ``damping``, ``gravity``
         come from the scene; ``params`` defaults to
-        ``ContactParams.from_material(scene.material)``. Returns ``(host, ids)`` with
-        ``ids`` a dict scene id → YADE id. Fixed bodies and constant external
-        forces of the scene are not carried over (ValueError).
+        ``ContactParams.from_material(scene.material)``. Each grain is coloured by its
+        original grain (``meta["original"]``, else its scene id;
+        :func:`idem_yade.results.palette.grain_colour`, as in the renderings). Returns
+        ``(host, ids)`` with ``ids`` a dict scene id → YADE id. Fixed bodies and constant
+        external forces of the scene are not carried over (ValueError).
         """
         if params is None:
             params = ContactParams.from_material(scene.material)
@@ -454,7 +568,8 @@ class YadeHost:
             if b.fixed or np.any(b.force != 0.0) or np.any(b.torque != 0.0):
                 raise ValueError(f"scene body {sid}: fixed bodies and external forces are not carried to YADE")
             ids[sid] = host.add_particle(b.particle, b.pos, b.quat, b.vel, b.angvel, angmom=b.angular_momentum(),
-                                         meta=dict(b.meta), shape=shape)
+                                         meta=dict(b.meta), shape=shape,
+                                         color=grain_colour(int(b.meta.get("original", sid))))
         return host, ids
 
     def _sync(self):
@@ -802,7 +917,10 @@ class YadeSimHost(HostBase):
         return dict(self.host.particles)
 
     def replace(self, parent_id, fragments):
-        pieces = [dict(f, shape=self.shape) for f in fragments]
+        """Replace a grain by its fragments, each in its original grain's colour (as the parent)."""
+        original = int(self.host.meta[parent_id].get("original", parent_id))
+        pieces = [dict(f, shape=self.shape, color=grain_colour(int((f.get("meta") or {}).get("original", original))))
+                  for f in fragments]
         return self.host.replace(parent_id, pieces)
 
     def wall_state(self):

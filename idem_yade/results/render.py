@@ -8,8 +8,8 @@ domain box - from one of :data:`VIEWS` into an RGB array (:class:`Rendered`);
 at chosen frames (the start, the first fracture, the end), each with the perspective
 view and the YZ and XZ side views. Nothing here runs or changes a simulation.
 
-Colours: one per original grain (:func:`grain_colour`: matplotlib's tab10, then
-tab20), every fragment in its original grain's colour and its fracture faces in a
+Colours: one per original grain (:func:`idem_yade.results.palette.grain_colour`, the
+YADE view's too), every fragment in its original grain's colour and its fracture faces in a
 darker shade of it (the VTK cell data ``fracture``); walls drawn by their edges (lines
 in the side views), the loading plates also filled in translucent grey.
 
@@ -38,6 +38,7 @@ import numpy as np
 
 from . import analysis as _an
 from ._format import caption
+from .palette import grain_colour
 
 __all__ = [
     "Surface",
@@ -46,7 +47,6 @@ __all__ = [
     "RenderUnavailable",
     "VIEWS",
     "RENDER_STEPS",
-    "grain_colour",
     "scene_from_vtu",
     "scene_from_particles",
     "render",
@@ -78,18 +78,6 @@ _WALL_RGB = (0.55, 0.55, 0.55)
 
 class RenderUnavailable(RuntimeError):
     """No X display to render on, and no Xvfb to start one."""
-
-
-def grain_colour(original_id):
-    """RGB in [0, 1] of an original grain (tab10 for ids 0-9, then tab20 cycling)."""
-    from matplotlib import colormaps
-
-    k = int(original_id)
-    if k < 0:
-        raise ValueError(f"original_id must be >= 0, got {original_id!r}")
-    if k < 10:
-        return tuple(float(c) for c in colormaps["tab10"](k)[:3])
-    return tuple(float(c) for c in colormaps["tab20"]((k - 10) % 20)[:3])
 
 
 # ---------------------------------------------------------------------------
@@ -510,7 +498,7 @@ def render(scene, view="perspective", *, size=(800, 800), colours=None):
     size : (int, int)
         Width and height of the image, pixels (16 to 4096).
     colours : dict {original id: (r, g, b)} or None
-        Colours in [0, 1] instead of :func:`grain_colour`'s.
+        Colours in [0, 1] instead of :func:`idem_yade.results.palette.grain_colour`'s.
 
     Returns
     -------
