@@ -8,6 +8,7 @@ executable they are skipped, saying so; CI installs YADE so they run there.
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -15,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from idem_yade.results import analysis
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ROOT / "tests" / "yade_cases"
@@ -56,16 +59,19 @@ def test_bodies_levelset_walls(tmp_path):
     # LevelSet grid centred on the centroid (symmetric, odd number of points per axis)
     np.testing.assert_allclose(r["grid_min"], -np.array(r["grid_max"]), rtol=0, atol=1e-12 * h)
     assert all(n % 2 == 1 for n in r["grid_nGP"])
-    # our nodes, unchanged, and they lie on YADE's zero level (a tenth of a voxel:
-    # trilinear interpolation of a field resampled by trilinear interpolation)
+    # our nodes, unchanged; they lie on the smoothed surface, within half a voxel of
+    # YADE's zero level (the voxels' surface: measured 0.45 h)
     assert r["ls_n_nodes"] == r["n_nodes"]
     assert r["ls_nodes_max_diff"] == 0.0
-    assert r["ls_distance_at_nodes_max"] < 0.15 * h
-    # YADE's field is -D in the body frame (principal-aligned): same sign and value
+    assert r["ls_distance_at_nodes_max"] < 0.6 * h
+    # YADE's field is minus a distance in the body frame (principal-aligned): the sign
+    # of -D and its value to within the smoothing's half voxel (measured 0.47 h)
     assert r["ls_distance_at_centroid"] < -2 * h
     assert r["ls_vs_minus_D_n"] > 100
-    assert r["ls_vs_minus_D_max"] < 0.15 * h
-    assert r["ls_volume_ratio"] == pytest.approx(1.0, abs=0.03)  # a 16-voxel grain, resampled
+    assert r["ls_vs_minus_D_max"] < 0.6 * h
+    # YADE's own mass properties of the shape are the voxels' (a 16-voxel grain)
+    assert r["ls_volume_ratio"] == pytest.approx(1.0, abs=0.02)
+    np.testing.assert_allclose(r["ls_inertia_ratio"], 1.0, atol=0.04)
     # mass properties and placement as given
     assert r["mass"][0] == r["mass"][1]
     np.testing.assert_array_equal(r["inertia"][0], r["inertia"][1])
@@ -310,19 +316,102 @@ def test_script_params_from_batch_table(tmp_path):
     assert s["params"]["dt"] == 5e-9 and s["params"]["breakage"] is False
 
 
-@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="xvfb-run is not installed (no X server for YADE's GUI)")
-def test_script_with_gui(tmp_path):
-    """``yade script.py`` with the GUI (on Xvfb): the 3D view opens, the run goes on in a thread, the prompt stays."""
-    summary = tmp_path / "gui.json"
+_ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
+
+
+def _plain(text):
+    """Terminal output without its colour and cursor codes (YADE colours "<ERROR>" even in a pipe)."""
+    return _ANSI.sub("", text)
+
+
+def test_levelset_shapes_are_principal_for_yade(tmp_path):
+    """YADE's own check of our LevelSets (LevelSet::init): volume, centre, inertia and frame.
+
+    Our replica of YADE's computation agrees with YADE to rounding; every grain and
+    fragment has a principal frame by YADE's measure (non-diagonality below its 0.005)
+    and the voxels' volume. With the smoothed field, as before, most fragments did not
+    (the demo's three: 0.0057, 0.0064, 0.0077, the numbers YADE printed).
+    """
     env = dict(os.environ, OMP_NUM_THREADS="1")
     env.pop("PYTHONPATH", None)
-    # YADE's prompt reads stdin: quit it once the run has written its summary
+    out = tmp_path / "levelset.json"
+    proc = subprocess.run([YADE, "-n", "-x", str(CASES / "case_levelset.py"), str(out)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0 and out.exists(), proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "<ERROR>" not in _plain(proc.stdout + proc.stderr)
+    r = json.loads(out.read_text())
+    limit = r["limit"]
+    assert limit == 5e-3 and len(r["pieces"]) == 10
+    for p in r["pieces"]:
+        assert p["replica_volume"] == pytest.approx(p["yade_volume"], rel=1e-9), p["name"]
+        np.testing.assert_allclose(p["replica_inertia"], p["yade_inertia"], rtol=1e-9)
+        np.testing.assert_allclose(p["replica_center"], p["yade_center"], rtol=0, atol=1e-9 * p["spacing"])
+        assert p["nondiagonality"] < 0.6 * limit, p["name"]
+        assert p["yade_volume"] == pytest.approx(p["volume"], rel=0.03), p["name"]
+    smoothed = [p["smoothed_nondiagonality"] for p in r["pieces"] if "demo fragment" in p["name"]]
+    np.testing.assert_allclose(smoothed, [0.00569, 0.00640, 0.00769], atol=5e-5)
+    assert sum(p["smoothed_nondiagonality"] > limit for p in r["pieces"]) >= 5
+
+
+def test_no_yade_error_in_a_run_with_breakages(tmp_path):
+    """three_particle.py headless with breakages (16-voxel grains, σ_B = 20 MPa): no "<ERROR>" from YADE."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("PYTHONPATH", None)
+    env.pop("DISPLAY", None)
+    proc = subprocess.run(
+        [YADE, "-n", "-x", str(ROOT / "yade_scripts" / "three_particle.py"), "grain_voxels=16", "strength=20e6",
+         "top_velocity=5", "max_steps=24000", "check_every=100", "output_every=500", "vtk_every=100000",
+         f"out={tmp_path / 'y'}"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    text = _plain(proc.stdout + proc.stderr)
+    assert proc.returncode == 0, text[-4000:]
+    events = analysis.load_events(tmp_path / "y")
+    assert events["step"].size >= 2  # fragments were made, and their LevelSets built and checked
+    assert "<ERROR>" not in text, [ln for ln in text.splitlines() if "<ERROR>" in ln][:5]
+
+
+def _hue_pixels(img, rgb, *, tol=0.04):
+    """Number of pixels of an RGB image (uint8) of the hue of ``rgb``, saturated and lit."""
+    from matplotlib.colors import rgb_to_hsv
+
+    hsv = rgb_to_hsv(img[:, :, :3] / 255.0)
+    target = rgb_to_hsv(np.array(rgb, dtype=float))[0]
+    dh = np.abs(hsv[:, :, 0] - target)
+    dh = np.minimum(dh, 1.0 - dh)
+    return int(np.count_nonzero((dh < tol) & (hsv[:, :, 1] > 0.35) & (hsv[:, :, 2] > 0.25)))
+
+
+def test_script_with_gui(tmp_path):
+    """``yade three_particle.py`` with the GUI, on a virtual display (Xvfb): a side view of the grains.
+
+    YADE's prompt gets a pseudo-terminal (``script``), so its Qt event loop runs and the
+    3D view draws; the run goes on in a thread and saves the view (``snapshot=``) at the
+    end. The screenshot must show the three original grains in their colours (the
+    palette of the renderings); the prompt is quit once the run has written its summary.
+    """
+    from idem_yade.results.palette import grain_colour
+
+    xvfb = shutil.which("xvfb-run")
+    assert xvfb is not None, "xvfb-run is missing: install the Debian package xvfb (debian-packages.txt lists it)"
+    summary, shot = tmp_path / "gui.json", tmp_path / "view.png"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("PYTHONPATH", None)
     feeder = f"while [ ! -s {summary} ]; do sleep 0.5; done; sleep 1; echo exit"
-    cmd = (f"({feeder}) | xvfb-run -a {YADE} {ROOT / 'yade_scripts' / 'single_sphere.py'} grain_voxels=12 "
-           f"max_steps=4000 dt=2.5e-9 breakage=0 summary={summary}")
-    proc = subprocess.run(["bash", "-c", cmd], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
-    assert summary.exists(), f"no summary\n--- stdout\n{proc.stdout[-3000:]}\n--- stderr\n{proc.stderr[-3000:]}"
+    yade_cmd = (f"{xvfb} -a -s '-screen 0 1280x1024x24' {YADE} {ROOT / 'yade_scripts' / 'three_particle.py'} "
+                f"grain_voxels=16 strength=20e6 top_velocity=5 max_steps=24000 check_every=100 output_every=500 "
+                f"out= snapshot={shot} summary={summary}")
+    cmd = f"({feeder}) | script -q -e -c \"{yade_cmd}\" /dev/null"
+    proc = subprocess.run(["bash", "-c", cmd], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    text = _plain(proc.stdout + proc.stderr)
+    assert summary.exists(), f"no summary\n{text[-4000:]}"
     s = json.loads(summary.read_text())
-    assert s["rows"][-1]["step"] == 4000
-    assert "done: 4,000 steps" in proc.stdout
-    assert "could not open YADE's 3D view" not in proc.stdout + proc.stderr
+    assert s["rows"][-1]["step"] == 24000 and s["events"] >= 1
+    assert "done: 24,000 steps" in text
+    assert "could not open YADE's 3D view" not in text and "<ERROR>" not in text
+    assert shot.exists(), text[-3000:]
+    from matplotlib.image import imread
+
+    img = np.rint(255.0 * imread(shot)[:, :, :3]).astype(int)
+    # the grains fill a good part of the side view, each original in its own colour
+    counts = [_hue_pixels(img, grain_colour(o)) for o in range(3)]
+    assert all(c > 2000 for c in counts), counts

@@ -196,8 +196,11 @@ def level_set_shape(particle, *, spacing=None, margin=2.0, color=None):
     -----
     YADE's ``LevelSet.volume()``/``center()`` are not used: mass, centroid and inertia
     come from the particle's voxels (its centre comes out half a spacing off the origin,
-    by its quadrature). Cost here: about 5 ms for a 20-voxel grain (31×27×27 grid) and
-    0.15 s for a 75-voxel one (101×83×77), mostly the resampling (docs/yade.md).
+    by its quadrature); the shape asks for its volume once at creation, so that YADE
+    checks it then. Cost here (a loaded 2-core machine): about 10 ms for a 20-voxel
+    grain (33×27×27 grid), 0.1-0.2 s for a 48-voxel one and 0.4 s for a 75-voxel one
+    (105×85×77): the voxels' distance transform, the resampling and YADE's copy of the
+    grid; about 1.5 times the cost of resampling the smoothed field.
     """
     particle = _check_particle(particle)
     h = particle.voxel_size if spacing is None else float(spacing)

@@ -26,7 +26,7 @@ p = ImageParticle.from_mask(grains.angular_grain(d_vox, angularity=0.6, elongati
 res["voxel_size"] = h
 res["n_nodes"] = p.n_nodes
 
-# ---- LevelSet shape: centred, principal-aligned, our nodes, -D
+# ---- LevelSet shape: centred, principal-aligned, our nodes, minus the voxels' signed distance
 level_set_shape(p)  # warm-up (numba)
 t = time.perf_counter()
 ls = level_set_shape(p)
@@ -48,8 +48,10 @@ keep = ours > -1e29  # inside our field's box
 yd = np.array([ls.distance(Vector3(*q)) for q in pts[keep].tolist()])
 res["ls_vs_minus_D_n"] = int(keep.sum())
 res["ls_vs_minus_D_max"] = float(np.abs(yd + ours[keep]).max())
-# YADE's own volume of the resampled field vs the grid volume where our field is positive
-res["ls_volume_ratio"] = ls.volume() / (np.count_nonzero(p.field > 0.0) * h**3)
+# YADE's own mass properties of the shape: the voxels' volume, the body frame principal
+res["ls_volume_ratio"] = ls.volume() / p.volume
+res["ls_inertia_ratio"] = (np.array(list(ls.inertia())) * p.density / p.inertia).tolist()
+res["ls_spacing"] = ls.lsGrid.spacing
 p48 = ImageParticle.from_mask(grains.angular_grain(48, angularity=0.6, elongation=1.3, seed=3), 0.75e-3 / 48, density=2650.0)
 t = time.perf_counter()
 ls48 = level_set_shape(p48)
