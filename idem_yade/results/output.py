@@ -84,8 +84,12 @@ __all__ = ["Snapshot", "Recorder", "FORMAT_VERSION", "EULER_CONVENTION", "PARAM_
 
 log = logging.getLogger(__name__)
 
-#: Version of the layout of ``timeseries.h5``.
-FORMAT_VERSION = 1
+#: Version of the layout of ``timeseries.h5``. 2: the shape descriptors by the paper's
+#: definitions (``elongation`` L/S, ``roughness`` A/V in 1/m, ``aspect_ratio`` >= 1; the
+#: former L/I, area/hull area and min/max box side are ``elongation_li``,
+#: ``hull_area_ratio`` and 1 / ``aspect_ratio``), ``mass_fraction_*`` per original grain
+#: with ``mass_share_*`` beside them, and ``grains/mass_fraction``.
+FORMAT_VERSION = 2
 
 #: Euler convention of the ``series/euler`` column.
 EULER_CONVENTION = "xyz-extrinsic: R = Rz(gamma) Ry(beta) Rx(alpha); material rotation since t = 0, rad"
