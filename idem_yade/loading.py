@@ -268,6 +268,8 @@ class OedometerRun:
         """Run every stage; returns the breakage events (``sim.events``)."""
         t0 = _time.perf_counter()
         sim = self.sim
+        # one step at rest with contact details, so the first row has the pack's contacts
+        self.host.advance(1, want_details=True)
         for k, stage in enumerate(self.stages):
             self.stage = k
             self._apply(stage)

@@ -237,6 +237,7 @@ class OedometerSetup(_Common):
     label_erode: int = 0  # voxels of erosion of each label (separates touching labels)
     image_voxel_size: float = 0.0  # m, voxel size of grain_image / labels
     porosity: float = 0.42  # target porosity of the packing
+    porosity_tolerance: float = 0.01  # the packing lowers its friction until within this of the target
     box_width: float = 0.0  # m, side of the square section; 0: from the aspect ratio
     aspect: float = 1.0  # height / width of the packed sample when box_width is 0
     packing_friction: float = 0.2  # friction at the start of the packing (lowered to reach the porosity)
@@ -244,6 +245,7 @@ class OedometerSetup(_Common):
     packing_damping: float = 0.7
     growth_speed: float = 0.5  # m/s, surface growth speed of the radius expansion
     seating_stress: float = 20.0e3  # Pa, the top wall's stress at the end of the packing
+    seating_speed: float = 0.5  # m/s, the most a wall moves at while seating
     pack_file: str = ""  # .h5: load the packed sample from it if it exists, else pack and save it
     walls_mu: float | None = None  # friction on the walls (None: the grains'); 0: a lubricated ring
     loading: str = "strain"  # "strain" or "stress"
@@ -267,7 +269,7 @@ class OedometerSetup(_Common):
         if int(self.n_grains) < 1:
             raise ValueError(f"n_grains must be >= 1, got {self.n_grains!r}")
         for name in ("d50", "uniformity", "aspect", "packing_stiffness", "growth_speed", "seating_stress",
-                     "target_strain", "unload_stress", "stage_tolerance"):
+                     "target_strain", "unload_stress", "stage_tolerance", "porosity_tolerance", "seating_speed"):
             _check_positive(name, getattr(self, name))
         if self.uniformity < 1.0:
             raise ValueError(f"uniformity (d60/d10) must be >= 1, got {self.uniformity!r}")
@@ -403,7 +405,8 @@ class OedometerSetup(_Common):
             return scene
         if self.source == "image":
             scene = self._image_scene()
-            packing.settle_box(scene, seating_stress=self.seating_stress, walls_mu=self.walls_mu)
+            packing.settle_box(scene, seating_stress=self.seating_stress, seating_speed=self.seating_speed,
+                               walls_mu=self.walls_mu)
         else:
             ps, rots, metas = self.initial_grains()
             if particles is not None:
@@ -415,7 +418,9 @@ class OedometerSetup(_Common):
                 gravity=self.gravity, dt=self.dt, damping=self.damping, seed=self.orientation_seed,
                 packing_stiffness=self.packing_stiffness, packing_friction=self.packing_friction,
                 packing_damping=self.packing_damping, growth_speed=self.growth_speed,
-                seating_stress=self.seating_stress, walls_mu=self.walls_mu, metas=metas)
+                seating_stress=self.seating_stress, seating_speed=self.seating_speed, walls_mu=self.walls_mu,
+                porosity_tolerance=self.porosity_tolerance,
+                metas=metas)
         if self.pack_file:
             save_pack(self.pack_file, scene)
         return scene

@@ -298,6 +298,39 @@ def _material_params(material, *, stiffness=1.0, friction=None, walls_mu=None):
                          mu_wall=walls_mu if friction is None else mu)
 
 
+def _to_real_law(engine, v_s, *, material, gravity, dt, damping, ps, seating_stress, seating_speed, walls_mu,
+                 budget, chunk, sides):
+    """Phases 3 and 4 of :func:`pack_box` from a soft engine at rest under the seating stress.
+
+    Returns ``(box of the real engine, steps)``.
+    """
+    scene = engine.scene
+    box_ = _Box(engine)
+    # 3. unload slowly (geometrically, over 20 chunks) to the scaled loads: the soft
+    #    overlaps become those of the real contacts under the real loads
+    engine.sync()
+    for k in range(1, 21):
+        scene.gravity = np.array([0.0, 0.0, -float(gravity) * ps ** (k / 20.0)])
+        engine.sync_from_scene()
+        box_.servo(seating_stress * ps ** (k / 20.0), seating_speed, sides=sides)
+        engine.step(chunk - 1)
+        engine.step(1, want_details=True)
+        log.debug("unloading: porosity %.5f, top stress %.4g Pa, Z %.2f, max overlap %.3g",
+                  *np.array(box_.state(v_s))[[0, 2, 3, 5]])
+        engine.sync()
+    steps = 20 * chunk
+    # 4. the real law; the side walls stand still (the oedometer's ring)
+    scene.dt = float(dt)
+    scene.damping = float(damping)
+    scene.gravity = np.array([0.0, 0.0, -float(gravity)])
+    # the overlaps left are those of the real contacts under the real loads (phase 3)
+    engine = Engine(scene, params=_material_params(material, walls_mu=walls_mu), allow_overlap=True,
+                    overlap_tolerance=math.inf)
+    box_ = _Box(engine)
+    more, _ = _settle(box_, v_s, seating_stress, seating_speed, budget, chunk, sides=False)
+    return box_, steps + more
+
+
 def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81, dt=1.0e-9, damping=0.5,
              seed=0, packing_stiffness=0.01, packing_friction=None, packing_damping=0.7, growth_speed=0.5,
              seating_stress=20.0e3, seating_speed=0.5, walls_mu=None, porosity_tolerance=0.01,
@@ -462,29 +495,10 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
         more, n_now = _settle(box_, v_s, seating_stress, seating_speed, budget, chunk, sides=True)
         steps += more
         log.debug("friction %.3g: porosity %.4f after %d more steps", mu, n_now, more)
-    # 3. unload slowly (geometrically, over 20 chunks) to the scaled loads: the soft
-    #    overlaps become those of the real contacts under the real loads
-    engine.sync()
-    for k in range(1, 21):
-        scene.gravity = np.array([0.0, 0.0, -float(gravity) * ps ** (k / 20.0)])
-        engine.sync_from_scene()
-        box_.servo(seating_stress * ps ** (k / 20.0), seating_speed, sides=True)
-        engine.step(chunk - 1)
-        engine.step(1, want_details=True)
-        log.debug("unloading: porosity %.5f, top stress %.4g Pa, Z %.2f, max overlap %.3g",
-                  *np.array(box_.state(v_s))[[0, 2, 3, 5]])
-        engine.sync()
-    steps += 20 * chunk
-    # 4. the real law; the side walls stand still (the oedometer's ring)
-    engine.sync()
-    scene.dt = float(dt)
-    scene.damping = float(damping)
-    scene.gravity = np.array([0.0, 0.0, -float(gravity)])
-    # the overlaps left are those of the real contacts under the real loads (phase 3)
-    engine = Engine(scene, params=_material_params(material, walls_mu=walls_mu), allow_overlap=True,
-                    overlap_tolerance=math.inf)
-    box_ = _Box(engine)
-    more, _ = _settle(box_, v_s, seating_stress, seating_speed, budget, chunk, sides=False)
+    # 3.-4. unload to the scaled loads, then the real law
+    box_, more = _to_real_law(engine, v_s, material=material, gravity=gravity, dt=dt, damping=damping, ps=ps,
+                              seating_stress=seating_stress, seating_speed=seating_speed, walls_mu=walls_mu,
+                              budget=budget, chunk=chunk, sides=True)
     steps += more
     report = _report(box_, "radius_expansion", porosity, v_s, s0, steps, seating_stress, t_start, friction=mu)
     if abs(report.porosity - porosity) > porosity_tolerance:
@@ -494,21 +508,39 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
     return scene, report
 
 
-def settle_box(scene, *, seating_stress=20.0e3, seating_speed=0.5, settle_steps=200_000, walls_mu=None):
-    """Seat the top wall of a scene of grains in place (a labelled image) and let them settle.
+def settle_box(scene, *, seating_stress=20.0e3, seating_speed=0.5, packing_stiffness=0.01, packing_damping=0.7,
+               max_steps=400_000, walls_mu=None):
+    """Seat the top wall on grains given in their places (a labelled image) and let them settle.
 
     The scene must have its top and bottom walls named and four side walls normal to x
     and y, its grains inside the box and without overlaps (checked: ValueError naming
-    the pairs). The top wall is servo-controlled to ``seating_stress`` (Pa), at most at
-    ``seating_speed`` (m/s), until it holds it and the pack is still; the side walls stand
-    still. Velocities are then zeroed. Returns the :class:`PackingReport`.
+    the pairs). As phases 2–4 of :func:`pack_box`, with the side walls standing still
+    throughout: with the softer contact (``packing_stiffness``; a larger time step) the
+    top wall is servo-controlled to ``seating_stress`` (Pa), at most at ``seating_speed``
+    (m/s), until the pack is at rest under it; the loads are then lowered to the scaled
+    ones and the real contact law takes over. The scene's time step, damping and gravity
+    are those of the run that follows. Velocities are zeroed at the end. Returns the
+    :class:`PackingReport`.
     """
+    from ..mechanics.contact import critical_timestep
+
     t_start = _time.perf_counter()
+    material = scene.material
+    dt, damping, gravity = float(scene.dt), float(scene.damping), -float(scene.gravity[2])
+    ps = float(packing_stiffness)
     v_s = float(sum(b.particle.volume for b in scene.bodies.values()))
-    engine = Engine(scene, params=_material_params(scene.material, walls_mu=walls_mu))  # refuses overlaps
-    box_ = _Box(engine)
-    steps, _ = _settle(box_, v_s, seating_stress, seating_speed, settle_steps, 500, sides=False)
-    return _report(box_, "settling", None, v_s, 1.0, steps, seating_stress, t_start, friction=scene.material.mu)
+    Engine(scene, params=_material_params(material, walls_mu=walls_mu))  # refuses overlapping grains
+    soft = _material_params(material, stiffness=ps)
+    scene.dt = min(critical_timestep([b.particle for b in scene.bodies.values()], soft.kn, soft.ks), 50.0 * dt)
+    scene.damping = float(packing_damping)
+    engine = Engine(scene, params=soft)
+    chunk = 500
+    budget = max(10 * chunk, max_steps // 4)
+    steps, _ = _settle(_Box(engine), v_s, seating_stress, seating_speed, budget, chunk, sides=False)
+    box_, more = _to_real_law(engine, v_s, material=material, gravity=gravity, dt=dt, damping=damping, ps=ps,
+                              seating_stress=seating_stress, seating_speed=seating_speed, walls_mu=walls_mu,
+                              budget=budget, chunk=chunk, sides=False)
+    return _report(box_, "settling", None, v_s, 1.0, steps + more, seating_stress, t_start, friction=material.mu)
 
 
 def _report(box_, method, target, v_s, s0, steps, seating_stress, t_start, *, friction):

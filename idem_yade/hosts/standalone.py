@@ -74,6 +74,7 @@ class StandaloneHost(HostBase):
         return {int(i): float(w) for i, w in zip(self.engine.wall_ids, self.engine.wall_work)}
 
     def wall_state(self):
+        """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force received (W, 3))`` now, in id order."""
         walls = [self.scene.walls[i] for i in sorted(self.scene.walls)]
         res = self.engine.last_contacts
         force = np.zeros((len(walls), 3))
@@ -82,10 +83,13 @@ class StandaloneHost(HostBase):
             for k, w in enumerate(walls):
                 if w.id in index:
                     force[k] = res.wall_force[index[w.id]]
-        return (
-            [w.id for w in walls],
-            np.array([w.point for w in walls]).reshape(-1, 3),
-            np.array([w.normal for w in walls]).reshape(-1, 3),
-            np.array([w.velocity for w in walls]).reshape(-1, 3),
-            force,
-        )
+        point = np.array([w.point for w in walls]).reshape(-1, 3)
+        velocity = np.array([w.velocity for w in walls]).reshape(-1, 3)
+        e = self.engine
+        if e._version == self.scene.version:  # the engine's live walls (the scene's are synced now and then)
+            rows = {int(w): k for k, w in enumerate(e.wall_ids)}
+            for k, w in enumerate(walls):
+                if w.id in rows:
+                    point[k] = e.wall_pos[rows[w.id]]
+                    velocity[k] = e.wall_vel[rows[w.id]]
+        return [w.id for w in walls], point, np.array([w.normal for w in walls]).reshape(-1, 3), velocity, force

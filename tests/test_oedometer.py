@@ -1,0 +1,368 @@
+"""The oedometer: gradings, labelled images, packing without overlaps, loading stages, outputs (issue 15).
+
+Short versions: 27 grains of about 10 voxels from a grading, 8 grains of a generated
+labelled image; each packed (or settled) once per module and compressed a little with
+breakage. Tolerances are stated where they are used.
+"""
+
+from __future__ import annotations
+
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+from idem_yade.experiments import OedometerSetup, Stage, setup_from_dict
+from idem_yade.experiments.oedometer import grading_sizes, load_pack, save_pack, synthetic_labels
+from idem_yade.experiments.packing import scaled_particle, settle_box
+from idem_yade.hosts.standalone import StandaloneHost
+from idem_yade.mechanics import Engine, Scene, WallServo, coordination_number
+from idem_yade.particles import grains
+from idem_yade.particles.labels import label_masks, load_labels, particles_from_labels, save_labels
+from idem_yade.particles.particle import ImageParticle
+from idem_yade.results import pack as rp
+from idem_yade.results.analysis import load_grains
+from idem_yade.simulation import run_oedometer
+
+#: the short graded pack: 27 grains of ~10 voxels (~90 surface nodes), a weak material so
+#: that grains break within a fraction of a percent of strain
+GRADED = dict(n_grains=27, grain_voxels=10, uniformity=1.15, porosity=0.45, packing_friction=0.3,
+              porosity_tolerance=0.05, strength=20e6, target_strain=0.004, top_velocity=2.0, output_every=250,
+              check_every=250, vtk_every=100000, min_fragment_voxels=8)
+
+
+@pytest.fixture(scope="module")
+def graded_pack(tmp_path_factory):
+    setup = OedometerSetup(**GRADED)
+    path = tmp_path_factory.mktemp("pack") / "pack.h5"
+    scene = setup.build()
+    save_pack(path, scene)
+    return setup, scene, path
+
+
+@pytest.fixture(scope="module")
+def graded_run(graded_pack, tmp_path_factory):
+    setup, _, path = graded_pack
+    out = tmp_path_factory.mktemp("oedo") / "run"
+    run = run_oedometer(setup, out, scene=load_pack(path, setup), progress=False)
+    return setup, run, out
+
+
+# ---------------------------------------------------------------------------------------
+# gradings and measures
+# ---------------------------------------------------------------------------------------
+
+def test_grading_sizes_follow_the_target_by_mass():
+    # a log-normal grading by mass: its d50 and C_u come back within 3 % and 5 % from 400 grains
+    d = grading_sizes(400, d50=0.75e-3, uniformity=1.6)
+    m = d**3
+    assert rp.percentile_size(d, m, 0.5) == pytest.approx(0.75e-3, rel=0.03)
+    cu = rp.percentile_size(d, m, 0.6) / rp.percentile_size(d, m, 0.1)
+    assert cu == pytest.approx(1.6, rel=0.05)
+    # a sieve analysis: the passing percentages are read back at the sieves within 3 points
+    sizes, passing = (0.4e-3, 0.6e-3, 0.85e-3, 1.2e-3), (0.0, 30.0, 80.0, 100.0)
+    d = grading_sizes(400, sieve_sizes=sizes, sieve_passing=passing)
+    f = rp.grading_curve(d, d**3, np.array(sizes[1:3]))
+    assert f * 100 == pytest.approx(passing[1:3], abs=3.0)
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(d50=0.75e-3, uniformity=0.9), "uniformity"),
+    (dict(sieve_sizes=(1e-3, 0.5e-3), sieve_passing=(0, 100)), "increasing"),
+    (dict(sieve_sizes=(0.5e-3, 1e-3), sieve_passing=(0, 90)), "rise"),
+])
+def test_bad_gradings_are_named(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        grading_sizes(10, **kw)
+
+
+def test_relative_breakage_is_zero_initially_and_one_at_the_fractal_grading():
+    sizes = np.exp(np.linspace(np.log(0.05e-3), np.log(1e-3), 200))
+    f0 = (sizes >= 0.75e-3).astype(float)  # one size, 0.75 mm
+    fu = rp.fractal_grading(sizes, 1e-3, 0.05e-3, dimension=2.5)
+    assert rp.relative_breakage(f0, f0, sizes) == 0.0
+    assert rp.relative_breakage(fu, f0, sizes) == pytest.approx(1.0, abs=1e-12)
+    half = 0.5 * (fu + f0)
+    assert rp.relative_breakage(half, f0, sizes) == pytest.approx(0.5, abs=1e-12)
+
+
+def test_void_ratio_inertial_number_and_coordination_helpers():
+    assert rp.void_ratio(0.6, 1.0, 1.0) == pytest.approx(0.4 / 0.6)
+    assert rp.porosity(0.6, 2.0, 0.5) == pytest.approx(0.4)
+    # I = ε̇ d sqrt(ρ/σ): 100 /s, 1 mm, 2650 kg/m³, 1 MPa
+    assert rp.inertial_number(100.0, 1e-3, 2650.0, 1e6) == pytest.approx(0.1 * math.sqrt(2650e-6))
+    # walls are left out; a pair listed in both orders counts once; rattlers out of the mechanical one
+    pairs = [[0, 1], [1, 0], [1, 2], [0, 2], [2, 3], [0, 99]]
+    wall = [False, False, False, False, False, True]
+    assert coordination_number(pairs, wall, 5) == pytest.approx(2 * 4 / 5)
+    assert coordination_number(pairs, wall, 5, mechanical=True) == pytest.approx((2 * 4 - 1) / (5 - 1 - 1))
+
+
+# ---------------------------------------------------------------------------------------
+# labelled images
+# ---------------------------------------------------------------------------------------
+
+def test_labelled_image_round_trip_and_each_grain_in_its_imaged_place(tmp_path):
+    lab = synthetic_labels(2, grain_voxels=10, seed=3)
+    assert set(np.unique(lab).tolist()) == set(range(9))
+    for suffix in (".npy", ".tif", ".h5"):
+        path = save_labels(tmp_path / f"lab{suffix}", lab)
+        assert np.array_equal(load_labels(path), lab)
+    h = 50e-6
+    placed = particles_from_labels(lab, h, density=2650.0)
+    assert [g.label for g in placed] == list(range(1, 9))
+    for g in placed:
+        # every voxel of the particle, placed at pos with its rotation, is where the image has it
+        world = g.pos + g.particle.voxel_centres("body") @ g.rotation.T
+        imaged = h * np.argwhere(lab == g.label)
+        assert world.shape == imaged.shape
+        assert np.abs(np.sort(world, axis=0) - np.sort(imaged, axis=0)).max() < 1e-9 * h
+        assert g.particle.mass == pytest.approx(2650.0 * h**3 * np.count_nonzero(lab == g.label), rel=1e-12)
+
+
+def test_labelled_images_are_checked():
+    with pytest.raises(ValueError, match="binary image"):
+        label_masks(np.ones((4, 4, 4), dtype=bool))
+    with pytest.raises(ValueError, match="negative"):
+        label_masks(-np.ones((4, 4, 4), dtype=np.int32))
+    with pytest.raises(ValueError, match="no grain"):
+        label_masks(np.zeros((4, 4, 4), dtype=np.int32))
+    two = np.zeros((10, 10, 10), dtype=np.int32)
+    two[1:3, 1:3, 1:3] = 1
+    two[6:8, 6:8, 6:8] = 1  # one label, two pieces
+    with pytest.raises(ValueError, match="label 1 has 2 separate"):
+        label_masks(two)
+    assert label_masks(two, largest_component=True)[0].n_voxels == 8
+
+
+def test_a_pack_from_a_labelled_image_settles_without_overlap_and_compresses(tmp_path):
+    lab = synthetic_labels(2, grain_voxels=12, gap_voxels=1, seed=1)
+    path = save_labels(tmp_path / "labels.tif", lab)
+    setup = OedometerSetup(source="image", labels=str(path), image_voxel_size=0.75e-3 / 12, seating_speed=2.0,
+                           target_strain=0.01, top_velocity=2.0, output_every=500, check_every=500,
+                           vtk_every=100000, breakage=False)
+    scene = setup.build()
+    rep = scene.info["packing"]
+    assert rep.method == "settling" and rep.n_grains == 8
+    assert rep.top_stress == pytest.approx(setup.seating_stress, rel=0.05)
+    assert rep.max_overlap < 0.01 * setup.image_voxel_size  # at rest under 20 kPa: far below a voxel
+    # the grains keep their labels
+    labels = sorted(b.meta["label"] for b in scene.bodies.values())
+    assert labels == list(range(1, 9))
+    Engine(scene)  # a fresh engine start finds no overlap above its tolerance
+    run = run_oedometer(setup, tmp_path / "run", scene=scene, progress=False)
+    last = run.rows[-1]
+    assert last["axial_strain"] == pytest.approx(0.01, abs=1e-4)
+    assert last["sigma_v"] > 10 * setup.seating_stress  # the column is loaded
+    assert last["void_ratio"] < run.rows[0]["void_ratio"]
+
+
+def test_overlapping_grains_in_place_are_refused():
+    p = ImageParticle.from_mask(grains.sphere(10), 50e-6, density=2650.0)
+    scene = Scene()
+    scene.add_body(p, (0.3e-3, 0.3e-3, 0.3e-3))
+    scene.add_body(p, (0.5e-3, 0.3e-3, 0.3e-3))  # 0.2 mm apart, 0.5 mm across
+    from idem_yade.experiments.packing import _box_walls
+
+    _box_walls(scene, 1e-3, 0.6e-3, 0.6e-3)
+    with pytest.raises(ValueError, match="initial overlaps"):
+        settle_box(scene)
+
+
+# ---------------------------------------------------------------------------------------
+# packing from a grading
+# ---------------------------------------------------------------------------------------
+
+def test_scaled_particle_is_the_image_on_larger_voxels():
+    p = ImageParticle.from_mask(grains.angular_grain(12, seed=2), 60e-6, density=2650.0)
+    q = scaled_particle(p, 1.5)
+    r = ImageParticle.from_mask(grains.angular_grain(12, seed=2), 90e-6, density=2650.0)
+    # the same image built on 1.5× larger voxels: the same volume, mass, inertia, field
+    for name in ("volume", "mass", "bounding_radius", "equivalent_diameter"):
+        assert getattr(q, name) == pytest.approx(getattr(r, name), rel=1e-12)
+    for name in ("field", "inertia", "centroid", "field_origin"):
+        assert np.allclose(getattr(q, name), getattr(r, name), rtol=1e-12, atol=1e-18)
+    # the nodes are the original's scaled (the rebuilt grain thins its own vertices: the
+    # same ones up to round-off at the thinning cells' faces)
+    assert np.array_equal(q.nodes, 1.5 * p.nodes)
+    assert abs(r.n_nodes - q.n_nodes) <= 0.05 * q.n_nodes
+
+
+def test_a_graded_pack_has_no_overlaps_and_reports_its_porosity(graded_pack):
+    setup, scene, _ = graded_pack
+    rep = scene.info["packing"]
+    assert rep.method == "radius_expansion" and rep.n_grains == 27
+    assert 0.0 < rep.initial_scale < 1.0  # it started from a loose lattice of shrunk grains
+    # the porosity reported is that of the box: 1 - V_s / (A H), from the walls themselves
+    top, bottom = scene.top_wall, scene.bottom_wall
+    h = scene.walls[top].point[2] - scene.walls[bottom].point[2]
+    xs = sorted(w.point[0] for w in scene.walls.values() if abs(w.normal[0]) > 0.5)
+    ys = sorted(w.point[1] for w in scene.walls.values() if abs(w.normal[1]) > 0.5)
+    v_s = sum(b.particle.volume for b in scene.bodies.values())
+    assert rep.porosity == pytest.approx(1.0 - v_s / ((xs[1] - xs[0]) * (ys[1] - ys[0]) * h), rel=1e-9)
+    assert abs(rep.porosity - setup.porosity) <= setup.porosity_tolerance
+    assert rep.coordination_number > 0.0 and rep.mechanical_coordination_number >= rep.coordination_number
+    assert rep.top_stress == pytest.approx(setup.seating_stress, rel=0.05)
+    assert rep.max_overlap < 0.01 * setup.voxel_size
+    # at rest, and a fresh engine start (tolerance 1 % of a voxel) finds no overlap
+    assert all(np.all(b.vel == 0.0) for b in scene.bodies.values())
+    Engine(scene)
+    # every grain is inside the box
+    for b in scene.bodies.values():
+        nodes = b.nodes_world()
+        for w in scene.walls.values():
+            assert np.min((nodes - w.point) @ w.normal) > -0.01 * setup.voxel_size
+
+
+def test_pack_file_round_trip(graded_pack):
+    setup, scene, path = graded_pack
+    again = load_pack(path, setup)
+    assert sorted(again.bodies) == sorted(scene.bodies) and sorted(again.walls) == sorted(scene.walls)
+    assert (again.top_wall, again.bottom_wall) == (scene.top_wall, scene.bottom_wall)
+    for i, b in scene.bodies.items():
+        c = again.bodies[i]
+        assert c.particle.mass == b.particle.mass
+        assert np.array_equal(c.particle.nodes, b.particle.nodes)
+        assert np.array_equal(c.pos, b.pos)
+        assert np.abs(c.quat - b.quat).max() < 1e-15  # a body normalises its quaternion again
+        assert c.meta == b.meta
+    assert again.info["packing"] == scene.info["packing"]
+
+
+# ---------------------------------------------------------------------------------------
+# loading
+# ---------------------------------------------------------------------------------------
+
+def test_compression_to_the_target_strain_with_breakage(graded_run):
+    setup, run, out = graded_run
+    rows = run.rows
+    strain = np.array([r["axial_strain"] for r in rows])
+    # strain control: the top wall at top_velocity reaches the target strain exactly (one step)
+    assert strain[-1] == pytest.approx(setup.target_strain, abs=setup.top_velocity * setup.dt / rows[0]["height"])
+    speed = np.array([r["top_velocity"] for r in rows[1:]])
+    assert np.allclose(speed, setup.top_velocity, rtol=1e-12)
+    e = np.array([r["void_ratio"] for r in rows])
+    assert np.all(np.diff(e) < 0.0)  # the sample only gets denser
+    assert run.sim.events, "no grain broke: the test's strength is too high for its strain"
+    br = np.array([r["relative_breakage"] for r in rows])
+    first = min(ev.step for ev in run.sim.events)
+    steps = np.array([r["step"] for r in rows])
+    assert np.all(br[steps <= first] == 0.0)  # B_r is zero until the first breakage
+    assert br[-1] > 0.0  # and rises once grains break
+    assert np.all(np.diff(br) >= -1e-12)  # it never falls (no grain heals)
+    i_n = np.array([r["inertial_number"] for r in rows[1:]])
+    assert np.all(np.isfinite(i_n) & (i_n > 0.0))
+    kw = np.array([r["kinetic_to_work"] for r in rows[2:]])
+    assert np.all((kw >= 0.0) & (kw < 1.0))  # the walls did more work than the grains carry as motion
+
+
+def test_grains_and_fines_are_the_initial_mass_exactly(graded_run):
+    setup, run, out = graded_run
+    g = load_grains(out)
+    with h5py.File(out / "timeseries.h5", "r") as f:
+        oe = {k: f["oedometer"][k][()] for k in ("step", "mass_fines", "mass_initial", "mass_grains")}
+    m0 = oe["mass_initial"][0]
+    for k, step in enumerate(oe["step"]):
+        grains_mass = g["mass"][g["step"] == step].sum()
+        assert grains_mass + oe["mass_fines"][k] == pytest.approx(m0, rel=1e-12, abs=0.0)
+        assert oe["mass_grains"][k] == pytest.approx(grains_mass, rel=1e-12)
+
+
+def test_the_oedometer_table_is_in_the_time_series(graded_run):
+    from idem_yade.loading import GRADING_SIZES, OEDOMETER_COLUMNS
+
+    setup, run, out = graded_run
+    with h5py.File(out / "timeseries.h5", "r") as f:
+        assert set(f["oedometer"]) == set(OEDOMETER_COLUMNS)
+        assert np.array_equal(f["oedometer"]["step"][()], f["series"]["step"][()])
+        assert f["oedometer"]["grading"].shape == (f["series"]["step"].shape[0], GRADING_SIZES)
+        assert f.attrs["oedometer_grading_sizes"].shape == (GRADING_SIZES,)
+
+
+def test_stress_control_servo_holds_each_stage_then_unloads(graded_pack, tmp_path):
+    setup, _, path = graded_pack
+    s = OedometerSetup(**dict(GRADED, loading="stress", stress_stages=(0.2e6, 0.6e6, 0.3e6), breakage=False,
+                              stage_steps=6000, top_velocity=1.0))
+    run = run_oedometer(s, tmp_path / "stress", scene=load_pack(path, s), progress=False)
+    assert len(run.stage_ends) == 3
+    for stage, end in zip(s.stages(), run.stage_ends):
+        # each stage ends on its target within its tolerance (or its step budget, which would fail this)
+        assert run.rows[end]["sigma_v"] == pytest.approx(stage.stress, rel=2 * stage.tolerance)
+    strain = [run.rows[end]["axial_strain"] for end in run.stage_ends]
+    assert strain[1] > strain[0] > 0.0  # loading compresses
+    assert strain[2] < strain[1]  # unloading swells back (elastically)
+    assert s.stages()[2].label.startswith("unloading")
+
+
+def test_servo_wall_reaches_its_target_force_on_one_grain():
+    # a sphere between two plates; the top plate servo-controlled to 0.5 N: the force settles
+    # on 0.5 N within 1 %, and the grain's weight is negligible beside it
+    p = ImageParticle.from_mask(grains.sphere(16), 0.75e-3 / 16, density=2650.0)
+    scene = Scene(gravity=(0.0, 0.0, -9.81), damping=0.5)
+    z0 = -p.nodes[:, 2].min() + 1e-8  # resting on the base
+    scene.add_body(p, (0.0, 0.0, z0))
+    scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
+    top = scene.add_wall((0.0, 0.0, z0 + p.nodes[:, 2].max() + 4e-6), (0.0, 0.0, -1.0), role="top").id
+    engine = Engine(scene)
+    servo = engine.set_wall_target(top, 0.5, max_speed=0.5)
+    assert isinstance(servo, WallServo) and engine.wall_target(top) is servo
+    engine.step(30000)
+    f = -engine.wall_force[engine._wall_row(top)] @ scene.walls[top].normal
+    assert f == pytest.approx(0.5, rel=0.01)
+    assert engine.wall_work[engine._wall_row(top)] > 0.0
+    engine.set_wall_velocity(top, (0.0, 0.0, 0.0))  # ends the servo
+    assert engine.wall_target(top) is None
+
+
+def test_the_loading_wall_is_named_not_guessed():
+    p = ImageParticle.from_mask(grains.sphere(10), 50e-6, density=2650.0)
+    scene = Scene()
+    scene.add_body(p, (0.0, 0.0, 0.3e-3))
+    w0 = scene.add_wall((0.0, 0.0, 0.6e-3), (0.0, 0.0, -1.0), role="top")  # the top wall first
+    w1 = scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
+    host = StandaloneHost(scene)
+    assert (host.top_wall, host.bottom_wall) == (w0.id, w1.id)
+    # a scene that names none keeps the old rule (second and first wall in id order)
+    legacy = Scene()
+    legacy.add_body(p, (0.0, 0.0, 0.3e-3))
+    a = legacy.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    b = legacy.add_wall((0.0, 0.0, 0.6e-3), (0.0, 0.0, -1.0))
+    host = StandaloneHost(legacy)
+    assert (host.top_wall, host.bottom_wall) == (b.id, a.id)
+    with pytest.raises(ValueError, match="role"):
+        legacy.add_wall((0, 0, 1e-3), (0, 0, -1), role="lid")
+
+
+# ---------------------------------------------------------------------------------------
+# parameters
+# ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("params, msg", [
+    ({"source": "ct"}, "source"),
+    ({"porosity": "1.2"}, "porosity"),
+    ({"source": "image"}, "labels"),
+    ({"source": "image", "labels": "x.tif"}, "image_voxel_size"),
+    ({"loading": "stress", "stress_stages": "0 1e6"}, "stress_stages"),
+    ({"grain_voxels": "6"}, "grain_voxels"),
+    ({"uniformity": "3", "grain_voxels": "10"}, None),
+])
+def test_oedometer_parameters_are_checked(params, msg):
+    if msg is None:  # a grading too wide for the resolution is refused when the grains are made
+        s = setup_from_dict("oedometer", params)
+        with pytest.raises(ValueError, match="voxels across"):
+            s.initial_grains()
+        return
+    with pytest.raises(ValueError, match=msg):
+        setup_from_dict("oedometer", params)
+
+
+def test_stages_of_each_loading():
+    s = OedometerSetup(unload=True)
+    comp, unl = s.stages()
+    assert comp.kind == "strain" and comp.velocity == s.top_velocity and comp.until_strain == s.target_strain
+    assert unl.velocity == -s.top_velocity and unl.until_stress == s.unload_stress
+    s = OedometerSetup(loading="stress", stress_stages=(1e6, 4e6, 2e6))
+    assert [st.label for st in s.stages()] == ["loading 1 MPa", "loading 4 MPa", "unloading 2 MPa"]
+    with pytest.raises(ValueError, match="until_strain"):
+        Stage("strain", velocity=1.0)
