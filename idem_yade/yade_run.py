@@ -291,6 +291,10 @@ def run_script(experiment, argv=()):
         from .results.output import Recorder
 
         p = _sim.run_params(setup, "yade")
+        if setup.name == "oedometer":
+            from .loading import oedometer_params
+
+            p = oedometer_params(setup, scene, p)
         recorder = Recorder(opt["out"], params=p, overwrite=opt["overwrite"], h5_every=setup.output_every,
                             vtk_every=setup.vtk_every)
 
@@ -301,10 +305,23 @@ def run_script(experiment, argv=()):
                           output_every=setup.output_every, recorder=recorder,
                           progress=progress, progress_seconds=opt["progress_seconds"])
 
+    programme = None
+    if setup.name == "oedometer":
+        # the oedometer's stages over the same Algorithm-1 loop (idem_yade.loading)
+        from .loading import OedometerRun
+
+        rep = scene.info.get("packing")
+        if rep is not None:
+            print(f"[idem_yade] packing: {rep.summary()}", flush=True)
+        programme = OedometerRun(sim, setup, max_steps=opt["max_steps"] if opt["max_steps"] > 0 else None)
+
     def finish():
         t1 = time.perf_counter()
         try:
-            sim.run()
+            if programme is not None:
+                programme.run()
+            else:
+                sim.run()
         finally:
             if recorder is not None:
                 recorder.close()

@@ -12,7 +12,12 @@ Contract: pure functions over numpy arrays in SI units; nothing here runs a simu
   dimension ``D`` (≈ 2.5 for crushed sands: Turcotte 1986; Einav 2007);
 - :func:`relative_breakage`: Einav's (2007) ``B_r`` — the area between the current and
   the initial grading over the area between the ultimate and the initial one, both on a
-  logarithmic size axis — 0 for the initial grading, 1 for the ultimate.
+  logarithmic size axis — 0 for the initial grading, 1 for the ultimate;
+- :func:`bilinear_yield`: the yield stress of a compression curve, where the two straight
+  lines that fit it best in the e–log σ plane meet (an objective stand-in for
+  Casagrande's construction);
+- :func:`load_oedometer`: the ``oedometer`` table of a run (see
+  :data:`idem_yade.loading.OEDOMETER_COLUMNS`).
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ __all__ = [
     "fractal_grading",
     "relative_breakage",
     "percentile_size",
+    "bilinear_yield",
+    "load_oedometer",
 ]
 
 
@@ -202,3 +209,66 @@ def relative_breakage(current, initial, sizes, *, d_max=None, d_min=None, dimens
     if not potential > 0.0:
         raise ValueError("the initial grading is not coarser than the ultimate one over these sizes: B_r is undefined")
     return float(np.trapz(f - f0, x) / potential)
+
+
+def bilinear_yield(stress, void_ratio, *, min_points=3):
+    """Yield stress of a compression curve: the corner of the best two-line fit of ``e`` against ``log σ``.
+
+    Every split of the points (sorted by stress, at least ``min_points`` on each side) is
+    fitted by two least-squares lines in ``(ln σ, e)``; the split of smallest total squared
+    error wins and the yield stress is where its two lines cross (clipped to the points'
+    range).
+
+    Parameters
+    ----------
+    stress : (K,) float
+        Vertical stresses, Pa (points with ``σ <= 0`` are left out).
+    void_ratio : (K,) float
+
+    Returns
+    -------
+    (float, float, float)
+        ``(σ_y Pa, slope before, slope after)`` — the slopes are ``de / d ln σ`` (the
+        compression index is ``-slope ln 10``); NaNs when there are too few points.
+    """
+    s = np.asarray(stress, dtype=np.float64).reshape(-1)
+    e = np.asarray(void_ratio, dtype=np.float64).reshape(-1)
+    keep = (s > 0.0) & np.isfinite(s) & np.isfinite(e)
+    x, y = np.log(s[keep]), e[keep]
+    order = np.argsort(x, kind="stable")
+    x, y = x[order], y[order]
+    k = int(min_points)
+    if x.size < 2 * k:
+        return math.nan, math.nan, math.nan
+    best = None
+    for i in range(k, x.size - k + 1):
+        fits = [np.polyfit(x[:i], y[:i], 1), np.polyfit(x[i:], y[i:], 1)]
+        err = sum(float(np.sum((np.polyval(f, xx) - yy) ** 2)) for f, xx, yy in ((fits[0], x[:i], y[:i]),
+                                                                              (fits[1], x[i:], y[i:])))
+        if best is None or err < best[0]:
+            best = (err, fits)
+    (a1, b1), (a2, b2) = best[1]
+    xc = (b2 - b1) / (a1 - a2) if a1 != a2 else x[x.size // 2]
+    xc = float(np.clip(xc, x[0], x[-1]))
+    return math.exp(xc), float(a1), float(a2)
+
+
+def load_oedometer(out_dir):
+    """The ``oedometer`` table of a run as a dict of arrays, with its attributes.
+
+    Returns ``(table, attrs)``: ``table`` maps the columns of
+    :data:`idem_yade.loading.OEDOMETER_COLUMNS` to arrays (one row per series row);
+    ``attrs`` holds ``grading_sizes`` (m), ``area`` (m²), ``initial_height`` (m),
+    ``solid_volume`` (m³), ``stage_ends`` (row indices) and ``stage_labels``.
+    Raises KeyError when the run has no ``oedometer`` table.
+    """
+    from .analysis import _open, _read_table
+
+    with _open(out_dir) as f:
+        if "oedometer" not in f:
+            raise KeyError(f"{out_dir} has no oedometer table (is it an oedometer run?)")
+        table = _read_table(f["oedometer"])
+        attrs = {k[len("oedometer_"):]: f.attrs[k] for k in f.attrs if k.startswith("oedometer_")}
+    if "stage_labels" in attrs:
+        attrs["stage_labels"] = [str(v) for v in attrs["stage_labels"]]
+    return table, attrs

@@ -506,6 +506,12 @@ def plot_all(out_dir, *, renderings=True):
     for name, fn in _FIGURES:
         written.append(fn(run, plots / name))
         log.info("wrote %s", plots / name)
+    from . import pack_plots
+
+    try:  # an oedometer run: its own figures (compression curve, gradings, B_r, the pack's state)
+        written.extend(pack_plots.plot_oedometer(out_dir))
+    except KeyError:
+        pass
     if renderings:
         from . import render
 
