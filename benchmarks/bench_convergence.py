@@ -1,0 +1,230 @@
+"""Convergence of the physics as the image is refined: crushing one angular grain, and the contact law against the node spacing.
+
+Run with Debian's interpreter from the repository root::
+
+    /usr/bin/python3 benchmarks/bench_convergence.py [--quick]
+
+Tables (one function each; later sections add their own function and a line in ``main``):
+
+1. :func:`crushing_table` — one angular grain of 0.75 mm (volume-equivalent), lying on
+   its flat side between two plates, the top plate moving down at 2 m/s (the paper's
+   loading), σ_B = 45 MPa, with breakage: the top-plate force at the first fracture, and
+   the plate travel at the first fracture, at 24, 32, 48 and 64 voxels across. The travel
+   is given from the start and *beyond contact* (minus the two quarter-voxel gaps the
+   set-up leaves between the grain and the plates, which shrink with the voxel).
+   Target (issue 11): both within 10 % of the 64-voxel value from 32 voxels up.
+2. :func:`stiffness_table` — the secant stiffness ``50 N / δ`` of the grain pressed on a
+   plane wall, and against a copy of itself, at node spacings of 1, 2 and 4 voxels (48
+   voxels across), δ the approach from the first touch of the full-resolution surfaces.
+   Target: the same at every spacing.
+
+``--quick`` runs a short version (24 and 32 voxels; the spacings at 32 voxels): about a
+minute alone. The full run takes a few minutes. The script uses only what every version
+of the package since the layout has (setups, the standalone host, the contact model), so
+that it can be run on an older checkout to give the "before" table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from idem_yade import simulation as sim  # noqa: E402
+from idem_yade.experiments.setups import SingleSphereSetup  # noqa: E402
+from idem_yade.hosts.standalone import StandaloneHost  # noqa: E402
+from idem_yade.mechanics.contact import ContactModel, ContactParams  # noqa: E402
+from idem_yade.particles import grains  # noqa: E402
+from idem_yade.particles.particle import ImageParticle  # noqa: E402
+
+DIAMETER = 0.75e-3  # m, volume-equivalent
+GRAIN = dict(angularity=0.6, elongation=1.25, seed=1000)  # the first grain of ThreeParticleSetup
+STRENGTH = 45e6  # Pa, the validation strength
+
+
+def angular_particle(voxels, node_spacing_vox=None):
+    """The benchmark's angular grain at ``voxels`` across (same shape at every resolution)."""
+    h = DIAMETER / voxels
+    mask = grains.angular_grain(voxels, **GRAIN)
+    spacing = None if node_spacing_vox is None else node_spacing_vox * h
+    return ImageParticle.from_mask(mask, h, density=2650.0, node_spacing=spacing)
+
+
+# ---------------------------------------------------------------------------------------
+# 1. crushing between plates
+# ---------------------------------------------------------------------------------------
+
+
+def first_fracture(voxels, *, max_travel=60e-6):
+    """Crush the grain between plates until it first breaks.
+
+    Returns a dict: ``voxels``, ``force`` (N, top plate at the check that broke it),
+    ``travel`` (m, top plate since the start), ``beyond`` (m, travel minus the two
+    initial gaps), ``fragments``, ``steps``, ``seconds``; ``force`` is NaN if it did not
+    break within ``max_travel``.
+    """
+    t0 = time.perf_counter()
+    setup = SingleSphereSetup(grain_voxels=voxels, strength=STRENGTH)
+    particle = angular_particle(voxels)
+    scene = setup.build(particles=[particle])
+    host = StandaloneHost(scene)
+    gaps = 2 * 0.25 * particle.voxel_size  # SingleSphereSetup leaves a quarter voxel at each plate
+    run = sim.Simulation(host, 10**9, config=sim.breakage_config(setup), check_every=setup.check_every,
+                         output_every=10**9)
+    ids, pos, *_ = host.wall_state()
+    top = list(ids).index(host.top_wall)
+    z0 = pos[top, 2]
+    out = dict(voxels=voxels, force=math.nan, travel=math.nan, beyond=math.nan, fragments=0)
+    while True:
+        host.advance(setup.check_every, want_details=True)
+        ids, pos, normal, vel, force = host.wall_state()
+        travel = z0 - pos[top, 2]
+        f_top = float(-force[top] @ normal[top])
+        events = run.check_breakage()
+        if events:
+            out.update(force=f_top, travel=travel, beyond=travel - gaps, fragments=len(events[0].fragments))
+            break
+        if travel > max_travel:
+            break
+    out.update(steps=host.step, seconds=time.perf_counter() - t0)
+    return out
+
+
+def crushing_table(voxel_list=(24, 32, 48, 64)):
+    """Rows of :func:`first_fracture` at each resolution, plus the ratios to the finest."""
+    rows = [first_fracture(n) for n in voxel_list]
+    ref = rows[-1]
+    for r in rows:
+        r["force_ratio"] = r["force"] / ref["force"]
+        r["beyond_ratio"] = r["beyond"] / ref["beyond"]
+    return rows
+
+
+def print_crushing(rows):
+    print(f"1. one angular grain (d = {DIAMETER * 1e3:g} mm, angularity 0.6, elongation 1.25) crushed between plates, "
+          f"2 m/s, σ_B = {STRENGTH / 1e6:g} MPa: first fracture")
+    print(f"{'voxels':>7}{'force (N)':>11}{'/finest':>9}{'travel (µm)':>13}{'beyond contact (µm)':>21}{'/finest':>9}"
+          f"{'pieces':>8}{'steps':>8}{'time (s)':>10}")
+    for r in rows:
+        print(f"{r['voxels']:>7d}{r['force']:>11.2f}{r['force_ratio']:>9.3f}{r['travel'] * 1e6:>13.2f}"
+              f"{r['beyond'] * 1e6:>21.2f}{r['beyond_ratio']:>9.3f}{r['fragments']:>8d}{r['steps']:>8d}"
+              f"{r['seconds']:>10.1f}")
+    print("target: force and travel beyond contact within 10 % of the finest from 32 voxels up")
+
+
+# ---------------------------------------------------------------------------------------
+# 2. contact stiffness against node spacing
+# ---------------------------------------------------------------------------------------
+
+
+def _bisect(fn, lo, hi, target, n=60):
+    """δ in [lo, hi] with fn(δ) = target, fn increasing."""
+    for _ in range(n):
+        mid = 0.5 * (lo + hi)
+        if fn(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def secant_stiffness(particle, *, force=50.0):
+    """Secant stiffness ``force / δ`` (N/m) of the grain on a wall and against a copy of itself.
+
+    Wall: the grain (body frame = world) above the plane z = 0, δ = depth of its lowest
+    full-resolution surface point below the plane. Pair: a copy of the grain turned by
+    180° about x above it, δ = approach from the height where the full-resolution
+    surfaces first touch. No friction, no motion: the force of the springs alone.
+    """
+    zero3 = np.zeros((1, 3))
+    verts, _ = particle.surface_mesh("body")
+    z_low = float(verts[:, 2].min())
+    wall = ContactModel(ContactParams(mu=0.0))
+    wall.add_body(0, particle)
+    wall.add_wall(1, (0.0, 0.0, 1.0))
+    q = np.array([[1.0, 0.0, 0.0, 0.0]])
+
+    def f_wall(d):
+        pos = np.array([[0.0, 0.0, -z_low - d]])
+        return float(wall.compute(wall.ids, pos, q, zero3, zero3, zero3, zero3, 1e-9).force[0, 2])
+
+    r = particle.bounding_radius
+    d_wall = _bisect(f_wall, 0.0, 0.2 * r, force)
+
+    flip = np.diag([1.0, -1.0, -1.0])  # 180° about x: the copy shows the same face downwards
+    up_verts = verts @ flip.T
+    quats = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+
+    def touching(z):  # do the full-resolution surfaces overlap with the copy's centroid at height z?
+        d1, _ = particle.distance(up_verts + [0.0, 0.0, z])
+        d2, _ = particle.distance((verts - [0.0, 0.0, z]) @ flip)
+        return max(d1.max(), d2.max()) > 0.0
+
+    lo, hi = 0.0, 2.5 * r
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if touching(mid):
+            lo = mid
+        else:
+            hi = mid
+    z_touch = hi
+    pair = ContactModel(ContactParams(mu=0.0))
+    pair.add_body(0, particle)
+    pair.add_body(1, particle)
+    zero = np.zeros((2, 3))
+
+    def f_pair(d):
+        pos = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, z_touch - d]])
+        return float(pair.compute(pair.ids, pos, quats, zero, zero, None, None, 1e-9).force[1, 2])
+
+    d_pair = _bisect(f_pair, 0.0, 0.2 * r, force)
+    return dict(wall=force / d_wall, wall_delta=d_wall, pair=force / d_pair, pair_delta=d_pair)
+
+
+def stiffness_table(voxels=48, spacings=(1, 2, 4), force=50.0):
+    """Rows: node spacing (voxels), nodes, secant stiffness on a wall and grain–grain at ``force`` N."""
+    rows = []
+    for s in spacings:
+        p = angular_particle(voxels, s)
+        k = secant_stiffness(p, force=force)
+        rows.append(dict(spacing=s, nodes=p.n_nodes, voxels=voxels, force=force, **k))
+    return rows
+
+
+def print_stiffness(rows):
+    r0 = rows[0]
+    print(f"2. secant stiffness at {r0['force']:g} N of the same grain ({r0['voxels']} voxels across) "
+          f"against the node spacing")
+    print(f"{'spacing (vox)':>14}{'nodes':>8}{'wall k (N/m)':>15}{'δ (µm)':>9}{'pair k (N/m)':>15}{'δ (µm)':>9}")
+    for r in rows:
+        print(f"{r['spacing']:>14g}{r['nodes']:>8d}{r['wall']:>15.3e}{r['wall_delta'] * 1e6:>9.3f}"
+              f"{r['pair']:>15.3e}{r['pair_delta'] * 1e6:>9.3f}")
+    ks = [r["wall"] for r in rows]
+    kp = [r["pair"] for r in rows]
+    print(f"spread (max/min): wall {max(ks) / min(ks):.3f}, pair {max(kp) / min(kp):.3f}; target: 1")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="short version: 24 and 32 voxels")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    if args.quick:
+        print_crushing(crushing_table((24, 32)))
+        print()
+        print_stiffness(stiffness_table(voxels=32))
+    else:
+        print_crushing(crushing_table())
+        print()
+        print_stiffness(stiffness_table())
+    print(f"\n(total {time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
