@@ -1,4 +1,5 @@
-"""Node-to-surface contacts (idem_yade.mechanics.contact): the law, its numpy reference, action = reaction, details, errors."""
+"""Node-to-surface contacts (idem_yade.mechanics.contact): the law, its numpy reference, action = reaction, details, errors,
+the law's independence of the node spacing and resolution, the tangential history's rotation and inheritance, energies."""
 
 import math
 
@@ -8,7 +9,8 @@ import pytest
 from idem_yade.particles import grains
 from idem_yade.mechanics.contact_numpy import ContactModelNumpy
 from idem_yade.mechanics._contact_kernel import _spring
-from idem_yade.mechanics.contact import ContactModel, ContactParams, critical_timestep
+from idem_yade.mechanics.contact import (REFERENCE_NODE_AREA, ContactModel, ContactParams, critical_timestep,
+                                         effective_mass, node_areas)
 from idem_yade.particles.frames import matrix_to_quat, quat_from_axis_angle, quat_multiply, quat_to_matrix, random_quat
 from idem_yade.particles.particle import ImageParticle
 
@@ -52,27 +54,35 @@ def _both_models(parts, params):
     return fast, ref
 
 
-@pytest.mark.parametrize("seed, skin", [(0, None), (1, None), (2, 1e-9)])
-def test_numba_kernel_matches_numpy_reference(angular, seed, skin):
-    """Random stacks, 12 steps of motion (histories build, turn and cap): numba == numpy to 1e-10."""
+@pytest.mark.parametrize("seed, skin, stiffness", [(0, None, "per_area"), (1, None, "per_node"), (2, 1e-9, "per_area")])
+def test_numba_kernel_matches_numpy_reference(angular, seed, skin, stiffness):
+    """Random stacks, 12 steps of motion (histories build, turn, spin and cap): numba == numpy to 1e-10,
+    forces, torques, energies, node stiffness sums and the critical step."""
     rng = np.random.default_rng(seed)
-    fast, ref = _both_models(angular, ContactParams(mu=0.4, skin=skin))
+    fast, ref = _both_models(angular, ContactParams(mu=0.4, skin=skin, stiffness=stiffness))
     pos, quat, vel, angvel, wall_pos, wall_vel = _stack_state(rng, angular)
     dt = 2e-7
+    slipped = False
     for _ in range(12):
         a = fast.compute(fast.ids, pos, quat, vel, angvel, wall_pos, wall_vel, dt)
         b = ref.compute(ref.ids, pos, quat, vel, angvel, wall_pos, wall_vel, dt)
+        slipped = slipped or b.friction_dissipation > 0.0
         assert a.n_contact_nodes == b.n_contact_nodes > 50
         scale_f = np.abs(b.force).max()
         np.testing.assert_allclose(a.force, b.force, rtol=0, atol=1e-10 * scale_f)
         np.testing.assert_allclose(a.torque, b.torque, rtol=0, atol=1e-10 * np.abs(b.torque).max())
         np.testing.assert_allclose(a.wall_force, b.wall_force, rtol=0, atol=1e-10 * scale_f)
         assert a.max_overlap == pytest.approx(b.max_overlap, rel=1e-12)
+        assert a.elastic_energy == pytest.approx(b.elastic_energy, rel=1e-10) and a.elastic_energy > 0.0
+        assert a.friction_dissipation == pytest.approx(b.friction_dissipation, rel=1e-9, abs=1e-12 * b.elastic_energy)
+        assert a.dt_critical == pytest.approx(b.dt_critical, rel=1e-12)
+        np.testing.assert_allclose(fast.body_stiffness(), ref.body_stiffness, rtol=1e-12)
         # move: bodies and walls drift, bodies turn (several voxels over the run)
         pos = pos + vel * 20 * dt
         wall_pos = wall_pos + wall_vel * dt
         turn = quat_from_axis_angle(angvel, np.linalg.norm(angvel, axis=1) * 20 * dt)
         quat = quat_multiply(turn, quat)
+    assert slipped  # some nodes slid (the Coulomb branch and its dissipation were compared)
     if skin is not None:
         assert fast.n_rebuilds > 5  # the tiny skin rebuilt the pair list, histories carried over
 
@@ -118,8 +128,9 @@ def test_both_directions_contribute_symmetrically(sphere):
     assert on1_from_nodes_of_1[2] > 0.0  # repulsive
 
 
-def test_sphere_on_wall_overlap_matches_geometry(sphere):
-    """Every node behind the plane is one spring kn·depth; nothing else touches."""
+@pytest.mark.parametrize("stiffness", ["per_area", "per_node"])
+def test_sphere_on_wall_overlap_matches_geometry(sphere, stiffness):
+    """Every node behind the plane is one spring K w_p depth (w_p = a_p / a_ref, or 1 per node); nothing else touches."""
     rng = np.random.default_rng(2)
     quat = random_quat(rng)
     rot = quat_to_matrix(quat)
@@ -127,16 +138,28 @@ def test_sphere_on_wall_overlap_matches_geometry(sphere):
     depth = 0.3 * H
     pos = np.array([[0.0, 0.0, -z_nodes.min() - depth]])
     kn = 7e6
-    model = ContactModel(ContactParams(kn=kn, mu=0.4))
+    model = ContactModel(ContactParams(kn=kn, mu=0.4, stiffness=stiffness))
     model.add_body(3, sphere)
     model.add_wall(4, (0.0, 0.0, 1.0))
     res = model.compute(model.ids, pos, quat[None], np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)),
                         np.zeros((1, 3)), 1e-9, want_details=True)
     behind = -(pos[0, 2] + z_nodes)
+    w = model.node_weights(3)[behind > 0.0]
     behind = behind[behind > 0.0]
+    if stiffness == "per_area":
+        np.testing.assert_allclose(w, node_areas(sphere)[-(pos[0, 2] + z_nodes) > 0.0] / REFERENCE_NODE_AREA,
+                                   rtol=1e-14)
+    else:
+        np.testing.assert_array_equal(w, 1.0)
     assert res.n_contact_nodes == behind.size >= 3
     assert res.max_overlap == pytest.approx(depth, rel=1e-9)
-    np.testing.assert_allclose(res.force[0], [0.0, 0.0, kn * behind.sum()], rtol=1e-12, atol=1e-12 * kn * depth)
+    np.testing.assert_allclose(res.force[0], [0.0, 0.0, kn * (w * behind).sum()], rtol=1e-12,
+                               atol=1e-12 * kn * depth)
+    # the springs' elastic energy: ½ k_p δ_p² each (no tangential force yet)
+    assert res.elastic_energy == pytest.approx(0.5 * kn * (w * behind**2).sum(), rel=1e-12)
+    assert res.friction_dissipation == 0.0
+    # the critical step of the body on its springs: sqrt(m* / Σ k_p)
+    assert res.dt_critical == pytest.approx(math.sqrt(effective_mass(sphere) / (kn * w.sum())), rel=1e-12)
     np.testing.assert_allclose(res.wall_force[0], -res.force[0], rtol=1e-14)
     patches = res.patches(3)
     assert patches.n == 1 and patches.is_wall[0] and patches.other[0] == 4
@@ -174,29 +197,56 @@ def test_tangential_spring_grows_then_slides(sphere):
     model = ContactModel(ContactParams(kn=kn, ks=ks, mu=mu))
     model.add_body(0, sphere)
     model.add_wall(1, (0.0, 0.0, 1.0))
+    w = model.node_weights(0)[-(pos[0, 2] + z) > 0.0]
     for k in range(1, 40):
         res = model.compute(model.ids, pos, quat[None], np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)),
                             np.array([[v, 0.0, 0.0]]), dt)
-        expected = np.minimum(k * ks * v * dt, mu * kn * depth).sum()
+        ft = np.minimum(k * ks * w * v * dt, mu * kn * w * depth)
+        expected = ft.sum()
         assert res.force[0, 0] == pytest.approx(expected, rel=1e-12)  # the wall drags the sphere along +x
         assert res.force[0, 1] == pytest.approx(0.0, abs=1e-12 * expected)
+        # stored: ½ k_n δ² + F_t² / (2 k_s) per node
+        stored = (0.5 * kn * w * depth**2 + ft**2 / (2 * ks * w)).sum()
+        assert res.elastic_energy == pytest.approx(stored, rel=1e-12)
+        # slip work this step: cap × the length each node slid under it (v dt once at the cap)
+        cap, ksn = mu * kn * w * depth, ks * w
+        slid = (np.maximum(k * ksn * v * dt - cap, 0.0) - np.maximum((k - 1) * ksn * v * dt - cap, 0.0)) / ksn
+        assert res.friction_dissipation == pytest.approx((cap * slid).sum(), rel=1e-9, abs=1e-30)
     assert expected == pytest.approx(mu * res.force[0, 2], rel=1e-12)  # all nodes slide by the end
 
 
-def test_history_turns_with_the_normal():
-    """Eq. 6: the stored tangential force is turned into the new tangent plane, magnitude kept."""
-    hist = np.array([[0.0, 0.3, 0.0]])
+def test_history_turns_with_the_normal_and_spins_about_it():
+    """Eq. 6 and the spin: the stored tangential force turns with the contact frame, magnitude kept.
+
+    Tilt: a history (0, 0.3, 0) N on normal +z, the normal turned by 0.2 rad about x: the
+    force is turned by the same rotation, (0, 0.3 cos 0.2, −0.3 sin 0.2). Spin: with a mean
+    angular velocity ω about the normal, it turns by 2 atan(ω dt / 2) about it (the Cayley
+    form of a rotation by ω dt).
+    """
+    zero6 = np.zeros(2)
+    hist = np.array([[0.0, 0.3, 0.0, 0.0, 0.0, 1.0]])
     stamp = np.array([4], dtype=np.int64)
     a = 0.2
-    n = np.array([0.0, math.sin(a), math.cos(a)])  # the normal turned by 0.2 rad from +z
-    f = np.array(_spring(hist, stamp, 0, 5, True, n[0], n[1], n[2], 1e-6, 0.0, 0.0, 0.0, 7e6, 7e6, 0.4, 1e-9))
+    n = np.array([0.0, -math.sin(a), math.cos(a)])  # +z turned by 0.2 rad about +x
+    f = np.array(_spring(hist, stamp, 0, 5, True, n[0], n[1], n[2], 1e-6, 0.0, 0.0, 0.0, 7e6, 7e6, 0.4, 1e-9,
+                         0.0, 0.0, 0.0, zero6))
     ft = f - 7e6 * 1e-6 * n
+    np.testing.assert_allclose(ft, [0.0, 0.3 * math.cos(a), 0.3 * math.sin(a)], rtol=0, atol=1e-15)
     assert ft @ n == pytest.approx(0.0, abs=1e-15)
-    assert np.linalg.norm(ft) == pytest.approx(0.3, rel=1e-14)
-    np.testing.assert_allclose(hist[0], ft, rtol=1e-14)
+    np.testing.assert_allclose(hist[0, :3], ft, rtol=1e-14)
+    np.testing.assert_allclose(hist[0, 3:], n, rtol=1e-14)  # the frame it was turned to
     assert stamp[0] == 5
+    # spin about the (unchanged) normal
+    w, dt = 3.0e5, 1e-6  # rad/s, s: 0.3 rad in the step
+    f = np.array(_spring(hist, stamp, 0, 6, True, n[0], n[1], n[2], 1e-6, 0.0, 0.0, 0.0, 7e6, 7e6, 0.4, dt,
+                         w * n[0], w * n[1], w * n[2], zero6))
+    turn = 2.0 * math.atan(0.5 * w * dt)
+    e1 = np.array([0.0, math.cos(a), math.sin(a)])
+    np.testing.assert_allclose(f - 7e6 * 1e-6 * n, 0.3 * (math.cos(turn) * e1 + math.sin(turn) * np.cross(n, e1)),
+                               rtol=0, atol=1e-15)
     # a node out of contact at the previous step starts from zero
-    f = np.array(_spring(hist, stamp, 0, 7, True, 0.0, 0.0, 1.0, 1e-6, 0.0, 0.0, 0.0, 7e6, 7e6, 0.4, 1e-9))
+    f = np.array(_spring(hist, stamp, 0, 8, True, 0.0, 0.0, 1.0, 1e-6, 0.0, 0.0, 0.0, 7e6, 7e6, 0.4, 1e-9,
+                         0.0, 0.0, 0.0, zero6))
     np.testing.assert_allclose(f, [0.0, 0.0, 7.0], rtol=1e-14)
 
 
@@ -318,20 +368,38 @@ def test_overlaps_do_not_touch_histories(angular):
     np.testing.assert_array_equal(ra.force, rb.force)
 
 
-def test_critical_timestep_formula(sphere):
+def test_critical_timestep_bound_formula(sphere):
+    """Every node in contact: sqrt(m* / (max(kn, ks) Σ w_p)), m* = (1/m + R²/I_min)⁻¹."""
     k = 7e6
-    n = sphere.n_nodes
-    m_eff = min(sphere.mass, sphere.inertia.min() / sphere.bounding_radius**2)
-    assert critical_timestep([sphere], k, k) == pytest.approx(math.sqrt(m_eff / (2 * n * k)), rel=1e-14)
-    assert critical_timestep([sphere], k, k, contact_nodes=4) == pytest.approx(math.sqrt(m_eff / (8 * k)), rel=1e-14)
+    m_eff = 1.0 / (1.0 / sphere.mass + sphere.bounding_radius**2 / sphere.inertia.min())
+    assert effective_mass(sphere) == pytest.approx(m_eff, rel=1e-14)
+    w_area = node_areas(sphere).sum() / REFERENCE_NODE_AREA
+    assert critical_timestep([sphere], k, k) == pytest.approx(math.sqrt(m_eff / (w_area * k)), rel=1e-14)
+    assert critical_timestep([sphere], k, k, stiffness="per_node") == pytest.approx(
+        math.sqrt(m_eff / (sphere.n_nodes * k)), rel=1e-14)
     model = ContactModel(ContactParams(kn=k, ks=2 * k))
     model.add_body(0, sphere)
     assert model.critical_timestep() == pytest.approx(critical_timestep([sphere], 2 * k), rel=1e-14)
     assert critical_timestep([], k) == math.inf
     with pytest.raises(ValueError, match="stiffness"):
         critical_timestep([sphere], -1.0)
-    with pytest.raises(ValueError, match="contact_nodes"):
-        critical_timestep([sphere], k, contact_nodes=[1, 2])
+    with pytest.raises(ValueError, match="per_volume"):
+        critical_timestep([sphere], k, stiffness="per_volume")
+
+
+def test_reference_area_is_a_node_of_the_papers_grain():
+    """REFERENCE_NODE_AREA is the mean node area of a 0.75 mm sphere of 48 voxels at 2-voxel spacing,
+    and the node areas add up to the grain's surface (4πR² within 1 %)."""
+    d = 0.75e-3
+    p = ImageParticle.from_mask(grains.sphere(48), d / 48, density=2650.0)
+    a = node_areas(p)
+    assert a.mean() == pytest.approx(REFERENCE_NODE_AREA, rel=1e-3)
+    assert a.sum() == pytest.approx(math.pi * d**2, rel=0.01)
+    assert np.all(a > 0.0)
+    # there Table 1's K is the mean node stiffness
+    model = ContactModel(ContactParams())
+    model.add_body(0, p)
+    assert model.node_weights(0).mean() == pytest.approx(1.0, rel=1e-3)
 
 
 def test_bad_input_is_refused(sphere):
@@ -372,7 +440,8 @@ def test_bad_input_is_refused(sphere):
     with pytest.raises(KeyError):
         model.remove_body(9)
     for kw, name in (({"kn": -1.0}, "kn"), ({"ks": -1.0}, "ks"), ({"mu": float("nan")}, "mu"),
-                     ({"kn": 0.0}, "kn"), ({"skin": 0.0}, "skin")):
+                     ({"kn": 0.0}, "kn"), ({"skin": 0.0}, "skin"), ({"mu_wall": -1.0}, "mu_wall"),
+                     ({"stiffness": "per_volume"}, "stiffness"), ({"reference_area": 0.0}, "reference_area")):
         with pytest.raises(ValueError, match=name):
             ContactParams(**kw)
 

@@ -155,8 +155,9 @@ def test_sphere_rests_on_wall_under_gravity(sphere):
     assert abs(-engine.wall_force[0, 2] - weight) < 0.005 * weight
     np.testing.assert_allclose(engine.wall_force[0, :2], 0.0, atol=1e-3 * weight)
     assert np.linalg.norm(scene.bodies[body.id].vel) < 1e-6
-    # the springs of the next step are exactly the nodes behind the plane, each kn * depth
+    # the springs of the next step are exactly the nodes behind the plane, each kn * w_p * depth
     depth = -scene.bodies[body.id].nodes_world()[:, 2]
+    w = engine.model.node_weights(body.id)[depth > 0.0]
     behind = depth[depth > 0.0]
     engine.step(want_details=True)
     res = engine.last_contacts
@@ -165,7 +166,7 @@ def test_sphere_rests_on_wall_under_gravity(sphere):
     # (to the round-off of a world position, ~1e-19 m)
     np.testing.assert_allclose(np.sort(nodes.overlap), np.sort(behind), rtol=0, atol=1e-18)
     assert res.max_overlap == pytest.approx(behind.max(), abs=1e-18)
-    assert nodes.force[:, 2].sum() == pytest.approx(kn * behind.sum(), rel=1e-5)
+    assert nodes.force[:, 2].sum() == pytest.approx(kn * (w * behind).sum(), rel=1e-5)
     assert np.all(nodes.other == floor.id) and np.all(nodes.is_wall)
 
 
@@ -386,21 +387,33 @@ def test_block_pulled_below_mu_n_does_not_slide(block):
 # ---------------------------------------------------------------------------------------
 
 
-def test_time_step_above_critical_is_refused(sphere):
-    scene = Scene(dt=1e-7)
+def test_fixed_time_step_above_stable_is_refused(sphere):
+    """dt_mode="fixed": a dt above safety × the critical-step bound is refused before the run, with both numbers."""
+    from idem_yade.mechanics.contact import critical_timestep
+
+    dt_c = critical_timestep([sphere], 7e6, 7e6)
+    scene = Scene(dt=0.6 * dt_c, dt_mode="fixed", dt_safety=0.5)
     scene.add_body(sphere)
-    dt_c = Engine(Scene(dt=1e-12)).critical_timestep()  # no bodies: inf
-    assert dt_c == math.inf
+    assert Engine(Scene(dt=1e-12, dt_mode="fixed")).critical_timestep() == math.inf  # no bodies
     with pytest.raises(ValueError) as err:
         Engine(scene)
     msg = str(err.value)
     numbers = [float(s) for s in re.findall(r"([\d.]+e[-+]\d+) s", msg)]
-    assert numbers[0] == pytest.approx(1e-7) and 0.0 < numbers[1] < 1e-7
-    assert "allow_large_dt" in msg
+    assert numbers[0] == pytest.approx(0.6 * dt_c, rel=1e-3) and numbers[1] == pytest.approx(0.5 * dt_c, rel=1e-3)
+    assert "allow_large_dt" in msg and "adaptive" in msg
     engine = Engine(scene, allow_large_dt=True)
-    assert engine.dt_critical == pytest.approx(numbers[1], rel=1e-3)
-    # relaxed with a realistic count of contact nodes
-    assert Engine(scene, contact_nodes=1, allow_large_dt=True).critical_timestep() > engine.dt_critical
+    assert engine.dt_critical == pytest.approx(dt_c, rel=1e-12)
+    # just below is accepted; the adaptive mode refuses nothing (it lowers the step itself)
+    scene = Scene(dt=0.49 * dt_c, dt_mode="fixed", dt_safety=0.5)
+    scene.add_body(sphere)
+    Engine(scene)
+    scene = Scene(dt=100 * dt_c)
+    scene.add_body(sphere)
+    assert Engine(scene).dt == 100 * dt_c
+    for kw, name in (({"dt_mode": "free"}, "dt_mode"), ({"dt_safety": 0.0}, "dt_safety"),
+                     ({"dt_safety": 1.5}, "dt_safety")):
+        with pytest.raises(ValueError, match=name):
+            Scene(**kw)
 
 
 def test_initial_overlap_is_reported(sphere):
@@ -468,7 +481,7 @@ def test_run_hook_can_replace_bodies(sphere, capsys):
     scene = Scene(gravity=(0.0, 0.0, -G), dt=5e-9, damping=0.2)
     scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), id=100)
     z_low = float(sphere.nodes[:, 2].min())
-    first = scene.add_body(sphere, pos=(0.0, 0.0, -z_low - 1e-7), vel=(0.0, 0.0, -0.5))  # touching the floor
+    first = scene.add_body(sphere, pos=(0.0, 0.0, -z_low - 1e-9), vel=(0.0, 0.0, -0.05))  # touching the floor
     other = scene.add_body(sphere, pos=(3 * r, 0.0, -z_low + 1e-6))
     engine = Engine(scene)
     calls = []
@@ -527,11 +540,11 @@ def test_fixed_body_moves_kinematically(sphere):
     assert 2.0 * math.atan2(turned[3], turned[0]) == pytest.approx(1e-3, rel=1e-9)
 
 
-def test_smaller_bodies_mid_run_warn_about_the_time_step(sphere, caplog):
-    """Fragments lower the critical step; mid-run that is logged, not raised (the run goes on)."""
+def test_smaller_bodies_mid_run_warn_about_a_fixed_time_step(sphere, caplog):
+    """Fragments lower the critical step; with a fixed dt, mid-run, that is logged, not raised (the run goes on)."""
     from idem_yade.mechanics.contact import critical_timestep
 
-    scene = Scene(dt=0.9 * critical_timestep([sphere], 7e6, 7e6))
+    scene = Scene(dt=0.9 * 0.5 * critical_timestep([sphere], 7e6, 7e6), dt_mode="fixed")
     a = scene.add_body(sphere)
     engine = Engine(scene)
     tiny = ImageParticle.from_mask(grains.sphere(6), H, density=2650.0)
@@ -542,5 +555,5 @@ def test_smaller_bodies_mid_run_warn_about_the_time_step(sphere, caplog):
 
     with caplog.at_level("WARNING", logger="idem_yade.mechanics.integrator"):
         assert engine.run(10, callback=hook, every=5, progress=False) == 10
-    assert "above the critical time step" in caplog.text
-    assert engine.dt_critical < scene.dt
+    assert "above the stable time step" in caplog.text
+    assert 0.5 * engine.dt_critical < scene.dt

@@ -23,13 +23,24 @@ _BAD_WALL = 3
 
 # columns of the packed per-body arrays
 # bint: node_start, node_end, cluster_start, cluster_end, field_offset, nx, ny, nz
-# bflt: goff (3) = centroid - field_origin (grid frame), inv_h, lipschitz, radius
+# bflt: goff (3) = centroid - field_origin (grid frame), inv_h, lipschitz, radius, m_eff
 _NO_STAMP = -(2**62)
+
+# slots of fpar (float parameters in, results out)
+F_KN, F_KS, F_MU, F_MU_WALL, F_DT, F_HALF_SKIN, F_MAX_OVERLAP, F_ELASTIC, F_DISSIPATION, F_DT_CRIT = range(10)
+N_FPAR = 10
 
 
 @numba.njit(cache=True, inline="always")
-def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks, mu, dt):
-    """Force of one node spring (normal Eq. 5 + tangential with history, Eq. 6, Coulomb cap)."""
+def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks, mu, dt, wx, wy, wz, energy):
+    """Force of one node spring: normal (Eq. 5) + tangential with history (Eq. 6), Coulomb cap.
+
+    ``kn``, ``ks`` are this node's stiffnesses (N/m); ``(wx, wy, wz)`` the mean angular
+    velocity of the two bodies (rad/s), whose component along the normal spins the
+    contact frame. The history row ``hist[h]`` holds the tangential force (N) and the
+    normal it was last turned to. ``energy[0]`` gets the elastic energy of the spring
+    (J), ``energy[1]`` the work of Coulomb slip this step (J).
+    """
     fn = kn * delta
     tx = 0.0
     ty = 0.0
@@ -40,7 +51,38 @@ def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks,
         tz = hist[h, 2]
         mag0 = math.sqrt(tx * tx + ty * ty + tz * tz)
         if mag0 > 0.0:
-            # Eq. 6: turn the history into the new tangent plane, keeping its magnitude
+            # tilt (Eq. 6): the rotation that takes the previous normal p onto n, applied to F_t:
+            # R t = c t + v × t + v (v · t) / (1 + c), v = p × n, c = p · n
+            px = hist[h, 3]
+            py = hist[h, 4]
+            pz = hist[h, 5]
+            c = px * nx + py * ny + pz * nz
+            if c > -0.5:
+                ax = py * nz - pz * ny
+                ay = pz * nx - px * nz
+                az = px * ny - py * nx
+                k = (ax * tx + ay * ty + az * tz) / (1.0 + c)
+                rx = c * tx + (ay * tz - az * ty) + k * ax
+                ry = c * ty + (az * tx - ax * tz) + k * ay
+                rz = c * tz + (ax * ty - ay * tx) + k * az
+                tx = rx
+                ty = ry
+                tz = rz
+            # spin about n by the mean rotation of the two bodies over the step, as YADE's
+            # ScGeom; Cayley form: an exact rotation (by 2 atan(θ/2) ≈ θ), no trigonometry
+            th = 0.5 * dt * (wx * nx + wy * ny + wz * nz)
+            if th != 0.0:
+                q = 1.0 / (1.0 + th * th)
+                co = (1.0 - th * th) * q
+                si = 2.0 * th * q
+                d = (tx * nx + ty * ny + tz * nz) * (1.0 - co)
+                cx = ny * tz - nz * ty
+                cy = nz * tx - nx * tz
+                cz = nx * ty - ny * tx
+                tx = co * tx + si * cx + d * nx
+                ty = co * ty + si * cy + d * ny
+                tz = co * tz + si * cz + d * nz
+            # round-off (and a flipped normal): into the tangent plane, magnitude kept
             d = tx * nx + ty * ny + tz * nz
             tx -= d * nx
             ty -= d * ny
@@ -59,14 +101,25 @@ def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks,
     cap = mu * fn
     mag = math.sqrt(tx * tx + ty * ty + tz * tz)
     if mag > cap:
+        # Coulomb slip: the spring relaxes to the cap; the work of slip is cap × slip
+        # length, slip = (|trial| - cap) / ks (YADE's plastic dissipation)
+        if ks > 0.0:
+            energy[1] += cap * (mag - cap) / ks
         s = cap / mag
         tx *= s
         ty *= s
         tz *= s
+        mag = cap
+    energy[0] += 0.5 * fn * delta
+    if ks > 0.0:
+        energy[0] += 0.5 * mag * mag / ks
     if update:
         hist[h, 0] = tx
         hist[h, 1] = ty
         hist[h, 2] = tz
+        hist[h, 3] = nx
+        hist[h, 4] = ny
+        hist[h, 5] = nz
         stamp[h] = step
     return fn * nx + tx, fn * ny + ty, fn * nz + tz
 
@@ -94,10 +147,14 @@ def _record(rec_int, rec_flt, counters, owner, other, kind, fx, fy, fz, px, py, 
 
 
 @numba.njit(cache=True)
-def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, nodew, cl, cl_node, pool, hist, stamp,
                    pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                   force, torque, rec_int, rec_flt, counters, maxov, cull, travel, recheck):
+                   force, torque, kbody, energy, rec_int, rec_flt, counters, maxov, cull, travel, recheck):
     """Nodes of body j in the field of body i; springs act on j (+F) and i (-F).
+
+    Each node's stiffness is ``K · w_n / 2``: its weight ``w_n`` (its share of the
+    surface over the reference area, or 1 per node), halved because the pair is seen
+    from both sides (DESIGN.md §4).
 
     Temporal culling (``cull``): ``travel`` bounds how far any node of j has moved in
     i's frame since the pair list was built. A node found outside i at depth -d, when
@@ -134,8 +191,15 @@ def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist
     fld = pool[off : off + nx_ * ny_ * nz_].reshape((nx_, ny_, nz_))
     rj = rot[j]
     node0 = bint[j, 0]
+    # the mean angular velocity of the pair spins the contact frames
+    mwx = 0.5 * (angvel[i, 0] + angvel[j, 0])
+    mwy = 0.5 * (angvel[i, 1] + angvel[j, 1])
+    mwz = 0.5 * (angvel[i, 2] + angvel[j, 2])
+    khalf_n = 0.5 * kn
+    khalf_s = 0.5 * ks
     n_query = 0
     n_contact = 0
+    ksum = 0.0
     for c in range(bint[j, 2], bint[j, 3]):
         cx = cl[c, 0]
         cy = cl[c, 1]
@@ -194,7 +258,12 @@ def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist
             vx = (vel[j, 0] + angvel[j, 1] * ajz - angvel[j, 2] * ajy) - (vel[i, 0] + angvel[i, 1] * aiz - angvel[i, 2] * aiy)
             vy = (vel[j, 1] + angvel[j, 2] * ajx - angvel[j, 0] * ajz) - (vel[i, 1] + angvel[i, 2] * aix - angvel[i, 0] * aiz)
             vz = (vel[j, 2] + angvel[j, 0] * ajy - angvel[j, 1] * ajx) - (vel[i, 2] + angvel[i, 0] * aiy - angvel[i, 1] * aix)
-            fx, fy, fz = _spring(hist, stamp, h, step, update, ux, uy, uz, d, vx, vy, vz, kn, ks, mu, dt)
+            w = nodew[n]
+            kn_n = khalf_n * w
+            ks_n = khalf_s * w
+            fx, fy, fz = _spring(hist, stamp, h, step, update, ux, uy, uz, d, vx, vy, vz, kn_n, ks_n, mu, dt,
+                                 mwx, mwy, mwz, energy)
+            ksum += max(kn_n, ks_n)
             force[j, 0] += fx
             force[j, 1] += fy
             force[j, 2] += fz
@@ -214,15 +283,22 @@ def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist
             if want_rec:
                 _record(rec_int, rec_flt, counters, j, i, 0, fx, fy, fz,
                         pos[j, 0] + ajx, pos[j, 1] + ajy, pos[j, 2] + ajz, ux, uy, uz, d)
+    kbody[i] += ksum
+    kbody[j] += ksum
     counters[0] += n_contact
     counters[1] += n_query
 
 
 @numba.njit(cache=True)
-def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
+def _nodes_on_wall(a, w, hbase, bint, nodes, nodew, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                    wall_normal, wall_pos, wall_vel, kn, ks, mu, dt, step, update, want_rec,
-                   force, torque, wall_force, rec_int, rec_flt, counters, maxov):
-    """Nodes of body a behind plane wall w; springs act on a (+F) and the wall (-F)."""
+                   force, torque, wall_force, kbody, energy, rec_int, rec_flt, counters, maxov):
+    """Nodes of body a behind plane wall w; springs act on a (+F) and the wall (-F).
+
+    Each node's stiffness is ``K · w_n`` (one direction only: a wall has no nodes). The
+    wall does not turn: the contact frame spins with half of a's rotation about the
+    normal, as YADE's ScGeom does between a body and a wall.
+    """
     ra = rot[a]
     nwx = wall_normal[w, 0]
     nwy = wall_normal[w, 1]
@@ -233,9 +309,13 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
     nbx = ra[0, 0] * nwx + ra[1, 0] * nwy + ra[2, 0] * nwz
     nby = ra[0, 1] * nwx + ra[1, 1] * nwy + ra[2, 1] * nwz
     nbz = ra[0, 2] * nwx + ra[1, 2] * nwy + ra[2, 2] * nwz
+    mwx = 0.5 * angvel[a, 0]
+    mwy = 0.5 * angvel[a, 1]
+    mwz = 0.5 * angvel[a, 2]
     node0 = bint[a, 0]
     n_query = 0
     n_contact = 0
+    ksum = 0.0
     for c in range(bint[a, 2], bint[a, 3]):
         n_query += 1
         if s0 + nbx * cl[c, 0] + nby * cl[c, 1] + nbz * cl[c, 2] > cl[c, 3]:
@@ -255,7 +335,12 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
             vy = vel[a, 1] + angvel[a, 2] * ax - angvel[a, 0] * az - wall_vel[w, 1]
             vz = vel[a, 2] + angvel[a, 0] * ay - angvel[a, 1] * ax - wall_vel[w, 2]
             h = hbase + (n - node0)
-            fx, fy, fz = _spring(hist, stamp, h, step, update, nwx, nwy, nwz, depth, vx, vy, vz, kn, ks, mu, dt)
+            wn = nodew[n]
+            kn_n = kn * wn
+            ks_n = ks * wn
+            fx, fy, fz = _spring(hist, stamp, h, step, update, nwx, nwy, nwz, depth, vx, vy, vz, kn_n, ks_n, mu, dt,
+                                 mwx, mwy, mwz, energy)
+            ksum += max(kn_n, ks_n)
             force[a, 0] += fx
             force[a, 1] += fy
             force[a, 2] += fz
@@ -271,27 +356,34 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
             if want_rec:
                 _record(rec_int, rec_flt, counters, a, w, 1, fx, fy, fz,
                         pos[a, 0] + ax, pos[a, 1] + ay, pos[a, 2] + az, nwx, nwy, nwz, depth)
+    kbody[a] += ksum
     counters[0] += n_contact
     counters[1] += n_query
 
 
 @numba.njit(cache=True)
-def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
+def _contact_kernel(bint, bflt, axes, nodes, nodew, cl, cl_node, pool, wall_normal,
                     pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
                     ref_pos, ref_quat, ref_wall, fpar, ipar,
-                    rot, force, torque, wall_force, rec_int, rec_flt, info, travel, recheck):
+                    rot, force, torque, wall_force, kbody, last_pos, last_rot,
+                    rec_int, rec_flt, info, travel, recheck):
     """One contact step over all candidate pairs; see ContactModel.compute.
 
-    ``fpar = (kn, ks, mu, mu_wall, dt, half_skin, max_overlap_out, -)``; ``ipar = (step,
-    update, want_rec, check_skin, temporal_culling)``; ``info`` (int64, 6) receives ``(status, bad_index,
-    n_contact, n_query, n_records, -)``; the largest overlap goes to ``fpar[6]``.
+    ``fpar`` (float64, :data:`N_FPAR`): ``kn, ks, mu, mu_wall, dt, half_skin`` in; out:
+    the largest overlap, the elastic energy of the springs and the work of Coulomb slip
+    of this step, and the critical time step ``min_b sqrt(m_eff,b / k_b)`` of the bodies
+    in contact (``inf`` without contact). ``ipar = (step, update, want_rec, check_skin,
+    temporal_culling)``; ``info`` (int64, 6) receives ``(status, bad_index, n_contact,
+    n_query, n_records, -)``. ``kbody`` (B,) receives each body's summed node stiffness
+    ``Σ max(kn_node, ks_node)`` (N/m); on an updating step, ``last_pos``/``last_rot``
+    receive the positions and rotation matrices the forces were computed at.
     """
-    kn = fpar[0]
-    ks = fpar[1]
-    mu = fpar[2]
-    mu_wall = fpar[3]
-    dt = fpar[4]
-    half_skin = fpar[5]
+    kn = fpar[F_KN]
+    ks = fpar[F_KS]
+    mu = fpar[F_MU]
+    mu_wall = fpar[F_MU_WALL]
+    dt = fpar[F_DT]
+    half_skin = fpar[F_HALF_SKIN]
     step = ipar[0]
     update = ipar[1] != 0
     want_rec = ipar[2] != 0
@@ -376,8 +468,10 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     force[:, :] = 0.0
     torque[:, :] = 0.0
     wall_force[:, :] = 0.0
+    kbody[:] = 0.0
     counters = np.zeros(3, dtype=np.int64)
     maxov = np.zeros(1)
+    energy = np.zeros(2)
     cull = update and check_skin and ipar[4] != 0
     for p in range(pairs.shape[0]):
         a = pairs[p, 0]
@@ -396,18 +490,34 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                 ra = bflt[a, 5]
                 rb = bflt[b, 5]
                 travel[p] = rel + max(mov[b, 3] * rb + mov[a, 3] * (sep + rb), mov[a, 3] * ra + mov[b, 3] * (sep + ra))
-            # nodes of b in a, then nodes of a in b (Eq. 4 both ways)
-            _nodes_in_body(a, b, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+            # nodes of b in a, then nodes of a in b (Eq. 4 both ways, half the stiffness each)
+            _nodes_in_body(a, b, hbase, bint, bflt, axes, nodes, nodew, cl, cl_node, pool, hist, stamp,
                            pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                           force, torque, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
-            _nodes_in_body(b, a, hbase + bint[b, 1] - bint[b, 0], bint, bflt, axes, nodes, cl, cl_node, pool,
+                           force, torque, kbody, energy, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
+            _nodes_in_body(b, a, hbase + bint[b, 1] - bint[b, 0], bint, bflt, axes, nodes, nodew, cl, cl_node, pool,
                            hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                           force, torque, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
+                           force, torque, kbody, energy, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
         else:
-            _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
+            _nodes_on_wall(a, b, hbase, bint, nodes, nodew, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                            wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
-                           force, torque, wall_force, rec_int, rec_flt, counters, maxov)
+                           force, torque, wall_force, kbody, energy, rec_int, rec_flt, counters, maxov)
+    # critical step of the bodies in contact: sqrt(m_eff / k), k their summed node stiffness
+    dtc = math.inf
+    for b in range(nb):
+        if kbody[b] > 0.0:
+            t = math.sqrt(bflt[b, 6] / kbody[b])
+            if t < dtc:
+                dtc = t
+    if update:
+        for b in range(nb):
+            for k in range(3):
+                last_pos[b, k] = pos[b, k]
+                for c in range(3):
+                    last_rot[b, k, c] = rot[b, k, c]
     info[2] = counters[0]
     info[3] = counters[1]
     info[4] = counters[2]
-    fpar[6] = maxov[0]
+    fpar[F_MAX_OVERLAP] = maxov[0]
+    fpar[F_ELASTIC] = energy[0]
+    fpar[F_DISSIPATION] = energy[1]
+    fpar[F_DT_CRIT] = dtc

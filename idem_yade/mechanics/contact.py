@@ -11,20 +11,44 @@ The law (DESIGN.md §4), for a node ``p`` of body ``j`` and the field ``D_i`` of
 ``i`` (``D > 0`` inside):
 
 - overlap ``δ = D_i(p) > 0``; contact normal ``n = -∇D_i/|∇D_i|`` (outward of ``i``, Eq. 1);
-- normal force on ``j``: ``F_n = K_n δ n`` (Eq. 5), ``-F_n`` on ``i`` at the same point;
+- node stiffnesses ``k_n = K_n w_p / 2`` and ``k_s = K_s w_p / 2``, with the node's weight
+  ``w_p = a_p / a_ref`` (``stiffness="per_area"``, the default): ``a_p`` the node's share
+  of the surface area (:func:`node_areas`), ``a_ref`` the area per node at the reference
+  sampling (:data:`REFERENCE_NODE_AREA`: 2-voxel spacing on a 48-voxel, 0.75 mm grain,
+  where Table 1's K is reproduced), so that a contact's force–overlap law does not
+  depend on the node spacing or the image resolution; ``w_p = 1`` with
+  ``stiffness="per_node"`` (the paper's K per penetrating node). The halving: both
+  directions are evaluated (nodes of ``j`` in ``i`` and nodes of ``i`` in ``j``), each
+  sees the whole overlap, so each carries half, and the pair has Eq. 4's stiffness
+  whichever body's nodes see it. Against a wall (one direction) ``k = K w_p``;
+- normal force on ``j``: ``F_n = k_n δ n`` (Eq. 5), ``-F_n`` on ``i`` at the same point;
 - relative velocity at ``p`` including rotation (Eq. 7),
   ``v = (v_j + ω_j × (p - x_j)) - (v_i + ω_i × (p - x_i))``, tangential part
   ``v_t = v - (v·n) n``;
-- tangential force: the history ``F_t`` of this (pair, node) is first turned into the
-  new tangent plane, keeping its magnitude (Eq. 6), then ``F_t ← F_t - K_s v_t dt``,
-  then capped at ``μ |F_n|`` (Coulomb); a node that leaves contact forgets its history;
+- tangential force: the history ``F_t`` of this (pair, node) is first turned with the
+  contact frame, keeping its magnitude — by the rotation that takes the previous normal
+  onto ``n`` (the tilt, Eq. 6) and about ``n`` by ``dt n·(ω_i + ω_j)/2`` (the spin, as
+  YADE's ``ScGeom``) — then ``F_t ← F_t - k_s v_t dt``, then capped at ``μ |F_n|``
+  (Coulomb); a node that leaves contact forgets its history;
 - torques about the centroids (Eqs. 8–9): ``(p - x_j) × F`` on ``j``, ``-(p - x_i) × F``
-  on ``i``.
+  on ``i``;
+- energies (for the energy account): the elastic energy of the springs,
+  ``Σ ½ k_n δ² + |F_t|² / (2 k_s)``, and the work of Coulomb slip during the step,
+  ``Σ μ|F_n| (|F_t,trial| − μ|F_n|) / k_s`` over the slipping nodes (J).
 
-Both directions are evaluated (nodes of ``j`` in ``i`` and nodes of ``i`` in ``j``); each
-penetrating node is one spring, so **K_n and K_s are stiffnesses per penetrating node**
-(N/m), not per contact. Walls are planes: a node behind a wall's plane penetrates by its
-depth, the normal is the wall's, the same law applies with the wall's velocity.
+Walls are planes: a node behind a wall's plane penetrates by its depth, the normal is the
+wall's, the same law applies with the wall's velocity and friction ``mu_wall``.
+
+A fragment (:meth:`ContactModel.replace_body`) inherits the tangential histories of the
+parent's nodes it keeps, and its share of the histories of the neighbours' nodes that
+touched the parent where the fragment now is.
+
+Time step (DESIGN.md §4): every step also gives each body's summed node stiffness
+``k_b = Σ max(k_n, k_s)`` over the springs acting on it, and the critical step
+``dt_c = min_b sqrt(m_b* / k_b)`` of the bodies in contact, with
+``m_b* = (1/m_b + R_b²/I_min,b)⁻¹`` the smallest effective mass of a spring at the
+body's bounding radius (translation and rotation together).
+:mod:`idem_yade.mechanics.timestep` turns it into the step the hosts integrate with.
 
 Strategy (speed): the whole narrow phase of one step is one numba call over packed
 arrays (all bodies' nodes concatenated, all fields in one pool). Candidate pairs come
@@ -45,9 +69,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..particles.particle import ImageParticle
-from ._contact_kernel import _BAD_BODY, _BAD_WALL, _NO_STAMP, _REBUILD, _contact_kernel
+from ._contact_kernel import (_BAD_BODY, _BAD_WALL, _NO_STAMP, _REBUILD, F_DISSIPATION, F_DT_CRIT, F_ELASTIC,
+                              F_MAX_OVERLAP, N_FPAR, _contact_kernel)
 
 __all__ = [
+    "REFERENCE_NODE_AREA",
+    "STIFFNESS_LAWS",
     "ContactParams",
     "ContactModel",
     "ContactResult",
@@ -55,6 +82,8 @@ __all__ = [
     "NodeForces",
     "Overlap",
     "critical_timestep",
+    "effective_mass",
+    "node_areas",
 ]
 
 log = logging.getLogger(__name__)
@@ -65,6 +94,16 @@ log = logging.getLogger(__name__)
 # =======================================================================================
 
 
+#: Area per surface node at the reference sampling, m²: the mean share of the surface
+#: of a node of a 48-voxel sphere of 0.75 mm (the paper's grain) at the default 2-voxel
+#: node spacing (measured: 1.7614e-6 m² of surface over 2,327 nodes; a test recomputes
+#: it). With ``stiffness="per_area"`` a node of this area has Table 1's stiffness.
+REFERENCE_NODE_AREA = 7.569e-10
+
+#: The node stiffness laws of :class:`ContactParams`.
+STIFFNESS_LAWS = ("per_area", "per_node")
+
+
 @dataclass(frozen=True)
 class ContactParams:
     """Parameters of the contact law (paper Table 1 defaults).
@@ -72,18 +111,28 @@ class ContactParams:
     Attributes
     ----------
     kn : float
-        Normal stiffness **per penetrating node**, N/m (7e6).
+        Normal stiffness K, N/m (7e6). With ``stiffness="per_area"`` it is the stiffness
+        of a node whose share of the surface is ``reference_area``, and a node of area
+        ``a`` has ``K a / reference_area``: the contact law is then a stiffness per unit
+        area, ``kn / reference_area`` (N/m³), the same at any node spacing and image
+        resolution. With ``"per_node"`` every penetrating node has ``kn`` (the paper's
+        literal law, which stiffens as the nodes get denser). Between two grains each
+        direction carries half of it (module docstring).
     ks : float
-        Tangential stiffness per penetrating node, N/m (7e6); 0 disables friction.
+        Tangential stiffness, N/m (7e6), the same way; 0 disables friction.
     mu : float
         Coulomb friction coefficient grain–grain (0.4).
     mu_wall : float or None
-        Friction coefficient grain–wall; None → ``mu``.
+        Friction coefficient grain–wall (>= 0); None → ``mu``.
     margin : float
         Extra detection distance added to ``R_i + R_j`` in the broad phase, m (0).
     skin : float or None
         Verlet skin of the candidate-pair list, m; None → 10 % of the smallest
         bounding radius. Larger: fewer rebuilds, more candidate pairs.
+    stiffness : {"per_area", "per_node"}
+        How a node's stiffness follows from ``kn``/``ks`` (see ``kn``).
+    reference_area : float
+        ``a_ref``, m² (:data:`REFERENCE_NODE_AREA`), for ``stiffness="per_area"``.
     """
 
     kn: float = 7.0e6
@@ -92,28 +141,41 @@ class ContactParams:
     mu_wall: float | None = None
     margin: float = 0.0
     skin: float | None = None
+    stiffness: str = "per_area"
+    reference_area: float = REFERENCE_NODE_AREA
 
     def __post_init__(self):
-        for name in ("kn", "ks", "mu", "margin"):
+        for name in ("kn", "ks", "mu", "margin", "reference_area"):
             v = getattr(self, name)
             if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v) or v < 0.0:
                 raise ValueError(f"ContactParams.{name} must be finite and >= 0, got {v!r}")
-        if self.kn == 0.0:
-            raise ValueError("ContactParams.kn must be > 0, got 0")
+        for name in ("kn", "reference_area"):
+            if getattr(self, name) == 0.0:
+                raise ValueError(f"ContactParams.{name} must be > 0, got 0")
         for name in ("mu_wall", "skin"):
             v = getattr(self, name)
-            if v is not None and (not math.isfinite(v) or v < 0.0 or (name == "skin" and v == 0.0)):
+            if v is not None and (not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v)
+                                  or v < 0.0 or (name == "skin" and v == 0.0)):
                 raise ValueError(f"ContactParams.{name} must be finite and {'> 0' if name == 'skin' else '>= 0'}, got {v!r}")
+        if self.stiffness not in STIFFNESS_LAWS:
+            raise ValueError(f"ContactParams.stiffness must be one of {STIFFNESS_LAWS}, got {self.stiffness!r}")
 
     @classmethod
     def from_material(cls, material, **overrides):
-        """Parameters from a :class:`idem_yade.mechanics.scene.Material` (kn, ks, mu), with overrides."""
+        """Parameters from a :class:`idem_yade.mechanics.scene.Material` (kn, ks, mu, mu_wall, stiffness), with overrides.
+
+        An override of None (``mu_wall=None``) keeps the material's value.
+        """
         kw = dict(kn=material.kn, ks=material.ks, mu=material.mu)
-        kw.update(overrides)
+        for name in ("mu_wall", "stiffness"):
+            if getattr(material, name, None) is not None:
+                kw[name] = getattr(material, name)
+        kw.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**kw)
 
     @property
     def wall_friction(self):
+        """Friction coefficient on walls: ``mu_wall``, or ``mu`` when it is None."""
         return self.mu if self.mu_wall is None else self.mu_wall
 
 
@@ -223,6 +285,15 @@ class ContactResult:
     has_details : bool
         Whether :meth:`node_forces` and :meth:`patches` are available
         (``compute(..., want_details=True)``).
+    elastic_energy : float
+        Energy stored in the contact springs at this step, J:
+        ``Σ ½ k_n δ² + |F_t|² / (2 k_s)`` over the penetrating nodes.
+    friction_dissipation : float
+        Work dissipated by Coulomb slip during this step, J:
+        ``Σ μ|F_n| (|F_t,trial| − μ|F_n|) / k_s`` over the nodes that slip.
+    dt_critical : float
+        Critical time step of the bodies in contact at this step, s:
+        ``min_b sqrt(m_b* / k_b)`` (module docstring); ``inf`` without contact.
     """
 
     ids: np.ndarray
@@ -237,6 +308,9 @@ class ContactResult:
     has_details: bool = False
     _records: tuple | None = field(default=None, repr=False, compare=False)
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
+    elastic_energy: float = 0.0
+    friction_dissipation: float = 0.0
+    dt_critical: float = math.inf
 
     def _slot(self, body_id):
         if not self.has_details:
@@ -347,9 +421,9 @@ class _Geometry:
     """A particle's nodes grouped in clusters, its field flattened and its constants."""
 
     __slots__ = ("particle", "nodes", "perm", "cl_center", "cl_radius", "cl_count", "field", "shape",
-                 "goff", "inv_h", "lipschitz", "radius")
+                 "goff", "inv_h", "lipschitz", "radius", "area", "m_eff")
 
-    def __init__(self, particle, leaf):
+    def __init__(self, particle, leaf, area=None):
         self.particle = particle
         nodes = np.asarray(particle.nodes, dtype=np.float64)
         if nodes.ndim != 2 or nodes.shape[1] != 3 or nodes.shape[0] == 0:
@@ -357,6 +431,8 @@ class _Geometry:
         perm, counts = _kd_clusters(nodes, leaf)
         self.perm = perm
         self.nodes = np.ascontiguousarray(nodes[perm])
+        self.area = np.ascontiguousarray((node_areas(particle) if area is None else area)[perm])
+        self.m_eff = effective_mass(particle)
         starts = np.r_[0, np.cumsum(counts)[:-1]]
         centers = np.add.reduceat(self.nodes, starts, axis=0) / counts[:, None]
         d = np.linalg.norm(self.nodes - np.repeat(centers, counts, axis=0), axis=1)
@@ -377,6 +453,40 @@ class _Geometry:
         # the trilinear zero level may bulge a little beyond the marching-cubes vertices
         # between them: one voxel of margin keeps the sphere tests conservative
         self.radius = float(max(particle.bounding_radius, np.linalg.norm(nodes, axis=1).max())) + h
+
+
+def node_areas(particle):
+    """Each surface node's share of the grain's surface area, m² (DESIGN.md §4).
+
+    The surface is the full-resolution marching-cubes surface of the particle's smoothed
+    field (:meth:`~idem_yade.particles.particle.ImageParticle.surface_mesh`); each
+    triangle's area goes to the node nearest to its centroid, so the shares add up to the
+    surface area exactly and ``Σ_p a_p δ_p`` is a quadrature of ``∫ δ dA``.
+
+    Parameters
+    ----------
+    particle : ImageParticle
+
+    Returns
+    -------
+    (N,) float
+        In the order of ``particle.nodes``; a node nearest to no triangle gets 0.
+    """
+    verts, faces = particle.surface_mesh("body")
+    tri = verts[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    _, nearest = cKDTree(particle.nodes).query(tri.mean(axis=1))
+    return np.bincount(nearest, weights=area, minlength=particle.n_nodes)
+
+
+def effective_mass(particle):
+    """Smallest effective mass of a point spring on the particle's surface, kg.
+
+    ``m* = (1/m + R²/I_min)⁻¹``, ``R`` the bounding radius: the inverse of the largest
+    compliance ``1/m + |r × e|²/I`` of a point at ``|r| <= R`` pushed along any ``e``.
+    A spring of stiffness ``k`` on it oscillates at most at ``sqrt(k / m*)``.
+    """
+    return 1.0 / (1.0 / particle.mass + particle.bounding_radius**2 / float(np.min(particle.inertia)))
 
 
 def _kd_clusters(points, leaf):
@@ -457,7 +567,9 @@ class ContactModel:
             raise ValueError(f"leaf_size must be >= 1, got {leaf_size!r}")
         self._geoms = {}  # id -> _Geometry, insertion order = row order
         self._walls = {}  # id -> normal
-        self._hist = {}  # pair key -> (hist (n, 3), stamp (n,)) kept across repacks
+        self._hist = {}  # pair key -> (hist (n, 6), stamp (n,)) kept across repacks
+        self._areas = {}  # id(particle) -> (particle, node areas): computed once per particle
+        self._frag_pose = {}  # fragment id -> (pos, rot) it had as part of its parent at the last step
         self._step = 0
         self._dirty = True
         self._pairs_valid = False
@@ -480,16 +592,30 @@ class ContactModel:
             raise ValueError(f"id {id} is already registered")
         if not isinstance(particle, ImageParticle):
             raise TypeError(f"particle must be an ImageParticle, got {type(particle).__name__}")
-        self._geoms[id] = _Geometry(particle, self.leaf_size)
+        self._geoms[id] = self._geometry(particle)
         self._structure_changed()
+
+    def _geometry(self, particle):
+        hit = self._areas.get(id(particle))
+        if hit is None or hit[0] is not particle:
+            hit = (particle, node_areas(particle))
+            self._areas[id(particle)] = hit
+        return _Geometry(particle, self.leaf_size, hit[1])
+
+    def _forget_areas(self):
+        used = {id(g.particle) for g in self._geoms.values()}
+        self._areas = {k: v for k, v in self._areas.items() if k in used}
 
     def remove_body(self, id):
         """Forget body ``id`` and every tangential history it takes part in."""
         id = int(id)
         if id not in self._geoms:
             raise KeyError(f"no body with id {id}")
+        self._save_history()
         del self._geoms[id]
         self._hist = {k: v for k, v in self._hist.items() if id not in (k[1], k[2])}
+        self._frag_pose.pop(id, None)
+        self._forget_areas()
         self._structure_changed()
 
     def add_wall(self, id, normal):
@@ -507,6 +633,7 @@ class ContactModel:
         id = int(id)
         if id not in self._walls:
             raise KeyError(f"no wall with id {id}")
+        self._save_history()
         del self._walls[id]
         self._hist = {k: v for k, v in self._hist.items() if not (k[0] == 1 and k[2] == id)}
         self._structure_changed()
@@ -551,9 +678,9 @@ class ContactModel:
         geoms = list(self._geoms.values())
         nb = len(geoms)
         self._bint = np.zeros((nb, 8), dtype=np.int64)
-        self._bflt = np.zeros((nb, 6))
+        self._bflt = np.zeros((nb, 7))
         self._axes = np.zeros((nb, 3, 3))
-        node_lists, cl_rows, cl_nodes, fields = [], [], [], []
+        node_lists, cl_rows, cl_nodes, fields, weights = [], [], [], [], []
         n0 = c0 = f0 = 0
         for s, g in enumerate(geoms):
             nn = g.nodes.shape[0]
@@ -563,8 +690,11 @@ class ContactModel:
             self._bflt[s, 3] = g.inv_h
             self._bflt[s, 4] = g.lipschitz
             self._bflt[s, 5] = g.radius
+            self._bflt[s, 6] = g.m_eff
             self._axes[s] = g.particle.axes
             node_lists.append(g.nodes)
+            weights.append(g.area / self.params.reference_area if self.params.stiffness == "per_area"
+                           else np.ones(nn))
             cl_rows.append(np.column_stack([g.cl_center, g.cl_radius]))
             ends = n0 + np.cumsum(g.cl_count)
             cl_nodes.append(np.column_stack([ends - g.cl_count, ends]))
@@ -573,6 +703,7 @@ class ContactModel:
             c0 += nc
             f0 += g.field.size
         self._nodes = np.ascontiguousarray(np.concatenate(node_lists)) if nb else np.zeros((0, 3))
+        self._nodew = np.ascontiguousarray(np.concatenate(weights)) if nb else np.zeros(0)
         self._cl = np.ascontiguousarray(np.concatenate(cl_rows)) if nb else np.zeros((0, 4))
         self._cl_node = np.ascontiguousarray(np.concatenate(cl_nodes).astype(np.int64)) if nb else np.zeros((0, 2), np.int64)
         self._pool = np.concatenate(fields) if nb else np.zeros(1)
@@ -580,6 +711,10 @@ class ContactModel:
         self._wall_normal = np.ascontiguousarray(np.array(list(self._walls.values())).reshape(nw, 3))
         self._radius = self._bflt[:, 5].copy()
         self._rot = np.zeros((nb, 3, 3))
+        self._kbody = np.zeros(nb)
+        self._last_pos = np.full((nb, 3), np.nan)  # state of the last updating step (for replace_body)
+        self._last_rot = np.full((nb, 3, 3), np.nan)
+        self._last_ids = self._ids
         self._force = np.zeros((nb, 3))
         self._torque = np.zeros((nb, 3))
         self._wall_force = np.zeros((nw, 3))
@@ -589,11 +724,14 @@ class ContactModel:
         if self._skin is None:
             self._skin = 0.1 * float(self._radius.min()) if nb else 1.0
         p = self.params
-        # kn, ks, mu, mu_wall, dt (per call), half skin, max overlap (out), spare
-        self._fpar = np.array([p.kn, p.ks, p.mu, p.wall_friction, 0.0, 0.5 * self._skin, 0.0, 0.0])
+        # kn, ks, mu, mu_wall, dt (per call), half skin; out: max overlap, elastic energy,
+        # slip work, critical step (_contact_kernel.F_*)
+        self._fpar = np.zeros(N_FPAR)
+        self._fpar[:6] = (p.kn, p.ks, p.mu, p.wall_friction, 0.0, 0.5 * self._skin)
+        self._fpar[F_DT_CRIT] = math.inf
         self._pairs = np.zeros((0, 4), dtype=np.int64)
         self._keys = []
-        self._histbuf = np.zeros((0, 3))
+        self._histbuf = np.zeros((0, 6))
         self._stamp = np.zeros(0, dtype=np.int64)
         self._travel = np.zeros(0)
         self._recheck = np.zeros(0)
@@ -666,7 +804,7 @@ class ContactModel:
             table[p] = (a, b, kind, off)
             sizes.append(size)
             off += size
-        hist = np.zeros((off, 3))
+        hist = np.zeros((off, 6))
         stamp = np.full(off, _NO_STAMP, dtype=np.int64)
         for p, key in enumerate(keys):
             old = self._hist.pop(key, None)
@@ -728,13 +866,13 @@ class ContactModel:
                 else:
                     self._pairs_valid = False
             ipar[3] = self._pairs_valid
-            _contact_kernel(self._bint, self._bflt, self._axes, self._nodes, self._cl, self._cl_node, self._pool,
-                            self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel, angvel,
-                            wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
+            _contact_kernel(self._bint, self._bflt, self._axes, self._nodes, self._nodew, self._cl, self._cl_node,
+                            self._pool, self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel,
+                            angvel, wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
                             self._ref_quat if self._pairs_valid else quat,
                             self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
-                            self._rot, self._force, self._torque, self._wall_force, self._rec_int, self._rec_flt,
-                            self._info, self._travel, self._recheck)
+                            self._rot, self._force, self._torque, self._wall_force, self._kbody, self._last_pos,
+                            self._last_rot, self._rec_int, self._rec_flt, self._info, self._travel, self._recheck)
             status = self._info[0]
             if status == _REBUILD:
                 self._save_history()
@@ -754,6 +892,8 @@ class ContactModel:
             raise ValueError("non-finite positions")  # pragma: no cover (caught by the kernel)
         if update:
             self._step += 1
+            self._last_ids = self._ids
+            self._frag_pose = {}
 
     def compute(self, ids, pos, quat, vel, angvel, wall_pos, wall_vel, dt, *, want_details=False):
         """Contact forces of one step (one numba call in the common case).
@@ -827,9 +967,12 @@ class ContactModel:
             info[2],
             info[3],
             self._pairs.shape[0],
-            self._fpar.item(6),
+            self._fpar.item(F_MAX_OVERLAP),
             bool(want_details),
             records,
+            elastic_energy=self._fpar.item(F_ELASTIC),
+            friction_dissipation=self._fpar.item(F_DISSIPATION),
+            dt_critical=self._fpar.item(F_DT_CRIT),
         )
 
     def compute_forces(self, pos, quat, vel, angvel, wall_pos, wall_vel, dt):
@@ -868,8 +1011,11 @@ class ContactModel:
         Rows follow :attr:`ids`; call it before the next step.
         """
         info = self._info.tolist()
+        f = self._fpar
         return ContactResult(self._ids, self._force.copy(), self._torque.copy(), self._wall_ids,
-                             self._wall_force.copy(), info[2], info[3], self._pairs.shape[0], self._fpar.item(6))
+                             self._wall_force.copy(), info[2], info[3], self._pairs.shape[0], f.item(F_MAX_OVERLAP),
+                             elastic_energy=f.item(F_ELASTIC), friction_dissipation=f.item(F_DISSIPATION),
+                             dt_critical=f.item(F_DT_CRIT))
 
     def overlaps(self, ids, pos, quat, wall_pos=None, *, tolerance=0.0):
         """Overlaps deeper than ``tolerance`` (m), without touching the histories.
@@ -909,29 +1055,224 @@ class ContactModel:
         out.sort(key=lambda o: -o.depth)
         return out
 
-    def critical_timestep(self, *, contact_nodes=None):
-        """Critical time step of the registered bodies, s; see :func:`critical_timestep`."""
-        return critical_timestep([g.particle for g in self._geoms.values()], self.params.kn, self.params.ks,
-                                 contact_nodes=contact_nodes)
+    @property
+    def dt_critical(self):
+        """Critical time step of the bodies in contact at the last step, s (``inf`` without contact).
+
+        ``min_b sqrt(m_b* / k_b)``: ``k_b`` the summed stiffness ``Σ max(k_n, k_s)`` of the
+        node springs acting on body ``b`` at that step, ``m_b*`` its
+        :func:`effective_mass`.
+        """
+        return float(self._fpar[F_DT_CRIT]) if not self._dirty else math.inf
+
+    def body_stiffness(self):
+        """(B,) summed node stiffness ``k_b`` of each body at the last step, N/m (rows in :attr:`ids` order)."""
+        if self._dirty:
+            return np.zeros(self._ids.size)
+        return self._kbody.copy()
+
+    def node_weights(self, id):
+        """(N,) stiffness weight of each node of body ``id`` (order of ``particle.nodes``).
+
+        ``a_p / reference_area`` with ``stiffness="per_area"``, 1 with ``"per_node"``;
+        a node's stiffness against a wall is ``kn`` times its weight, half of that in a
+        grain–grain pair.
+        """
+        g = self._geoms[int(id)]
+        w = np.empty(g.area.size)
+        if self.params.stiffness == "per_area":
+            w[g.perm] = g.area / self.params.reference_area
+        else:
+            w[:] = 1.0
+        return w
+
+    def critical_timestep(self):
+        """Bound on the critical step of the registered bodies, s: every node of each body in contact.
+
+        ``min_b sqrt(m_b* / (max(kn, ks) Σ_p w_p))`` over the bodies, ``w_p`` their node
+        weights (:meth:`node_weights`): no overlap of a body with walls can engage more
+        stiffness than all its nodes. A fixed time step is checked against it before a
+        run (:mod:`idem_yade.mechanics.timestep`); ``inf`` without bodies.
+        """
+        k = max(self.params.kn, self.params.ks)
+        dt = math.inf
+        for i, g in self._geoms.items():
+            dt = min(dt, math.sqrt(g.m_eff / (k * float(self.node_weights(i).sum()))))
+        return dt
+
+    # ------------------------------------------------------------------ breakage
+    def replace_body(self, parent_id, fragments):
+        """Replace body ``parent_id`` by its fragments, carrying the tangential histories over.
+
+        Parameters
+        ----------
+        parent_id : int
+            A registered body.
+        fragments : sequence of (int, ImageParticle)
+            New ids and particles. Each particle must share the parent's grid frame (as
+            :func:`idem_yade.breakage.fragment.make_fragments` makes them: same voxel
+            size, ``origin`` in the parent's grid) and be placed in the world by the
+            parent's pose.
+
+        Notes
+        -----
+        A fragment keeps the parent's surface nodes that lie on its surface
+        (:meth:`ImageParticle.from_mask <idem_yade.particles.particle.ImageParticle.from_mask>`
+        with ``parent``); those nodes are recognised by their position in the shared grid
+        frame, and keep their spring histories against walls and other grains. The
+        histories of a neighbour's nodes that touched the parent go to the fragment in
+        whose field the node lies deepest (at the positions of the last step). Histories
+        of the new nodes (fracture faces) start from zero.
+        """
+        parent_id = int(parent_id)
+        if parent_id not in self._geoms:
+            raise KeyError(f"no body with id {parent_id}")
+        frags = [(int(i), p) for i, p in fragments]
+        for i, p in frags:
+            if i in self._geoms or i in self._walls:
+                raise ValueError(f"id {i} is already registered")
+            if not isinstance(p, ImageParticle):
+                raise TypeError(f"fragment {i}: particle must be an ImageParticle, got {type(p).__name__}")
+        parent = self._geoms[parent_id]
+        geoms = {i: self._geometry(p) for i, p in frags}
+        self._save_history()
+        new_hist = _inherit_histories(parent_id, parent, geoms, self._hist, self._geoms, self._walls,
+                                      self._pose, self._step)
+        pose = self._pose(parent_id)
+        self._hist = {k: v for k, v in self._hist.items() if parent_id not in (k[1], k[2])}
+        self._hist.update(new_hist)
+        del self._geoms[parent_id]
+        self._frag_pose.pop(parent_id, None)
+        for i, g in geoms.items():
+            self._geoms[i] = g
+            if pose is not None:
+                self._frag_pose[i] = _fragment_pose(pose, parent.particle, g.particle)
+        self._forget_areas()
+        self._structure_changed()
+
+    def _pose(self, id):
+        """``(pos (3,), rot (3, 3))`` of body ``id`` at the last updating step, or None."""
+        if id in self._frag_pose:
+            return self._frag_pose[id]
+        if not hasattr(self, "_last_pos"):
+            return None
+        hit = np.flatnonzero(self._last_ids == id)
+        if hit.size == 0:
+            return None
+        s = int(hit[0])
+        if s >= self._last_pos.shape[0] or not np.all(np.isfinite(self._last_pos[s])):
+            return None
+        return self._last_pos[s].copy(), self._last_rot[s].copy()
 
 
-def critical_timestep(particles, kn, ks=None, *, contact_nodes=None):
-    """Estimate of the critical time step of node-spring contacts, s.
+def _fragment_pose(pose, parent, frag):
+    """World pose of a fragment that sits where it was in its parent (shared grid frame)."""
+    pos, rot = pose
+    r = rot @ parent.axes.T
+    return pos + r @ (frag.centroid - parent.centroid), r @ frag.axes
 
-    Every body ``i`` is taken as held by ``n_i`` node springs of stiffness
-    ``k = max(kn, ks)`` each, against a body of equal mass (two-body contact):
-    ``dt_c = min_i sqrt(min(m_i, I_min,i / R_i²) / (2 n_i k))``, with ``I_min / R²`` the
-    effective mass of a spring at the bounding radius ``R`` turning the body. This is
-    about half the stability limit ``2/ω`` of the leapfrog integrator.
+
+def _slab_layout(key, geoms):
+    """``{body id: (offset, size)}`` of the halves of a pair's history slab (see ``_rebuild``)."""
+    kind, a, b = key
+    if kind == 1:
+        return {a: (0, geoms[a].nodes.shape[0])}
+    nb = geoms[b].nodes.shape[0]
+    return {b: (0, nb), a: (nb, geoms[a].nodes.shape[0])}
+
+
+def _inherit_histories(parent_id, parent, frags, hist, geoms, walls, pose_of, step):
+    """Histories of the pairs of ``parent_id`` handed to its fragments (see ``ContactModel.replace_body``).
+
+    Returns ``{new key: (hist (n, 6), stamp (n,))}``; only springs live at ``step`` move.
+    """
+    from ..particles.field import trilinear
+
+    h = parent.particle.voxel_size
+    p_grid = parent.particle.body_to_grid(parent.nodes)
+    tree = cKDTree(p_grid)
+    # parent slot of each fragment node (slab order), -1 for new nodes
+    match = {}
+    for i, g in frags.items():
+        if g.particle.voxel_size != h:
+            raise ValueError(f"fragment {i}: voxel size {g.particle.voxel_size!r} differs from the parent's {h!r}")
+        dist, idx = tree.query(g.particle.body_to_grid(g.nodes), distance_upper_bound=1e-6 * h)
+        match[i] = np.where(np.isfinite(dist), idx, -1)
+    all_geoms = dict(geoms)
+    all_geoms.update(frags)
+    out = {}
+    p_pose = pose_of(parent_id)
+
+    def slab(key):
+        if key not in out:
+            n = sum(size for _, size in _slab_layout(key, all_geoms).values())
+            out[key] = (np.zeros((n, 6)), np.full(n, _NO_STAMP, dtype=np.int64))
+        return out[key]
+
+    def pair_key(kind, body, other):
+        if kind == 1:
+            return (1, body, other)
+        return (0, min(body, other), max(body, other))
+
+    for key, (hbuf, stamp) in hist.items():
+        kind, a, b = key
+        if parent_id not in (a, b) or not np.any(stamp == step):
+            continue
+        other = b if a == parent_id else a
+        lay = _slab_layout(key, geoms)
+        # the parent's nodes: to the fragments that keep them
+        off, size = lay[parent_id]
+        ph, ps = hbuf[off:off + size], stamp[off:off + size]
+        for i, m in match.items():
+            keep = (m >= 0) & (ps[np.maximum(m, 0)] == step)
+            if not np.any(keep):
+                continue
+            nk = pair_key(kind, i, other)
+            fh, fs = slab(nk)
+            o, _ = _slab_layout(nk, all_geoms)[i]
+            dst = o + np.flatnonzero(keep)
+            fh[dst] = ph[m[keep]]
+            fs[dst] = step
+        if kind == 1:
+            continue
+        # the other body's nodes that touched the parent: to the fragment they are deepest in
+        off, size = lay[other]
+        live = np.flatnonzero(stamp[off:off + size] == step)
+        o_pose = pose_of(other)
+        if live.size == 0 or p_pose is None or o_pose is None:
+            continue
+        world = o_pose[0] + geoms[other].nodes[live] @ o_pose[1].T
+        grid = parent.particle.body_to_grid((world - p_pose[0]) @ p_pose[1])
+        depth = np.stack([trilinear(g.particle.field, g.particle.field_origin, h, grid)[0] for g in frags.values()])
+        best = np.argmax(depth, axis=0)
+        for k, i in enumerate(frags):
+            sel = live[best == k]
+            if sel.size == 0:
+                continue
+            nk = pair_key(0, i, other)
+            fh, fs = slab(nk)
+            o, _ = _slab_layout(nk, all_geoms)[other]
+            fh[o + sel] = hbuf[off + sel]
+            fs[o + sel] = step
+    return out
+
+
+def critical_timestep(particles, kn, ks=None, *, stiffness="per_area", reference_area=REFERENCE_NODE_AREA):
+    """Bound on the critical time step of node-spring contacts, s (every node in contact).
+
+    ``min_i sqrt(m_i* / (k Σ_p w_p))`` with ``k = max(kn, ks)``, ``m_i*`` the
+    :func:`effective_mass` and ``w_p`` the node weights (``a_p / reference_area`` with
+    ``stiffness="per_area"``, 1 per node with ``"per_node"``); the same as
+    :meth:`ContactModel.critical_timestep`.
 
     Parameters
     ----------
     particles : sequence of ImageParticle
     kn, ks : float
-        Node stiffnesses, N/m.
-    contact_nodes : int, sequence of int, or None
-        Number of nodes that can be in contact at once per body; None → all of its
-        surface nodes (a strict upper bound; pass a realistic count to relax it).
+        Stiffnesses K, N/m (:class:`ContactParams`).
+    stiffness : {"per_area", "per_node"}
+    reference_area : float
+        m².
 
     Returns
     -------
@@ -942,23 +1283,12 @@ def critical_timestep(particles, kn, ks=None, *, contact_nodes=None):
     k = float(kn) if ks is None else max(float(kn), float(ks))
     if not (math.isfinite(k) and k > 0.0):
         raise ValueError(f"stiffness must be finite and > 0, got kn={kn!r}, ks={ks!r}")
-    if not particles:
-        return math.inf
-    if contact_nodes is None:
-        counts = [p.nodes.shape[0] for p in particles]
-    elif np.ndim(contact_nodes) == 0:
-        counts = [int(contact_nodes)] * len(particles)
-    else:
-        counts = [int(c) for c in contact_nodes]
-        if len(counts) != len(particles):
-            raise ValueError(f"contact_nodes has {len(counts)} entries for {len(particles)} particles")
+    if stiffness not in STIFFNESS_LAWS:
+        raise ValueError(f"stiffness must be one of {STIFFNESS_LAWS}, got {stiffness!r}")
     dt = math.inf
-    for p, n in zip(particles, counts):
-        if n < 1:
-            raise ValueError(f"contact_nodes must be >= 1, got {n}")
+    for p in particles:
         if not (p.mass > 0.0):
             raise ValueError(f"particle mass must be > 0, got {p.mass!r}")
-        m_eff = min(p.mass, float(np.min(p.inertia)) / p.bounding_radius**2)
-        dt = min(dt, math.sqrt(m_eff / (2.0 * n * k)))
+        w = node_areas(p).sum() / reference_area if stiffness == "per_area" else float(p.n_nodes)
+        dt = min(dt, math.sqrt(effective_mass(p) / (k * w)))
     return dt
-

@@ -16,6 +16,13 @@ the two hosts give the same trajectories:
    ``ω = R_{n+1} I⁻¹ R_nᵀ L_{n+½}``; a free body keeps ``L`` exactly;
 4. walls move ``point += velocity dt``; ``time += dt``.
 
+The step ``dt`` follows :mod:`idem_yade.mechanics.timestep`: with the scene's
+``dt_mode="adaptive"`` each step integrates with ``min(scene.dt, safety × dt_c)``,
+``dt_c`` the critical step of the bodies in contact that the contact step of 1. just
+reported; the contact step itself uses the step that brought the bodies where they are
+(the previous one) for its tangential increment. YADE's host does the same with
+``O.dt``.
+
 The integrator is one numba kernel (:func:`integrate`) with a plain-numpy reference
 (:func:`integrate_numpy`).
 """
@@ -30,9 +37,11 @@ import time as _time
 import numba
 import numpy as np
 
+from ._contact_kernel import F_DT_CRIT
 from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
+from .timestep import TimeStep
 
 __all__ = ["Engine", "integrate", "integrate_numpy"]
 
@@ -220,14 +229,14 @@ class Engine:
     ----------
     scene : Scene
     params : ContactParams, optional
-        Contact law; default from ``scene.material`` (kn, ks, mu).
+        Contact law; default from ``scene.material`` (kn, ks, mu, mu_wall, stiffness).
     allow_large_dt : bool
-        Run even if ``scene.dt`` exceeds the critical time step (otherwise ValueError
-        giving both numbers). Checked again whenever bodies change during a run (small
-        fragments lower it); then it only logs a warning, it does not stop the run.
-    contact_nodes : int or None
-        Nodes per body assumed in contact for the critical time step
-        (see :func:`idem_yade.mechanics.contact.critical_timestep`); None → all nodes.
+        With ``scene.dt_mode == "fixed"``: run even if ``scene.dt`` exceeds the stable
+        time step (otherwise ValueError giving both numbers,
+        :meth:`TimeStep.check_start <idem_yade.mechanics.timestep.TimeStep.check_start>`).
+        Checked again whenever bodies change during a run (small fragments lower it);
+        then it only logs a warning, it does not stop the run. The adaptive mode needs
+        no check: it lowers the step itself.
     allow_overlap : bool
         Start even if bodies overlap each other or walls deeper than
         ``overlap_tolerance`` (otherwise ValueError naming the pairs and depths).
@@ -248,10 +257,13 @@ class Engine:
         Force each wall received at the last step, N.
     initial_overlaps : list of Overlap
         What the start-up check found (above the tolerance).
+    timestep : TimeStep
+        The time-step rule; ``timestep.dt`` is the step in force (also :attr:`dt`).
+    dt_critical : float
+        Critical-step bound of the current bodies (every node in contact), s.
     """
 
-    def __init__(self, scene, *, params=None, allow_large_dt=False, contact_nodes=None,
-                 allow_overlap=False, overlap_tolerance=None):
+    def __init__(self, scene, *, params=None, allow_large_dt=False, allow_overlap=False, overlap_tolerance=None):
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be a Scene, got {type(scene).__name__}")
         self.scene = scene
@@ -260,7 +272,7 @@ class Engine:
             raise TypeError(f"params must be a ContactParams, got {type(self.params).__name__}")
         self.model = ContactModel(self.params)
         self.allow_large_dt = bool(allow_large_dt)
-        self.contact_nodes = contact_nodes
+        self.timestep = TimeStep(scene.dt, mode=scene.dt_mode, safety=scene.dt_safety)
         self._version = None
         self._result = None
         self._fast_result_valid = False
@@ -293,13 +305,24 @@ class Engine:
         scene = self.scene
         model = self.model
         if self._version != scene.version:
-            for i in model.ids.tolist():
-                if i not in scene.bodies or model.particle(i) is not scene.bodies[i].particle:
+            if self.timestep.dt_max != scene.dt or self.timestep.mode != scene.dt_mode \
+                    or self.timestep.safety != scene.dt_safety:
+                self.timestep = TimeStep(scene.dt, mode=scene.dt_mode, safety=scene.dt_safety)
+            gone = [i for i in model.ids.tolist()
+                    if i not in scene.bodies or model.particle(i) is not scene.bodies[i].particle]
+            have = set(model.ids.tolist()) - set(gone)
+            new = [i for i in scene.bodies if i not in have]
+            for i in gone:
+                # a broken grain's fragments (meta parent) take over its tangential histories
+                frags = [(j, scene.bodies[j].particle) for j in new if scene.bodies[j].meta.get("parent") == i]
+                if frags:
+                    model.replace_body(i, frags)
+                    have.update(j for j, _ in frags)
+                else:
                     model.remove_body(i)
-            have = set(model.ids.tolist())
-            for i, b in scene.bodies.items():
+            for i in new:
                 if i not in have:
-                    model.add_body(i, b.particle)
+                    model.add_body(i, scene.bodies[i].particle)
             wall_have = set(model.wall_ids.tolist())
             for i in list(wall_have):
                 if i not in scene.walls:
@@ -359,29 +382,37 @@ class Engine:
         self._fast_result_valid = False
 
     def _check_dt(self, initial):
-        """Refuse (at start) or warn (after bodies changed mid-run) when dt > the critical step."""
-        dt_c = self.model.critical_timestep(contact_nodes=self.contact_nodes)
+        """Refuse (at start, fixed dt) or warn (after bodies changed mid-run) when dt > the stable step."""
+        dt_c = self.model.critical_timestep()
         self.dt_critical = dt_c
-        if self.scene.dt > dt_c:
-            msg = (
-                f"time step dt = {self.scene.dt:.4g} s is above the critical time step {dt_c:.4g} s "
-                f"(node springs kn = {self.params.kn:.3g} N/m, ks = {self.params.ks:.3g} N/m, "
-                f"{'all nodes' if self.contact_nodes is None else self.contact_nodes} in contact)"
-            )
-            if initial and not self.allow_large_dt:
-                raise ValueError(msg + "; lower scene.dt or pass allow_large_dt=True")
+        what = f"the {len(self.model.ids)} bodies (kn = {self.params.kn:.3g} N/m, ks = {self.params.ks:.3g} N/m, " \
+               f"{self.params.stiffness})"
+        if initial:
+            self.timestep.check_start(dt_c, what=what, allow=self.allow_large_dt)
+        elif not self.timestep.adaptive and self.timestep.dt_max > self.timestep.stable(dt_c):
             # mid-run (new fragments are smaller): a long run is not stopped, only warned
             # about, once per halving of the estimate so a cascade of breakages stays readable
             warned = getattr(self, "_dt_warned", math.inf)
+            msg = (f"fixed time step dt = {self.timestep.dt_max:.4g} s is above the stable time step "
+                   f"{self.timestep.stable(dt_c):.4g} s of {what}; running anyway")
             if dt_c < 0.5 * warned:
                 self._dt_warned = dt_c
-                log.warning("%s; running anyway", msg)
+                log.warning(msg)
             else:
-                log.debug("%s; running anyway", msg)
+                log.debug(msg)
 
     def critical_timestep(self):
-        """Critical time step estimate of the current bodies, s."""
-        return self.model.critical_timestep(contact_nodes=self.contact_nodes)
+        """Critical-step bound of the current bodies (every node in contact), s."""
+        return self.model.critical_timestep()
+
+    @property
+    def dt(self):
+        """The step in force, s (the last one integrated with; ``scene.dt`` before the first)."""
+        return self.timestep.dt
+
+    def dt_range(self):
+        """``(smallest, largest)`` step since the last call, s (the time series records them)."""
+        return self.timestep.take_range()
 
     def sync(self):
         """Write the engine's packed state back into ``scene.bodies``, ``scene.walls``, time and step.
@@ -413,7 +444,9 @@ class Engine:
     def _advance(self, n, want_details_last):
         scene = self.scene
         model = self.model
-        dt = scene.dt
+        ts = self.timestep
+        step_dt = ts.next
+        dt = ts.dt  # the step that brought the bodies here: the tangential springs' increment
         damping = scene.damping
         gravity = self._gravity
         pos, quat, vel, angvel, angmom = self.pos, self.quat, self.vel, self.angvel, self.angmom
@@ -434,12 +467,13 @@ class Engine:
             if self._has_ext:
                 force = force + self.ext_force
                 torque = torque + self.ext_torque
+            dt = step_dt(model._fpar.item(F_DT_CRIT))
             _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
                               force, torque, gravity, damping, dt)
             if has_walls:
                 wall_pos += wall_vel * dt
             scene.step += 1
-        scene.time += n * dt
+            scene.time += dt
         if has_walls:
             self.wall_force = model._wall_force.copy()
 

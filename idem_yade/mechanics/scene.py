@@ -55,11 +55,17 @@ class Material:
     density : float
         kg/m³ (2650).
     kn, ks : float
-        Normal and tangential stiffness **per penetrating surface node**, N/m (7e6):
-        a contact with n penetrating nodes is n springs in parallel, so its stiffness
-        grows with the overlap; it is not a per-contact stiffness.
+        Normal and tangential stiffness K, N/m (7e6). With ``stiffness="per_area"``
+        (default) the stiffness of a surface node whose share of the surface is the
+        reference area (:data:`idem_yade.mechanics.contact.REFERENCE_NODE_AREA`, a node
+        at 2-voxel spacing on a 48-voxel, 0.75 mm grain), each node scaled by its own
+        area, so the contact law does not depend on the node spacing; with
+        ``"per_node"`` every penetrating node has K (the paper's literal law). A contact
+        of n penetrating nodes is n springs in parallel, so its stiffness grows with the
+        overlap (:class:`idem_yade.mechanics.contact.ContactParams`).
     mu : float
-        Coulomb friction coefficient between grains and between grains and walls (0.4).
+        Coulomb friction coefficient between grains, and between grains and walls unless
+        ``mu_wall`` is given (0.4).
     strength : float
         Reference breakage strength σ_B of a grain of diameter ``reference_diameter``, Pa
         (100 MPa).
@@ -67,6 +73,10 @@ class Material:
         Weibull modulus m of the size effect (Eq. 16), 3.
     reference_diameter : float
         Diameter at which ``strength`` applies, m (0.75 mm).
+    mu_wall : float or None
+        Coulomb friction coefficient between grains and walls (>= 0); None → ``mu``.
+    stiffness : {"per_area", "per_node"}
+        How a node's stiffness follows from ``kn``/``ks`` (see there).
     """
 
     density: float = 2650.0
@@ -76,6 +86,8 @@ class Material:
     strength: float = 100.0e6
     weibull_modulus: float = 3.0
     reference_diameter: float = 0.75e-3
+    mu_wall: float | None = None
+    stiffness: str = "per_area"
 
     def __post_init__(self):
         _finite_positive("density", self.density)
@@ -85,6 +97,10 @@ class Material:
         _finite_positive("strength", self.strength)
         _finite_positive("weibull_modulus", self.weibull_modulus)
         _finite_positive("reference_diameter", self.reference_diameter)
+        if self.mu_wall is not None:
+            _finite_positive("mu_wall", self.mu_wall, allow_zero=True)
+        if self.stiffness not in ("per_area", "per_node"):
+            raise ValueError(f"stiffness must be 'per_area' or 'per_node', got {self.stiffness!r}")
 
 
 class Wall:
@@ -236,12 +252,21 @@ class Scene:
     gravity : (3,) float
         m/s² (default zero).
     dt : float
-        Time step, s (paper: 1e-9).
+        Time step, s (paper: 1e-9): the upper bound of the step with
+        ``dt_mode="adaptive"``, the step itself with ``"fixed"``
+        (:mod:`idem_yade.mechanics.timestep`).
     damping : float
         YADE's local (non-viscous) damping coefficient λ in [0, 1) (YADE's default 0.2).
+    dt_mode : {"adaptive", "fixed"}
+        ``"adaptive"``: never above ``dt_safety`` times the critical step of the bodies in
+        contact; ``"fixed"``: ``dt`` throughout, refused before the run if above the
+        stable step.
+    dt_safety : float
+        In (0, 1]: the fraction of the critical step (0.5).
     """
 
-    def __init__(self, *, material=None, gravity=(0.0, 0.0, 0.0), dt=1.0e-9, damping=0.2):
+    def __init__(self, *, material=None, gravity=(0.0, 0.0, 0.0), dt=1.0e-9, damping=0.2, dt_mode="adaptive",
+                 dt_safety=0.5):
         self.material = Material() if material is None else material
         if not isinstance(self.material, Material):
             raise TypeError(f"material must be a Material, got {type(self.material).__name__}")
@@ -251,6 +276,11 @@ class Scene:
         if not (math.isfinite(d) and 0.0 <= d < 1.0):
             raise ValueError(f"damping must be in [0, 1), got {damping!r}")
         self.damping = d
+        from .timestep import TimeStep
+
+        TimeStep(self.dt, mode=dt_mode, safety=dt_safety)  # checks both
+        self.dt_mode = dt_mode
+        self.dt_safety = float(dt_safety)
         self.bodies = {}
         self.walls = {}
         self.time = 0.0
@@ -332,6 +362,6 @@ class Scene:
 
     def __repr__(self):
         return (
-            f"Scene({len(self.bodies)} bodies, {len(self.walls)} walls, dt={self.dt:.3g} s, "
+            f"Scene({len(self.bodies)} bodies, {len(self.walls)} walls, dt={self.dt:.3g} s ({self.dt_mode}), "
             f"damping={self.damping}, gravity={self.gravity.tolist()})"
         )
