@@ -138,8 +138,8 @@ def test_bad_parameters_are_named(params, msg):
 
 
 def test_time_step_above_critical_is_refused():
-    setup = SingleSphereSetup(grain_voxels=16, dt=1e-6)
-    with pytest.raises(ValueError, match="critical time step"):
+    setup = SingleSphereSetup(grain_voxels=16, dt=1e-6, dt_mode="fixed")
+    with pytest.raises(ValueError, match="above the stable time step"):
         StandaloneHost(setup.build())
 
 

@@ -44,11 +44,15 @@ class _Common:
 
     strength: float = 100.0e6  # σ_B, Pa (45 MPa for the validation against Cil & Alshibli)
     density: float = 2650.0  # kg/m³
-    kn: float = 7.0e6  # N/m per penetrating node
-    ks: float = 7.0e6  # N/m per penetrating node
+    kn: float = 7.0e6  # N/m: K of a node of the reference area (stiffness="per_area") or of every node ("per_node")
+    ks: float = 7.0e6  # N/m, the same way
     mu: float = 0.4
+    walls_mu: float | None = None  # friction on walls (None: same as grains), both engines
+    stiffness: str = "per_area"  # "per_area": the law does not depend on the node spacing; "per_node": the paper's
     weibull_modulus: float = 3.0
-    dt: float = 1.0e-9  # s
+    dt: float = 1.0e-9  # s: the upper bound of the step (dt_mode="adaptive") or the step ("fixed")
+    dt_mode: str = "adaptive"  # "adaptive": lowered when the contacts need it; "fixed": refused if above stable
+    dt_safety: float = 0.5  # the fraction of the critical step of the bodies in contact never exceeded
     damping: float = 0.5  # local damping (YADE formula); 0.5: quasi-static practice, see README
     gravity: float = 9.81  # m/s², acting along -z
     top_velocity: float = 2.0  # m/s, top wall moving down
@@ -71,6 +75,17 @@ class _Common:
                 raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.damping < 1.0:
             raise ValueError(f"damping must be in [0, 1), got {self.damping!r}")
+        if self.walls_mu is not None:
+            v = float(self.walls_mu)
+            if not math.isfinite(v) or v < 0.0:
+                raise ValueError(f"walls_mu must be finite and >= 0 (or None: the grains' mu), got {self.walls_mu!r}")
+        if self.stiffness not in ("per_area", "per_node"):
+            raise ValueError(f"stiffness must be 'per_area' or 'per_node', got {self.stiffness!r}")
+        if self.dt_mode not in ("adaptive", "fixed"):
+            raise ValueError(f"dt_mode must be 'adaptive' or 'fixed', got {self.dt_mode!r}")
+        v = float(self.dt_safety)
+        if not (math.isfinite(v) and 0.0 < v <= 1.0):
+            raise ValueError(f"dt_safety must be in (0, 1], got {self.dt_safety!r}")
         if int(self.grain_voxels) < 8:
             raise ValueError(f"grain_voxels must be at least 8, got {self.grain_voxels!r}")
         for name in ("check_every", "output_every", "vtk_every"):
@@ -79,7 +94,7 @@ class _Common:
 
     @property
     def n_steps(self):
-        """Steps for the top wall to travel ``target_displacement``."""
+        """Steps for the top wall to travel ``target_displacement`` at the step ``dt``."""
         return int(math.ceil(self.target_displacement / (self.top_velocity * self.dt)))
 
     def initial_strengths(self, n):
@@ -100,6 +115,19 @@ class _Common:
             strength=self.strength,
             weibull_modulus=self.weibull_modulus,
             reference_diameter=reference_diameter,
+            mu_wall=None if self.walls_mu is None else float(self.walls_mu),
+            stiffness=self.stiffness,
+        )
+
+    def scene(self, reference_diameter):
+        """An empty :class:`~idem_yade.mechanics.scene.Scene` with this set-up's material, gravity, time step and damping."""
+        return Scene(
+            material=self.material(reference_diameter),
+            gravity=(0.0, 0.0, -self.gravity),
+            dt=self.dt,
+            damping=self.damping,
+            dt_mode=self.dt_mode,
+            dt_safety=self.dt_safety,
         )
 
     def to_dict(self):
@@ -163,7 +191,6 @@ class ThreeParticleSetup(_Common):
     grain_seed: int = 1  # shapes
     orientation: str = "resting"  # "resting", "random" or "aligned" (see orientations())
     orientation_seed: int = 0
-    walls_mu: float | None = None  # friction on walls (None: same as grains)
 
     def __post_init__(self):
         super().__post_init__()
@@ -227,12 +254,7 @@ class ThreeParticleSetup(_Common):
             masks, h = self.grain_masks()
             particles = [ImageParticle.from_mask(m, h, density=self.density) for m in masks]
         h = particles[0].voxel_size
-        scene = Scene(
-            material=self.material(self.diameter),
-            gravity=(0.0, 0.0, -self.gravity),
-            dt=self.dt,
-            damping=self.damping,
-        )
+        scene = self.scene(self.diameter)
         lx, ly, lz = self.box
         centre = np.array([0.5 * lx, 0.5 * ly])
         gap = 0.25 * h
@@ -295,12 +317,7 @@ class SingleSphereSetup(_Common):
         (p,) = particles
         h = p.voxel_size
         gap = 0.25 * h
-        scene = Scene(
-            material=self.material(self.diameter),
-            gravity=(0.0, 0.0, -self.gravity),
-            dt=self.dt,
-            damping=self.damping,
-        )
+        scene = self.scene(self.diameter)
         lo, hi = p.nodes.min(axis=0), p.nodes.max(axis=0)
         pos = np.array([0.0, 0.0, gap - lo[2]])
         scene.add_body(p, pos, meta={"parent": -1, "generation": 0, "original": 0,

@@ -38,6 +38,7 @@ class Host(Protocol):
 
     step: int
     time: float
+    dt: float  # the step in force, s
     top_wall: int | None
 
     def wall_state(self):
@@ -61,6 +62,9 @@ class Host(Protocol):
     def particles(self) -> dict:
         """``{id: ImageParticle}`` of the current grains."""
 
+    def dt_range(self) -> tuple:
+        """``(smallest, largest)`` time step since the last call, s."""
+
 
 # ---------------------------------------------------------------------------------------
 # snapshots from plain arrays (both hosts use this)
@@ -68,11 +72,12 @@ class Host(Protocol):
 
 
 def make_snapshot(*, step, time, views, wall_ids, wall_pos, wall_normal, wall_vel, wall_force,
-                  top_wall, bottom_wall, contacts, initial):
+                  top_wall, bottom_wall, contacts, initial, dt=None, dt_range=None):
     """Build an :class:`~idem_yade.results.output.Snapshot` from body views, walls and contacts.
 
     ``initial`` is a dict with ``ids``, ``pos``, ``mass`` of the original grains.
-    ``contacts`` is a ContactResult with details, or None.
+    ``contacts`` is a ContactResult with details, or None. ``dt`` is the step in force
+    and ``dt_range`` the ``(smallest, largest)`` step since the previous snapshot, s.
     """
 
     ids = np.array([v.id for v in views], dtype=np.int64)
@@ -130,6 +135,9 @@ def make_snapshot(*, step, time, views, wall_ids, wall_pos, wall_normal, wall_ve
         contact_wall=cwall,
         contact_force=cforce,
         contact_point=cpoint,
+        dt=dt,
+        dt_min=None if dt_range is None else dt_range[0],
+        dt_max=None if dt_range is None else dt_range[1],
     )
 
 
@@ -138,14 +146,19 @@ class HostBase:
     """What every host shares: the snapshot, from its ``bodies()``, ``wall_state()`` and ``contacts()``.
 
     A subclass sets ``top_wall``, ``bottom_wall`` and ``_initial`` (:func:`initial_of`).
+    The snapshot records the step in force (``dt``) and the range of steps since the
+    previous snapshot (``dt_range()``, which starts a new range).
     """
 
     def snapshot(self):
         ids, pos, normal, vel, force = self.wall_state()
+        dt = getattr(self, "dt", None)
+        dt_range = self.dt_range() if hasattr(self, "dt_range") else None
         return make_snapshot(
             step=self.step, time=self.time, views=self.bodies(), wall_ids=ids, wall_pos=pos,
             wall_normal=normal, wall_vel=vel, wall_force=force, top_wall=self.top_wall,
             bottom_wall=self.bottom_wall, contacts=self.contacts(), initial=self._initial,
+            dt=dt, dt_range=dt_range,
         )
 
 

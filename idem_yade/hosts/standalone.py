@@ -35,6 +35,15 @@ class StandaloneHost(HostBase):
     def time(self):
         return self.scene.time
 
+    @property
+    def dt(self):
+        """The step in force, s."""
+        return self.engine.dt
+
+    def dt_range(self):
+        """``(smallest, largest)`` step since the last call, s."""
+        return self.engine.dt_range()
+
     def advance(self, n, *, want_details):
         self.engine.step(int(n), want_details=want_details)
 

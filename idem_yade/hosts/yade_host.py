@@ -28,6 +28,12 @@ YADE's conventions are converted here only:
 Step order (both ways): our contact step reads the states left by the previous
 ``NewtonIntegrator`` pass, writes forces, then ``NewtonIntegrator`` integrates; the
 standalone engine (:mod:`idem_yade.mechanics.integrator`) is built to the same order.
+
+Time step (:mod:`idem_yade.mechanics.timestep`, the standalone engine's rule): after
+each contact step the host sets ``O.dt`` to the step the ``NewtonIntegrator`` pass that
+follows integrates with — ``min(dt, safety × dt_c)`` in the adaptive mode, ``dt_c`` the
+critical step of the bodies in contact; a fixed ``dt`` above the stable one is refused by
+:meth:`YadeHost.install`, before the first step.
 """
 
 from __future__ import annotations
@@ -47,7 +53,9 @@ from yade import wrapper as _yw
 from yade import Quaternion as _Quaternion, Vector3 as _Vector3, Vector3i as _Vector3i
 
 from ..particles import field as _field
+from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP
 from ..mechanics.contact import ContactModel, ContactParams, ContactResult
+from ..mechanics.timestep import DEFAULT_SAFETY, TimeStep
 from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
 from ..mechanics.scene import _vec3
@@ -299,7 +307,15 @@ class YadeHost:
     params : ContactParams, optional
         Contact law (paper Table 1 defaults).
     dt : float
-        Time step, s; set as ``O.dt`` by :meth:`install`.
+        Time step, s; set as ``O.dt`` by :meth:`install`: the upper bound of the step
+        (``dt_mode="adaptive"``) or the step (``"fixed"``).
+    dt_mode : {"adaptive", "fixed"}, keyword-only
+        The time-step rule (:mod:`idem_yade.mechanics.timestep`); the host sets ``O.dt``
+        after every contact step.
+    dt_safety : float, keyword-only
+        In (0, 1]: the fraction of the critical step of the bodies in contact never exceeded.
+    allow_large_dt : bool, keyword-only
+        Run a fixed ``dt`` above the stable step (warned about) instead of refusing it.
     damping : float
         ``NewtonIntegrator.damping`` (YADE's local damping), in [0, 1).
     gravity : (3,) float
@@ -327,9 +343,12 @@ class YadeHost:
         YADE body id → free metadata dict (parent, generation, strength... for breakage).
     last : ContactResult or None
         Result of the latest contact step.
+    timestep : TimeStep
+        The time-step rule; ``timestep.dt`` is the step of the current ``O.dt``.
     """
 
-    def __init__(self, params=None, *, dt=1.0e-9, damping=0.2, gravity=_ZERO, label=None):
+    def __init__(self, params=None, *, dt=1.0e-9, damping=0.2, gravity=_ZERO, label=None, dt_mode="adaptive",
+                 dt_safety=DEFAULT_SAFETY, allow_large_dt=False):
         self.params = ContactParams() if params is None else params
         if not isinstance(self.params, ContactParams):
             raise TypeError(f"params must be a ContactParams, got {type(self.params).__name__}")
@@ -340,6 +359,8 @@ class YadeHost:
         if not (math.isfinite(damping) and 0.0 <= damping < 1.0):
             raise ValueError(f"damping must be in [0, 1), got {damping!r}")
         self.dt = dt
+        self.timestep = TimeStep(dt, mode=dt_mode, safety=dt_safety)
+        self.allow_large_dt = bool(allow_large_dt)
         self.damping = damping
         self.gravity = _vec3("gravity", gravity)
         self.label = f"idemContact{next(_LABELS)}" if label is None else str(label)
@@ -358,6 +379,8 @@ class YadeHost:
         self._hooks_ran_at = -1
         self._engine = None
         self._newton = None
+        self._next_dt = self.timestep.next
+        self._dt_set = None
         self._sync()
         self.timing = False
         self.reset_timings()
@@ -373,7 +396,7 @@ class YadeHost:
         return self.add_particles([dict(particle=particle, pos=pos, quat=quat, vel=vel, angvel=angvel,
                                         angmom=angmom, meta=meta, **body_options)])[0]
 
-    def add_particles(self, pieces):
+    def add_particles(self, pieces, *, _replacing=None):
         """Add several grains at once (one ``O.bodies.append``); returns their ids.
 
         ``pieces`` is a sequence of dicts with the arguments of :meth:`add_particle`.
@@ -388,8 +411,13 @@ class YadeHost:
         # also clears the non-permanent forces of this step, which only YADE-native
         # contacts of the current step would have put there.
         O.forces.reset(resetAll=False)
+        if _replacing is not None:
+            # a broken grain's fragments take over its tangential histories
+            self.model.replace_body(_replacing, [(i, p["particle"]) for i, p in zip(ids, pieces)])
+        else:
+            for i, p in zip(ids, pieces):
+                self.model.add_body(i, p["particle"])
         for i, p, m in zip(ids, pieces, metas):
-            self.model.add_body(i, p["particle"])
             self.particles[i] = p["particle"]
             self.meta[i] = {} if m is None else dict(m)
         self._sync()
@@ -414,10 +442,33 @@ class YadeHost:
         ``O.bodies.erase(id)`` then one ``O.bodies.append``; the contact model, the
         cached states and :attr:`particles`/:attr:`meta` follow. YADE never reuses ids:
         the new grains get fresh ids and ``O.bodies[id]`` becomes None. ``pieces`` as in
-        :meth:`add_particles`. Returns the new ids.
+        :meth:`add_particles`, placed where they were in the grain (breakage fragments):
+        they inherit the tangential histories of its nodes they keep
+        (:meth:`ContactModel.replace_body <idem_yade.mechanics.contact.ContactModel.replace_body>`).
+        Returns the new ids.
         """
-        self.remove(id)
-        return self.add_particles(pieces)
+        id = int(id)
+        if id not in self.particles:
+            raise KeyError(f"no grain with YADE id {id} in this host (grains: {sorted(self.particles)})")
+        O.forces.setPermF(id, _ZERO)
+        O.forces.setPermT(id, _ZERO)
+        O.bodies.erase(id)
+        del self.particles[id]
+        del self.meta[id]
+        ids = self.add_particles(pieces, _replacing=id)
+        self._check_dt_bodies()
+        return ids
+
+    def _check_dt_bodies(self):
+        """Mid-run, a fixed dt above the stable step of the new bodies is logged (once per halving)."""
+        ts = self.timestep
+        if ts.adaptive:
+            return
+        dt_c = self.model.critical_timestep()
+        if ts.dt_max > ts.stable(dt_c) and dt_c < 0.5 * getattr(self, "_dt_warned", math.inf):
+            self._dt_warned = dt_c
+            log.warning("fixed time step dt = %.4g s is above the stable time step %.4g s of the %d bodies; "
+                        "running anyway", ts.dt_max, ts.stable(dt_c), len(self.particles))
 
     def add_wall(self, point, normal, velocity=_ZERO, **options):
         """Add a plane wall (:func:`wall_body`) to ``O.bodies`` and the model; returns its id."""
@@ -431,19 +482,20 @@ class YadeHost:
         return i
 
     @classmethod
-    def from_scene(cls, scene, params=None, *, shape="levelset", label=None):
+    def from_scene(cls, scene, params=None, *, shape="levelset", label=None, allow_large_dt=False):
         """A host holding a copy of ``scene`` (an :class:`idem_yade.mechanics.scene.Scene`).
 
         Bodies and walls are appended to ``O.bodies`` in increasing scene id, so into an
-        empty ``O.bodies`` they keep their scene ids. ``dt``, ``damping``, ``gravity``
-        come from the scene; ``params`` defaults to
+        empty ``O.bodies`` they keep their scene ids. ``dt``, ``dt_mode``, ``dt_safety``,
+        ``damping``, ``gravity`` come from the scene; ``params`` defaults to
         ``ContactParams.from_material(scene.material)``. Returns ``(host, ids)`` with
         ``ids`` a dict scene id → YADE id. Fixed bodies and constant external
         forces of the scene are not carried over (ValueError).
         """
         if params is None:
             params = ContactParams.from_material(scene.material)
-        host = cls(params, dt=scene.dt, damping=scene.damping, gravity=scene.gravity, label=label)
+        host = cls(params, dt=scene.dt, damping=scene.damping, gravity=scene.gravity, label=label,
+                   dt_mode=scene.dt_mode, dt_safety=scene.dt_safety, allow_large_dt=allow_large_dt)
         ids = {}
         for sid in sorted(set(scene.bodies) | set(scene.walls)):
             if sid in scene.walls:
@@ -580,9 +632,13 @@ class YadeHost:
         """:class:`ContactResult` of the latest contact step (None before the first)."""
         if self._result is None and self._fast_valid:  # the kernel's buffers of the last step
             m = self.model
+            f = m._fpar
             self._result = ContactResult(m.ids, m._force.copy(), m._torque.copy(), m.wall_ids,
                                          m._wall_force.copy(), int(m._info[2]), int(m._info[3]),
-                                         int(m._pairs.shape[0]), float(m._fpar[6]))
+                                         int(m._pairs.shape[0]), float(f[F_MAX_OVERLAP]),
+                                         elastic_energy=float(f[F_ELASTIC]),
+                                         friction_dissipation=float(f[F_DISSIPATION]),
+                                         dt_critical=float(f[F_DT_CRIT]))
         return self._result
 
     def step(self, details=False):
@@ -635,6 +691,11 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
+            # the step NewtonIntegrator takes next (DESIGN.md §4), from this step's contacts
+            dt = self._next_dt(m._fpar.item(F_DT_CRIT))
+            if dt != self._dt_set:
+                O.dt = dt
+                self._dt_set = dt
             if timing:
                 t3 = time.perf_counter()
             set_f = O.forces.setPermF
@@ -674,6 +735,11 @@ class YadeHost:
     def install(self, extra_engines=(), *, collider=True):
         """Set ``O.dt`` and ``O.engines``; returns the engine list.
 
+        A fixed ``dt`` above the stable step of the grains (``dt_safety`` × the bound
+        :meth:`ContactModel.critical_timestep
+        <idem_yade.mechanics.contact.ContactModel.critical_timestep>`) is refused here
+        (ValueError with both numbers), before the first step, unless ``allow_large_dt``.
+
         ``O.engines`` = ForceResetter, [InsertionSortCollider], our PyRunner,
         NewtonIntegrator, then ``extra_engines``. The ``PyRunner`` (``iterPeriod=1,
         initRun=True``, label :attr:`label`) calls :meth:`step` through a name in
@@ -693,7 +759,10 @@ class YadeHost:
             skin = 0.05 * min(radii) if radii else 1e-6
             engines.append(_yw.InsertionSortCollider([_yw.Bo1_LevelSet_Aabb(), _yw.Bo1_Wall_Aabb()],
                                                      verletDist=skin, label=self.label + "Collider"))
-        O.dt = self.dt
+        dt_c = self.model.critical_timestep()
+        self.timestep.check_start(dt_c, what=f"the {len(self.particles)} grains", allow=self.allow_large_dt)
+        O.dt = self.timestep.dt
+        self._dt_set = O.dt
         O.engines = engines + [self._engine, self._newton] + list(extra_engines)
         return O.engines
 
@@ -757,10 +826,14 @@ class YadeSimHost(HostBase):
         Grain shapes in YADE (for the 3D view).
     top_wall, bottom_wall : int or None
         YADE ids; None → the second and first wall in id order (as ``StandaloneHost``).
+    allow_large_dt : bool
+        Run a fixed ``scene.dt`` above the stable step instead of refusing it
+        (:meth:`YadeHost.install`).
     """
 
-    def __init__(self, scene, *, params=None, shape="levelset", top_wall=None, bottom_wall=None):
-        self.host, self.ids = YadeHost.from_scene(scene, params, shape=shape)
+    def __init__(self, scene, *, params=None, shape="levelset", top_wall=None, bottom_wall=None,
+                 allow_large_dt=False):
+        self.host, self.ids = YadeHost.from_scene(scene, params, shape=shape, allow_large_dt=allow_large_dt)
         self.shape = shape
         self.host.install()
         walls = sorted(self.host.walls)
@@ -785,6 +858,15 @@ class YadeSimHost(HostBase):
     @property
     def time(self):
         return O.time
+
+    @property
+    def dt(self):
+        """The step in force (``O.dt``), s."""
+        return float(O.dt)
+
+    def dt_range(self):
+        """``(smallest, largest)`` step since the last call, s."""
+        return self.host.timestep.take_range()
 
     def advance(self, n, *, want_details):
         self.host.run(int(n), want_details=want_details)

@@ -25,7 +25,8 @@ to a :class:`Recorder`; it records breakage events with
       ``largest_mass_fraction`` (O,), ``mean_contact_force``/``max_contact_force`` (N,
       grain-grain contacts, Fig. 18), ``n_contacts``, ``n_wall_contacts``,
       ``grain_offset``, ``contact_offset``, ``contact_count`` (row ranges in the long
-      tables).
+      tables), ``dt`` (s, the time step in force), ``dt_min``/``dt_max`` (s, the smallest
+      and largest step since the previous row; NaN when the engine did not say).
     - ``grains``: per-grain state, a long table: ``step``, ``id``, ``original_id``,
       ``parent_id``, ``generation``, ``mass``, ``pos`` (3), ``quat`` (4), ``vel`` (3),
       ``angvel`` (3), ``strength`` (Pa, NaN if not given).
@@ -150,6 +151,10 @@ class Snapshot:
     contact_wall : (C,) bool — True for grain-wall contacts
     contact_force : (C, 3) N — force on the first body (the second gets its opposite)
     contact_point : (C, 3) m
+
+    dt : float or None — s, the time step in force (None → NaN)
+    dt_min, dt_max : float or None — s, the smallest and largest step since the previous
+        snapshot (None → NaN)
     """
 
     step: int
@@ -180,6 +185,9 @@ class Snapshot:
     contact_wall: np.ndarray | None = None
     contact_force: np.ndarray | None = None
     contact_point: np.ndarray | None = None
+    dt: float | None = None
+    dt_min: float | None = None
+    dt_max: float | None = None
 
     def __post_init__(self):
         s = object.__setattr__
@@ -244,6 +252,12 @@ class Snapshot:
                 s(self, name, v)
         if self.top_displacement is not None:
             s(self, "top_displacement", float(self.top_displacement))
+        for name in ("dt", "dt_min", "dt_max"):
+            v = getattr(self, name)
+            v = math.nan if v is None else float(v)
+            if not (math.isnan(v) or (math.isfinite(v) and v > 0.0)):
+                raise ValueError(f"Snapshot.{name} must be a positive time in s (or None), got {getattr(self, name)!r}")
+            s(self, name, v)
 
         if self.contact_pairs is None:
             if any(getattr(self, k) is not None for k in ("contact_wall", "contact_force", "contact_point")):
@@ -377,6 +391,7 @@ def _series_columns(n_orig, n_wall):
         "mean_contact_force": ("f8", ()), "max_contact_force": ("f8", ()),
         "n_contacts": ("i8", ()), "n_wall_contacts": ("i8", ()),
         "grain_offset": ("i8", ()), "contact_offset": ("i8", ()), "contact_count": ("i8", ()),
+        "dt": ("f8", ()), "dt_min": ("f8", ()), "dt_max": ("f8", ()),
     }
     return cols
 
@@ -754,6 +769,7 @@ class Recorder:
             "max_contact_force": [float(mag.max()) if mag.size else 0.0],
             "n_contacts": [int(gg.sum())], "n_wall_contacts": [int(c - gg.sum())],
             "grain_offset": [grain_offset], "contact_offset": [contact_offset], "contact_count": [c],
+            "dt": [s.dt], "dt_min": [s.dt_min], "dt_max": [s.dt_max],
         })
         self._file.flush()
 
