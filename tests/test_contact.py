@@ -499,3 +499,287 @@ def test_temporal_culling_is_exact_along_a_real_trajectory():
     assert np.abs(f_off).max() > 0.1  # the grains were loaded
     np.testing.assert_array_equal(f_on, f_off)
     assert q_on < q_off  # and it saved work
+
+
+# ---------------------------------------------------------------------------------------
+# the law does not depend on the node spacing or the image resolution (issue 11)
+# ---------------------------------------------------------------------------------------
+
+D_GRAIN = 0.75e-3  # m, the paper's grain
+K_AREA = 7e6 / REFERENCE_NODE_AREA  # N/m³: Table 1's K per reference node area
+
+
+def _sphere_between_plates(voxels, spacing_vox, overlaps, quats):
+    """Mean top-plate force (N) of a 0.75 mm sphere squeezed between two plates, each ``overlap`` deep.
+
+    The overlap is measured from the sphere's own surface (its mean radius: the
+    smoothed image's sphere, not the nominal 0.375 mm, which smoothing shrinks by σ²/R);
+    the force is averaged over the orientations ``quats`` (the node pattern under the
+    plate changes with them). Returns (forces (len(overlaps),), mean radius m).
+    """
+    h = D_GRAIN / voxels
+    p = ImageParticle.from_mask(grains.sphere(voxels), h, density=2650.0, node_spacing=spacing_vox * h)
+    verts, _ = p.surface_mesh("body")
+    r = float(np.linalg.norm(verts, axis=1).mean())
+    model = ContactModel(ContactParams(mu=0.0))
+    model.add_body(0, p)
+    model.add_wall(1, (0.0, 0.0, 1.0))
+    model.add_wall(2, (0.0, 0.0, -1.0))
+    zero = np.zeros((1, 3))
+    out = np.zeros((len(quats), len(overlaps)))
+    for a, q in enumerate(quats):
+        for b, d in enumerate(overlaps):
+            walls = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 2.0 * (r - d)]])
+            res = model.compute(model.ids, np.array([[0.0, 0.0, r - d]]), q[None], zero, zero, walls,
+                                np.zeros((2, 3)), 1e-9)
+            out[a, b] = res.wall_force[1, 2]
+    return out.mean(axis=0), r
+
+
+def test_force_overlap_law_does_not_depend_on_node_spacing_or_resolution():
+    """A 0.75 mm sphere squeezed between plates, 10 and 20 µm deep at each plate, mean over 16 orientations.
+
+    The same force within 5 % at node spacings of 1, 2 and 4 voxels (48 voxels across),
+    and at 48 and 96 voxels across (2-voxel spacing); within 10 % at 24 voxels. And the
+    law is the area law ``F = (K / a_ref) ∫ δ dA = (K / a_ref) π R δ²`` of a sphere on a
+    plane, within 5 %. (With Table 1's K per node, ``stiffness="per_node"``, the force at
+    1-voxel spacing is 2.5 to 4 times the force at 4 voxels.)
+    """
+    overlaps = np.array([10e-6, 20e-6])
+    quats = random_quat(np.random.default_rng(0), 16)
+    ref, r = _sphere_between_plates(48, 2, overlaps, quats)
+    np.testing.assert_allclose(ref, K_AREA * math.pi * r * overlaps**2, rtol=0.05)
+    for voxels, spacing, tol in ((48, 1, 0.05), (48, 4, 0.05), (96, 2, 0.05), (24, 2, 0.10)):
+        f, _ = _sphere_between_plates(voxels, spacing, overlaps, quats)
+        np.testing.assert_allclose(f, ref, rtol=tol, err_msg=f"{voxels} voxels, spacing {spacing} voxels")
+
+
+def test_per_node_law_is_the_papers_and_stiffens_with_the_node_density():
+    """stiffness="per_node": every penetrating node has K; 4× the nodes → about 4× the force."""
+    h = D_GRAIN / 48
+    forces = []
+    for s in (1, 4):
+        p = ImageParticle.from_mask(grains.sphere(48), h, density=2650.0, node_spacing=s * h)
+        model = ContactModel(ContactParams(mu=0.0, stiffness="per_node"))
+        model.add_body(0, p)
+        model.add_wall(1, (0.0, 0.0, 1.0))
+        q = random_quat(np.random.default_rng(3))
+        z = (p.nodes @ quat_to_matrix(q).T)[:, 2]
+        pos = np.array([[0.0, 0.0, -z.min() - 20e-6]])
+        res = model.compute(model.ids, pos, q[None], np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)),
+                            np.zeros((1, 3)), 1e-9)
+        depth = -(pos[0, 2] + z)
+        assert res.force[0, 2] == pytest.approx(7e6 * depth[depth > 0].sum(), rel=1e-12)
+        forces.append(res.force[0, 2])
+    assert forces[0] > 2.5 * forces[1]
+
+
+def test_two_spheres_have_the_same_law_whichever_body_s_nodes_penetrate():
+    """Two 0.75 mm spheres (48 voxels) pressed together, one sampled every voxel, the other every 4.
+
+    The nodes of each carry half of the pair's force within 5 % (each direction sees the
+    whole overlap with half the stiffness), and the pair follows the area law of two
+    spheres, ``(K / a_ref) π R Δ² / 2`` for an overlap Δ, with the depth read from the
+    field: within 8 % of ``ḡ`` times it, ``ḡ`` the mean |∇D| of the smoothed field just
+    inside the surface (≈ 0.9: the field of a voxel image reads a depth about 10 % short,
+    at every resolution; a wall's depth is geometric). Both directions at full stiffness
+    (the law before issue 11) would give twice that. Means over 12 orientations.
+    """
+    h = D_GRAIN / 48
+    fine = ImageParticle.from_mask(grains.sphere(48), h, density=2650.0, node_spacing=h)
+    coarse = ImageParticle.from_mask(grains.sphere(48), h, density=2650.0, node_spacing=4 * h)
+    r = float(np.linalg.norm(fine.surface_mesh("body")[0], axis=1).mean())
+    model = ContactModel(ContactParams(mu=0.0))
+    model.add_body(0, fine)
+    model.add_body(1, coarse)
+    rng = np.random.default_rng(21)
+    u = rng.normal(size=(2000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    g_mean = float(np.linalg.norm(fine.distance(u * (r - 10e-6))[1], axis=1).mean())
+    assert 0.85 < g_mean < 0.95
+    zero = np.zeros((2, 3))
+    for overlap in (20e-6, 40e-6):
+        parts = []
+        for _ in range(12):
+            quat = random_quat(rng, 2)
+            pos = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 2.0 * r - overlap]])
+            res = model.compute(model.ids, pos, quat, zero, zero, None, None, 1e-9, want_details=True)
+            rec_int, rec_flt = res._records[0], res._records[1]
+            of_coarse = rec_flt[rec_int[:, 0] == 1, 2].sum()  # nodes of 1 in 0: force on 1
+            of_fine = -rec_flt[rec_int[:, 0] == 0, 2].sum()  # nodes of 0 in 1: minus the force on 0
+            parts.append((of_fine, of_coarse, res.force[1, 2]))
+        of_fine, of_coarse, total = np.mean(parts, axis=0)
+        assert of_fine == pytest.approx(of_coarse, rel=0.05)
+        assert total == pytest.approx(g_mean * K_AREA * math.pi * r * overlap**2 / 2.0, rel=0.08)
+
+
+# ---------------------------------------------------------------------------------------
+# the tangential history turns with the contact, and fragments inherit it (issue 11)
+# ---------------------------------------------------------------------------------------
+
+
+def _rigid_turn(pos, quat, axis, angle, centre):
+    """Positions and orientations after turning the whole set of bodies by ``angle`` about ``axis`` through ``centre``."""
+    q = quat_from_axis_angle(axis, angle)
+    r = quat_to_matrix(q)
+    return centre + (pos - centre) @ r.T, quat_multiply(np.broadcast_to(q, quat.shape), quat)
+
+
+@pytest.mark.parametrize("axis", [(0.0, 0.0, 1.0), (0.3, -0.5, 0.8)])
+def test_tangential_force_turns_with_a_rigidly_spinning_contact(angular, axis):
+    """Two grains pressed together and sheared (static friction), then the pair turned rigidly
+    by 0.6 rad in 600 steps about the contact normal (z), or about a tilted axis.
+
+    Nothing moves relative to anything, so each node's tangential force must keep its
+    magnitude (to 1e-9: round-off over 600 steps) and turn with the pair: the total tangential force ends rotated
+    by the same rotation, within 1e-3 of its magnitude (the tilt and the spin of each step
+    compose to the pair's rotation to second order in the step's angle). Projecting the
+    history on the new tangent plane only, as before, leaves it behind by the whole turn.
+    """
+    axis = np.asarray(axis) / np.linalg.norm(axis)
+    a, b = angular[0], angular[1]
+    model = ContactModel(ContactParams(mu=5.0))  # no slip
+    model.add_body(0, a)
+    model.add_body(1, b)
+    quat = np.array([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    z_top = (a.nodes[:, 2]).max()
+    z_bot = (b.nodes[:, 2]).min()
+    pos = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, z_top - z_bot - 0.5 * H]])
+    zero = np.zeros((2, 3))
+    dt = 1e-8
+    shear = np.array([[0.0, 0.0, 0.0], [2.0, 0.8, 0.0]])  # the upper grain slides 0.6 µm: the springs load
+    for _ in range(30):
+        pos = pos + shear * dt
+        res = model.compute(model.ids, pos, quat, shear, zero, None, None, dt, want_details=True)
+    before = res.node_forces(1)
+    n_before = before.normal
+    ft0 = before.force - np.einsum("ij,ij->i", before.force, n_before)[:, None] * n_before
+    assert np.linalg.norm(ft0.sum(axis=0)) > 0.05 * np.abs(before.force[:, 2].sum())
+    omega = 1000.0  # rad/s: 1e-5 rad per step
+    steps = 600
+    dt_turn = 0.6 / (omega * steps)
+    centre = pos[0] + 0.5 * (pos[1] - pos[0])
+    for _ in range(steps):
+        pos, quat = _rigid_turn(pos, quat, axis, omega * dt_turn, centre)
+        vel = np.cross(omega * axis, pos - centre)
+        res = model.compute(model.ids, pos, quat, vel, np.tile(omega * axis, (2, 1)), None, None, dt_turn,
+                            want_details=True)
+    after = res.node_forces(1)
+    assert after.n == before.n
+    ft1 = after.force - np.einsum("ij,ij->i", after.force, after.normal)[:, None] * after.normal
+    rot = quat_to_matrix(quat_from_axis_angle(axis, 0.6))
+    # the same nodes (the records come in the same order): magnitudes kept
+    np.testing.assert_allclose(np.linalg.norm(ft1, axis=1), np.linalg.norm(ft0, axis=1), rtol=1e-9)
+    total0, total1 = ft0.sum(axis=0), ft1.sum(axis=0)
+    np.testing.assert_allclose(total1, rot @ total0, atol=1e-3 * np.linalg.norm(total0))
+
+
+def test_fragments_inherit_the_parents_histories_by_node(angular):
+    """ContactModel.replace_body: the parent's nodes kept by a fragment keep their histories against the wall
+    and the neighbour; the neighbour's nodes that touched the parent go to the fragment they lie in."""
+    from idem_yade.breakage.fracture import GrainVoxels
+    from idem_yade.breakage.fragment import make_fragments
+
+    parent, other = angular[0], angular[1]
+    model = ContactModel(ContactParams(mu=5.0))
+    model.add_body(0, parent)
+    model.add_body(1, other)
+    model.add_wall(9, (0.0, 0.0, 1.0))
+    quat = np.array([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    z_low = parent.nodes[:, 2].min()
+    pos = np.array([[0.0, 0.0, -z_low - 0.3 * H], [0.0, 0.0, 0.0]])
+    pos[1, 2] = pos[0, 2] + parent.nodes[:, 2].max() - other.nodes[:, 2].min() - 0.6 * H
+    vel = np.array([[2.0, 0.0, 0.0], [0.0, 3.0, 0.0]])  # both slide a little: the springs load (μ = 5: no slip)
+    zero = np.zeros((2, 3))
+    wall = (np.zeros((1, 3)), np.zeros((1, 3)))
+    dt = 1e-8
+    for _ in range(20):
+        pos = pos + vel * dt
+        res = model.compute(model.ids, pos, quat, vel, zero, *wall, dt, want_details=True)
+    nf = res.node_forces(0)
+    assert nf.is_wall.sum() > 3 and (~nf.is_wall).sum() > 3
+    # split the parent in two across its long axis, off the contacts (a quarter of its voxels on one side)
+    grain = GrainVoxels.from_particle(parent)
+    x = grain.points @ parent.axes[:, 0]
+    labels = np.zeros(grain.mask.shape, dtype=np.int32)
+    labels[tuple(grain.index.T)] = np.where(x < np.quantile(x, 0.25), 1, 2)
+    frags = make_fragments(parent, grain, labels, pos=pos[0], rot=np.eye(3), vel=vel[0], angvel=np.zeros(3),
+                           strength=1e8, weibull_m=3.0)
+    model.replace_body(0, [(5, frags[0].particle), (6, frags[1].particle)])
+    fpos = np.array([frags[0].pos, frags[1].pos, pos[1]])
+    fquat = np.array([matrix_to_quat(frags[0].rot), matrix_to_quat(frags[1].rot), quat[1]])
+    # one step without motion: each inherited spring gives its tangential force back unchanged
+    assert sorted(model.ids.tolist()) == [1, 5, 6]
+    res2 = model.compute([5, 6, 1], fpos, fquat, np.zeros((3, 3)), np.zeros((3, 3)), *wall, dt, want_details=True)
+
+    def tangential(f):
+        return f.force - np.einsum("ij,ij->i", f.force, f.normal)[:, None] * f.normal
+
+    t_before = tangential(nf)
+    kept = {"wall": 0, "other": 0}
+    for i in (5, 6):
+        after = res2.node_forces(i)
+        t_after = tangential(after)
+        for k in range(after.n):
+            hit = np.flatnonzero((np.linalg.norm(nf.point - after.point[k], axis=1) < 1e-12 * H)
+                                 & (nf.is_wall == after.is_wall[k]))
+            if hit.size:  # a spring of the parent's (its own node, or the other grain's node in it)
+                j = hit[0]
+                # the same magnitude, turned only as much as the normal turned (a neighbour's node in a
+                # fragment sees the fragment's field, whose normal differs a little from the parent's)
+                mag = np.linalg.norm(t_before[j])
+                assert np.linalg.norm(t_after[k]) == pytest.approx(mag, rel=1e-9)
+                turn = math.acos(min(1.0, float(after.normal[k] @ nf.normal[j])))
+                assert np.linalg.norm(t_after[k] - t_before[j]) <= 1.01 * mag * turn + 1e-12 * mag
+                kept["wall" if after.is_wall[k] else "other"] += 1
+    # most springs carry over; the others were parent nodes too close to the fracture to stay on a fragment's surface
+    assert kept["wall"] >= 0.5 * nf.is_wall.sum() and kept["other"] >= 0.5 * (~nf.is_wall).sum()
+    assert np.linalg.norm(t_before.sum(axis=0)) > 0.1  # there was a shear force, N
+    # without the inheritance (remove + add) the tangential forces restart from zero
+    fresh = ContactModel(ContactParams(mu=5.0))
+    for i, p in ((5, frags[0].particle), (6, frags[1].particle), (1, other)):
+        fresh.add_body(i, p)
+    fresh.add_wall(9, (0.0, 0.0, 1.0))
+    res3 = fresh.compute([5, 6, 1], fpos, fquat, np.zeros((3, 3)), np.zeros((3, 3)), *wall, dt)
+    assert np.linalg.norm(res3.wall_force[0, :2]) < 1e-9 * np.linalg.norm(t_before.sum(axis=0))
+    with pytest.raises(KeyError):
+        model.replace_body(0, [(7, frags[0].particle)])
+
+
+# ---------------------------------------------------------------------------------------
+# energies (for issue 12's energy account)
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return ImageParticle.from_mask(np.ones((20, 20, 20), dtype=bool), 1e-3 / 20, density=2650.0)
+
+
+def test_sliding_block_dissipates_mu_n_v_dt_and_a_static_squeeze_stores_half_k_delta2(cube):
+    """A cube on a wall, pressed δ deep: it stores ½ Σ k_p δ² = ½ F δ (the face is flat); the
+    wall then slides under it at constant v: once every node slides, each step dissipates
+    μ N v dt exactly and the stored energy stays ½ F δ + Σ (μ F_p)² / (2 k_s,p)."""
+    q = matrix_to_quat(cube.axes)
+    z = (cube.nodes @ quat_to_matrix(q).T)[:, 2]
+    delta = 0.05e-6
+    pos = np.array([[0.0, 0.0, -z.min() - delta]])
+    mu, v, dt = 0.3, 0.5, 1e-8
+    model = ContactModel(ContactParams(mu=mu))
+    model.add_body(0, cube)
+    model.add_wall(1, (0.0, 0.0, 1.0))
+    zero = np.zeros((1, 3))
+    res = model.compute(model.ids, pos, q[None], zero, zero, zero, zero, dt)
+    n_force = res.force[0, 2]
+    face = -(pos[0, 2] + z) > 0.0
+    assert np.ptp(-(pos[0, 2] + z)[face]) < 1e-3 * delta  # a flat face: every node δ deep
+    assert res.elastic_energy == pytest.approx(0.5 * n_force * delta, rel=1e-9)
+    assert res.friction_dissipation == 0.0
+    model.reset_history()
+    w = model.node_weights(0)[face]
+    for k in range(60):
+        res = model.compute(model.ids, pos, q[None], zero, zero, zero, np.array([[v, 0.0, 0.0]]), dt)
+    assert res.force[0, 0] == pytest.approx(mu * n_force, rel=1e-9)  # sliding
+    assert res.friction_dissipation == pytest.approx(mu * n_force * v * dt, rel=1e-9)
+    stored = 0.5 * n_force * delta + ((mu * 7e6 * w * delta) ** 2 / (2 * 7e6 * w)).sum()
+    assert res.elastic_energy == pytest.approx(stored, rel=1e-9)

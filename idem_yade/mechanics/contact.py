@@ -1136,6 +1136,8 @@ class ContactModel:
         parent = self._geoms[parent_id]
         geoms = {i: self._geometry(p) for i, p in frags}
         self._save_history()
+        self._dirty = True  # the live slabs are saved: the structure changes from here on
+        self._pairs_valid = False
         new_hist = _inherit_histories(parent_id, parent, geoms, self._hist, self._geoms, self._walls,
                                       self._pose, self._step)
         pose = self._pose(parent_id)
