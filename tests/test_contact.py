@@ -757,12 +757,13 @@ def cube():
 
 
 def test_sliding_block_dissipates_mu_n_v_dt_and_a_static_squeeze_stores_half_k_delta2(cube):
-    """A cube on a wall, pressed δ deep: it stores ½ Σ k_p δ² = ½ F δ (the face is flat); the
-    wall then slides under it at constant v: once every node slides, each step dissipates
-    μ N v dt exactly and the stored energy stays ½ F δ + Σ (μ F_p)² / (2 k_s,p)."""
+    """A cube on a wall, pressed δ = 2 µm deep: it stores ½ Σ k_p δ_p², the work ∫ F dδ of pressing
+    it in (to the trapezoid rule's 0.2 %; its rounded rims make F(δ) not quite linear); the wall then slides
+    under it at constant v: once every node slides, each step dissipates μ N v dt exactly,
+    and the stored energy is ½ Σ k_p δ_p² + Σ (μ k_p δ_p)² / (2 k_s,p)."""
     q = matrix_to_quat(cube.axes)
     z = (cube.nodes @ quat_to_matrix(q).T)[:, 2]
-    delta = 0.05e-6
+    delta = 2e-6
     pos = np.array([[0.0, 0.0, -z.min() - delta]])
     mu, v, dt = 0.3, 0.5, 1e-8
     model = ContactModel(ContactParams(mu=mu))
@@ -771,15 +772,21 @@ def test_sliding_block_dissipates_mu_n_v_dt_and_a_static_squeeze_stores_half_k_d
     zero = np.zeros((1, 3))
     res = model.compute(model.ids, pos, q[None], zero, zero, zero, zero, dt)
     n_force = res.force[0, 2]
-    face = -(pos[0, 2] + z) > 0.0
-    assert np.ptp(-(pos[0, 2] + z)[face]) < 1e-3 * delta  # a flat face: every node δ deep
-    assert res.elastic_energy == pytest.approx(0.5 * n_force * delta, rel=1e-9)
-    assert res.friction_dissipation == 0.0
+    depth = -(pos[0, 2] + z)
+    face = depth > 0.0
+    k = 7e6 * model.node_weights(0)[face]
+    d = depth[face]
+    assert res.elastic_energy == pytest.approx(0.5 * (k * d**2).sum(), rel=1e-12)
+    # and it is the work of pressing it in, ∫ F dδ (½ F δ if the face were flat to its rims)
+    steps = np.linspace(0.0, delta, 201)
+    f = [model.compute(model.ids, np.array([[0.0, 0.0, -z.min() - s_]]), q[None], zero, zero, zero, zero,
+                       dt).force[0, 2] for s_ in steps]
     model.reset_history()
-    w = model.node_weights(0)[face]
-    for k in range(60):
+    assert res.elastic_energy == pytest.approx(np.trapz(f, steps), rel=2e-3)
+    assert res.friction_dissipation == 0.0
+    for _ in range(200):  # 1 µm of sliding: every node reaches its cap (after μ k_n δ / k_s ≤ 0.6 µm)
         res = model.compute(model.ids, pos, q[None], zero, zero, zero, np.array([[v, 0.0, 0.0]]), dt)
     assert res.force[0, 0] == pytest.approx(mu * n_force, rel=1e-9)  # sliding
     assert res.friction_dissipation == pytest.approx(mu * n_force * v * dt, rel=1e-9)
-    stored = 0.5 * n_force * delta + ((mu * 7e6 * w * delta) ** 2 / (2 * 7e6 * w)).sum()
+    stored = 0.5 * (k * d**2).sum() + ((mu * k * d) ** 2 / (2 * k)).sum()
     assert res.elastic_energy == pytest.approx(stored, rel=1e-9)
