@@ -9,7 +9,7 @@ from scipy.integrate import solve_ivp
 from scipy.spatial import ConvexHull
 
 from idem_yade.particles import grains
-from idem_yade.mechanics.contact import ContactParams
+from idem_yade.mechanics.contact import ContactModel, ContactParams
 from idem_yade.particles.frames import matrix_to_quat, quat_multiply, quat_to_matrix, random_quat
 from idem_yade.particles.particle import ImageParticle
 from idem_yade.mechanics.scene import Material, Scene
@@ -557,3 +557,283 @@ def test_smaller_bodies_mid_run_warn_about_a_fixed_time_step(sphere, caplog):
         assert engine.run(10, callback=hook, every=5, progress=False) == 10
     assert "above the stable time step" in caplog.text
     assert 0.5 * engine.dt_critical < scene.dt
+
+
+# ---------------------------------------------------------------------------------------
+# the time step (issue 11)
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def chip():
+    """A fragment-sized angular grain: 0.125 mm, 8 voxels of the paper's 48-voxel grain (2.7e-9 kg)."""
+    return ImageParticle.from_mask(grains.angular_grain(8, angularity=0.6, seed=3), 0.75e-3 / 48, density=2650.0)
+
+
+def _squeeze(chip, *, dt, dt_mode, travel=6e-6, speed=1.0, back=0.0, back_speed=10.0):
+    """The chip between two plates, the top one coming down ``travel`` at ``speed`` (then going back
+    up ``back`` at ``back_speed``, faster than the grain's rebound, so that it does not hit the plate again).
+
+    No damping, μ = 0.4. Returns per step: time, dt used, kinetic energy, elastic energy
+    of the springs, work of the top plate on the grain (J, trapezoid rule over the plate's
+    steps: the force at both ends of each), and the engine.
+    """
+    scene = Scene(material=Material(mu=0.4), dt=dt, damping=0.0, dt_mode=dt_mode)
+    z_lo, z_hi = chip.nodes[:, 2].min(), chip.nodes[:, 2].max()
+    scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    scene.add_body(chip, pos=(0.0, 0.0, 1e-9 - z_lo))
+    top = scene.add_wall((0.0, 0.0, z_hi - z_lo + 2e-9), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -speed))
+    engine = Engine(scene, allow_large_dt=True)
+    rows, work = [], 0.0
+    f_last, move_last = np.zeros(3), np.zeros(3)  # the plate's force at the last step and its move after it
+    for leg, t_end in (("down", travel / speed), ("up", travel / speed + back / back_speed)):
+        if leg == "up":
+            if back == 0.0:
+                break
+            engine.sync()
+            top.velocity = np.array([0.0, 0.0, back_speed])
+            engine.sync_from_scene()
+        while scene.time < t_end:
+            engine.step()
+            dt_used = engine.dt
+            f_now = -engine.wall_force[1]  # on the grain, at the plate's position before this step's move
+            work += float(0.5 * (f_last + f_now) @ move_last)
+            f_last, move_last = f_now, top.velocity * dt_used
+            r = quat_to_matrix(engine.quat[0])
+            wb = r.T @ engine.angvel[0]
+            ke = 0.5 * chip.mass * float(engine.vel[0] @ engine.vel[0]) + 0.5 * float(wb @ (chip.inertia * wb))
+            rows.append((scene.time, dt_used, ke, engine.last_contacts.elastic_energy, work))
+            if not np.isfinite(ke) or len(rows) > 20000:
+                return np.array(rows), engine
+    return np.array(rows), engine
+
+
+def test_a_squeezed_fragment_stays_stable_with_the_adaptive_step(chip):
+    """A 0.125 mm chip squeezed 6 µm between plates with an upper bound of 50 ns on the step.
+
+    Adaptive: the step drops to what the deepening contact needs (a few ns, never above
+    half its critical step) and goes back to 50 ns once the plate has left; the energy of
+    the grain (kinetic + springs) never exceeds the work of the plate (no damping: they
+    differ by the friction's dissipation and the leapfrog's bounded error, measured at
+    most 2.6e-4 of the work, when the plate leaves at 10 m/s; asserted 1e-3). The same
+    run at a fixed 50 ns step blows up within a few steps of contact (to ~1e57 J).
+    """
+    rows, engine = _squeeze(chip, dt=5e-8, dt_mode="adaptive", back=20e-6)
+    t, dt, ke, el, work = rows.T
+    assert work.max() > 1e-5  # J: the plate did work
+    assert np.all(ke + el <= work + 1e-3 * work.max())
+    assert ke[-1] > 0.0 and el[-1] == 0.0  # it left the plates with its rebound, nothing stored
+    assert dt.min() < 0.2 * 5e-8  # lowered when the contact needed it
+    assert dt[-1] == 5e-8  # and back at the bound once the plate is off
+    assert np.all(dt <= 5e-8)
+    with np.errstate(over="ignore", invalid="ignore"):
+        fixed, _ = _squeeze(chip, dt=5e-8, dt_mode="fixed")
+    assert not np.isfinite(fixed[-1, 2]) or fixed[-1, 2] > 100 * max(fixed[:, 4].max(), 1e-12)
+
+
+def test_the_time_step_in_force_is_in_the_time_series(chip, tmp_path):
+    """Simulation + Recorder: the series' dt, dt_min and dt_max are the engine's steps (s)."""
+    import h5py
+
+    from idem_yade.hosts.standalone import StandaloneHost
+    from idem_yade.results.output import Recorder
+    from idem_yade.simulation import Simulation
+
+    scene = Scene(material=Material(mu=0.4), dt=5e-8, damping=0.0)
+    z_lo, z_hi = chip.nodes[:, 2].min(), chip.nodes[:, 2].max()
+    scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    scene.add_body(chip, pos=(0.0, 0.0, 1e-9 - z_lo), meta={"parent": -1, "original": 0})
+    scene.add_wall((0.0, 0.0, z_hi - z_lo + 2e-9), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -1.0))
+    host = StandaloneHost(scene)
+    seen = []
+    with Recorder(tmp_path / "out", params={"dt": 5e-8}, h5_every=100, vtk_every=None, shapes=False) as rec:
+        sim = Simulation(host, 1500, output_every=100, recorder=rec)
+        sim.run()
+        seen.append(host.dt)
+    with h5py.File(tmp_path / "out" / "timeseries.h5") as f:
+        dt, lo, hi = (f["series"][k][:] for k in ("dt", "dt_min", "dt_max"))
+        steps = f["series/step"][:]
+        time = f["series/time"][:]
+    assert steps[-1] == 1500 and dt[-1] == seen[0]
+    assert dt[0] == 5e-8 and dt.min() < 0.2 * 5e-8  # the contact lowered it
+    assert np.all(lo[1:] <= dt[1:]) and np.all(dt[1:] <= hi[1:]) and np.all(hi <= 5e-8)
+    assert time[-1] < 1500 * 5e-8  # the time advanced by the steps taken
+    assert time[-1] == pytest.approx(scene.time)
+
+
+# ---------------------------------------------------------------------------------------
+# contacts in the engine (issue 11)
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mu_wall", [0.0, 0.15, 2.0])
+def test_walls_mu_acts_in_the_standalone_engine(sphere, mu_wall):
+    """A sphere pressed on a wall by 1 N; the wall then slides under it at 1 m/s: the nodes slip,
+    and the wall's friction is μ_wall times the normal force, whatever the grains' μ (0.4)."""
+    quat, z_low, _, _ = _resting_state(sphere, most_stable=True)
+    scene = Scene(material=Material(mu=0.4, mu_wall=mu_wall), dt=5e-9, damping=0.3)
+    floor = scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    scene.add_body(sphere, pos=(0.0, 0.0, -z_low), quat=quat, force=(0.0, 0.0, -1.0))
+    engine = Engine(scene)
+    assert engine.params.wall_friction == mu_wall
+    engine.run(4000, progress=False)
+    engine.sync()
+    floor.velocity = np.array([1.0, 0.0, 0.0])
+    engine.sync_from_scene()
+    engine.step(50)
+    f = -engine.wall_force[0]  # on the sphere
+    assert f[2] == pytest.approx(1.0, rel=0.3)  # (the friction's torque rocks it a little)
+    # (within 1 %: as it rocks, a node just come into contact has not loaded its spring to the cap yet)
+    assert np.hypot(f[0], f[1]) == pytest.approx(mu_wall * f[2], rel=0.01, abs=1e-15)
+    assert f[0] >= 0.0  # dragged along
+
+
+def test_walls_mu_of_a_setup_reaches_the_engine_and_negative_is_refused():
+    from idem_yade.experiments.setups import SingleSphereSetup, ThreeParticleSetup
+
+    scene = SingleSphereSetup(grain_voxels=12, walls_mu=0.1).build()
+    assert scene.material.mu_wall == 0.1
+    assert Engine(scene).params.wall_friction == 0.1
+    assert Engine(ThreeParticleSetup(grain_voxels=12).build()).params.wall_friction == 0.4
+    for cls in (SingleSphereSetup, ThreeParticleSetup):
+        with pytest.raises(ValueError, match="walls_mu"):
+            cls(walls_mu=-1.0)
+    with pytest.raises(ValueError, match="mu_wall"):
+        Material(mu_wall=-0.5)
+    with pytest.raises(ValueError, match="stiffness"):
+        SingleSphereSetup(stiffness="per_voxel")
+
+
+def test_head_on_cubes_touch_for_pi_sqrt_m_star_over_k():
+    """Two 1 mm cubes meeting face to face at 1 cm/s, no damping: the contact lasts π √(m*/k) within 2 %,
+    m* = m/2 and k the pair's stiffness, F/δ of the two cubes pressed together statically.
+
+    The cubes' fields are not smoothed, so their faces are flat to round-off and the law
+    is linear. k is K Σ w_p over one face's flat nodes (half from each cube's nodes) within
+    5 %. Measured: 1.6 % longer, the same at 4× smaller steps: a few nodes at the rims
+    push a little sideways and off-centre, and the cubes leave turning slowly."""
+    block = ImageParticle.from_mask(np.ones((20, 20, 20), dtype=bool), 1e-3 / 20, density=2650.0, smoothing=0.0)
+    q = matrix_to_quat(block.axes)
+    z = (block.nodes @ quat_to_matrix(q).T)[:, 2]
+    scene = Scene(material=Material(mu=0.0), dt=1e-9, damping=0.0)
+    v = 0.01
+    a = scene.add_body(block, pos=(0.0, 0.0, -z.max() - 1e-11), quat=q, vel=(0.0, 0.0, v / 2))
+    b = scene.add_body(block, pos=(0.0, 0.0, -z.min() + 1e-11), quat=q, vel=(0.0, 0.0, -v / 2))
+    engine = Engine(scene)
+    w = engine.model.node_weights(a.id)
+    flat_top = z > z.max() - 1e-15
+    assert flat_top.sum() > 50
+    static = ContactModel(engine.params)
+    static.add_body(0, block)
+    static.add_body(1, block)
+    d = 0.5e-9
+    res = static.compute(static.ids, np.array([[0.0, 0.0, -z.max()], [0.0, 0.0, -z.min() - d]]), np.array([q, q]),
+                         np.zeros((2, 3)), np.zeros((2, 3)), None, None, 1e-9)
+    k = res.force[1, 2] / d
+    assert k == pytest.approx(7e6 * w[flat_top].sum(), rel=0.05)  # K Σ w over one face
+    duration = math.pi * math.sqrt(0.5 * block.mass / k)
+    scene.dt = duration / 500
+    engine.sync_from_scene()
+    steps, max_nodes = 0, 0
+    p0 = scene.momentum()
+    for _ in range(5000):
+        engine.step()
+        c = engine.last_contacts
+        if c.n_contact_nodes:
+            steps += 1
+            max_nodes = max(max_nodes, c.n_contact_nodes)
+        elif steps:
+            break
+    assert max_nodes >= 2 * flat_top.sum()  # both faces' flat nodes
+    assert steps * scene.dt == pytest.approx(duration, rel=0.02)
+    engine.sync()
+    np.testing.assert_allclose(scene.bodies[a.id].vel, [0.0, 0.0, -v / 2], atol=0.05 * v)  # velocities swapped
+    assert np.linalg.norm(scene.momentum() - p0) < 1e-12 * block.mass * v
+
+
+def _split_in_two(particle, pos, quat, fraction=0.5, direction=(1.0, 0.0, 0.0)):
+    """Fragments of ``particle`` (placed at ``pos``, ``quat``) cut by a plane normal to the world
+    ``direction``, at the ``fraction`` quantile of its voxels; the first fragment is the lower side."""
+    from idem_yade.breakage.fracture import GrainVoxels
+    from idem_yade.breakage.fragment import make_fragments
+
+    grain = GrainVoxels.from_particle(particle)
+    x = particle.grid_to_body(grain.points) @ quat_to_matrix(quat).T @ np.asarray(direction)
+    labels = np.zeros(grain.mask.shape, dtype=np.int32)
+    labels[tuple(grain.index.T)] = np.where(x < np.quantile(x, fraction), 1, 2)
+    return make_fragments(particle, grain, labels, pos=pos, rot=quat_to_matrix(quat), vel=np.zeros(3),
+                          angvel=np.zeros(3), strength=1e8, weibull_m=3.0)
+
+
+def test_a_fragment_resting_under_shear_keeps_its_tangential_force(block):
+    """A cube pressed on a wall by 100 N and pulled sideways by 10 N (static friction) breaks in
+    two across its height; the lower fragment, which keeps the loaded face (and the loads), takes
+    the wall's friction over at once.
+
+    The first step after the breakage transmits the pull within 1 % (the springs of the
+    parent's face nodes go on), and 400 steps later the fragment still holds, having moved
+    less than 1e-3 voxel. Restarting the histories (remove and add) transmits nothing at
+    the first step. (A cut through the loaded face itself loses the springs of the nodes
+    near the cut, and the re-smoothed field of a fragment shifts its face by about a
+    nanometre, as much as the overlap: tests/test_contact.py checks the inheritance node
+    by node.)"""
+    q = matrix_to_quat(block.axes)
+    z_low = float((block.nodes @ quat_to_matrix(q).T)[:, 2].min())
+    pull, press = 10.0, 100.0  # N
+    transmitted = {}
+    for inherit in (True, False):
+        scene = Scene(dt=2e-9, damping=0.3)
+        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+        b = scene.add_body(block, pos=(0.0, 0.0, -z_low), quat=q, force=(pull, 0.0, -press))
+        engine = Engine(scene)
+        engine.run(6000, progress=False)
+        assert engine.wall_force[0, 0] == pytest.approx(pull, rel=1e-3)  # the wall holds it (it is pulled along)
+        engine.sync()
+        body = scene.bodies[b.id]
+        low, high = _split_in_two(block, body.pos, body.quat, 0.5, direction=(0.0, 0.0, 1.0))
+        meta = {"parent": b.id} if inherit else {}
+        new = scene.replace_body(b.id, [
+            dict(particle=low.particle, pos=low.pos, quat=matrix_to_quat(low.rot), meta=meta,
+                 force=(pull, 0.0, -press)),
+            dict(particle=high.particle, pos=high.pos, quat=matrix_to_quat(high.rot), meta=meta)])
+        engine.step()
+        transmitted[inherit] = engine.wall_force[0, 0]
+        if inherit:
+            x0 = scene.bodies[new[0].id].pos[0]
+            engine.step(400)
+            engine.sync()
+            # (unheld, the pull would slide it 2 µm in that time; the springs settle by a few nm)
+            assert abs(scene.bodies[new[0].id].pos[0] - x0) < 1e-3 * block.voxel_size
+            assert engine.wall_force[0, 0] == pytest.approx(pull, rel=0.01)
+    assert transmitted[True] == pytest.approx(pull, rel=0.01)
+    assert abs(transmitted[False]) < 0.01 * pull
+
+
+def test_a_sliding_block_s_friction_is_unchanged_by_a_breakage_elsewhere(block, sphere):
+    """A block sliding on the wall (pulled by 1.5 μ N) beside a resting sphere; the sphere is
+    replaced by two fragments mid-run. The block's contact force, step by step, is the same to the
+    last bit as in the run where nothing breaks."""
+    q = matrix_to_quat(block.axes)
+    z_low = float((block.nodes @ quat_to_matrix(q).T)[:, 2].min())
+    runs = []
+    for breaks in (False, True):
+        scene = Scene(dt=2e-9, damping=0.0)
+        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+        blk = scene.add_body(block, pos=(0.0, 0.0, -z_low - 1e-9), quat=q, force=(0.6, 0.0, -1.0))
+        s_low = float(sphere.nodes[:, 2].min())
+        sph = scene.add_body(sphere, pos=(3e-3, 0.0, -s_low - 1e-9), force=(0.0, 0.0, -1.0))
+        engine = Engine(scene)
+        forces = []
+        for k in range(300):
+            if breaks and k == 100:
+                engine.sync()
+                s = scene.bodies[sph.id]
+                frags = _split_in_two(sphere, s.pos, s.quat)
+                scene.replace_body(sph.id, [dict(particle=f.particle, pos=f.pos, quat=matrix_to_quat(f.rot),
+                                                 meta={"parent": sph.id}) for f in frags])
+            engine.step()
+            row = int(np.flatnonzero(engine.ids == blk.id)[0])
+            forces.append(engine.last_contacts.force[row].copy())
+        runs.append(np.array(forces))
+    assert np.abs(runs[0][100:, 0]).min() > 0.1  # N: friction acts on it when the sphere breaks, and after
+    np.testing.assert_array_equal(runs[1], runs[0])

@@ -304,10 +304,13 @@ class Engine:
         """Read the scene into the packed arrays; sync the contact model's bodies and walls."""
         scene = self.scene
         model = self.model
+        ts = self.timestep
+        if ts.dt_max != scene.dt or ts.mode != scene.dt_mode or ts.safety != scene.dt_safety:
+            # the scene's time step was changed from outside (sync_from_scene): a new rule
+            self.timestep = TimeStep(scene.dt, mode=scene.dt_mode, safety=scene.dt_safety)
+            if self._version == scene.version:
+                self._check_dt(initial=False)
         if self._version != scene.version:
-            if self.timestep.dt_max != scene.dt or self.timestep.mode != scene.dt_mode \
-                    or self.timestep.safety != scene.dt_safety:
-                self.timestep = TimeStep(scene.dt, mode=scene.dt_mode, safety=scene.dt_safety)
             gone = [i for i in model.ids.tolist()
                     if i not in scene.bodies or model.particle(i) is not scene.bodies[i].particle]
             have = set(model.ids.tolist()) - set(gone)
