@@ -8,6 +8,7 @@ executable they are skipped, saying so; CI installs YADE so they run there.
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -326,3 +327,96 @@ def test_script_with_gui(tmp_path):
     assert s["rows"][-1]["step"] == 4000
     assert "done: 4,000 steps" in proc.stdout
     assert "could not open YADE's 3D view" not in proc.stdout + proc.stderr
+
+
+# ---------------------------------------------------------------------------------------
+# the time step and wall friction (issue 11)
+# ---------------------------------------------------------------------------------------
+
+
+def _standalone_chip(n_steps):
+    sys.path.insert(0, str(CASES))
+    try:
+        from _scenes import squeezed_chip
+    finally:
+        sys.path.remove(str(CASES))
+    from idem_yade.mechanics.integrator import Engine
+
+    engine = Engine(squeezed_chip())
+    rows = []
+    for _ in range(n_steps):
+        engine.step()
+        rows.append(dict(dt=engine.dt, time=engine.scene.time, pos=engine.pos[0].copy(), vel=engine.vel[0].copy()))
+    return rows
+
+
+def _standalone_walls(n_wall, mu_wall):
+    sys.path.insert(0, str(CASES))
+    try:
+        from _scenes import kicked_three_particle
+    finally:
+        sys.path.remove(str(CASES))
+    from idem_yade.mechanics.integrator import Engine
+
+    _, scene = kicked_three_particle(walls_mu=mu_wall)
+    engine = Engine(scene)
+    wrows = [list(engine.wall_ids).index(s) for s in sorted(scene.walls)]
+    out = []
+    for _ in range(n_wall):
+        engine.step()
+        out.append(engine.wall_force[wrows].copy())
+    return engine.params.wall_friction, np.array(out)
+
+
+def test_yade_time_step_and_walls_mu_as_standalone(tmp_path):
+    """In YADE as in the standalone engine:
+
+    - a fixed dt above the stable one is refused before the first step, both numbers in
+      the message (it used to run and blow up to "non-finite state");
+    - the adaptive step: O.dt follows the chip's contacts (down from 50 ns to a few ns),
+      the same steps and trajectory as the standalone engine (1e-6), and O.time is their sum;
+    - walls_mu: YADE's wall forces are the standalone engine's (1e-6), and μ_wall = 0 and 1
+      give different ones.
+    """
+    n_steps, n_wall = 1500, 900  # (the first grain-wall contact is at step 493)
+    y = case("timestep", tmp_path, n_steps, n_wall, timeout=300)
+    msg = y["refused"]
+    assert msg is not None and "above the stable time step" in msg and y["iter_after_refusal"] == 0
+    numbers = [float(s) for s in re.findall(r"([\d.]+e[-+]\d+) s", msg)]
+    assert numbers[0] == pytest.approx(1e-6) and numbers[1] < 1e-6
+    chip_y = y["chip"]
+    chip_s = _standalone_chip(n_steps)
+    dt_y = np.array([r["dt"] for r in chip_y])
+    dt_s = np.array([r["dt"] for r in chip_s])
+    assert dt_y[0] == 5e-8 and dt_y.min() < 0.2 * 5e-8  # it came down
+    np.testing.assert_allclose(dt_y, dt_s, rtol=1e-6)
+    assert chip_y[-1]["time"] == pytest.approx(dt_y.sum(), rel=1e-9)
+    pos_y = np.array([r["pos"] for r in chip_y])
+    pos_s = np.array([r["pos"] for r in chip_s])
+    assert np.abs(pos_y - pos_s).max() < 1e-6 * 0.125e-3
+    assert all(np.isfinite(r["elastic"]) for r in chip_y)
+    forces = {}
+    for mu_wall in (0.0, 1.0):
+        w = y["walls"][str(mu_wall)]
+        assert w["wall_friction"] == mu_wall
+        friction_s, f_s = _standalone_walls(n_wall, mu_wall)
+        assert friction_s == mu_wall
+        f_y = np.array(w["forces"])
+        assert _rel(f_s, f_y).max() < 1e-6
+        forces[mu_wall] = f_y
+    # friction on the walls changes the walls' tangential forces
+    tangential = np.abs(forces[1.0][:, :, :2] - forces[0.0][:, :, :2]).max()
+    assert tangential > 1e-3 * np.abs(forces[1.0]).max()
+
+
+def test_yade_script_refuses_a_fixed_dt_above_the_stable_one(tmp_path):
+    """single_sphere.py with dt=1e-6 dt_mode=fixed stops before the first step, saying why."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("PYTHONPATH", None)
+    proc = subprocess.run(
+        [YADE, "-n", "-x", str(ROOT / "yade_scripts" / "single_sphere.py"), "grain_voxels=12", "dt=1e-6",
+         "dt_mode=fixed", "out="], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode != 0
+    assert "above the stable time step" in text and "1e-06 s" in text
+    assert "non-finite" not in text and not any(ln.startswith("step ") for ln in proc.stdout.splitlines())

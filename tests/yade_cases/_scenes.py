@@ -23,3 +23,23 @@ def kicked_three_particle(grain_voxels=16, dt=5e-9, **overrides):
         body.vel = np.array(vel, dtype=float)
         body.angvel = np.array(angvel, dtype=float)
     return setup, scene
+
+
+def squeezed_chip(dt=5e-8, travel=6e-6, speed=1.0, dt_mode="adaptive"):
+    """A fragment-sized grain (0.125 mm, 8 voxels of the paper's 48-voxel grain) between two
+    plates, the top one coming down at ``speed``; no damping, no gravity, μ = 0.4.
+
+    With an upper bound ``dt`` of 50 ns its contacts need a step of a few ns: the adaptive
+    time step has to come down. Returns ``(scene, n_steps_hint)``.
+    """
+    from idem_yade.mechanics.scene import Material, Scene
+    from idem_yade.particles import grains
+    from idem_yade.particles.particle import ImageParticle
+
+    chip = ImageParticle.from_mask(grains.angular_grain(8, angularity=0.6, seed=3), 0.75e-3 / 48, density=2650.0)
+    scene = Scene(material=Material(mu=0.4), dt=dt, damping=0.0, dt_mode=dt_mode)
+    z_lo, z_hi = chip.nodes[:, 2].min(), chip.nodes[:, 2].max()
+    scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    scene.add_body(chip, pos=(0.0, 0.0, 1e-9 - z_lo), meta={"parent": -1, "original": 0})
+    scene.add_wall((0.0, 0.0, z_hi - z_lo + 2e-9), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -speed))
+    return scene
