@@ -7,7 +7,8 @@ Run with Debian's interpreter from the repository root::
 Prints a table: µs per contact step (ContactModel.compute, with and without details;
 the numba kernel alone), node queries per second of the whole step, and the standalone
 engine's full step (contact + integration + walls). Target (issue 3): <= 100 µs per
-contact step, so the paper's 200,000-step compression costs about 20 s of contact work.
+contact step, so the paper's 200,000-step compression costs about 20 s of contact work;
+(issue 11) the adaptive time step costs under 5 % of a step.
 Numbers are noisy on a shared machine: the table shows the best of ``--repeat`` runs.
 
 The contact rows step a *static* stack, so temporal culling (``ContactModel.
@@ -120,10 +121,10 @@ def main(argv=None):
         model.compute(ids, pos, quats, vel, angvel, wall_pos, wall_vel, dt, want_details=True)
 
     m = model
-    kernel_args = (m._bint, m._bflt, m._axes, m._nodes, m._cl, m._cl_node, m._pool, m._wall_normal, m._pairs,
-                   m._histbuf, m._stamp, pos, quats, vel, angvel, wall_pos, wall_vel, m._ref_pos, m._ref_quat,
-                   m._ref_wall, m._fpar, m._ipar, m._rot, m._force, m._torque, m._wall_force, m._rec_int,
-                   m._rec_flt, m._info, m._travel, m._recheck)
+    kernel_args = (m._bint, m._bflt, m._axes, m._nodes, m._cl, m._cl_node, m._pool, m._wall_normal,
+                   m._pairs, m._histbuf, m._stamp, pos, quats, vel, angvel, wall_pos, wall_vel, m._ref_pos,
+                   m._ref_quat, m._ref_wall, m._fpar, m._ipar, m._rot, m._force, m._torque, m._wall_force,
+                   m._bout, m._rec_int, m._rec_flt, m._info, m._travel, m._recheck)
 
     def kernel():
         _contact_kernel(*kernel_args)
@@ -156,10 +157,27 @@ def main(argv=None):
     t_engine = best_time(engine_step, args.steps, args.repeat) - best_time(reset, args.steps, args.repeat)
     last = engine.last_contacts
 
+    # the adaptive time step: its Python rule per step (TimeStep.next), and the engine's
+    # step with the adaptive rule against the fixed one, alternately in this process
+    ts = engine.timestep
+    dtc = float(model.dt_critical)
+    t_rule = best_time(lambda: ts.next(dtc), args.steps, args.repeat)
+    ratios = []
+    for _ in range(args.repeat):
+        times = {}
+        for mode in ("adaptive", "fixed"):
+            scene.dt_mode = mode
+            engine.sync_from_scene()
+            times[mode] = best_time(engine_step, args.steps // 2, 1)
+        ratios.append(times["adaptive"] / times["fixed"])
+    scene.dt_mode = "adaptive"
+    engine.sync_from_scene()
+
     print(f"three angular grains, d = 0.75 mm, {DIAMETER_VOX} voxels across (h = {VOXEL * 1e6:.1f} µm), "
           f"nodes {n_nodes} (total {sum(n_nodes)}), two walls")
     print(f"contacts: {res.n_contact_nodes} penetrating nodes, max overlap {res.max_overlap * 1e6:.2f} µm, "
-          f"{res.n_pairs} candidate pairs; dt_crit (all nodes) = {model.critical_timestep():.3g} s")
+          f"{res.n_pairs} candidate pairs; dt_crit (all nodes) = {model.critical_timestep():.3g} s, "
+          f"of the contacts = {res.dt_critical:.3g} s")
     print()
     print(f"{'quantity':<52}{'value':>14}")
     print("-" * 66)
@@ -170,6 +188,10 @@ def main(argv=None):
     print(f"{'node queries per step (field + plane + cluster)':<52}{queries:>14d}")
     print(f"{'node queries per second of the whole step':<52}{queries / t_step:>14.3g}")
     print(f"{'standalone engine full step (µs)':<52}{t_engine * 1e6:>14.1f}")
+    print(f"{'  adaptive time-step rule per step (µs)':<52}{t_rule * 1e6:>14.2f}")
+    print(f"{'  its share of the engine step (%)':<52}{100 * t_rule / t_engine:>14.1f}")
+    print(f"{'  engine step adaptive / fixed (median of runs)':<52}{float(np.median(ratios)):>14.3f}")
+    print(f"{'  critical step of the contacts (s)':<52}{dtc:>14.3g}")
     print(f"{'  its last step: penetrating nodes':<52}{last.n_contact_nodes:>14d}")
     print(f"{'  its last step: top wall force (N)':<52}{engine.wall_force[1, 2]:>14.3g}")
     print(f"{'200,000 standalone steps (s)':<52}{2e5 * t_engine:>14.1f}")

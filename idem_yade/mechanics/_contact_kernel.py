@@ -24,6 +24,11 @@ _BAD_WALL = 3
 # columns of the packed per-body arrays
 # bint: node_start, node_end, cluster_start, cluster_end, field_offset, nx, ny, nz
 # bflt: goff (3) = centroid - field_origin (grid frame), inv_h, lipschitz, radius, m_eff
+# nodes: x, y, z (body frame, m), stiffness weight w
+# bout (out): summed node stiffness k_b, then, on an updating step, the position (3) and
+#   rotation matrix (9, row-major) the forces were computed at
+# (Strategy: numba's dispatcher costs ~0.2 µs per array argument of every call, so per-body
+# and per-node columns share arrays instead of adding arguments.)
 _NO_STAMP = -(2**62)
 
 # slots of fpar (float parameters in, results out)
@@ -147,9 +152,9 @@ def _record(rec_int, rec_flt, counters, owner, other, kind, fx, fy, fz, px, py, 
 
 
 @numba.njit(cache=True)
-def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, nodew, cl, cl_node, pool, hist, stamp,
+def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
                    pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                   force, torque, kbody, energy, rec_int, rec_flt, counters, maxov, cull, travel, recheck):
+                   force, torque, bout, energy, rec_int, rec_flt, counters, maxov, cull, travel, recheck):
     """Nodes of body j in the field of body i; springs act on j (+F) and i (-F).
 
     Each node's stiffness is ``K · w_n / 2``: its weight ``w_n`` (its share of the
@@ -258,7 +263,7 @@ def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, nodew, cl, cl_node, poo
             vx = (vel[j, 0] + angvel[j, 1] * ajz - angvel[j, 2] * ajy) - (vel[i, 0] + angvel[i, 1] * aiz - angvel[i, 2] * aiy)
             vy = (vel[j, 1] + angvel[j, 2] * ajx - angvel[j, 0] * ajz) - (vel[i, 1] + angvel[i, 2] * aix - angvel[i, 0] * aiz)
             vz = (vel[j, 2] + angvel[j, 0] * ajy - angvel[j, 1] * ajx) - (vel[i, 2] + angvel[i, 0] * aiy - angvel[i, 1] * aix)
-            w = nodew[n]
+            w = nodes[n, 3]
             kn_n = khalf_n * w
             ks_n = khalf_s * w
             fx, fy, fz = _spring(hist, stamp, h, step, update, ux, uy, uz, d, vx, vy, vz, kn_n, ks_n, mu, dt,
@@ -283,16 +288,16 @@ def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, nodew, cl, cl_node, poo
             if want_rec:
                 _record(rec_int, rec_flt, counters, j, i, 0, fx, fy, fz,
                         pos[j, 0] + ajx, pos[j, 1] + ajy, pos[j, 2] + ajz, ux, uy, uz, d)
-    kbody[i] += ksum
-    kbody[j] += ksum
+    bout[i, 0] += ksum
+    bout[j, 0] += ksum
     counters[0] += n_contact
     counters[1] += n_query
 
 
 @numba.njit(cache=True)
-def _nodes_on_wall(a, w, hbase, bint, nodes, nodew, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
+def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                    wall_normal, wall_pos, wall_vel, kn, ks, mu, dt, step, update, want_rec,
-                   force, torque, wall_force, kbody, energy, rec_int, rec_flt, counters, maxov):
+                   force, torque, wall_force, bout, energy, rec_int, rec_flt, counters, maxov):
     """Nodes of body a behind plane wall w; springs act on a (+F) and the wall (-F).
 
     Each node's stiffness is ``K · w_n`` (one direction only: a wall has no nodes). The
@@ -335,7 +340,7 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, nodew, cl, cl_node, hist, stamp, po
             vy = vel[a, 1] + angvel[a, 2] * ax - angvel[a, 0] * az - wall_vel[w, 1]
             vz = vel[a, 2] + angvel[a, 0] * ay - angvel[a, 1] * ax - wall_vel[w, 2]
             h = hbase + (n - node0)
-            wn = nodew[n]
+            wn = nodes[n, 3]
             kn_n = kn * wn
             ks_n = ks * wn
             fx, fy, fz = _spring(hist, stamp, h, step, update, nwx, nwy, nwz, depth, vx, vy, vz, kn_n, ks_n, mu, dt,
@@ -356,16 +361,16 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, nodew, cl, cl_node, hist, stamp, po
             if want_rec:
                 _record(rec_int, rec_flt, counters, a, w, 1, fx, fy, fz,
                         pos[a, 0] + ax, pos[a, 1] + ay, pos[a, 2] + az, nwx, nwy, nwz, depth)
-    kbody[a] += ksum
+    bout[a, 0] += ksum
     counters[0] += n_contact
     counters[1] += n_query
 
 
 @numba.njit(cache=True)
-def _contact_kernel(bint, bflt, axes, nodes, nodew, cl, cl_node, pool, wall_normal,
+def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                     pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
                     ref_pos, ref_quat, ref_wall, fpar, ipar,
-                    rot, force, torque, wall_force, kbody, last_pos, last_rot,
+                    rot, force, torque, wall_force, bout,
                     rec_int, rec_flt, info, travel, recheck):
     """One contact step over all candidate pairs; see ContactModel.compute.
 
@@ -374,9 +379,9 @@ def _contact_kernel(bint, bflt, axes, nodes, nodew, cl, cl_node, pool, wall_norm
     of this step, and the critical time step ``min_b sqrt(m_eff,b / k_b)`` of the bodies
     in contact (``inf`` without contact). ``ipar = (step, update, want_rec, check_skin,
     temporal_culling)``; ``info`` (int64, 6) receives ``(status, bad_index, n_contact,
-    n_query, n_records, -)``. ``kbody`` (B,) receives each body's summed node stiffness
-    ``Σ max(kn_node, ks_node)`` (N/m); on an updating step, ``last_pos``/``last_rot``
-    receive the positions and rotation matrices the forces were computed at.
+    n_query, n_records, -)``. ``bout`` (B, 13) receives each body's summed node stiffness
+    ``Σ max(kn_node, ks_node)`` (N/m) in column 0 and, on an updating step, the position
+    and rotation matrix the forces were computed at in columns 1–3 and 4–12.
     """
     kn = fpar[F_KN]
     ks = fpar[F_KS]
@@ -468,7 +473,8 @@ def _contact_kernel(bint, bflt, axes, nodes, nodew, cl, cl_node, pool, wall_norm
     force[:, :] = 0.0
     torque[:, :] = 0.0
     wall_force[:, :] = 0.0
-    kbody[:] = 0.0
+    for b in range(nb):
+        bout[b, 0] = 0.0
     counters = np.zeros(3, dtype=np.int64)
     maxov = np.zeros(1)
     energy = np.zeros(2)
@@ -491,29 +497,29 @@ def _contact_kernel(bint, bflt, axes, nodes, nodew, cl, cl_node, pool, wall_norm
                 rb = bflt[b, 5]
                 travel[p] = rel + max(mov[b, 3] * rb + mov[a, 3] * (sep + rb), mov[a, 3] * ra + mov[b, 3] * (sep + ra))
             # nodes of b in a, then nodes of a in b (Eq. 4 both ways, half the stiffness each)
-            _nodes_in_body(a, b, hbase, bint, bflt, axes, nodes, nodew, cl, cl_node, pool, hist, stamp,
+            _nodes_in_body(a, b, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
                            pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                           force, torque, kbody, energy, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
-            _nodes_in_body(b, a, hbase + bint[b, 1] - bint[b, 0], bint, bflt, axes, nodes, nodew, cl, cl_node, pool,
+                           force, torque, bout, energy, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
+            _nodes_in_body(b, a, hbase + bint[b, 1] - bint[b, 0], bint, bflt, axes, nodes, cl, cl_node, pool,
                            hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                           force, torque, kbody, energy, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
+                           force, torque, bout, energy, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
         else:
-            _nodes_on_wall(a, b, hbase, bint, nodes, nodew, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
+            _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                            wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
-                           force, torque, wall_force, kbody, energy, rec_int, rec_flt, counters, maxov)
+                           force, torque, wall_force, bout, energy, rec_int, rec_flt, counters, maxov)
     # critical step of the bodies in contact: sqrt(m_eff / k), k their summed node stiffness
     dtc = math.inf
     for b in range(nb):
-        if kbody[b] > 0.0:
-            t = math.sqrt(bflt[b, 6] / kbody[b])
+        if bout[b, 0] > 0.0:
+            t = math.sqrt(bflt[b, 6] / bout[b, 0])
             if t < dtc:
                 dtc = t
     if update:
         for b in range(nb):
             for k in range(3):
-                last_pos[b, k] = pos[b, k]
+                bout[b, 1 + k] = pos[b, k]
                 for c in range(3):
-                    last_rot[b, k, c] = rot[b, k, c]
+                    bout[b, 4 + 3 * k + c] = rot[b, k, c]
     info[2] = counters[0]
     info[3] = counters[1]
     info[4] = counters[2]

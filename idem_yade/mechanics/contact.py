@@ -702,8 +702,9 @@ class ContactModel:
             n0 += nn
             c0 += nc
             f0 += g.field.size
-        self._nodes = np.ascontiguousarray(np.concatenate(node_lists)) if nb else np.zeros((0, 3))
-        self._nodew = np.ascontiguousarray(np.concatenate(weights)) if nb else np.zeros(0)
+        # nodes: body-frame position and stiffness weight (one array: one kernel argument)
+        self._nodes = (np.ascontiguousarray(np.column_stack([np.concatenate(node_lists), np.concatenate(weights)]))
+                       if nb else np.zeros((0, 4)))
         self._cl = np.ascontiguousarray(np.concatenate(cl_rows)) if nb else np.zeros((0, 4))
         self._cl_node = np.ascontiguousarray(np.concatenate(cl_nodes).astype(np.int64)) if nb else np.zeros((0, 2), np.int64)
         self._pool = np.concatenate(fields) if nb else np.zeros(1)
@@ -711,9 +712,10 @@ class ContactModel:
         self._wall_normal = np.ascontiguousarray(np.array(list(self._walls.values())).reshape(nw, 3))
         self._radius = self._bflt[:, 5].copy()
         self._rot = np.zeros((nb, 3, 3))
-        self._kbody = np.zeros(nb)
-        self._last_pos = np.full((nb, 3), np.nan)  # state of the last updating step (for replace_body)
-        self._last_rot = np.full((nb, 3, 3), np.nan)
+        # per body, out of the kernel: summed node stiffness; position and rotation of the
+        # last updating step (for replace_body)
+        self._bout = np.full((nb, 13), np.nan)
+        self._bout[:, 0] = 0.0
         self._last_ids = self._ids
         self._force = np.zeros((nb, 3))
         self._torque = np.zeros((nb, 3))
@@ -866,13 +868,13 @@ class ContactModel:
                 else:
                     self._pairs_valid = False
             ipar[3] = self._pairs_valid
-            _contact_kernel(self._bint, self._bflt, self._axes, self._nodes, self._nodew, self._cl, self._cl_node,
+            _contact_kernel(self._bint, self._bflt, self._axes, self._nodes, self._cl, self._cl_node,
                             self._pool, self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel,
                             angvel, wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
                             self._ref_quat if self._pairs_valid else quat,
                             self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
-                            self._rot, self._force, self._torque, self._wall_force, self._kbody, self._last_pos,
-                            self._last_rot, self._rec_int, self._rec_flt, self._info, self._travel, self._recheck)
+                            self._rot, self._force, self._torque, self._wall_force, self._bout,
+                            self._rec_int, self._rec_flt, self._info, self._travel, self._recheck)
             status = self._info[0]
             if status == _REBUILD:
                 self._save_history()
@@ -1069,7 +1071,7 @@ class ContactModel:
         """(B,) summed node stiffness ``k_b`` of each body at the last step, N/m (rows in :attr:`ids` order)."""
         if self._dirty:
             return np.zeros(self._ids.size)
-        return self._kbody.copy()
+        return self._bout[:, 0].copy()
 
     def node_weights(self, id):
         """(N,) stiffness weight of each node of body ``id`` (order of ``particle.nodes``).
@@ -1156,15 +1158,15 @@ class ContactModel:
         """``(pos (3,), rot (3, 3))`` of body ``id`` at the last updating step, or None."""
         if id in self._frag_pose:
             return self._frag_pose[id]
-        if not hasattr(self, "_last_pos"):
+        if not hasattr(self, "_bout"):
             return None
         hit = np.flatnonzero(self._last_ids == id)
         if hit.size == 0:
             return None
         s = int(hit[0])
-        if s >= self._last_pos.shape[0] or not np.all(np.isfinite(self._last_pos[s])):
+        if s >= self._bout.shape[0] or not np.all(np.isfinite(self._bout[s])):
             return None
-        return self._last_pos[s].copy(), self._last_rot[s].copy()
+        return self._bout[s, 1:4].copy(), self._bout[s, 4:13].reshape(3, 3).copy()
 
 
 def _fragment_pose(pose, parent, frag):
