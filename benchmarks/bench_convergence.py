@@ -7,9 +7,10 @@ Run with Debian's interpreter from the repository root::
 Tables (one function each; later sections add their own function and a line in ``main``):
 
 1. :func:`crushing_table` — one angular grain of 0.75 mm (volume-equivalent), lying on
-   its flat side between two plates, the top plate moving down at 2 m/s (the paper's
+   its flat side between two plates (nodes as the set-ups place them), the top plate moving down at 2 m/s (the paper's
    loading), σ_B = 45 MPa, with breakage: the top-plate force at the first fracture, and
-   the plate travel at the first fracture, at 24, 32, 48 and 64 voxels across. The travel
+   the plate travel at the first fracture, at 24, 32, 48 and 64 voxels across (``--voxels``
+   for others), checked every :data:`CHECK_EVERY` steps. The travel
    is given from the start and *beyond contact* (minus the two quarter-voxel gaps the
    set-up leaves between the grain and the plates, which shrink with the voxel).
    Target (issue 11): both within 10 % of the 64-voxel value from 32 voxels up.
@@ -49,11 +50,20 @@ STRENGTH = 45e6  # Pa, the validation strength
 
 
 def angular_particle(voxels, node_spacing_vox=None):
-    """The benchmark's angular grain at ``voxels`` across (same shape at every resolution)."""
+    """The benchmark's angular grain at ``voxels`` across (same shape at every resolution).
+
+    Nodes every ``node_spacing_vox`` voxels, or (None) as the experiments' set-ups place
+    them (``SingleSphereSetup.particle``: a spacing in metres, where the code has it; 2
+    voxels before issue 11).
+    """
     h = DIAMETER / voxels
     mask = grains.angular_grain(voxels, **GRAIN)
-    spacing = None if node_spacing_vox is None else node_spacing_vox * h
-    return ImageParticle.from_mask(mask, h, density=2650.0, node_spacing=spacing)
+    if node_spacing_vox is None:
+        setup = SingleSphereSetup(grain_voxels=voxels)
+        if hasattr(setup, "particle"):
+            return setup.particle(mask, h)
+        return ImageParticle.from_mask(mask, h, density=2650.0)
+    return ImageParticle.from_mask(mask, h, density=2650.0, node_spacing=node_spacing_vox * h)
 
 
 # ---------------------------------------------------------------------------------------
@@ -61,8 +71,13 @@ def angular_particle(voxels, node_spacing_vox=None):
 # ---------------------------------------------------------------------------------------
 
 
-def first_fracture(voxels, *, max_travel=60e-6):
-    """Crush the grain between plates until it first breaks.
+#: Steps between breakage checks: 0.04 µm of plate travel at 2 m/s and 1 ns (the set-ups'
+#: 200 steps would quantise the travel at first fracture in 0.4 µm, ~10 % of it).
+CHECK_EVERY = 20
+
+
+def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY):
+    """Crush the grain between plates until it first breaks (a breakage check every ``check_every`` steps).
 
     Returns a dict: ``voxels``, ``force`` (N, top plate at the check that broke it),
     ``travel`` (m, top plate since the start), ``beyond`` (m, travel minus the two
@@ -75,14 +90,14 @@ def first_fracture(voxels, *, max_travel=60e-6):
     scene = setup.build(particles=[particle])
     host = StandaloneHost(scene)
     gaps = 2 * 0.25 * particle.voxel_size  # SingleSphereSetup leaves a quarter voxel at each plate
-    run = sim.Simulation(host, 10**9, config=sim.breakage_config(setup), check_every=setup.check_every,
+    run = sim.Simulation(host, 10**9, config=sim.breakage_config(setup), check_every=check_every,
                          output_every=10**9)
     ids, pos, *_ = host.wall_state()
     top = list(ids).index(host.top_wall)
     z0 = pos[top, 2]
     out = dict(voxels=voxels, force=math.nan, travel=math.nan, beyond=math.nan, fragments=0)
     while True:
-        host.advance(setup.check_every, want_details=True)
+        host.advance(check_every, want_details=True)
         ids, pos, normal, vel, force = host.wall_state()
         travel = z0 - pos[top, 2]
         f_top = float(-force[top] @ normal[top])
@@ -213,14 +228,15 @@ def print_stiffness(rows):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short version: 24 and 32 voxels")
+    ap.add_argument("--voxels", type=int, nargs="+", help="resolutions of table 1 (the last is the reference)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     if args.quick:
-        print_crushing(crushing_table((24, 32)))
+        print_crushing(crushing_table(tuple(args.voxels or (24, 32))))
         print()
         print_stiffness(stiffness_table(voxels=32))
     else:
-        print_crushing(crushing_table())
+        print_crushing(crushing_table(tuple(args.voxels or (24, 32, 48, 64))))
         print()
         print_stiffness(stiffness_table())
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")

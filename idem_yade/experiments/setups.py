@@ -18,6 +18,7 @@ once instead of after the top wall has crossed empty space.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 
@@ -29,6 +30,8 @@ from ..particles.particle import ImageParticle
 from ..mechanics.scene import Material, Scene
 
 __all__ = ["ThreeParticleSetup", "SingleSphereSetup", "place_on_top", "setup_from_dict", "convert_param"]
+
+log = logging.getLogger(__name__)
 
 
 def _check_positive(name, value):
@@ -58,6 +61,7 @@ class _Common:
     top_velocity: float = 2.0  # m/s, top wall moving down
     target_displacement: float = 0.4e-3  # m
     grain_voxels: int = 48  # voxels across a grain's volume-equivalent diameter
+    node_spacing: float = 31.25e-6  # m, surface-node spacing (the reference sampling); at least one voxel
     breakage: bool = True
     min_fragment_voxels: int = 64  # smaller pieces join a neighbour; grains below twice this never break
     random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength, m)
@@ -67,7 +71,8 @@ class _Common:
     vtk_every: int = 10000  # steps between VTK snapshots
 
     def __post_init__(self):
-        for name in ("strength", "density", "kn", "ks", "weibull_modulus", "dt", "top_velocity", "target_displacement"):
+        for name in ("strength", "density", "kn", "ks", "weibull_modulus", "dt", "top_velocity", "target_displacement",
+                     "node_spacing"):
             _check_positive(name, getattr(self, name))
         for name in ("mu", "damping", "gravity"):
             v = float(getattr(self, name))
@@ -105,6 +110,19 @@ class _Common:
 
             return sample_weibull_strength(self.strength, self.weibull_modulus, int(n), seed=self.strength_seed)
         return np.full(int(n), float(self.strength))
+
+    def particle(self, mask, voxel_size):
+        """An :class:`ImageParticle` of ``mask`` at ``voxel_size`` (m) with this set-up's density and node spacing.
+
+        The node spacing is a length (``node_spacing``, m), so that refining the image does
+        not change how finely the nodes sample a contact (DESIGN.md §2); it is never finer
+        than one voxel (the marching-cubes vertices are about a voxel apart), and that floor
+        is logged when it binds.
+        """
+        spacing = max(float(self.node_spacing), float(voxel_size))
+        if spacing > self.node_spacing:
+            log.info("node spacing %.3g m is below one voxel (%.3g m): using one voxel", self.node_spacing, voxel_size)
+        return ImageParticle.from_mask(mask, voxel_size, density=self.density, node_spacing=spacing)
 
     def material(self, reference_diameter):
         return Material(
@@ -252,7 +270,7 @@ class ThreeParticleSetup(_Common):
         """
         if particles is None:
             masks, h = self.grain_masks()
-            particles = [ImageParticle.from_mask(m, h, density=self.density) for m in masks]
+            particles = [self.particle(m, h) for m in masks]
         h = particles[0].voxel_size
         scene = self.scene(self.diameter)
         lx, ly, lz = self.box
@@ -313,7 +331,7 @@ class SingleSphereSetup(_Common):
         """The scene: the sphere resting on the bottom plate, the top plate on it, moving down."""
         h = self.diameter / self.grain_voxels
         if particles is None:
-            particles = [ImageParticle.from_mask(grains.sphere(self.grain_voxels), h, density=self.density)]
+            particles = [self.particle(grains.sphere(self.grain_voxels), h)]
         (p,) = particles
         h = p.voxel_size
         gap = 0.25 * h

@@ -11,14 +11,16 @@ YADE's ``NewtonIntegrator`` with its local damping. Units are SI.
 Modules:
 
 - :mod:`~idem_yade.mechanics.scene` — the scene description (bodies, walls, material).
-- :mod:`~idem_yade.mechanics.contact` — broad phase, narrow phase, the contact law, the
-  critical time step.
+- :mod:`~idem_yade.mechanics.contact` — broad phase, narrow phase, the contact law (per
+  unit area of surface by default), the critical time step of the contacts.
+- :mod:`~idem_yade.mechanics.timestep` — the time-step rule both hosts follow.
 - :mod:`~idem_yade.mechanics.integrator` — the standalone Newton–Euler engine.
 """
 
 from .contact import ContactModel, ContactParams, ContactPatches, ContactResult, critical_timestep
 from .integrator import Engine
 from .scene import Body, Material, Scene, Wall
+from .timestep import TimeStep
 
 __all__ = [
     "Scene",
@@ -30,5 +32,6 @@ __all__ = [
     "ContactResult",
     "ContactPatches",
     "critical_timestep",
+    "TimeStep",
     "Engine",
 ]
