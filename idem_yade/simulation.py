@@ -82,10 +82,15 @@ class Simulation:
     progress : callable(dict) or None
         Called about every ``progress_seconds`` with step, time, n_steps, top-wall
         displacement and force, grain count, steps/s.
+    end_time : float or None, keyword-only
+        Also run until the host's time reaches this, s: when the adaptive time step
+        (:mod:`idem_yade.mechanics.timestep`) goes below ``dt``, ``n_steps`` steps cover
+        less time, and the run goes on past them (the experiments pass the top wall's
+        travel time, so that it travels ``target_displacement``).
     """
 
     def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
-                 recorder=None, progress=None, progress_seconds=5.0):
+                 recorder=None, progress=None, progress_seconds=5.0, end_time=None):
         if int(n_steps) < 0:
             raise ValueError(f"n_steps must be >= 0, got {n_steps!r}")
         for name, v in (("check_every", check_every), ("output_every", output_every)):
@@ -93,6 +98,7 @@ class Simulation:
                 raise ValueError(f"{name} must be >= 1 step, got {v!r}")
         self.host = host
         self.n_steps = int(n_steps)
+        self.end_time = None if end_time is None else float(end_time)
         self.config = config
         self.check_every = int(check_every)
         self.output_every = int(output_every)
@@ -183,7 +189,12 @@ class Simulation:
         t_start = _time.perf_counter()
         t_last = t_start
         self._record(force=True)
-        while host.step < end:
+        while True:
+            if host.step >= end:
+                # adaptive time step: the steps so far may fall short of the time asked for
+                if self.end_time is None or host.time >= self.end_time * (1.0 - 1e-9):
+                    break
+                end = host.step + max(1, int(math.ceil((self.end_time - host.time) / float(host.dt))))
             s = host.step
             nxt = min(end, (s // self.check_every + 1) * self.check_every, (s // self.output_every + 1) * self.output_every)
             at_check = self.config is not None and nxt % self.check_every == 0
@@ -260,12 +271,14 @@ def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=No
     host = StandaloneHost(scene, **engine_kwargs)
     params = run_params(setup, "standalone")
     n = setup.n_steps if n_steps is None else int(n_steps)
+    # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
+    end_time = setup.target_displacement / setup.top_velocity if n_steps is None else None
     with Recorder(out_dir, params=params, overwrite=overwrite, h5_every=setup.output_every,
                   vtk_every=setup.vtk_every if vtk else None) as rec:
         sim = Simulation(
             host, n, config=breakage_config(setup) if setup.breakage else None,
             check_every=setup.check_every, output_every=setup.output_every, recorder=rec,
-            progress=print_progress if progress else None,
+            progress=print_progress if progress else None, end_time=end_time,
         )
         sim.run()
     return sim

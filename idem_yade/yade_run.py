@@ -212,9 +212,11 @@ def run_script(experiment, argv=()):
     def progress(info):
         _sim.print_progress(dict(info, top_displacement=sim_host.top_displacement()))
 
+    # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
+    end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] <= 0 else None
     sim = _sim.Simulation(sim_host, n_steps, config=config, check_every=setup.check_every,
                           output_every=setup.output_every, recorder=recorder,
-                          progress=progress, progress_seconds=opt["progress_seconds"])
+                          progress=progress, progress_seconds=opt["progress_seconds"], end_time=end_time)
 
     def finish():
         t1 = time.perf_counter()

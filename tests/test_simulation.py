@@ -201,6 +201,8 @@ def test_yade_runs_break_with_outputs(tmp_path, script, args):
     ts = analysis.load_timeseries(tmp_path / "y")
     np.testing.assert_allclose(ts["mass_total"], ts["mass_total"][0], rtol=1e-12, atol=0)
     assert ts["grain_count"][-1] >= 2
+    # the time step in force (issue 11): O.dt, at most the scripts' dt of 1 ns
+    assert np.all((ts["dt"] > 0.0) & (ts["dt"] <= 1e-9)) and np.all(ts["dt_min"][1:] <= ts["dt"][1:])
     with h5py.File(tmp_path / "y" / "timeseries.h5", "r") as f:
         assert f["events"]["parent"].shape[0] >= 1
     assert meshio.read(sorted(glob.glob(str(tmp_path / "y" / "vtk" / "grains_*.vtu")))[-1]).points.size > 0

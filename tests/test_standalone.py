@@ -544,7 +544,7 @@ def test_smaller_bodies_mid_run_warn_about_a_fixed_time_step(sphere, caplog):
     """Fragments lower the critical step; with a fixed dt, mid-run, that is logged, not raised (the run goes on)."""
     from idem_yade.mechanics.contact import critical_timestep
 
-    scene = Scene(dt=0.9 * 0.5 * critical_timestep([sphere], 7e6, 7e6), dt_mode="fixed")
+    scene = Scene(dt=0.9 * 0.5 * critical_timestep([sphere], 7e6, 7e6), dt_mode="fixed", dt_safety=0.5)
     a = scene.add_body(sphere)
     engine = Engine(scene)
     tiny = ImageParticle.from_mask(grains.sphere(6), H, density=2650.0)
@@ -612,7 +612,7 @@ def test_a_squeezed_fragment_stays_stable_with_the_adaptive_step(chip):
     """A 0.125 mm chip squeezed 6 µm between plates with an upper bound of 50 ns on the step.
 
     Adaptive: the step drops to what the deepening contact needs (a few ns, never above
-    half its critical step) and goes back to 50 ns once the plate has left; the energy of
+    0.7 of its critical step) and goes back to 50 ns once the plate has left; the energy of
     the grain (kinetic + springs) never exceeds the work of the plate (no damping: they
     differ by the friction's dissipation and the leapfrog's bounded error, measured at
     most 2.6e-4 of the work, when the plate leaves at 10 m/s; asserted 1e-3). The same
@@ -837,3 +837,28 @@ def test_a_sliding_block_s_friction_is_unchanged_by_a_breakage_elsewhere(block, 
         runs.append(np.array(forces))
     assert np.abs(runs[0][100:, 0]).min() > 0.1  # N: friction acts on it when the sphere breaks, and after
     np.testing.assert_array_equal(runs[1], runs[0])
+
+
+def test_a_run_reaches_its_end_time_when_the_step_comes_down(chip):
+    """Simulation(end_time=...): the chip squeezed for 3 µs with an upper bound of 50 ns: 60 steps
+    at the bound, many more at the adaptive step; the run goes on until 3 µs (the experiments
+    pass the top wall's travel time, so it travels its whole target displacement)."""
+    from idem_yade.hosts.standalone import StandaloneHost
+    from idem_yade.simulation import Simulation
+
+    scene = Scene(material=Material(mu=0.4), dt=5e-8, damping=0.0)
+    z_lo, z_hi = chip.nodes[:, 2].min(), chip.nodes[:, 2].max()
+    scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    scene.add_body(chip, pos=(0.0, 0.0, 1e-9 - z_lo))
+    scene.add_wall((0.0, 0.0, z_hi - z_lo + 2e-9), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -1.0))
+    host = StandaloneHost(scene)
+    sim = Simulation(host, 60, output_every=10, end_time=3e-6)
+    sim.run()
+    assert scene.time == pytest.approx(3e-6, rel=0.01) and scene.time >= 3e-6 * (1 - 1e-9)
+    assert scene.step > 200
+    scene2 = Scene(material=Material(mu=0.4), dt=5e-8, damping=0.0)
+    scene2.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    scene2.add_body(chip, pos=(0.0, 0.0, 1e-9 - z_lo))
+    scene2.add_wall((0.0, 0.0, z_hi - z_lo + 2e-9), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -1.0))
+    Simulation(StandaloneHost(scene2), 60, output_every=10).run()  # without: 60 steps, less time
+    assert scene2.step == 60 and scene2.time < 0.5 * 3e-6

@@ -55,7 +55,7 @@ class _Common:
     weibull_modulus: float = 3.0
     dt: float = 1.0e-9  # s: the upper bound of the step (dt_mode="adaptive") or the step ("fixed")
     dt_mode: str = "adaptive"  # "adaptive": lowered when the contacts need it; "fixed": refused if above stable
-    dt_safety: float = 0.5  # the fraction of the critical step of the bodies in contact never exceeded
+    dt_safety: float = 0.7  # the fraction of the critical step of the bodies in contact never exceeded
     damping: float = 0.5  # local damping (YADE formula); 0.5: quasi-static practice, see README
     gravity: float = 9.81  # m/s², acting along -z
     top_velocity: float = 2.0  # m/s, top wall moving down

@@ -39,6 +39,17 @@ The law (DESIGN.md §4), for a node ``p`` of body ``j`` and the field ``D_i`` of
 Walls are planes: a node behind a wall's plane penetrates by its depth, the normal is the
 wall's, the same law applies with the wall's velocity and friction ``mu_wall``.
 
+What the per-area law resolves (measured, tests/test_contact.py and
+benchmarks/bench_convergence.py): ``Σ_p k_p δ_p`` is a quadrature of ``(K/a_ref) ∫ δ dA``,
+exact once a contact's patch spans several nodes — a 0.75 mm sphere pressed 10–20 µm
+deep gives the same force within 2–3 % at 1-, 2- and 4-voxel spacings and at 48 and 96
+voxels. A patch smaller than one node's share (a few µm of overlap at 4-voxel spacing) is
+carried by one or two nodes standing for their whole share, so it is stiffer than the
+area law; a node spacing given in metres (the set-ups' ``node_spacing``) keeps that error
+the same at every image resolution. Between grains the depth is read from the smoothed
+field, whose gradient is about 0.9 near a voxel surface at every resolution, so a
+grain–grain overlap reads about 10 % short of the geometric depth (a wall's is exact).
+
 A fragment (:meth:`ContactModel.replace_body`) inherits the tangential histories of the
 parent's nodes it keeps, and its share of the histories of the neighbours' nodes that
 touched the parent where the fragment now is.

@@ -262,11 +262,11 @@ class Scene:
         contact; ``"fixed"``: ``dt`` throughout, refused before the run if above the
         stable step.
     dt_safety : float
-        In (0, 1]: the fraction of the critical step (0.5).
+        In (0, 1]: the fraction of the critical step (0.7).
     """
 
     def __init__(self, *, material=None, gravity=(0.0, 0.0, 0.0), dt=1.0e-9, damping=0.2, dt_mode="adaptive",
-                 dt_safety=0.5):
+                 dt_safety=0.7):
         self.material = Material() if material is None else material
         if not isinstance(self.material, Material):
             raise TypeError(f"material must be a Material, got {type(self.material).__name__}")

@@ -18,10 +18,19 @@ alike. Units: s.
   (fragments appear, contacts deepen), a step above the stable one is logged, once per
   halving, and the run goes on.
 
-Why a safety fraction: ``sqrt(m*/k)`` is the period over 2π of the stiffest body on its
-springs, and the leapfrog scheme is stable below 2/ω. With two bodies sharing a spring,
-or a chain of them, ω is up to √2 or 2 times higher; 0.5 keeps the step under half of
-the worst of those limits.
+The step is chosen from the contacts present at its start: a body that comes into contact
+during a step taken at the upper bound penetrates by up to its approach speed × ``dt``
+before the rule sees the contact, and that first overlap stores energy no force paid for.
+Keep the upper bound so that this is small against the overlaps of interest (the paper's
+1 ns at 2 m/s: 2 nm, against µm overlaps).
+
+Why a safety fraction: ``dt_c = sqrt(m*/k_b)`` is 1/ω of a body on its springs (``m*``
+takes its turning into account), and the leapfrog scheme is stable below 2/ω. Bodies
+sharing springs raise ω: two equal bodies on one spring by √2, the alternating mode of a
+chain of equal bodies by 2 with twice the springs per body; in both the limit is
+1.41 ``dt_c``, and a lighter body between heavier ones has its own, smaller ``dt_c``. The
+default 0.7 keeps the step under half of that limit (measured: a fragment squeezed
+between plates stays stable up to 1.0, tests/test_standalone.py).
 """
 
 from __future__ import annotations
@@ -37,7 +46,7 @@ log = logging.getLogger(__name__)
 DT_MODES = ("adaptive", "fixed")
 
 #: Default safety fraction of the critical step.
-DEFAULT_SAFETY = 0.5
+DEFAULT_SAFETY = 0.7
 
 
 class TimeStep:
