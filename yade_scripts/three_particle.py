@@ -13,11 +13,11 @@ Run it:
 
 Parameters (``name=value`` arguments, or columns of a yade-batch table; see
 ``idem_yade.experiments.setups.ThreeParticleSetup`` and ``idem_yade.yade_run.SCRIPT_OPTIONS``):
-strength, density, kn, ks, mu, weibull_modulus, dt, damping, gravity, top_velocity,
-target_displacement, grain_voxels, breakage, check_every, output_every, vtk_every, box,
-n_grains, diameter, diameter_spread, angularity, elongation, grain_seed,
-orientation_seed, walls_mu; out, overwrite, max_steps, shape, progress_seconds,
-summary, summary_every.
+strength, density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt, dt_mode,
+dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
+node_spacing, breakage, check_every, output_every, vtk_every, box, n_grains, diameter,
+diameter_spread, angularity, elongation, grain_seed, orientation_seed; out, overwrite,
+max_steps, shape, progress_seconds, summary, summary_every.
 
 Progress lines give the step, time, top-wall displacement and force, grain count and
 steps per second; the run stops at the target displacement.
