@@ -138,8 +138,8 @@ def test_bad_parameters_are_named(params, msg):
 
 
 def test_time_step_above_critical_is_refused():
-    setup = SingleSphereSetup(grain_voxels=16, dt=1e-6)
-    with pytest.raises(ValueError, match="critical time step"):
+    setup = SingleSphereSetup(grain_voxels=16, dt=1e-6, dt_mode="fixed")
+    with pytest.raises(ValueError, match="above the stable time step"):
         StandaloneHost(setup.build())
 
 
@@ -201,6 +201,8 @@ def test_yade_runs_break_with_outputs(tmp_path, script, args):
     ts = analysis.load_timeseries(tmp_path / "y")
     np.testing.assert_allclose(ts["mass_total"], ts["mass_total"][0], rtol=1e-12, atol=0)
     assert ts["grain_count"][-1] >= 2
+    # the time step in force (issue 11): O.dt, at most the scripts' dt of 1 ns
+    assert np.all((ts["dt"] > 0.0) & (ts["dt"] <= 1e-9)) and np.all(ts["dt_min"][1:] <= ts["dt"][1:])
     with h5py.File(tmp_path / "y" / "timeseries.h5", "r") as f:
         assert f["events"]["parent"].shape[0] >= 1
     assert meshio.read(sorted(glob.glob(str(tmp_path / "y" / "vtk" / "grains_*.vtu")))[-1]).points.size > 0

@@ -230,7 +230,8 @@ class OedometerSetup(_Common):
     elongation: float = 1.25
     grain_seed: int = 1
     orientation_seed: int = 0
-    grain_voxels: int = 20  # voxels across a grain of size d50 (about 400 surface nodes)
+    grain_voxels: int = 20  # voxels across a grain of size d50
+    node_spacing: float = 75.0e-6  # m, surface-node spacing: 2 voxels at d50 / 20, about 400 nodes a grain
     grain_image: str = ""  # one grain image (.npy/.tif/.h5) for source="copies"
     labels: str = ""  # labelled image for source="image"
     label_dataset: str = ""  # its HDF5 dataset, if several
@@ -247,7 +248,6 @@ class OedometerSetup(_Common):
     seating_stress: float = 20.0e3  # Pa, the top wall's stress at the end of the packing
     seating_speed: float = 0.5  # m/s, the most a wall moves at while seating
     pack_file: str = ""  # .h5: load the packed sample from it if it exists, else pack and save it
-    walls_mu: float | None = None  # friction on the walls (None: the grains'); 0: a lubricated ring
     loading: str = "strain"  # "strain" or "stress"
     target_strain: float = 0.05  # strain control: axial strain at the end of the compression
     unload: bool = False  # strain control: then move the top wall back until unload_stress
@@ -361,7 +361,9 @@ class OedometerSetup(_Common):
         n = int(self.n_grains)
         if self.source == "copies":
             mask = grains.load_mask(self.grain_image)
-            p = ImageParticle.from_mask(mask, self.image_voxel_size, density=self.density, largest_component=True)
+            from ..particles.particle import as_binary_mask
+
+            p = self.particle(as_binary_mask(mask, largest_component=True), self.image_voxel_size)
             particles = [p] * n
         else:
             h = self.voxel_size
@@ -376,7 +378,7 @@ class OedometerSetup(_Common):
             for k, d in enumerate(sizes):
                 m = grains.angular_grain(d / h, angularity=self.angularity, elongation=self.elongation,
                                          seed=int(self.grain_seed) * 100003 + k)
-                particles.append(ImageParticle.from_mask(m, h, density=self.density))
+                particles.append(self.particle(m, h))
         rotations = quat_to_matrix(random_quat(rng, n)).reshape(n, 3, 3)
         strengths = self.initial_strengths(n)
         metas = [{"parent": -1, "generation": 0, "original": k, "strength": float(strengths[k])} for k in range(n)]
@@ -415,7 +417,8 @@ class OedometerSetup(_Common):
                     raise ValueError(f"{len(ps)} particles given for n_grains = {self.n_grains}")
             scene, _ = packing.pack_box(
                 ps, rots, box=self.box_section(ps), porosity=self.porosity, material=self.material(self.d50),
-                gravity=self.gravity, dt=self.dt, damping=self.damping, seed=self.orientation_seed,
+                gravity=self.gravity, dt=self.dt, damping=self.damping, dt_mode=self.dt_mode, dt_safety=self.dt_safety,
+                seed=self.orientation_seed,
                 packing_stiffness=self.packing_stiffness, packing_friction=self.packing_friction,
                 packing_damping=self.packing_damping, growth_speed=self.growth_speed,
                 seating_stress=self.seating_stress, seating_speed=self.seating_speed, walls_mu=self.walls_mu,
@@ -427,7 +430,8 @@ class OedometerSetup(_Common):
 
     def _image_scene(self):
         placed = particles_from_labels(self.labels if not self.label_dataset else _read_labels(self),
-                                       self.image_voxel_size, density=self.density, erode=int(self.label_erode))
+                                       self.image_voxel_size, density=self.density, erode=int(self.label_erode),
+                                       node_spacing=max(float(self.node_spacing), self.image_voxel_size))
         h = self.image_voxel_size
         lo = np.full(3, np.inf)
         hi = np.full(3, -np.inf)
@@ -438,8 +442,7 @@ class OedometerSetup(_Common):
         gap = 0.5 * h
         shift = gap - lo  # the box from the origin; the grains keep their imaged places relative to each other
         lx, ly, lz = hi - lo + 2.0 * gap
-        scene = Scene(material=self.material(self.d50), gravity=(0.0, 0.0, -self.gravity), dt=self.dt,
-                      damping=self.damping)
+        scene = self.scene(self.d50)
         strengths = self.initial_strengths(len(placed))
         for k, g in enumerate(placed):
             scene.add_body(g.particle, g.pos + shift, matrix_to_quat(g.rotation),
@@ -513,8 +516,7 @@ def load_pack(path, setup):
 
     from .packing import PackingReport
 
-    scene = Scene(material=setup.material(setup.d50), gravity=(0.0, 0.0, -setup.gravity), dt=setup.dt,
-                  damping=setup.damping)
+    scene = setup.scene(setup.d50)
     with h5py.File(path, "r") as f:
         if f.attrs.get("format") != "idem_yade.pack":
             raise ValueError(f"{path} is not a pack file (format {f.attrs.get('format')!r})")

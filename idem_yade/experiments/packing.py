@@ -37,6 +37,7 @@ when it misses the target by more than ``porosity_tolerance``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time as _time
@@ -293,9 +294,12 @@ def _settle(box, solid_volume, stress, max_speed, max_steps, chunk, *, sides, to
 
 
 def _material_params(material, *, stiffness=1.0, friction=None, walls_mu=None):
-    mu = material.mu if friction is None else float(friction)
-    return ContactParams(kn=material.kn * stiffness, ks=material.ks * stiffness, mu=mu,
-                         mu_wall=walls_mu if friction is None else mu)
+    """The material's contact law with its stiffness scaled and, if given, one friction for grains and walls."""
+    p = ContactParams.from_material(material, mu_wall=walls_mu)
+    kw = dict(kn=p.kn * stiffness, ks=p.ks * stiffness)
+    if friction is not None:
+        kw.update(mu=float(friction), mu_wall=float(friction))
+    return dataclasses.replace(p, **kw)
 
 
 def _to_real_law(engine, v_s, *, material, gravity, dt, damping, ps, seating_stress, seating_speed, walls_mu,
@@ -332,7 +336,7 @@ def _to_real_law(engine, v_s, *, material, gravity, dt, damping, ps, seating_str
 
 
 def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81, dt=1.0e-9, damping=0.5,
-             seed=0, packing_stiffness=0.01, packing_friction=None, packing_damping=0.7, growth_speed=0.5,
+             dt_mode="adaptive", dt_safety=0.7, seed=0, packing_stiffness=0.01, packing_friction=None, packing_damping=0.7, growth_speed=0.5,
              seating_stress=20.0e3, seating_speed=0.5, walls_mu=None, porosity_tolerance=0.01,
              max_steps=2_000_000, metas=None):
     """Pack full-size particles into a box to a target porosity by radius expansion.
@@ -355,6 +359,8 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
     dt, damping : float
         Time step (s) and local damping of the run that follows (the packing's own time
         step is the critical one of its softer contact).
+    dt_mode, dt_safety :
+        The time-step rule of the run that follows (:class:`~idem_yade.mechanics.scene.Scene`).
     seed : int
         Seed of the lattice cells' assignment.
     packing_stiffness : float
@@ -449,7 +455,8 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
     soft = _material_params(material, stiffness=ps, friction=mu)
     small = [scaled_particle(p, s0) for p in particles]
     scene = Scene(material=material, gravity=(0.0, 0.0, -float(gravity)),
-                  dt=min(critical_timestep(small, soft.kn, soft.ks), 50.0 * dt), damping=packing_damping)
+                  dt=min(critical_timestep(small, soft.kn, soft.ks), 50.0 * dt), damping=packing_damping,
+                  dt_mode=dt_mode, dt_safety=dt_safety)
     bodies = [scene.add_body(p, pos[k], matrix_to_quat(r), meta=metas[k])
               for k, (p, r) in enumerate(zip(small, rotations))]
     _box_walls(scene, lx, ly, height)

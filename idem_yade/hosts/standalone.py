@@ -37,8 +37,12 @@ class StandaloneHost(HostBase):
 
     @property
     def dt(self):
-        """The time step now, s."""
-        return self.scene.dt
+        """The step in force, s."""
+        return self.engine.dt
+
+    def dt_range(self):
+        """``(smallest, largest)`` step since the last call, s."""
+        return self.engine.dt_range()
 
     def advance(self, n, *, want_details):
         self.engine.step(int(n), want_details=want_details)

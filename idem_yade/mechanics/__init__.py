@@ -11,8 +11,9 @@ YADE's ``NewtonIntegrator`` with its local damping. Units are SI.
 Modules:
 
 - :mod:`~idem_yade.mechanics.scene` — the scene description (bodies, walls, material).
-- :mod:`~idem_yade.mechanics.contact` — broad phase, narrow phase, the contact law, the
-  critical time step.
+- :mod:`~idem_yade.mechanics.contact` — broad phase, narrow phase, the contact law (per
+  unit area of surface by default), the critical time step of the contacts.
+- :mod:`~idem_yade.mechanics.timestep` — the time-step rule both hosts follow.
 - :mod:`~idem_yade.mechanics.integrator` — the standalone Newton–Euler engine.
 - :mod:`~idem_yade.mechanics.servo` — a wall servo-controlled to a target force.
 """
@@ -21,6 +22,7 @@ from .contact import ContactModel, ContactParams, ContactPatches, ContactResult,
 from .integrator import Engine
 from .scene import Body, Material, Scene, Wall
 from .servo import WallServo
+from .timestep import TimeStep
 
 __all__ = [
     "Scene",
@@ -33,6 +35,7 @@ __all__ = [
     "ContactPatches",
     "critical_timestep",
     "coordination_number",
+    "TimeStep",
     "Engine",
     "WallServo",
 ]

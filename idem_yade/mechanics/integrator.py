@@ -18,6 +18,13 @@ the two hosts give the same trajectories:
    for this step from the force it received, :mod:`idem_yade.mechanics.servo`); the work
    each wall did on the grains is summed (:attr:`Engine.wall_work`); ``time += dt``.
 
+The step ``dt`` follows :mod:`idem_yade.mechanics.timestep`: with the scene's
+``dt_mode="adaptive"`` each step integrates with ``min(scene.dt, safety × dt_c)``,
+``dt_c`` the critical step of the bodies in contact that the contact step of 1. just
+reported; the contact step itself uses the step that brought the bodies where they are
+(the previous one) for its tangential increment. YADE's host does the same with
+``O.dt``.
+
 The integrator is one numba kernel (:func:`integrate`) with a plain-numpy reference
 (:func:`integrate_numpy`).
 """
@@ -32,10 +39,12 @@ import time as _time
 import numba
 import numpy as np
 
+from ._contact_kernel import F_DT_CRIT, N_FPAR
 from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
 from .servo import WallServo, servo_speed
+from .timestep import TimeStep
 
 __all__ = ["Engine", "integrate", "integrate_numpy"]
 
@@ -223,14 +232,14 @@ class Engine:
     ----------
     scene : Scene
     params : ContactParams, optional
-        Contact law; default from ``scene.material`` (kn, ks, mu).
+        Contact law; default from ``scene.material`` (kn, ks, mu, mu_wall, stiffness).
     allow_large_dt : bool
-        Run even if ``scene.dt`` exceeds the critical time step (otherwise ValueError
-        giving both numbers). Checked again whenever bodies change during a run (small
-        fragments lower it); then it only logs a warning, it does not stop the run.
-    contact_nodes : int or None
-        Nodes per body assumed in contact for the critical time step
-        (see :func:`idem_yade.mechanics.contact.critical_timestep`); None → all nodes.
+        With ``scene.dt_mode == "fixed"``: run even if ``scene.dt`` exceeds the stable
+        time step (otherwise ValueError giving both numbers,
+        :meth:`TimeStep.check_start <idem_yade.mechanics.timestep.TimeStep.check_start>`).
+        Checked again whenever bodies change during a run (small fragments lower it);
+        then it only logs a warning, it does not stop the run. The adaptive mode needs
+        no check: it lowers the step itself.
     allow_overlap : bool
         Start even if bodies overlap each other or walls deeper than
         ``overlap_tolerance`` (otherwise ValueError naming the pairs and depths).
@@ -258,10 +267,13 @@ class Engine:
     Walls are driven with :meth:`set_wall_velocity` (a constant velocity) or
     :meth:`set_wall_target` (a servo towards a target force); either may be called
     between steps, during a run.
+    timestep : TimeStep
+        The time-step rule; ``timestep.dt`` is the step in force (also :attr:`dt`).
+    dt_critical : float
+        Critical-step bound of the current bodies (every node in contact), s.
     """
 
-    def __init__(self, scene, *, params=None, allow_large_dt=False, contact_nodes=None,
-                 allow_overlap=False, overlap_tolerance=None):
+    def __init__(self, scene, *, params=None, allow_large_dt=False, allow_overlap=False, overlap_tolerance=None):
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be a Scene, got {type(scene).__name__}")
         self.scene = scene
@@ -270,7 +282,7 @@ class Engine:
             raise TypeError(f"params must be a ContactParams, got {type(self.params).__name__}")
         self.model = ContactModel(self.params)
         self.allow_large_dt = bool(allow_large_dt)
-        self.contact_nodes = contact_nodes
+        self.timestep = TimeStep(scene.dt, mode=scene.dt_mode, safety=scene.dt_safety)
         self._version = None
         self._result = None
         self._fast_result_valid = False
@@ -306,14 +318,28 @@ class Engine:
         model = self.model
         if hasattr(self, "wall_work"):  # the live work account survives a repack
             self._work.update(zip(self.wall_ids.tolist(), self.wall_work.tolist()))
+        ts = self.timestep
+        if ts.dt_max != scene.dt or ts.mode != scene.dt_mode or ts.safety != scene.dt_safety:
+            # the scene's time step was changed from outside (sync_from_scene): a new rule
+            self.timestep = TimeStep(scene.dt, mode=scene.dt_mode, safety=scene.dt_safety)
+            if self._version == scene.version:
+                self._check_dt(initial=False)
         if self._version != scene.version:
-            for i in model.ids.tolist():
-                if i not in scene.bodies or model.particle(i) is not scene.bodies[i].particle:
+            gone = [i for i in model.ids.tolist()
+                    if i not in scene.bodies or model.particle(i) is not scene.bodies[i].particle]
+            have = set(model.ids.tolist()) - set(gone)
+            new = [i for i in scene.bodies if i not in have]
+            for i in gone:
+                # a broken grain's fragments (meta parent) take over its tangential histories
+                frags = [(j, scene.bodies[j].particle) for j in new if scene.bodies[j].meta.get("parent") == i]
+                if frags:
+                    model.replace_body(i, frags)
+                    have.update(j for j, _ in frags)
+                else:
                     model.remove_body(i)
-            have = set(model.ids.tolist())
-            for i, b in scene.bodies.items():
+            for i in new:
                 if i not in have:
-                    model.add_body(i, b.particle)
+                    model.add_body(i, scene.bodies[i].particle)
             wall_have = set(model.wall_ids.tolist())
             for i in list(wall_have):
                 if i not in scene.walls:
@@ -377,29 +403,37 @@ class Engine:
         self._fast_result_valid = False
 
     def _check_dt(self, initial):
-        """Refuse (at start) or warn (after bodies changed mid-run) when dt > the critical step."""
-        dt_c = self.model.critical_timestep(contact_nodes=self.contact_nodes)
+        """Refuse (at start, fixed dt) or warn (after bodies changed mid-run) when dt > the stable step."""
+        dt_c = self.model.critical_timestep()
         self.dt_critical = dt_c
-        if self.scene.dt > dt_c:
-            msg = (
-                f"time step dt = {self.scene.dt:.4g} s is above the critical time step {dt_c:.4g} s "
-                f"(node springs kn = {self.params.kn:.3g} N/m, ks = {self.params.ks:.3g} N/m, "
-                f"{'all nodes' if self.contact_nodes is None else self.contact_nodes} in contact)"
-            )
-            if initial and not self.allow_large_dt:
-                raise ValueError(msg + "; lower scene.dt or pass allow_large_dt=True")
+        what = f"the {len(self.model.ids)} bodies (kn = {self.params.kn:.3g} N/m, ks = {self.params.ks:.3g} N/m, " \
+               f"{self.params.stiffness})"
+        if initial:
+            self.timestep.check_start(dt_c, what=what, allow=self.allow_large_dt)
+        elif not self.timestep.adaptive and self.timestep.dt_max > self.timestep.stable(dt_c):
             # mid-run (new fragments are smaller): a long run is not stopped, only warned
             # about, once per halving of the estimate so a cascade of breakages stays readable
             warned = getattr(self, "_dt_warned", math.inf)
+            msg = (f"fixed time step dt = {self.timestep.dt_max:.4g} s is above the stable time step "
+                   f"{self.timestep.stable(dt_c):.4g} s of {what}; running anyway")
             if dt_c < 0.5 * warned:
                 self._dt_warned = dt_c
-                log.warning("%s; running anyway", msg)
+                log.warning(msg)
             else:
-                log.debug("%s; running anyway", msg)
+                log.debug(msg)
 
     def critical_timestep(self):
-        """Critical time step estimate of the current bodies, s."""
-        return self.model.critical_timestep(contact_nodes=self.contact_nodes)
+        """Critical-step bound of the current bodies (every node in contact), s."""
+        return self.model.critical_timestep()
+
+    @property
+    def dt(self):
+        """The step in force, s (the last one integrated with; ``scene.dt`` before the first)."""
+        return self.timestep.dt
+
+    def dt_range(self):
+        """``(smallest, largest)`` step since the last call, s (the time series records them)."""
+        return self.timestep.take_range()
 
     def sync(self):
         """Write the engine's packed state back into ``scene.bodies``, ``scene.walls``, time and step.
@@ -482,7 +516,9 @@ class Engine:
     def _advance(self, n, want_details_last):
         scene = self.scene
         model = self.model
-        dt = scene.dt
+        ts = self.timestep
+        step_dt = ts.next
+        dt = ts.dt  # the step that brought the bodies here: the tangential springs' increment
         damping = scene.damping
         gravity = self._gravity
         pos, quat, vel, angvel, angmom = self.pos, self.quat, self.vel, self.angvel, self.angmom
@@ -490,7 +526,6 @@ class Engine:
         has_walls = wall_pos.shape[0] > 0
         work = self.wall_work
         servo_rows = self._servo_rows
-        kn = float(self.params.kn)
         for k in range(n):
             details = want_details_last and k == n - 1
             if details:
@@ -506,21 +541,22 @@ class Engine:
             if self._has_ext:
                 force = force + self.ext_force
                 torque = torque + self.ext_torque
+            dt = step_dt(model._fpar.item(F_DT_CRIT))
             _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
                               force, torque, gravity, damping, dt)
             if has_walls:
                 wf = model._wall_force
                 if servo_rows:
-                    nodes = model._info  # penetrating nodes per wall in info[6:]
+                    fpar = model._fpar  # each wall's contact stiffness in fpar[N_FPAR:]
                     for r, servo, nrm in servo_rows:
-                        v = servo_speed(-float(wf[r] @ nrm), servo.force, kn * float(nodes[6 + r]), dt,
+                        v = servo_speed(-float(wf[r] @ nrm), servo.force, float(fpar[N_FPAR + r]), dt,
                                         servo.max_speed, servo.gain)
                         wall_vel[r] = v * nrm
                 # work of the walls on the grains: force at x_n times the move to x_n+1
                 work -= dt * np.einsum("ij,ij->i", wf, wall_vel)
                 wall_pos += wall_vel * dt
             scene.step += 1
-        scene.time += n * dt
+            scene.time += dt
         if has_walls:
             self.wall_force = model._wall_force.copy()
 

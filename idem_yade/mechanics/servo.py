@@ -16,8 +16,8 @@ The law is the servo of PFC (Itasca, *PFC3D manual*, "servo-mechanism": the wall
 
 ``F = -f_wall · n`` is the compressive force the grains exert on the wall (``f_wall`` the
 force the wall receives, ``n`` its unit normal towards the grains), ``k_wall`` the wall's
-contact stiffness now (node stiffness × penetrating nodes,
-:meth:`~idem_yade.mechanics.contact.ContactModel.wall_contact_nodes`), ``dt`` the time
+contact stiffness now (the sum of its node springs' stiffnesses,
+:meth:`~idem_yade.mechanics.contact.ContactModel.wall_stiffness`), ``dt`` the time
 step. Each step closes the fraction ``gain`` of the force error as a quasi-static Newton
 step on the wall's position would; ``gain < 1`` keeps it stable while the grains respond.
 Without contact (``k_wall = 0``) the wall moves at ``max_speed`` towards the target, so the
