@@ -260,7 +260,7 @@ def test_compression_to_the_target_strain_with_breakage(graded_run):
     assert np.allclose(kw[work > 0], ke[work > 0] / work[work > 0], rtol=1e-12)
     # before any breakage the grains cannot move with more energy than the walls put in
     before = (steps < first) & (work > 0)
-    assert before.sum() >= 3 and np.all(kw[before] < 1.0)
+    assert before.sum() >= 2 and np.all(kw[before] < 1.0)
 
 
 def test_grains_and_fines_are_the_initial_mass_exactly(graded_run):

@@ -35,6 +35,15 @@ _NO_STAMP = -(2**62)
 F_KN, F_KS, F_MU, F_MU_WALL, F_DT, F_HALF_SKIN, F_MAX_OVERLAP, F_ELASTIC, F_DISSIPATION, F_DT_CRIT = range(10)
 N_FPAR = 10
 
+# columns of the per-pair output rows (pout): force (3) and torque (3) on the pair's first
+# body, then on the second (a wall pair: the force the wall receives in 6-8); the springs'
+# summed stiffness; elastic energy and slip work; the largest overlap; counts of springs,
+# field queries and records
+P_K, P_ENERGY, P_MAXOV, P_NCONTACT, P_NQUERY, P_NREC = 12, 13, 15, 16, 17, 18
+POUT = 19
+#: pairs are dealt to this many strided chunks, the units of work of the threads
+NCHUNK = 256
+
 
 @numba.njit(cache=True, inline="always")
 def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks, mu, dt, wx, wy, wz, energy):
@@ -130,10 +139,10 @@ def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks,
 
 
 @numba.njit(cache=True, inline="always")
-def _record(rec_int, rec_flt, counters, owner, other, kind, fx, fy, fz, px, py, pz, nx, ny, nz, depth):
-    """Keep one node spring for the details (owner body, other body or wall, kind 0/1,
-    force on the owner, world point, normal, overlap); counts past the buffer's end."""
-    k = counters[2]
+def _record(rec_int, rec_flt, k, owner, other, kind, fx, fy, fz, px, py, pz, nx, ny, nz, depth):
+    """Keep one node spring for the details at row ``k`` (owner body, other body or wall,
+    kind 0/1, force on the owner, world point, normal, overlap); rows past the buffer's end
+    are dropped (the caller counts them)."""
     if k < rec_int.shape[0]:
         rec_int[k, 0] = owner
         rec_int[k, 1] = other
@@ -148,14 +157,17 @@ def _record(rec_int, rec_flt, counters, owner, other, kind, fx, fy, fz, px, py, 
         rec_flt[k, 7] = ny
         rec_flt[k, 8] = nz
         rec_flt[k, 9] = depth
-    counters[2] = k + 1
 
 
 @numba.njit(cache=True)
-def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+def _nodes_in_body(i, j, si, sj, hbase, rbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
                    pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                   force, torque, bout, energy, rec_int, rec_flt, counters, maxov, cull, travel, recheck):
+                   out, rec_int, rec_flt, cull, travel, recheck):
     """Nodes of body j in the field of body i; springs act on j (+F) and i (-F).
+
+    Everything goes to the pair's output row ``out`` (:data:`POUT` columns): force and
+    torque on j in slot ``sj``, on i in slot ``si``, the springs' stiffness, energies,
+    largest overlap and counts; records at rows ``rbase + out[P_NREC]`` of ``rec_*``.
 
     Each node's stiffness is ``K · w_n / 2``: its weight ``w_n`` (its share of the
     surface over the reference area, or 1 per node), halved because the pair is seen
@@ -205,6 +217,9 @@ def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist
     n_query = 0
     n_contact = 0
     ksum = 0.0
+    oj = 6 * sj
+    oi = 6 * si
+    energy = out[P_ENERGY:P_ENERGY + 2]
     for c in range(bint[j, 2], bint[j, 3]):
         cx = cl[c, 0]
         cy = cl[c, 1]
@@ -269,36 +284,39 @@ def _nodes_in_body(i, j, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist
             fx, fy, fz = _spring(hist, stamp, h, step, update, ux, uy, uz, d, vx, vy, vz, kn_n, ks_n, mu, dt,
                                  mwx, mwy, mwz, energy)
             ksum += max(kn_n, ks_n)
-            force[j, 0] += fx
-            force[j, 1] += fy
-            force[j, 2] += fz
-            force[i, 0] -= fx
-            force[i, 1] -= fy
-            force[i, 2] -= fz
+            out[oj] += fx
+            out[oj + 1] += fy
+            out[oj + 2] += fz
+            out[oi] -= fx
+            out[oi + 1] -= fy
+            out[oi + 2] -= fz
             # Eqs. 8-9: torques about each centroid
-            torque[j, 0] += ajy * fz - ajz * fy
-            torque[j, 1] += ajz * fx - ajx * fz
-            torque[j, 2] += ajx * fy - ajy * fx
-            torque[i, 0] -= aiy * fz - aiz * fy
-            torque[i, 1] -= aiz * fx - aix * fz
-            torque[i, 2] -= aix * fy - aiy * fx
+            out[oj + 3] += ajy * fz - ajz * fy
+            out[oj + 4] += ajz * fx - ajx * fz
+            out[oj + 5] += ajx * fy - ajy * fx
+            out[oi + 3] -= aiy * fz - aiz * fy
+            out[oi + 4] -= aiz * fx - aix * fz
+            out[oi + 5] -= aix * fy - aiy * fx
             n_contact += 1
-            if d > maxov[0]:
-                maxov[0] = d
+            if d > out[P_MAXOV]:
+                out[P_MAXOV] = d
             if want_rec:
-                _record(rec_int, rec_flt, counters, j, i, 0, fx, fy, fz,
+                _record(rec_int, rec_flt, rbase + int(out[P_NREC]), j, i, 0, fx, fy, fz,
                         pos[j, 0] + ajx, pos[j, 1] + ajy, pos[j, 2] + ajz, ux, uy, uz, d)
-    bout[i, 0] += ksum
-    bout[j, 0] += ksum
-    counters[0] += n_contact
-    counters[1] += n_query
+                out[P_NREC] += 1.0
+    out[P_K] += ksum
+    out[P_NCONTACT] += n_contact
+    out[P_NQUERY] += n_query
 
 
 @numba.njit(cache=True)
 def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                    wall_normal, wall_pos, wall_vel, kn, ks, mu, dt, step, update, want_rec,
-                   force, torque, wall_force, bout, energy, rec_int, rec_flt, counters, maxov):
+                   out, rec_int, rec_flt):
     """Nodes of body a behind plane wall w; springs act on a (+F) and the wall (-F).
+
+    Into the pair's output row ``out``: force and torque on a in slot 0, the force the wall
+    receives in slot 1 (columns 6–8); records at rows ``hbase + out[P_NREC]``.
 
     Each node's stiffness is ``K · w_n`` (one direction only: a wall has no nodes). The
     wall does not turn: the contact frame spins with half of a's rotation about the
@@ -321,6 +339,7 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
     n_query = 0
     n_contact = 0
     ksum = 0.0
+    energy = out[P_ENERGY:P_ENERGY + 2]
     for c in range(bint[a, 2], bint[a, 3]):
         n_query += 1
         if s0 + nbx * cl[c, 0] + nby * cl[c, 1] + nbz * cl[c, 2] > cl[c, 3]:
@@ -346,44 +365,53 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
             fx, fy, fz = _spring(hist, stamp, h, step, update, nwx, nwy, nwz, depth, vx, vy, vz, kn_n, ks_n, mu, dt,
                                  mwx, mwy, mwz, energy)
             ksum += max(kn_n, ks_n)
-            force[a, 0] += fx
-            force[a, 1] += fy
-            force[a, 2] += fz
-            torque[a, 0] += ay * fz - az * fy
-            torque[a, 1] += az * fx - ax * fz
-            torque[a, 2] += ax * fy - ay * fx
-            wall_force[w, 0] -= fx
-            wall_force[w, 1] -= fy
-            wall_force[w, 2] -= fz
+            out[0] += fx
+            out[1] += fy
+            out[2] += fz
+            out[3] += ay * fz - az * fy
+            out[4] += az * fx - ax * fz
+            out[5] += ax * fy - ay * fx
+            out[6] -= fx
+            out[7] -= fy
+            out[8] -= fz
             n_contact += 1
-            if depth > maxov[0]:
-                maxov[0] = depth
+            if depth > out[P_MAXOV]:
+                out[P_MAXOV] = depth
             if want_rec:
-                _record(rec_int, rec_flt, counters, a, w, 1, fx, fy, fz,
+                _record(rec_int, rec_flt, hbase + int(out[P_NREC]), a, w, 1, fx, fy, fz,
                         pos[a, 0] + ax, pos[a, 1] + ay, pos[a, 2] + az, nwx, nwy, nwz, depth)
-    bout[a, 0] += ksum
-    counters[0] += n_contact
-    counters[1] += n_query
+                out[P_NREC] += 1.0
+    out[P_K] += ksum
+    out[P_NCONTACT] += n_contact
+    out[P_NQUERY] += n_query
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                     pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
                     ref_pos, ref_quat, ref_wall, fpar, ipar,
                     rot, force, torque, wall_force, bout,
-                    rec_int, rec_flt, info, travel, recheck):
+                    rec_int, rec_flt, info, travel, recheck, pout):
     """One contact step over all candidate pairs; see ContactModel.compute.
 
-    ``fpar`` (float64, :data:`N_FPAR`): ``kn, ks, mu, mu_wall, dt, half_skin`` in; out:
+    ``fpar`` (float64, :data:`N_FPAR` + W): ``kn, ks, mu, mu_wall, dt, half_skin`` in; out:
     the largest overlap, the elastic energy of the springs and the work of Coulomb slip
-    of this step, and the critical time step ``min_b sqrt(m_eff,b / k_b)`` of the bodies
-    in contact (``inf`` without contact). ``ipar = (step, update, want_rec, check_skin,
-    temporal_culling)``; ``info`` (int64, 6) receives ``(status, bad_index, n_contact,
-    n_query, n_records, -)``. ``bout`` (B, 13) receives each body's summed node stiffness
-    ``Σ max(kn_node, ks_node)`` (N/m) in column 0 and, on an updating step, the position
-    and rotation matrix the forces were computed at in columns 1–3 and 4–12.
-    With ``fpar`` longer than :data:`N_FPAR` (by the number of walls W), ``fpar[N_FPAR + w]``
-    receives the summed node stiffness of wall w's contacts (N/m, for wall servos).
+    of this step, the critical time step ``min_b sqrt(m_eff,b / k_b)`` of the bodies
+    in contact (``inf`` without contact), and in ``fpar[N_FPAR + w]`` the summed node
+    stiffness of wall w's contacts (N/m, for wall servos). ``ipar = (step, update,
+    want_rec, check_skin, temporal_culling)``; ``info`` (int64, 6) receives ``(status,
+    bad_index, n_contact, n_query, n_records, -)``. ``bout`` (B, 13) receives each body's
+    summed node stiffness ``Σ max(kn_node, ks_node)`` (N/m) in column 0 and, on an
+    updating step, the position and rotation matrix the forces were computed at in
+    columns 1–3 and 4–12. ``pout`` (P, :data:`POUT`) is scratch: one row per pair.
+
+    Strategy (threads): the bodies' checks and rotations, then the pairs, run in parallel
+    (``prange``); every pair writes only its own row of ``pout``, its own slab of the
+    histories and of the records, and one thread does the whole pair, so a pair's sums are
+    the same whatever the number of threads. The rows are then added to the bodies and
+    walls one after the other, in pair order, and the records compacted in pair order: the
+    results are identical for any thread count. The pairs are dealt to ``NCHUNK`` strided
+    chunks so that the threads get a like mix of costly and cheap pairs.
     """
     kn = fpar[F_KN]
     ks = fpar[F_KS]
@@ -402,8 +430,9 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     info[2] = 0
     info[3] = 0
     info[4] = 0
-    # state check and rotation matrices
-    for b in range(nb):
+    # state check and rotation matrices (per body, in parallel; the first bad one reported)
+    bad = np.zeros(nb, dtype=np.bool_)
+    for b in numba.prange(nb):
         ok = True
         for k in range(3):
             if not (math.isfinite(pos[b, k]) and math.isfinite(vel[b, k]) and math.isfinite(angvel[b, k])):
@@ -414,9 +443,8 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
         qz = quat[b, 3]
         qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if not (ok and math.isfinite(qn) and qn > 0.0):
-            info[0] = _BAD_BODY
-            info[1] = b
-            return
+            bad[b] = True
+            continue
         qw /= qn
         qx /= qn
         qy /= qn
@@ -430,6 +458,11 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
         rot[b, 2, 0] = 2.0 * (qx * qz - qw * qy)
         rot[b, 2, 1] = 2.0 * (qy * qz + qw * qx)
         rot[b, 2, 2] = 1.0 - 2.0 * (qx * qx + qy * qy)
+    for b in range(nb):
+        if bad[b]:
+            info[0] = _BAD_BODY
+            info[1] = b
+            return
     for w in range(nw):
         for k in range(3):
             if not (math.isfinite(wall_pos[w, k]) and math.isfinite(wall_vel[w, k])):
@@ -440,7 +473,8 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     mov = np.zeros((nb, 4))
     # Verlet skin: has anything moved (nodes included, through rotation) by half the skin?
     if check_skin:
-        for b in range(nb):
+        far = np.zeros(nb, dtype=np.bool_)
+        for b in numba.prange(nb):
             ddx = pos[b, 0] - ref_pos[b, 0]
             ddy = pos[b, 1] - ref_pos[b, 1]
             ddz = pos[b, 2] - ref_pos[b, 2]
@@ -462,7 +496,9 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
             mov[b, 1] = ddy
             mov[b, 2] = ddz
             mov[b, 3] = ang
-            if math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) + bflt[b, 5] * ang > half_skin:
+            far[b] = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) + bflt[b, 5] * ang > half_skin
+        for b in range(nb):
+            if far[b]:
                 info[0] = _REBUILD
                 return
         for w in range(nw):
@@ -472,6 +508,45 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
             if abs(d) > half_skin:
                 info[0] = _REBUILD
                 return
+    cull = update and check_skin and ipar[4] != 0
+    npairs = pairs.shape[0]
+    for p in range(npairs):
+        for k in range(POUT):
+            pout[p, k] = 0.0
+    nchunk = min(npairs, NCHUNK)
+    for ch in numba.prange(nchunk):
+        for p in range(ch, npairs, nchunk):
+            a = pairs[p, 0]
+            b = pairs[p, 1]
+            hbase = pairs[p, 3]
+            out = pout[p]
+            if pairs[p, 2] == 0:
+                if cull:
+                    # bound on how far any node of one has moved in the other's frame since
+                    # the pair list was built (from the states, not the velocities):
+                    # |Δx_b − Δx_a| + θ_b r_b + θ_a (separation + r_b), both directions
+                    ddx = pos[b, 0] - pos[a, 0]
+                    ddy = pos[b, 1] - pos[a, 1]
+                    ddz = pos[b, 2] - pos[a, 2]
+                    rel = math.sqrt((mov[b, 0] - mov[a, 0]) ** 2 + (mov[b, 1] - mov[a, 1]) ** 2
+                                    + (mov[b, 2] - mov[a, 2]) ** 2)
+                    sep = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) + rel
+                    ra = bflt[a, 5]
+                    rb = bflt[b, 5]
+                    travel[p] = rel + max(mov[b, 3] * rb + mov[a, 3] * (sep + rb),
+                                          mov[a, 3] * ra + mov[b, 3] * (sep + ra))
+                # nodes of b in a, then nodes of a in b (Eq. 4 both ways, half the stiffness each)
+                _nodes_in_body(a, b, 0, 1, hbase, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+                               pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
+                               out, rec_int, rec_flt, cull, travel[p], recheck)
+                _nodes_in_body(b, a, 1, 0, hbase + bint[b, 1] - bint[b, 0], hbase, bint, bflt, axes, nodes, cl,
+                               cl_node, pool, hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update,
+                               want_rec, out, rec_int, rec_flt, cull, travel[p], recheck)
+            else:
+                _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
+                               wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
+                               out, rec_int, rec_flt)
+    # the pairs' rows into the bodies and walls, in pair order (the same for any thread count)
     force[:, :] = 0.0
     torque[:, :] = 0.0
     wall_force[:, :] = 0.0
@@ -479,41 +554,46 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
         bout[b, 0] = 0.0
     for w in range(N_FPAR, fpar.shape[0]):
         fpar[w] = 0.0
-    counters = np.zeros(3, dtype=np.int64)
-    maxov = np.zeros(1)
-    energy = np.zeros(2)
-    cull = update and check_skin and ipar[4] != 0
-    for p in range(pairs.shape[0]):
+    n_contact = 0
+    n_query = 0
+    n_rec = 0
+    maxov = 0.0
+    e_el = 0.0
+    e_slip = 0.0
+    for p in range(npairs):
         a = pairs[p, 0]
         b = pairs[p, 1]
-        hbase = pairs[p, 3]
+        for k in range(3):
+            force[a, k] += pout[p, k]
+            torque[a, k] += pout[p, 3 + k]
+        bout[a, 0] += pout[p, P_K]
         if pairs[p, 2] == 0:
-            if cull:
-                # bound on how far any node of one has moved in the other's frame since
-                # the pair list was built (from the states, not the velocities):
-                # |Δx_b − Δx_a| + θ_b r_b + θ_a (separation + r_b), both directions
-                ddx = pos[b, 0] - pos[a, 0]
-                ddy = pos[b, 1] - pos[a, 1]
-                ddz = pos[b, 2] - pos[a, 2]
-                rel = math.sqrt((mov[b, 0] - mov[a, 0]) ** 2 + (mov[b, 1] - mov[a, 1]) ** 2 + (mov[b, 2] - mov[a, 2]) ** 2)
-                sep = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) + rel
-                ra = bflt[a, 5]
-                rb = bflt[b, 5]
-                travel[p] = rel + max(mov[b, 3] * rb + mov[a, 3] * (sep + rb), mov[a, 3] * ra + mov[b, 3] * (sep + ra))
-            # nodes of b in a, then nodes of a in b (Eq. 4 both ways, half the stiffness each)
-            _nodes_in_body(a, b, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
-                           pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                           force, torque, bout, energy, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
-            _nodes_in_body(b, a, hbase + bint[b, 1] - bint[b, 0], bint, bflt, axes, nodes, cl, cl_node, pool,
-                           hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                           force, torque, bout, energy, rec_int, rec_flt, counters, maxov, cull, travel[p], recheck)
+            for k in range(3):
+                force[b, k] += pout[p, 6 + k]
+                torque[b, k] += pout[p, 9 + k]
+            bout[b, 0] += pout[p, P_K]
         else:
-            k0 = bout[a, 0]
-            _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
-                           wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
-                           force, torque, wall_force, bout, energy, rec_int, rec_flt, counters, maxov)
+            for k in range(3):
+                wall_force[b, k] += pout[p, 6 + k]
             if fpar.shape[0] > N_FPAR + b:
-                fpar[N_FPAR + b] += bout[a, 0] - k0  # the wall's contact stiffness (wall servos)
+                fpar[N_FPAR + b] += pout[p, P_K]  # the wall's contact stiffness (wall servos)
+        e_el += pout[p, P_ENERGY]
+        e_slip += pout[p, P_ENERGY + 1]
+        if pout[p, P_MAXOV] > maxov:
+            maxov = pout[p, P_MAXOV]
+        n_contact += int(pout[p, P_NCONTACT])
+        n_query += int(pout[p, P_NQUERY])
+        nr = int(pout[p, P_NREC])
+        if want_rec and nr > 0:
+            # compact the pair's records (rows hbase.. of its slab) to follow the earlier pairs'
+            src = pairs[p, 3]
+            if src != n_rec:
+                for r in range(nr):
+                    for k in range(3):
+                        rec_int[n_rec + r, k] = rec_int[src + r, k]
+                    for k in range(10):
+                        rec_flt[n_rec + r, k] = rec_flt[src + r, k]
+        n_rec += nr
     # critical step of the bodies in contact: sqrt(m_eff / k), k their summed node stiffness
     dtc = math.inf
     for b in range(nb):
@@ -527,10 +607,10 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                 bout[b, 1 + k] = pos[b, k]
                 for c in range(3):
                     bout[b, 4 + 3 * k + c] = rot[b, k, c]
-    info[2] = counters[0]
-    info[3] = counters[1]
-    info[4] = counters[2]
-    fpar[F_MAX_OVERLAP] = maxov[0]
-    fpar[F_ELASTIC] = energy[0]
-    fpar[F_DISSIPATION] = energy[1]
+    info[2] = n_contact
+    info[3] = n_query
+    info[4] = n_rec
+    fpar[F_MAX_OVERLAP] = maxov
+    fpar[F_ELASTIC] = e_el
+    fpar[F_DISSIPATION] = e_slip
     fpar[F_DT_CRIT] = dtc

@@ -81,7 +81,7 @@ from scipy.spatial import cKDTree
 
 from ..particles.particle import ImageParticle
 from ._contact_kernel import (_BAD_BODY, _BAD_WALL, _NO_STAMP, _REBUILD, F_DISSIPATION, F_DT_CRIT, F_ELASTIC,
-                              F_MAX_OVERLAP, N_FPAR, _contact_kernel)
+                              F_MAX_OVERLAP, N_FPAR, POUT, _contact_kernel)
 
 __all__ = [
     "REFERENCE_NODE_AREA",
@@ -755,6 +755,7 @@ class ContactModel:
         self._stamp = np.zeros(0, dtype=np.int64)
         self._travel = np.zeros(0)
         self._recheck = np.zeros(0)
+        self._pout = np.zeros((0, POUT))
         self._rec_int = np.zeros((0, 3), dtype=np.int64)
         self._rec_flt = np.zeros((0, 10))
         self._dirty = False
@@ -840,6 +841,7 @@ class ContactModel:
         # temporal culling state: every node is queried on the first step of a new list
         self._travel = np.zeros(len(rows))
         self._recheck = np.full(off, -1.0)
+        self._pout = np.zeros((len(rows), POUT))  # the kernel's per-pair outputs
         if self._rec_int.shape[0] < off:
             self._rec_int = np.zeros((off, 3), dtype=np.int64)
             self._rec_flt = np.zeros((off, 10))
@@ -892,7 +894,7 @@ class ContactModel:
                             self._ref_quat if self._pairs_valid else quat,
                             self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
                             self._rot, self._force, self._torque, self._wall_force, self._bout,
-                            self._rec_int, self._rec_flt, self._info, self._travel, self._recheck)
+                            self._rec_int, self._rec_flt, self._info, self._travel, self._recheck, self._pout)
             status = self._info[0]
             if status == _REBUILD:
                 self._save_history()

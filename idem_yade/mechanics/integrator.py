@@ -62,90 +62,109 @@ def _sign(x):
     return (x > 0.0) - (x < 0.0)
 
 
+@numba.njit(cache=True, inline="always")
+def _integrate_body(b, pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
+    """One body's step (the loop bodies of the kernels below)."""
+    if fixed[b]:
+        # kinematic: moves with its velocity, turns with its angular velocity (spherical rotation)
+        for k in range(3):
+            pos[b, k] += dt * vel[b, k]
+        wx = angvel[b, 0]
+        wy = angvel[b, 1]
+        wz = angvel[b, 2]
+        ang = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if ang > 0.0:
+            s = math.sin(0.5 * ang * dt) / ang
+            rw = math.cos(0.5 * ang * dt)
+            rx = s * wx
+            ry = s * wy
+            rz = s * wz
+            qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
+            quat[b, 0] = rw * qw - rx * qx - ry * qy - rz * qz
+            quat[b, 1] = rw * qx + rx * qw + ry * qz - rz * qy
+            quat[b, 2] = rw * qy - rx * qz + ry * qw + rz * qx
+            quat[b, 3] = rw * qz + rx * qy - ry * qx + rz * qw
+        qn = math.sqrt(quat[b, 0] ** 2 + quat[b, 1] ** 2 + quat[b, 2] ** 2 + quat[b, 3] ** 2)
+        for k in range(4):
+            quat[b, k] /= qn
+        return
+    # translation: a = F/m + g (gravity damped, dampGravity=True), cundallDamp2nd, leapfrog
+    for k in range(3):
+        a = force[b, k] * inv_mass[b] + gravity[k]
+        a *= 1.0 - damping * _sign(a * (vel[b, k] + 0.5 * dt * a))
+        vel[b, k] += dt * a
+        pos[b, k] += dt * vel[b, k]
+    # rotation: torque damped with cundallDamp1st, then leapfrogAsphericalRotate (Fincham 1992)
+    mx = torque[b, 0] * (1.0 - damping * _sign(torque[b, 0] * angvel[b, 0]))
+    my = torque[b, 1] * (1.0 - damping * _sign(torque[b, 1] * angvel[b, 1]))
+    mz = torque[b, 2] * (1.0 - damping * _sign(torque[b, 2] * angvel[b, 2]))
+    qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
+    # A = R(q)^T: world -> body
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    lx = angmom[b, 0] + 0.5 * dt * mx
+    ly = angmom[b, 1] + 0.5 * dt * my
+    lz = angmom[b, 2] + 0.5 * dt * mz
+    w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
+    w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
+    w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
+    # DotQ(w, q) = q ⊗ (0, w) / 2 ; Q_half = q + dt/2 DotQ
+    hw = qw + 0.25 * dt * (-qx * w0 - qy * w1 - qz * w2)
+    hx = qx + 0.25 * dt * (qw * w0 - qz * w1 + qy * w2)
+    hy = qy + 0.25 * dt * (qz * w0 + qw * w1 - qx * w2)
+    hz = qz + 0.25 * dt * (-qy * w0 + qx * w1 + qw * w2)
+    angmom[b, 0] += dt * mx
+    angmom[b, 1] += dt * my
+    angmom[b, 2] += dt * mz
+    lx = angmom[b, 0]
+    ly = angmom[b, 1]
+    lz = angmom[b, 2]
+    w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
+    w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
+    w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
+    nw = qw + 0.5 * dt * (-hx * w0 - hy * w1 - hz * w2)
+    nx = qx + 0.5 * dt * (hw * w0 - hz * w1 + hy * w2)
+    ny = qy + 0.5 * dt * (hz * w0 + hw * w1 - hx * w2)
+    nz = qz + 0.5 * dt * (-hy * w0 + hx * w1 + hw * w2)
+    # angVel = ori * angVel_b_half, with Eigen's formula on the not yet normalised ori
+    ux = 2.0 * (ny * w2 - nz * w1)
+    uy = 2.0 * (nz * w0 - nx * w2)
+    uz = 2.0 * (nx * w1 - ny * w0)
+    angvel[b, 0] = w0 + nw * ux + (ny * uz - nz * uy)
+    angvel[b, 1] = w1 + nw * uy + (nz * ux - nx * uz)
+    angvel[b, 2] = w2 + nw * uz + (nx * uy - ny * ux)
+    qn = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    quat[b, 0] = nw / qn
+    quat[b, 1] = nx / qn
+    quat[b, 2] = ny / qn
+    quat[b, 3] = nz / qn
+
+
 @numba.njit(cache=True)
 def _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
-    nb = pos.shape[0]
-    for b in range(nb):
-        if fixed[b]:
-            # kinematic: moves with its velocity, turns with its angular velocity (spherical rotation)
-            for k in range(3):
-                pos[b, k] += dt * vel[b, k]
-            wx = angvel[b, 0]
-            wy = angvel[b, 1]
-            wz = angvel[b, 2]
-            ang = math.sqrt(wx * wx + wy * wy + wz * wz)
-            if ang > 0.0:
-                s = math.sin(0.5 * ang * dt) / ang
-                rw = math.cos(0.5 * ang * dt)
-                rx = s * wx
-                ry = s * wy
-                rz = s * wz
-                qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
-                quat[b, 0] = rw * qw - rx * qx - ry * qy - rz * qz
-                quat[b, 1] = rw * qx + rx * qw + ry * qz - rz * qy
-                quat[b, 2] = rw * qy - rx * qz + ry * qw + rz * qx
-                quat[b, 3] = rw * qz + rx * qy - ry * qx + rz * qw
-            qn = math.sqrt(quat[b, 0] ** 2 + quat[b, 1] ** 2 + quat[b, 2] ** 2 + quat[b, 3] ** 2)
-            for k in range(4):
-                quat[b, k] /= qn
-            continue
-        # translation: a = F/m + g (gravity damped, dampGravity=True), cundallDamp2nd, leapfrog
-        for k in range(3):
-            a = force[b, k] * inv_mass[b] + gravity[k]
-            a *= 1.0 - damping * _sign(a * (vel[b, k] + 0.5 * dt * a))
-            vel[b, k] += dt * a
-            pos[b, k] += dt * vel[b, k]
-        # rotation: torque damped with cundallDamp1st, then leapfrogAsphericalRotate (Fincham 1992)
-        mx = torque[b, 0] * (1.0 - damping * _sign(torque[b, 0] * angvel[b, 0]))
-        my = torque[b, 1] * (1.0 - damping * _sign(torque[b, 1] * angvel[b, 1]))
-        mz = torque[b, 2] * (1.0 - damping * _sign(torque[b, 2] * angvel[b, 2]))
-        qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
-        # A = R(q)^T: world -> body
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - qw * qz)
-        r02 = 2.0 * (qx * qz + qw * qy)
-        r10 = 2.0 * (qx * qy + qw * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        r12 = 2.0 * (qy * qz - qw * qx)
-        r20 = 2.0 * (qx * qz - qw * qy)
-        r21 = 2.0 * (qy * qz + qw * qx)
-        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        lx = angmom[b, 0] + 0.5 * dt * mx
-        ly = angmom[b, 1] + 0.5 * dt * my
-        lz = angmom[b, 2] + 0.5 * dt * mz
-        w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
-        w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
-        w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
-        # DotQ(w, q) = q ⊗ (0, w) / 2 ; Q_half = q + dt/2 DotQ
-        hw = qw + 0.25 * dt * (-qx * w0 - qy * w1 - qz * w2)
-        hx = qx + 0.25 * dt * (qw * w0 - qz * w1 + qy * w2)
-        hy = qy + 0.25 * dt * (qz * w0 + qw * w1 - qx * w2)
-        hz = qz + 0.25 * dt * (-qy * w0 + qx * w1 + qw * w2)
-        angmom[b, 0] += dt * mx
-        angmom[b, 1] += dt * my
-        angmom[b, 2] += dt * mz
-        lx = angmom[b, 0]
-        ly = angmom[b, 1]
-        lz = angmom[b, 2]
-        w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
-        w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
-        w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
-        nw = qw + 0.5 * dt * (-hx * w0 - hy * w1 - hz * w2)
-        nx = qx + 0.5 * dt * (hw * w0 - hz * w1 + hy * w2)
-        ny = qy + 0.5 * dt * (hz * w0 + hw * w1 - hx * w2)
-        nz = qz + 0.5 * dt * (-hy * w0 + hx * w1 + hw * w2)
-        # angVel = ori * angVel_b_half, with Eigen's formula on the not yet normalised ori
-        ux = 2.0 * (ny * w2 - nz * w1)
-        uy = 2.0 * (nz * w0 - nx * w2)
-        uz = 2.0 * (nx * w1 - ny * w0)
-        angvel[b, 0] = w0 + nw * ux + (ny * uz - nz * uy)
-        angvel[b, 1] = w1 + nw * uy + (nz * ux - nx * uz)
-        angvel[b, 2] = w2 + nw * uz + (nx * uy - ny * ux)
-        qn = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-        quat[b, 0] = nw / qn
-        quat[b, 1] = nx / qn
-        quat[b, 2] = ny / qn
-        quat[b, 3] = nz / qn
+    for b in range(pos.shape[0]):
+        _integrate_body(b, pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity,
+                        damping, dt)
+
+
+@numba.njit(cache=True, parallel=True)
+def _integrate_kernel_parallel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity,
+                               damping, dt):
+    # Strategy: the bodies are independent, so any thread count gives the same result
+    for b in numba.prange(pos.shape[0]):
+        _integrate_body(b, pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity,
+                        damping, dt)
+
+
+#: from this many bodies on, the standalone engine integrates them on all of numba's threads
+PARALLEL_BODIES = 256
 
 
 def integrate(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
@@ -526,6 +545,7 @@ class Engine:
         has_walls = wall_pos.shape[0] > 0
         work = self.wall_work
         servo_rows = self._servo_rows
+        integrate_ = _integrate_kernel_parallel if pos.shape[0] >= PARALLEL_BODIES else _integrate_kernel
         for k in range(n):
             details = want_details_last and k == n - 1
             if details:
@@ -542,8 +562,8 @@ class Engine:
                 force = force + self.ext_force
                 torque = torque + self.ext_torque
             dt = step_dt(model._fpar.item(F_DT_CRIT))
-            _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
-                              force, torque, gravity, damping, dt)
+            integrate_(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
+                       force, torque, gravity, damping, dt)
             if has_walls:
                 wf = model._wall_force
                 if servo_rows:
