@@ -380,3 +380,34 @@ def test_stages_of_each_loading():
     assert [st.label for st in s.stages()] == ["loading 1 MPa", "loading 4 MPa", "unloading 2 MPa"]
     with pytest.raises(ValueError, match="until_strain"):
         Stage("strain", velocity=1.0)
+
+
+# ---------------------------------------------------------------------------------------
+# threads
+# ---------------------------------------------------------------------------------------
+
+def test_the_series_are_the_same_on_one_and_two_threads(graded_pack, tmp_path, monkeypatch):
+    import numba
+
+    from idem_yade.mechanics import contact, integrator
+
+    # the threaded kernels even for 27 grains (their thresholds are for speed, not results)
+    monkeypatch.setattr(contact, "PARALLEL_PAIRS", 0)
+    monkeypatch.setattr(integrator, "PARALLEL_BODIES", 0)
+    setup, _, path = graded_pack
+    s = OedometerSetup(**dict(GRADED, target_strain=0.002, top_velocity=4.0))
+    before = numba.get_num_threads()
+    out = {}
+    try:
+        for n in (1, 2):
+            numba.set_num_threads(n)
+            run = run_oedometer(s, tmp_path / f"threads{n}", scene=load_pack(path, s), progress=False)
+            assert run.sim.events, "no breakage in the run: it would not test the breakage's replacement"
+            with h5py.File(tmp_path / f"threads{n}" / "timeseries.h5", "r") as f:
+                out[n] = {f"{g}/{k}": f[g][k][()] for g in ("series", "oedometer", "grains", "contacts")
+                          for k in f[g]}
+    finally:
+        numba.set_num_threads(before)
+    assert out[1].keys() == out[2].keys()
+    for key in out[1]:
+        assert np.array_equal(out[1][key], out[2][key], equal_nan=True), key

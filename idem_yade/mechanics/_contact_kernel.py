@@ -386,53 +386,29 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
     out[P_NQUERY] += n_query
 
 
-@numba.njit(cache=True, parallel=True)
-def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
-                    pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
-                    ref_pos, ref_quat, ref_wall, fpar, ipar,
-                    rot, force, torque, wall_force, bout,
-                    rec_int, rec_flt, info, travel, recheck, pout):
-    """One contact step over all candidate pairs; see ContactModel.compute.
+@numba.njit(cache=True)
+def _prologue(bflt, wall_normal, pos, quat, vel, angvel, wall_pos, wall_vel, ref_pos, ref_quat, ref_wall, fpar, ipar,
+              rot, info):
+    """State check, rotation matrices and the Verlet-skin test of a contact step.
 
-    ``fpar`` (float64, :data:`N_FPAR` + W): ``kn, ks, mu, mu_wall, dt, half_skin`` in; out:
-    the largest overlap, the elastic energy of the springs and the work of Coulomb slip
-    of this step, the critical time step ``min_b sqrt(m_eff,b / k_b)`` of the bodies
-    in contact (``inf`` without contact), and in ``fpar[N_FPAR + w]`` the summed node
-    stiffness of wall w's contacts (N/m, for wall servos). ``ipar = (step, update,
-    want_rec, check_skin, temporal_culling)``; ``info`` (int64, 6) receives ``(status,
-    bad_index, n_contact, n_query, n_records, -)``. ``bout`` (B, 13) receives each body's
-    summed node stiffness ``Σ max(kn_node, ks_node)`` (N/m) in column 0 and, on an
-    updating step, the position and rotation matrix the forces were computed at in
-    columns 1–3 and 4–12. ``pout`` (P, :data:`POUT`) is scratch: one row per pair.
-
-    Strategy (threads): the bodies' checks and rotations, then the pairs, run in parallel
-    (``prange``); every pair writes only its own row of ``pout``, its own slab of the
-    histories and of the records, and one thread does the whole pair, so a pair's sums are
-    the same whatever the number of threads. The rows are then added to the bodies and
-    walls one after the other, in pair order, and the records compacted in pair order: the
-    results are identical for any thread count. The pairs are dealt to ``NCHUNK`` strided
-    chunks so that the threads get a like mix of costly and cheap pairs.
+    Returns ``(go on, mov)``: False with ``info[0]`` set when a state is bad or the pair
+    list must be rebuilt; ``mov`` (B, 4) each body's displacement and turn angle since the
+    list was built.
     """
-    kn = fpar[F_KN]
-    ks = fpar[F_KS]
-    mu = fpar[F_MU]
-    mu_wall = fpar[F_MU_WALL]
-    dt = fpar[F_DT]
     half_skin = fpar[F_HALF_SKIN]
-    step = ipar[0]
-    update = ipar[1] != 0
-    want_rec = ipar[2] != 0
     check_skin = ipar[3] != 0
     nb = pos.shape[0]
     nw = wall_pos.shape[0]
+    # motion of each body since the pair list was built: displacement (3) and turn angle
+    mov = np.zeros((nb, 4))
     info[0] = _OK
     info[1] = -1
     info[2] = 0
     info[3] = 0
     info[4] = 0
-    # state check and rotation matrices (per body, in parallel; the first bad one reported)
+    # state check and rotation matrices (the first bad body is reported)
     bad = np.zeros(nb, dtype=np.bool_)
-    for b in numba.prange(nb):
+    for b in range(nb):
         ok = True
         for k in range(3):
             if not (math.isfinite(pos[b, k]) and math.isfinite(vel[b, k]) and math.isfinite(angvel[b, k])):
@@ -462,19 +438,17 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
         if bad[b]:
             info[0] = _BAD_BODY
             info[1] = b
-            return
+            return False, mov
     for w in range(nw):
         for k in range(3):
             if not (math.isfinite(wall_pos[w, k]) and math.isfinite(wall_vel[w, k])):
                 info[0] = _BAD_WALL
                 info[1] = w
-                return
-    # motion of each body since the pair list was built: displacement (3) and turn angle
-    mov = np.zeros((nb, 4))
+                return False, mov
     # Verlet skin: has anything moved (nodes included, through rotation) by half the skin?
     if check_skin:
         far = np.zeros(nb, dtype=np.bool_)
-        for b in numba.prange(nb):
+        for b in range(nb):
             ddx = pos[b, 0] - ref_pos[b, 0]
             ddy = pos[b, 1] - ref_pos[b, 1]
             ddz = pos[b, 2] - ref_pos[b, 2]
@@ -500,53 +474,62 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
         for b in range(nb):
             if far[b]:
                 info[0] = _REBUILD
-                return
+                return False, mov
         for w in range(nw):
             d = ((wall_pos[w, 0] - ref_wall[w, 0]) * wall_normal[w, 0]
                  + (wall_pos[w, 1] - ref_wall[w, 1]) * wall_normal[w, 1]
                  + (wall_pos[w, 2] - ref_wall[w, 2]) * wall_normal[w, 2])
             if abs(d) > half_skin:
                 info[0] = _REBUILD
-                return
-    cull = update and check_skin and ipar[4] != 0
+                return False, mov
+    return True, mov
+
+
+@numba.njit(cache=True)
+def _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
+                angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu, mu_wall,
+                dt, step, update, want_rec, cull):
+    """The pairs ``ch, ch + nchunk, ...``: each into its own row of ``pout``."""
     npairs = pairs.shape[0]
-    for p in range(npairs):
-        for k in range(POUT):
-            pout[p, k] = 0.0
-    nchunk = min(npairs, NCHUNK)
-    for ch in numba.prange(nchunk):
-        for p in range(ch, npairs, nchunk):
-            a = pairs[p, 0]
-            b = pairs[p, 1]
-            hbase = pairs[p, 3]
-            out = pout[p]
-            if pairs[p, 2] == 0:
-                if cull:
-                    # bound on how far any node of one has moved in the other's frame since
-                    # the pair list was built (from the states, not the velocities):
-                    # |Δx_b − Δx_a| + θ_b r_b + θ_a (separation + r_b), both directions
-                    ddx = pos[b, 0] - pos[a, 0]
-                    ddy = pos[b, 1] - pos[a, 1]
-                    ddz = pos[b, 2] - pos[a, 2]
-                    rel = math.sqrt((mov[b, 0] - mov[a, 0]) ** 2 + (mov[b, 1] - mov[a, 1]) ** 2
-                                    + (mov[b, 2] - mov[a, 2]) ** 2)
-                    sep = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) + rel
-                    ra = bflt[a, 5]
-                    rb = bflt[b, 5]
-                    travel[p] = rel + max(mov[b, 3] * rb + mov[a, 3] * (sep + rb),
-                                          mov[a, 3] * ra + mov[b, 3] * (sep + ra))
-                # nodes of b in a, then nodes of a in b (Eq. 4 both ways, half the stiffness each)
-                _nodes_in_body(a, b, 0, 1, hbase, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
-                               pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                               out, rec_int, rec_flt, cull, travel[p], recheck)
-                _nodes_in_body(b, a, 1, 0, hbase + bint[b, 1] - bint[b, 0], hbase, bint, bflt, axes, nodes, cl,
-                               cl_node, pool, hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update,
-                               want_rec, out, rec_int, rec_flt, cull, travel[p], recheck)
-            else:
-                _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
-                               wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
-                               out, rec_int, rec_flt)
-    # the pairs' rows into the bodies and walls, in pair order (the same for any thread count)
+    for p in range(ch, npairs, nchunk):
+        a = pairs[p, 0]
+        b = pairs[p, 1]
+        hbase = pairs[p, 3]
+        out = pout[p]
+        if pairs[p, 2] == 0:
+            if cull:
+                # bound on how far any node of one has moved in the other's frame since
+                # the pair list was built (from the states, not the velocities):
+                # |Δx_b − Δx_a| + θ_b r_b + θ_a (separation + r_b), both directions
+                ddx = pos[b, 0] - pos[a, 0]
+                ddy = pos[b, 1] - pos[a, 1]
+                ddz = pos[b, 2] - pos[a, 2]
+                rel = math.sqrt((mov[b, 0] - mov[a, 0]) ** 2 + (mov[b, 1] - mov[a, 1]) ** 2
+                                + (mov[b, 2] - mov[a, 2]) ** 2)
+                sep = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) + rel
+                ra = bflt[a, 5]
+                rb = bflt[b, 5]
+                travel[p] = rel + max(mov[b, 3] * rb + mov[a, 3] * (sep + rb),
+                                      mov[a, 3] * ra + mov[b, 3] * (sep + ra))
+            # nodes of b in a, then nodes of a in b (Eq. 4 both ways, half the stiffness each)
+            _nodes_in_body(a, b, 0, 1, hbase, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+                           pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
+                           out, rec_int, rec_flt, cull, travel[p], recheck)
+            _nodes_in_body(b, a, 1, 0, hbase + bint[b, 1] - bint[b, 0], hbase, bint, bflt, axes, nodes, cl,
+                           cl_node, pool, hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update,
+                           want_rec, out, rec_int, rec_flt, cull, travel[p], recheck)
+        else:
+            _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
+                           wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
+                           out, rec_int, rec_flt)
+
+
+@numba.njit(cache=True)
+def _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
+            want_rec):
+    """The pairs' rows into the bodies and walls, in pair order, and the step's totals."""
+    nb = pos.shape[0]
+    npairs = pairs.shape[0]
     force[:, :] = 0.0
     torque[:, :] = 0.0
     wall_force[:, :] = 0.0
@@ -614,3 +597,89 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     fpar[F_ELASTIC] = e_el
     fpar[F_DISSIPATION] = e_slip
     fpar[F_DT_CRIT] = dtc
+
+
+@numba.njit(cache=True)
+def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
+                    pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
+                    ref_pos, ref_quat, ref_wall, fpar, ipar,
+                    rot, force, torque, wall_force, bout,
+                    rec_int, rec_flt, info, travel, recheck, pout):
+    """One contact step over all candidate pairs; see ContactModel.compute.
+
+    ``fpar`` (float64, :data:`N_FPAR` + W): ``kn, ks, mu, mu_wall, dt, half_skin`` in; out:
+    the largest overlap, the elastic energy of the springs and the work of Coulomb slip
+    of this step, the critical time step ``min_b sqrt(m_eff,b / k_b)`` of the bodies
+    in contact (``inf`` without contact), and in ``fpar[N_FPAR + w]`` the summed node
+    stiffness of wall w's contacts (N/m, for wall servos). ``ipar = (step, update,
+    want_rec, check_skin, temporal_culling)``; ``info`` (int64, 6) receives ``(status,
+    bad_index, n_contact, n_query, n_records, -)``. ``bout`` (B, 13) receives each body's
+    summed node stiffness ``Σ max(kn_node, ks_node)`` (N/m) in column 0 and, on an
+    updating step, the position and rotation matrix the forces were computed at in
+    columns 1–3 and 4–12. ``pout`` (P, :data:`POUT`) is scratch: one row per pair.
+
+    Strategy (threads): the pairs are dealt to ``NCHUNK`` strided chunks (so that threads
+    get a like mix of costly and cheap pairs); :func:`_contact_kernel_parallel` runs the
+    chunks on numba's threads (``prange``), this one in a loop. Every pair writes only its
+    own row of ``pout``, its own slab of the histories and of the records, and one thread
+    does the whole pair, so a pair's sums do not depend on who computes them. The rows are
+    then added to the bodies and walls one after the other, in pair order, and the records
+    compacted in pair order: the two kernels give identical results, for any thread count.
+    """
+    kn = fpar[F_KN]
+    ks = fpar[F_KS]
+    mu = fpar[F_MU]
+    mu_wall = fpar[F_MU_WALL]
+    dt = fpar[F_DT]
+    step = ipar[0]
+    update = ipar[1] != 0
+    want_rec = ipar[2] != 0
+    go, mov = _prologue(bflt, wall_normal, pos, quat, vel, angvel, wall_pos, wall_vel, ref_pos, ref_quat, ref_wall,
+                        fpar, ipar, rot, info)
+    if not go:
+        return
+    cull = update and ipar[3] != 0 and ipar[4] != 0
+    npairs = pairs.shape[0]
+    for p in range(npairs):
+        for k in range(POUT):
+            pout[p, k] = 0.0
+    nchunk = min(npairs, NCHUNK)
+    for ch in range(nchunk):
+        _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
+                    angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu,
+                    mu_wall, dt, step, update, want_rec, cull)
+    _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
+            want_rec)
+
+
+@numba.njit(cache=True, parallel=True)
+def _contact_kernel_parallel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
+                             pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
+                             ref_pos, ref_quat, ref_wall, fpar, ipar,
+                             rot, force, torque, wall_force, bout,
+                             rec_int, rec_flt, info, travel, recheck, pout):
+    """:func:`_contact_kernel` with the pairs' chunks on numba's threads (``prange``); the same results."""
+    kn = fpar[F_KN]
+    ks = fpar[F_KS]
+    mu = fpar[F_MU]
+    mu_wall = fpar[F_MU_WALL]
+    dt = fpar[F_DT]
+    step = ipar[0]
+    update = ipar[1] != 0
+    want_rec = ipar[2] != 0
+    go, mov = _prologue(bflt, wall_normal, pos, quat, vel, angvel, wall_pos, wall_vel, ref_pos, ref_quat, ref_wall,
+                        fpar, ipar, rot, info)
+    if not go:
+        return
+    cull = update and ipar[3] != 0 and ipar[4] != 0
+    npairs = pairs.shape[0]
+    for p in range(npairs):
+        for k in range(POUT):
+            pout[p, k] = 0.0
+    nchunk = min(npairs, NCHUNK)
+    for ch in numba.prange(nchunk):
+        _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
+                    angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu,
+                    mu_wall, dt, step, update, want_rec, cull)
+    _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
+            want_rec)

@@ -76,12 +76,13 @@ import logging
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..particles.particle import ImageParticle
 from ._contact_kernel import (_BAD_BODY, _BAD_WALL, _NO_STAMP, _REBUILD, F_DISSIPATION, F_DT_CRIT, F_ELASTIC,
-                              F_MAX_OVERLAP, N_FPAR, POUT, _contact_kernel)
+                              F_MAX_OVERLAP, N_FPAR, POUT, _contact_kernel, _contact_kernel_parallel)
 
 __all__ = [
     "REFERENCE_NODE_AREA",
@@ -99,6 +100,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: Default :attr:`ContactModel.parallel_pairs`.
+PARALLEL_PAIRS = 512
 
 
 # =======================================================================================
@@ -580,6 +584,10 @@ class ContactModel:
         #: skip nodes that cannot have reached the other body since they were last found
         #: outside it (exact: a bound on their motion from the states); off only to test it
         self.temporal_culling = bool(temporal_culling)
+        #: from this many candidate pairs on, a step runs on all of numba's threads
+        #: (``numba.set_num_threads``); below, one thread (the threads' start-up costs more
+        #: than a few hundred pairs). The results are the same either way.
+        self.parallel_pairs = PARALLEL_PAIRS
         self.leaf_size = int(leaf_size)
         if self.leaf_size < 1:
             raise ValueError(f"leaf_size must be >= 1, got {leaf_size!r}")
@@ -888,13 +896,16 @@ class ContactModel:
                 else:
                     self._pairs_valid = False
             ipar[3] = self._pairs_valid
-            _contact_kernel(self._bint, self._bflt, self._axes, self._nodes, self._cl, self._cl_node,
-                            self._pool, self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel,
-                            angvel, wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
-                            self._ref_quat if self._pairs_valid else quat,
-                            self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
-                            self._rot, self._force, self._torque, self._wall_force, self._bout,
-                            self._rec_int, self._rec_flt, self._info, self._travel, self._recheck, self._pout)
+            # both kernels give identical results; threads only pay off with many pairs
+            kernel = (_contact_kernel_parallel if self._pairs.shape[0] >= self.parallel_pairs
+                      and numba.get_num_threads() > 1 else _contact_kernel)
+            kernel(self._bint, self._bflt, self._axes, self._nodes, self._cl, self._cl_node,
+                   self._pool, self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel,
+                   angvel, wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
+                   self._ref_quat if self._pairs_valid else quat,
+                   self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
+                   self._rot, self._force, self._torque, self._wall_force, self._bout,
+                   self._rec_int, self._rec_flt, self._info, self._travel, self._recheck, self._pout)
             status = self._info[0]
             if status == _REBUILD:
                 self._save_history()
