@@ -15,13 +15,15 @@ in the side views), the loading plates also filled in translucent grey.
 
 Display: Debian's VTK (python3-vtk9) draws through an X server even off-screen. Where
 ``DISPLAY`` names no usable server, a private virtual one is started for the time of
-the rendering (``Xvfb -displayfd``, Debian package xvfb) and stopped after. The
+the first rendering (``Xvfb -displayfd``, Debian package xvfb) and kept for the
+process's lifetime (VTK keeps its X connection), ended with it. The
 display is checked with libX11 before VTK touches it (VTK aborts the process on a bad
 display); with neither a display nor Xvfb, :class:`RenderUnavailable` says so.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import ctypes.util
@@ -29,6 +31,7 @@ import logging
 import math
 import os
 import shutil
+import signal
 import subprocess
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -247,6 +250,7 @@ class _Display:
     depth = 0
     proc = None
     saved = None
+    name = None
 
     @classmethod
     @contextlib.contextmanager
@@ -266,6 +270,13 @@ class _Display:
         current = os.environ.get("DISPLAY")
         if _x_display_works(current):
             return
+        if cls.proc is not None and cls.proc.poll() is None:
+            # the private server lives as long as this process: VTK keeps its X
+            # connection between windows, and a server stopped and started again (on
+            # a display number another one may have taken) aborts the process
+            cls.saved = current
+            os.environ["DISPLAY"] = cls.name
+            return
         xvfb = shutil.which("Xvfb")
         if xvfb is None:
             raise RenderUnavailable(
@@ -276,7 +287,7 @@ class _Display:
             proc = subprocess.Popen(
                 [xvfb, "-displayfd", str(write_fd), "-screen", "0", "1600x1200x24", "-nolisten", "tcp"],
                 pass_fds=(write_fd,), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL)
+                stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)
         finally:
             os.close(write_fd)
         number = b""
@@ -291,25 +302,42 @@ class _Display:
             proc.terminate()
             proc.wait(timeout=10)
             raise RenderUnavailable(f"Xvfb started but its display {name!r} cannot be opened")
-        cls.proc, cls.saved = proc, current
+        cls.proc, cls.saved, cls.name = proc, current, name
+        atexit.register(cls._stop)
         os.environ["DISPLAY"] = name
         log.debug("rendering on a private Xvfb display %s", name)
 
     @classmethod
     def _close(cls):
+        """Give ``DISPLAY`` back as it was; the private server stays up for the next rendering."""
         if cls.proc is None:
             return
         if cls.saved is None:
             os.environ.pop("DISPLAY", None)
         else:
             os.environ["DISPLAY"] = cls.saved
+        cls.saved = None
+
+    @classmethod
+    def _stop(cls):
+        """Stop the private server (at exit)."""
+        if cls.proc is None:
+            return
         cls.proc.terminate()
         try:
             cls.proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             cls.proc.kill()
             cls.proc.wait()
-        cls.proc = cls.saved = None
+        cls.proc = None
+
+
+def _die_with_parent():
+    """In the Xvfb child: ask the kernel to end it when this process ends, even by SIGKILL."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
 
 
 # ---------------------------------------------------------------------------
