@@ -7,15 +7,24 @@ snapshot, check every grain in contact against its strength and replace the brok
 by their fragments (carrying strength, parent and generation forward), and report
 progress. A host implements the small :class:`~idem_yade.hosts.base.Host` protocol; everything else here is
 shared, so the two engines break grains and write outputs identically.
+
+A run checks every parameter and input before it touches its output folder
+(:func:`run_standalone`, and :func:`idem_yade.yade_run.run_script` in YADE), writes a
+checkpoint (:mod:`idem_yade.results.checkpoint`) every so often and when it receives
+SIGINT or SIGTERM, and :func:`resume` continues it from the last one, appending to the
+same ``timeseries.h5``: the series is the one an uninterrupted run writes, bit for bit.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import logging
 import math
 import sys
 import time as _time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -27,11 +36,15 @@ __all__ = [
     "BreakEvent",
     "Simulation",
     "breakage_config",
+    "check_steps",
     "print_progress",
+    "resume",
+    "resume_standalone",
     "run",
     "run_params",
     "run_standalone",
     "run_yade",
+    "read_resume_state",
 ]
 
 log = logging.getLogger(__name__)
@@ -51,6 +64,17 @@ class BreakEvent:
     mechanism: str
     n_couples: int
     result: object  # breakage.BreakResult
+
+
+def check_steps(value, name="n_steps"):
+    """A number of steps as an int >= 0; ValueError naming ``name`` and the value otherwise (NaN, 1.5, -5, True)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float, np.floating)):
+        raise ValueError(f"{name} must be a whole number of steps >= 0, got {value!r}")
+    if isinstance(value, (float, np.floating)) and not (math.isfinite(value) and float(value).is_integer()):
+        raise ValueError(f"{name} must be a whole number of steps >= 0, got {value!r}")
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0 steps, got {value!r}")
+    return int(value)
 
 
 def breakage_config(setup, **overrides):
@@ -82,15 +106,34 @@ class Simulation:
     progress : callable(dict) or None
         Called about every ``progress_seconds`` with step, time, n_steps, top-wall
         displacement and force, grain count, steps/s.
+    checkpointer : idem_yade.results.checkpoint.Checkpointer or None
+        Writes :meth:`get_state` every so often and at SIGINT/SIGTERM (then the run stops
+        with :class:`~idem_yade.results.checkpoint.RunInterrupted`), and once more when
+        the run is complete. Checkpoints are taken at the check and output steps the loop
+        stops at anyway, so they do not change the run.
+    run_info : dict or None
+        What the run was started with (experiment, setup parameters, engine, options),
+        stored in each checkpoint's ``run`` group for :func:`resume`.
+
+    Attributes
+    ----------
+    rngs : dict
+        ``{name: numpy.random.Generator}`` of every random draw the run makes as it goes;
+        their states go into the checkpoints (none by default: the loop is deterministic).
+    fines : object or None
+        The run's fines record, saved in the checkpoints' ``fines`` slot (through its
+        ``get_state``/``set_state`` if it has them).
     """
 
     def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
-                 recorder=None, progress=None, progress_seconds=5.0):
-        if int(n_steps) < 0:
-            raise ValueError(f"n_steps must be >= 0, got {n_steps!r}")
+                 recorder=None, progress=None, progress_seconds=5.0, checkpointer=None, run_info=None):
+        n_steps = check_steps(n_steps, "n_steps")
         for name, v in (("check_every", check_every), ("output_every", output_every)):
-            if int(v) < 1:
-                raise ValueError(f"{name} must be >= 1 step, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a whole number of steps >= 1, got {v!r}")
+        p = float(progress_seconds)
+        if not (math.isfinite(p) and p >= 0.0):
+            raise ValueError(f"progress_seconds must be a finite time >= 0 s, got {progress_seconds!r}")
         self.host = host
         self.n_steps = int(n_steps)
         self.config = config
@@ -98,7 +141,13 @@ class Simulation:
         self.output_every = int(output_every)
         self.recorder = recorder
         self.progress = progress
-        self.progress_seconds = float(progress_seconds)
+        self.progress_seconds = p
+        self.checkpointer = checkpointer
+        self.run_info = {} if run_info is None else dict(run_info)
+        self.rngs = {}
+        self.fines = None
+        self._resumed = False
+        self._n_events_before = 0  # breakages before the resume
         self.events = []
         #: ids of grains that met the criterion but were too small to split
         self.unresolved = set()
@@ -177,12 +226,27 @@ class Simulation:
         self.timings["output"] += _time.perf_counter() - t
 
     def run(self):
-        """Run to ``n_steps``; returns the list of :class:`BreakEvent`. Outputs are flushed as it goes."""
+        """Run to ``n_steps``; returns the list of :class:`BreakEvent`. Outputs are flushed as it goes.
+
+        With a :attr:`checkpointer`, SIGINT and SIGTERM write a checkpoint at the next
+        check or output step and stop the run with
+        :class:`~idem_yade.results.checkpoint.RunInterrupted`.
+        """
+        ck = self.checkpointer
+        with ck.signals() if ck is not None else contextlib.nullcontext():
+            return self._run()
+
+    def _run(self):
         host = self.host
         end = self._start_step + self.n_steps
+        ck = self.checkpointer
         t_start = _time.perf_counter()
         t_last = t_start
-        self._record(force=True)
+        self._step_at_run = host.step
+        if ck is not None:
+            ck.start(host.step)
+        if not self._resumed:
+            self._record(force=True)
         while host.step < end:
             s = host.step
             nxt = min(end, (s // self.check_every + 1) * self.check_every, (s // self.output_every + 1) * self.output_every)
@@ -202,7 +266,83 @@ class Simulation:
             if self.progress is not None and (now - t_last >= self.progress_seconds or host.step >= end):
                 t_last = now
                 self.progress(self._progress_info(end, now - t_start))
+            if ck is not None and host.step < end and ck.due(host.step):
+                self.write_checkpoint()
+                if ck.requested is not None:
+                    from .results.checkpoint import RunInterrupted
+
+                    raise RunInterrupted(ck.requested, host.step, ck.path)
+        if ck is not None:
+            self.write_checkpoint()  # the finished state: resume says there is nothing left to do
         return self.events
+
+    # ------------------------------------------------------------------ checkpoints
+    def get_state(self):
+        """The whole state of the run between two steps, for :func:`idem_yade.results.checkpoint.write_checkpoint`.
+
+        Parts: ``run`` (:attr:`run_info`), ``simulation`` (this loop), ``host`` (the
+        host's ``get_state()``: bodies and particles, walls, contact model, time step),
+        ``recorder`` (its ``get_state()``, or None), ``random`` and ``fines``.
+        """
+        host = self.host
+        state = {
+            "run": dict(self.run_info),
+            "simulation": {
+                "start_step": int(self._start_step), "end_step": int(self._start_step + self.n_steps),
+                "check_every": self.check_every, "output_every": self.output_every,
+                "n_events": self._n_events_before + len(self.events), "unresolved": set(self.unresolved),
+                "top_start": self._top_start, "config": self.config,
+            },
+            "host": host.get_state(),
+        }
+        state["recorder"] = None if self.recorder is None else self.recorder.get_state()
+        state["random"] = {
+            "numpy_global": tuple(np.random.get_state()),
+            "generators": {k: g.bit_generator.state for k, g in self.rngs.items()},
+        }
+        fines = self.fines
+        state["fines"] = fines.get_state() if hasattr(fines, "get_state") else fines
+        return state
+
+    def write_checkpoint(self):
+        """Write :meth:`get_state` with the :attr:`checkpointer`; returns the path."""
+        if self.checkpointer is None:
+            raise RuntimeError("this Simulation has no checkpointer")
+        return self.checkpointer.write(self.get_state(), self.host.step)
+
+    @classmethod
+    def from_state(cls, host, state, *, recorder=None, progress=None, progress_seconds=5.0, checkpointer=None):
+        """The Simulation of a checkpoint's ``state`` over ``host`` (restored from ``state["host"]``).
+
+        :meth:`run` then continues from the checkpoint's step to the run's end, without
+        writing the first row again.
+        """
+        s = state["simulation"]
+        self = cls(host, s["end_step"] - s["start_step"], config=s["config"], check_every=s["check_every"],
+                   output_every=s["output_every"], recorder=recorder, progress=progress,
+                   progress_seconds=progress_seconds, checkpointer=checkpointer, run_info=state.get("run"))
+        self._start_step = int(s["start_step"])
+        self._top_start = None if s["top_start"] is None else np.array(s["top_start"], dtype=np.float64)
+        self.unresolved = set(s["unresolved"])
+        self._n_events_before = int(s["n_events"])
+        self._resumed = True
+        rnd = state.get("random") or {}
+        if rnd.get("numpy_global") is not None:
+            np.random.set_state(tuple(rnd["numpy_global"]))
+        for name, st in (rnd.get("generators") or {}).items():
+            self.rngs[name] = np.random.Generator(getattr(np.random, st["bit_generator"])())
+            self.rngs[name].bit_generator.state = st
+        if state.get("fines") is not None:
+            if hasattr(self.fines, "set_state"):
+                self.fines.set_state(state["fines"])
+            else:
+                self.fines = state["fines"]
+        return self
+
+    @property
+    def n_events(self):
+        """Breakages of the whole run, before a resume included."""
+        return self._n_events_before + len(self.events)
 
     def _progress_info(self, end, elapsed):
         disp = force = float("nan")
@@ -211,7 +351,7 @@ class Simulation:
             k = list(ids).index(self.host.top_wall)
             disp = float(np.dot(pos[k] - self._top_start, normal[k]))  # along its normal, into the box
             force = float(np.dot(-wf[k], normal[k]))
-        done = self.host.step - self._start_step
+        done = self.host.step - getattr(self, "_step_at_run", self._start_step)
         return {
             "step": self.host.step,
             "n_steps": end,
@@ -219,7 +359,7 @@ class Simulation:
             "top_displacement": disp,
             "top_force": force,
             "grains": len(self.host.particles()),
-            "breakages": len(self.events),
+            "breakages": self.n_events,
             "steps_per_second": done / elapsed if elapsed > 0 else float("nan"),
             "eta": (end - self.host.step) * elapsed / done if done > 0 else float("nan"),
         }
@@ -249,24 +389,130 @@ def run_params(setup, engine):
     return params
 
 
-def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=None, vtk=True, **engine_kwargs):
+def _setup_fields(setup):
+    return {f.name: getattr(setup, f.name) for f in dataclasses.fields(setup) if f.name != "name"}
+
+
+def _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint):
+    from .results.checkpoint import Checkpointer
+
+    # the path is set once the Recorder has chosen the folder it writes into
+    return Checkpointer(Path("checkpoint.h5"), every_steps=checkpoint_every, every_seconds=checkpoint_seconds,
+                        on_write=on_checkpoint)
+
+
+def _progress_fn(progress):
+    if progress is True:
+        return print_progress
+    if progress is False or progress is None:
+        return None
+    if callable(progress):
+        return progress
+    raise ValueError(f"progress must be True, False or a callable(dict), got {progress!r}")
+
+
+def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
+                   n_steps=None, vtk=True, checkpoint_every=None, checkpoint_seconds=600.0, on_checkpoint=None,
+                   **engine_kwargs):
     """Run an experiment setup with the standalone engine; write ``out_dir``; return the Simulation.
 
-    ``n_steps`` overrides the setup's (a short run).
-    """
-    from .results.output import Recorder
+    Every parameter and input is checked first — the step count, the breakage
+    configuration, the memory the grains will need, the output folder, the grains
+    (built and checked for overlaps) and the time step — and only then is ``out_dir``
+    touched. An ``overwrite`` of an earlier run writes beside it and replaces it when the
+    run is complete (``keep_partial``: also when it stops early; see
+    :class:`~idem_yade.results.output.Recorder`).
 
+    Parameters
+    ----------
+    setup : ThreeParticleSetup or SingleSphereSetup
+    out_dir : str or Path
+    n_steps : int or None
+        Steps to run (>= 0; 0 runs none); None: the setup's full run.
+    progress : bool or callable(dict)
+        Print progress lines, or call this with the progress dict (see :class:`Simulation`).
+    checkpoint_every : int or None
+        Steps between checkpoints (``<out>/checkpoint.h5``); None: by wall time only.
+    checkpoint_seconds : float or None
+        Wall-clock seconds between checkpoints (default 600); None: by steps only. A
+        checkpoint is also written at SIGINT/SIGTERM (then
+        :class:`~idem_yade.results.checkpoint.RunInterrupted` is raised) and at the end.
+    on_checkpoint : callable(step, path) or None
+        Called after each checkpoint.
+    **engine_kwargs
+        For :class:`~idem_yade.mechanics.integrator.Engine` (``allow_large_dt``,
+        ``allow_overlap``, ``params``, ...).
+    """
+    from .results.output import CHECKPOINT_NAME, Recorder, check_output_dir
+
+    # 1. every check that needs no grain
+    n = setup.n_steps if n_steps is None else check_steps(n_steps, "n_steps")
+    config = breakage_config(setup) if setup.breakage else None
+    progress_fn = _progress_fn(progress)
+    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint)
+    setup.check_memory()
+    check_output_dir(out_dir, overwrite)
+    # 2. the grains, the engine (overlaps, time step) and the loop
     scene = setup.build()
     host = StandaloneHost(scene, **engine_kwargs)
-    params = run_params(setup, "standalone")
-    n = setup.n_steps if n_steps is None else int(n_steps)
-    with Recorder(out_dir, params=params, overwrite=overwrite, h5_every=setup.output_every,
-                  vtk_every=setup.vtk_every if vtk else None) as rec:
-        sim = Simulation(
-            host, n, config=breakage_config(setup) if setup.breakage else None,
-            check_every=setup.check_every, output_every=setup.output_every, recorder=rec,
-            progress=print_progress if progress else None,
-        )
+    run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
+                    n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
+                    checkpoint_seconds=checkpoint_seconds, keep_partial=bool(keep_partial),
+                    engine_options=dict(engine_kwargs))
+    sim = Simulation(host, n, config=config, check_every=setup.check_every, output_every=setup.output_every,
+                     progress=progress_fn, progress_seconds=progress_seconds, checkpointer=ck, run_info=run_info)
+    # 3. only now the output folder
+    rec = Recorder(out_dir, params=run_params(setup, "standalone"), overwrite=overwrite, keep_partial=keep_partial,
+                   h5_every=setup.output_every, vtk_every=setup.vtk_every if vtk else None)
+    sim.recorder = rec
+    ck.path = rec.out_dir / CHECKPOINT_NAME
+    with rec:
+        sim.run()
+    return sim
+
+
+def read_resume_state(out_dir):
+    """``(state, folder it writes into)`` of the last checkpoint of the run for ``out_dir``.
+
+    Raises FileNotFoundError (no checkpoint), ValueError (damaged, or the run is
+    already complete: nothing to resume).
+    """
+    from .results.checkpoint import find_checkpoint, read_checkpoint
+
+    path, folder = find_checkpoint(out_dir)
+    state = read_checkpoint(path)
+    sim, host = state["simulation"], state["host"]
+    if host["step"] >= sim["end_step"]:
+        raise ValueError(f"the run in {out_dir} is complete (step {host['step']:,} of {sim['end_step']:,}): "
+                         "nothing to resume")
+    return state, folder
+
+
+def resume_standalone(out_dir, *, progress=True, progress_seconds=5.0, keep_partial=None, on_checkpoint=None):
+    """Continue the standalone run of ``out_dir`` from its last checkpoint; returns the Simulation.
+
+    The time series is cut back to the checkpoint's step and goes on from there; the
+    result is the one the uninterrupted run writes, bit for bit. A pending overwrite
+    (``.<name>.partial`` beside ``out_dir``) is resumed first and replaces the old run
+    when it finishes.
+    """
+    from .results.checkpoint import Checkpointer
+    from .results.output import CHECKPOINT_NAME, Recorder
+
+    state, folder = read_resume_state(out_dir)
+    run_info = state["run"]
+    if run_info.get("engine") != "standalone":
+        raise ValueError(f"the run in {out_dir} ran in {run_info.get('engine')!r}; resume it with idem_yade.resume")
+    keep = bool(run_info.get("keep_partial", False)) if keep_partial is None else bool(keep_partial)
+    progress_fn = _progress_fn(progress)
+    host = StandaloneHost.from_state(state["host"])
+    ck = Checkpointer(Path(folder) / CHECKPOINT_NAME, every_steps=run_info.get("checkpoint_every"),
+                      every_seconds=run_info.get("checkpoint_seconds"), on_write=on_checkpoint)
+    rec = Recorder.resume(folder, state["recorder"], target=out_dir, keep_partial=keep)
+    sim = Simulation.from_state(host, state, recorder=rec, progress=progress_fn, progress_seconds=progress_seconds,
+                                checkpointer=ck)
+    log.info("resuming %s at step %d of %d", out_dir, host.step, sim._start_step + sim.n_steps)
+    with rec:
         sim.run()
     return sim
 
@@ -275,27 +521,26 @@ def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=No
 YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py"}
 
 
-def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=()):
+def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_partial=False, allow_large_dt=False,
+             checkpoint_every=None, checkpoint_seconds=None):
     """Run an experiment setup in YADE (``yade -n -x yade_scripts/<experiment>.py``); return its exit code.
 
     Every parameter of ``setup`` that differs from its class's default is passed as
-    ``--name value``; ``extra`` adds more script arguments. Raises FileNotFoundError when
-    the ``yade`` executable is not on PATH.
+    ``--name=value``, as are the run options given here (``n_steps`` as ``--steps``: 0
+    runs no step, as in the standalone engine); ``extra`` adds more script arguments.
+    The script checks them all before it touches ``out_dir``. Raises
+    FileNotFoundError when the ``yade`` executable is not on PATH.
     """
-    import dataclasses
-    import shutil
-    import subprocess
-    from pathlib import Path
-
-    yade = shutil.which("yade")
-    if yade is None:
-        raise FileNotFoundError("the 'yade' executable is not on PATH (apt-get install yade, or bash tools/setup.sh)")
-    script = Path(__file__).resolve().parents[1] / "yade_scripts" / YADE_SCRIPTS[setup.name]
-    cmd = [yade, "-n", "-x", str(script), "--out", str(out_dir)]
-    if overwrite:
-        cmd.append("--overwrite")
+    yade, script = _yade_script(setup.name)
+    cmd = [yade, "-n", "-x", str(script), f"--out={out_dir}"]
+    for flag, on in (("overwrite", overwrite), ("keep_partial", keep_partial), ("allow_large_dt", allow_large_dt)):
+        if on:
+            cmd.append(f"--{flag}=1")
     if n_steps is not None:
-        cmd += ["--steps", str(int(n_steps))]
+        cmd.append(f"--steps={check_steps(n_steps, 'n_steps')}")
+    for name, value in (("checkpoint_every", checkpoint_every), ("checkpoint_seconds", checkpoint_seconds)):
+        if value is not None:
+            cmd.append(f"--{name}={value}")
     for f in dataclasses.fields(setup):
         value = getattr(setup, f.name)
         if f.name == "name" or value == f.default:
@@ -303,11 +548,50 @@ def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=()):
         text = " ".join(repr(float(v)) for v in value) if isinstance(value, tuple) else str(value)
         cmd += [f"--{f.name}={text}"]
     cmd += [str(a) for a in extra]
+    return _call_yade(cmd)
+
+
+def _call_yade(cmd):
+    import subprocess
+
     print("running:", " ".join(cmd), flush=True)
-    return subprocess.call(cmd)
+    proc = subprocess.Popen(cmd)
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        # Ctrl-C reaches YADE too (same process group): it checkpoints and exits 130
+        return proc.wait()
 
 
-def run(setup, out_dir, *, engine="standalone", overwrite=False, n_steps=None, progress=True):
+def _yade_script(experiment):
+    import shutil
+
+    yade = shutil.which("yade")
+    if yade is None:
+        raise FileNotFoundError("the 'yade' executable is not on PATH (apt-get install yade, or bash tools/setup.sh)")
+    return yade, Path(__file__).resolve().parents[1] / "yade_scripts" / YADE_SCRIPTS[experiment]
+
+
+def resume(out_dir, *, progress=True, keep_partial=None):
+    """Continue the run of ``out_dir`` from its last checkpoint, in the engine it ran in.
+
+    Standalone: returns the :class:`Simulation` (:func:`resume_standalone`); YADE: runs
+    the experiment's script with ``resume=1`` and returns its exit code.
+    """
+    state, _ = read_resume_state(out_dir)
+    engine = state["run"].get("engine")
+    if engine == "standalone":
+        return resume_standalone(out_dir, progress=progress, keep_partial=keep_partial)
+    if engine == "yade":
+        yade, script = _yade_script(state["run"]["experiment"])
+        cmd = [yade, "-n", "-x", str(script), f"--out={out_dir}", "--resume=1"]
+        if keep_partial is not None:
+            cmd.append(f"--keep_partial={int(bool(keep_partial))}")
+        return _call_yade(cmd)
+    raise ValueError(f"the checkpoint of {out_dir} names an unknown engine {engine!r}")
+
+
+def run(setup, out_dir, *, engine="standalone", overwrite=False, n_steps=None, progress=True, **options):
     """Run an experiment setup and write ``out_dir`` (``timeseries.h5``, ``vtk/``); the one front door.
 
     Parameters
@@ -320,10 +604,14 @@ def run(setup, out_dir, *, engine="standalone", overwrite=False, n_steps=None, p
         ``"standalone"`` runs here and returns the :class:`Simulation`; ``"yade"`` runs
         the experiment's script in the ``yade`` executable and returns its exit code.
     n_steps : int or None
-        Stop after this many steps (a short run); None: the setup's full run.
+        Stop after this many steps (a short run; 0 runs none); None: the setup's full run.
+    **options
+        ``keep_partial``, ``checkpoint_every``, ``checkpoint_seconds`` (both engines),
+        ``allow_large_dt`` (both), and the engine's own (:func:`run_standalone`,
+        :func:`run_yade`).
     """
     if engine == "standalone":
-        return run_standalone(setup, out_dir, overwrite=overwrite, progress=progress, n_steps=n_steps)
+        return run_standalone(setup, out_dir, overwrite=overwrite, progress=progress, n_steps=n_steps, **options)
     if engine == "yade":
-        return run_yade(setup, out_dir, overwrite=overwrite, n_steps=n_steps)
+        return run_yade(setup, out_dir, overwrite=overwrite, n_steps=n_steps, **options)
     raise ValueError(f"engine must be 'standalone' or 'yade', got {engine!r}")

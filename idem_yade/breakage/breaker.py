@@ -25,6 +25,7 @@ from . import fragment as _fg
 from . import stress as _st
 
 __all__ = [
+    "LOAD_TOLERANCE",
     "STAGES",
     "BreakageConfig",
     "CriterionCheck",
@@ -34,6 +35,11 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: How far outside a grain's surface a load point may lie, as a fraction of the grain's
+#: volume-equivalent diameter (at least two voxels): contact points are at most a node
+#: overlap outside it, patch points (force-weighted means of nodes) inside it.
+LOAD_TOLERANCE = 0.05
 
 #: Stage names of :attr:`BreakResult.timings`, in pipeline order.
 STAGES = ("stress", "field", "dijkstra", "sheet", "split", "particles")
@@ -217,9 +223,50 @@ def _pairs(name_p, points, name_f, forces):
         raise ValueError(f"{name_p} must have shape (P, 3), got {p.shape}")
     if f.shape != p.shape:
         raise ValueError(f"{name_f} must have the shape of {name_p} {p.shape}, got {f.shape}")
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(f))):
-        raise ValueError(f"{name_p} and {name_f} must be finite")
+    for name, a in ((name_p, p), (name_f, f)):
+        bad = ~np.all(np.isfinite(a), axis=1)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise ValueError(f"{name} must be finite; {name}[{k}] = {a[k].tolist()}")
     return p, f
+
+
+def _check_loads(particle, pos, rot, loads):
+    """The loads of :func:`break_particle`, checked: finite, and each point near the grain's surface.
+
+    ``loads`` is ``[(points name, points, forces name, forces), ...]`` (world frame, m
+    and N); returns the ``(points, forces)`` arrays in that order. A point farther
+    outside the grain than :data:`LOAD_TOLERANCE` of its diameter (at least two voxels)
+    is refused, naming the row, its distance and the tolerance, and saying so when the
+    points would lie on the grain in its body frame instead of the world frame.
+    """
+    tol = max(LOAD_TOLERANCE * particle.equivalent_diameter, 2.0 * particle.voxel_size)
+    out = []
+    for name_p, points, name_f, forces in loads:
+        p, f = _pairs(name_p, points, name_f, forces)
+        out += [p, f]
+        if p.shape[0] == 0:
+            continue
+        body = (p - pos) @ rot  # world -> body frame
+        d, _ = particle.distance(body)
+        outside = -d
+        beyond = d < -1e29  # beyond the field's grid: the distance to the nearest surface node
+        if np.any(beyond):
+            from scipy.spatial import cKDTree
+
+            outside[beyond] = cKDTree(particle.nodes).query(body[beyond])[0]
+        far = outside > tol
+        if np.any(far):
+            k = int(np.argmax(far))
+            msg = (f"{name_p}[{k}] = {p[k].tolist()} m is {outside[k]:.3g} m outside the grain's surface (tolerance "
+                   f"{tol:.3g} m: {LOAD_TOLERANCE:g} of its diameter {particle.equivalent_diameter:.3g} m, at least "
+                   f"2 voxels); {name_p} are world-frame points, and the grain's centroid is at pos = {pos.tolist()}")
+            d_body, _ = particle.distance(p[far])
+            if np.all(d_body > -tol):
+                msg += ("; these points lie on the grain in its body frame: give world points "
+                        "(pos + rot @ point_body)")
+            raise ValueError(msg)
+    return out
 
 
 def _strength(strength, config):
@@ -297,8 +344,11 @@ def break_particle(
     patch_points, patch_forces : (P, 3) float
         One row per touching neighbour or wall: the contact location (force-weighted
         mean of its nodes) in the world, m, and the total force **on this particle**, N.
+        Finite, each point within :data:`LOAD_TOLERANCE` of the grain's diameter (at
+        least two voxels) outside its surface, placed at ``pos``/``rot``.
     node_points, node_forces : (K, 3) float or None
-        Per-node points and forces for Eq. 10; None → the patches.
+        Per-node points and forces for Eq. 10 (checked as the patches); None → the
+        patches.
     strength : float or None
         σ_B of this grain, Pa; None → ``config.strength``.
     config : BreakageConfig or None
@@ -306,6 +356,12 @@ def break_particle(
     Returns
     -------
     BreakResult
+
+    Raises
+    ------
+    ValueError
+        A non-finite or misshapen pose, velocity, point or force, or a load point too
+        far outside the grain (naming the row, its distance and the tolerance).
     """
     config = BreakageConfig() if config is None else config
     t0 = time.perf_counter()
@@ -315,11 +371,11 @@ def break_particle(
     vel = _vec3("vel", vel)
     angvel = _vec3("angvel", angvel)
     s = _strength(strength, config)
-    pp, pf = _pairs("patch_points", patch_points, "patch_forces", patch_forces)
-    if node_points is None and node_forces is None:
-        npts, nfor = pp, pf
-    else:
-        npts, nfor = _pairs("node_points", node_points, "node_forces", node_forces)
+    loads = [("patch_points", patch_points, "patch_forces", patch_forces)]
+    if node_points is not None or node_forces is not None:
+        loads.append(("node_points", node_points, "node_forces", node_forces))
+    pp, pf, *nodes = _check_loads(particle, pos, rot, loads)
+    npts, nfor = nodes if nodes else (pp, pf)
 
     state = _st.stress_state(npts, nfor, pos, particle.volume)
     g_rot = rot @ particle.axes.T  # grid → world rotation

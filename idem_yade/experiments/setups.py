@@ -13,12 +13,18 @@ engine and the YADE host run alike. Nothing here integrates anything.
 Grains are placed touching (within a quarter voxel) bottom-up: each one is lowered onto
 the one below until a node of either would enter the other, so the loading starts at
 once instead of after the top wall has crossed empty space.
+
+Every parameter is checked when a setup is made (a ValueError names it and its value),
+and :meth:`~_Common.check_memory` refuses, before any grid is built, a resolution whose
+grids would not fit in the machine's memory (:func:`available_memory`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import resource
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,14 +34,107 @@ from ..particles.frames import matrix_to_quat, quat_to_matrix, random_quat
 from ..particles.particle import ImageParticle
 from ..mechanics.scene import Material, Scene
 
-__all__ = ["ThreeParticleSetup", "SingleSphereSetup", "place_on_top", "setup_from_dict", "convert_param"]
+__all__ = ["ThreeParticleSetup", "SingleSphereSetup", "place_on_top", "setup_from_dict", "convert_param",
+           "available_memory", "BYTES_PER_GRID_VOXEL"]
+
+
+def _number(name, value):
+    if isinstance(value, bool) or value is None:
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
 
 
 def _check_positive(name, value):
-    v = float(value)
+    v = _number(name, value)
     if not math.isfinite(v) or v <= 0.0:
         raise ValueError(f"{name} must be finite and positive, got {value!r}")
     return v
+
+
+def _check_int(name, value, minimum):
+    """A whole number >= ``minimum`` (an integral float is accepted); ValueError naming ``name`` otherwise."""
+    ok = not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer, float, np.floating))
+    if ok and isinstance(value, (float, np.floating)):
+        ok = math.isfinite(value) and float(value).is_integer()
+    if not ok:
+        raise ValueError(f"{name} must be a whole number >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_bool(name, value):
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)) and value in (0, 1):
+        return bool(value)
+    raise ValueError(f"{name} must be true or false, got {value!r}")
+
+
+# ---------------------------------------------------------------------------------------
+# memory
+# ---------------------------------------------------------------------------------------
+
+#: Peak bytes per voxel of a grain's padded grid while it is built or broken
+#: (``ImageParticle.from_mask``: 90, ``break_particle``: 96, measured with tracemalloc on
+#: 48- and 72-voxel grains), and bytes per voxel it keeps (mask and field: 10).
+BYTES_PER_GRID_VOXEL = {"transient": 100, "kept": 10}
+#: Peak bytes per voxel (of diameter³) of the raster of an angular grain's mask (73 measured).
+_MASK_RASTER_BYTES = 80
+
+
+def _read_int(path):
+    try:
+        text = open(path).read().strip()
+    except OSError:
+        return None
+    return int(text) if text.isdigit() else None
+
+
+def available_memory(*, proc="/proc", cgroup="/sys/fs/cgroup"):
+    """Memory this process can still allocate, bytes, and where the bound comes from.
+
+    The smallest of: ``MemAvailable`` of ``/proc/meminfo``; the cgroup's limit less its
+    usage (cgroup v2 ``memory.max``/``memory.current``, or v1
+    ``memory/memory.limit_in_bytes``/``memory.usage_in_bytes``) when a limit is set;
+    the address-space limit (``ulimit -v``) less the process's ``VmSize``.
+
+    Returns
+    -------
+    (bytes, str) or (None, str)
+        None when nothing could be read (then no check is made).
+    """
+    found = []
+    try:
+        for line in open(os.path.join(proc, "meminfo")):
+            if line.startswith("MemAvailable:"):
+                found.append((int(line.split()[1]) * 1024, "MemAvailable in /proc/meminfo"))
+    except (OSError, ValueError, IndexError):
+        pass
+    for limit_f, usage_f, label in (("memory.max", "memory.current", "cgroup v2 memory.max"),
+                                    ("memory/memory.limit_in_bytes", "memory/memory.usage_in_bytes",
+                                     "cgroup v1 memory.limit_in_bytes")):
+        limit = _read_int(os.path.join(cgroup, limit_f))
+        if limit is not None and limit < 2**60:
+            usage = _read_int(os.path.join(cgroup, usage_f)) or 0
+            found.append((max(limit - usage, 0), f"the {label} of {limit / 1e9:.3g} GB less its usage"))
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        vm = 0
+        try:
+            for line in open(os.path.join(proc, "self", "status")):
+                if line.startswith("VmSize:"):
+                    vm = int(line.split()[1]) * 1024
+        except (OSError, ValueError, IndexError):
+            pass
+        found.append((max(soft - vm, 0), f"the address-space limit (ulimit -v) of {soft / 1e9:.3g} GB less "
+                                         "what the process uses"))
+    if not found:
+        return None, "no memory information"
+    return min(found)
 
 
 @dataclass(frozen=True)
@@ -62,20 +161,68 @@ class _Common:
     output_every: int = 1000  # steps between time-series rows
     vtk_every: int = 10000  # steps between VTK snapshots
 
+    def _set(self, name, value):
+        object.__setattr__(self, name, value)
+
     def __post_init__(self):
         for name in ("strength", "density", "kn", "ks", "weibull_modulus", "dt", "top_velocity", "target_displacement"):
-            _check_positive(name, getattr(self, name))
+            self._set(name, _check_positive(name, getattr(self, name)))
         for name in ("mu", "damping", "gravity"):
-            v = float(getattr(self, name))
+            v = _number(name, getattr(self, name))
             if not math.isfinite(v) or v < 0.0:
                 raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
+            self._set(name, v)
         if not 0.0 <= self.damping < 1.0:
             raise ValueError(f"damping must be in [0, 1), got {self.damping!r}")
-        if int(self.grain_voxels) < 8:
-            raise ValueError(f"grain_voxels must be at least 8, got {self.grain_voxels!r}")
+        self._set("grain_voxels", _check_int("grain_voxels", self.grain_voxels, 8))
+        self._set("min_fragment_voxels", _check_int("min_fragment_voxels", self.min_fragment_voxels, 1))
+        self._set("strength_seed", _check_int("strength_seed", self.strength_seed, 0))
         for name in ("check_every", "output_every", "vtk_every"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be a positive number of steps, got {getattr(self, name)!r}")
+            self._set(name, _check_int(name, getattr(self, name), 1))
+        for name in ("breakage", "random_strength"):
+            self._set(name, _check_bool(name, getattr(self, name)))
+        steps = self.target_displacement / (self.top_velocity * self.dt)
+        if not steps < 2**62:
+            raise ValueError(f"target_displacement / (top_velocity dt) = {steps:.3g} steps is too many to run")
+
+    # ------------------------------------------------------------------ memory
+    def _grid_voxels(self):
+        """Estimated voxels of each grain's padded grid (mask + field padding of 5 voxels a side)."""
+        raise NotImplementedError  # pragma: no cover (each setup says)
+
+    def memory_estimate(self):
+        """Peak memory of building and breaking the grains, bytes (an estimate on the high side).
+
+        Measured peaks above the interpreter's own memory (build the three-particle scene,
+        break one grain): 0.075 GB at ``grain_voxels`` 64 (estimate 0.099 GB), 0.41 GB
+        at 128 (estimate 0.67 GB).
+
+        Each grain keeps its mask and field (:data:`BYTES_PER_GRID_VOXEL` ``kept`` a
+        voxel of its padded grid) and one grain at a time is built or broken
+        (``transient``); angular grains are rasterised first.
+        """
+        grids = self._grid_voxels()
+        b = BYTES_PER_GRID_VOXEL
+        total = sum(grids) * b["kept"] + max(grids) * b["transient"]
+        return int(total + self._raster_bytes())
+
+    def _raster_bytes(self):
+        return 0
+
+    def check_memory(self, *, available=None):
+        """Refuse (ValueError with the estimate and the limit) a resolution that would not fit in memory.
+
+        ``available``: ``(bytes, source)`` as :func:`available_memory` gives (the default).
+        """
+        need = self.memory_estimate()
+        have, source = available_memory() if available is None else available
+        if have is not None and need > have:
+            raise ValueError(
+                f"grain_voxels = {self.grain_voxels} needs about {need / 1e9:.3g} GB to build and break the grains "
+                f"({len(self._grid_voxels())} grids of up to {max(self._grid_voxels()):.3g} voxels), more than the "
+                f"{have / 1e9:.3g} GB this process may still use ({source}); lower grain_voxels"
+            )
+        return need
 
     @property
     def n_steps(self):
@@ -167,18 +314,50 @@ class ThreeParticleSetup(_Common):
 
     def __post_init__(self):
         super().__post_init__()
-        if len(self.box) != 3:
+        try:
+            box = tuple(self.box)
+        except TypeError:
+            raise ValueError(f"box must be three side lengths in m, got {self.box!r}") from None
+        if len(box) != 3:
             raise ValueError(f"box must have three sides, got {self.box!r}")
-        for s in self.box:
-            _check_positive("box side", s)
-        _check_positive("diameter", self.diameter)
-        if int(self.n_grains) < 1:
-            raise ValueError(f"n_grains must be >= 1, got {self.n_grains!r}")
+        self._set("box", tuple(_check_positive("box side", s) for s in box))
+        self._set("diameter", _check_positive("diameter", self.diameter))
+        self._set("n_grains", _check_int("n_grains", self.n_grains, 1))
+        spread = _number("diameter_spread", self.diameter_spread)
+        if not 0.0 <= spread < 1.0:
+            raise ValueError(f"diameter_spread must be in [0, 1) (the relative spread of the diameters), got "
+                             f"{self.diameter_spread!r}")
+        self._set("diameter_spread", spread)
+        ang = _number("angularity", self.angularity)
+        if not 0.0 <= ang <= 1.0:
+            raise ValueError(f"angularity must be in [0, 1], got {self.angularity!r}")
+        self._set("angularity", ang)
+        el = _number("elongation", self.elongation)
+        if not (math.isfinite(el) and el >= 1.0):
+            raise ValueError(f"elongation must be finite and >= 1, got {self.elongation!r}")
+        self._set("elongation", el)
+        for name in ("grain_seed", "orientation_seed"):
+            self._set(name, _check_int(name, getattr(self, name), 0))
         if self.orientation not in ("resting", "random", "aligned"):
             raise ValueError(f"orientation must be 'resting', 'random' or 'aligned', got {self.orientation!r}")
+        if self.walls_mu is not None:
+            v = _number("walls_mu", self.walls_mu)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"walls_mu must be finite and >= 0 (or None: as mu), got {self.walls_mu!r}")
+            self._set("walls_mu", v)
+
+    def _grid_voxels(self):
+        d = self.grain_voxels * (1.0 + self.diameter_spread)
+        # measured: an angular grain's padded grid is 1.03-1.04 (d + 11)^3 at elongation 1.25
+        return [1.2 * (d * (self.elongation / 1.25) ** (1.0 / 3.0) + 11.0) ** 3] * self.n_grains
+
+    def _raster_bytes(self):
+        d = self.grain_voxels * (1.0 + self.diameter_spread)
+        return _MASK_RASTER_BYTES * d**3 * self.elongation / 1.25
 
     def grain_masks(self):
-        """The grains' voxel masks and the common voxel size (m)."""
+        """The grains' voxel masks and the common voxel size (m) (after :meth:`check_memory`)."""
+        self.check_memory()
         h = self.diameter / self.grain_voxels
         rng = np.random.default_rng(self.grain_seed)
         spread = 1.0 + self.diameter_spread * (rng.random(self.n_grains) * 2.0 - 1.0)
@@ -225,7 +404,7 @@ class ThreeParticleSetup(_Common):
         """
         if particles is None:
             masks, h = self.grain_masks()
-            particles = [ImageParticle.from_mask(m, h, density=self.density) for m in masks]
+            particles = [_particle(m, h, self) for m in masks]
         h = particles[0].voxel_size
         scene = Scene(
             material=self.material(self.diameter),
@@ -285,13 +464,17 @@ class SingleSphereSetup(_Common):
 
     def __post_init__(self):
         super().__post_init__()
-        _check_positive("diameter", self.diameter)
+        self._set("diameter", _check_positive("diameter", self.diameter))
+
+    def _grid_voxels(self):
+        return [(self.grain_voxels + 12.0) ** 3]
 
     def build(self, *, particles=None):
         """The scene: the sphere resting on the bottom plate, the top plate on it, moving down."""
         h = self.diameter / self.grain_voxels
         if particles is None:
-            particles = [ImageParticle.from_mask(grains.sphere(self.grain_voxels), h, density=self.density)]
+            self.check_memory()
+            particles = [_particle(grains.sphere(self.grain_voxels), h, self)]
         (p,) = particles
         h = p.voxel_size
         gap = 0.25 * h
@@ -308,6 +491,14 @@ class SingleSphereSetup(_Common):
         scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
         scene.add_wall((0.0, 0.0, pos[2] + hi[2] + gap), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity))
         return scene
+
+
+def _particle(mask, h, setup):
+    try:
+        return ImageParticle.from_mask(mask, h, density=setup.density)
+    except MemoryError as exc:
+        raise MemoryError(f"out of memory building a grain of grain_voxels = {setup.grain_voxels} (estimated "
+                          f"{setup.memory_estimate() / 1e9:.3g} GB in all); lower grain_voxels") from exc
 
 
 _SETUPS = {"three_particle": ThreeParticleSetup, "three-particle": ThreeParticleSetup,
@@ -335,27 +526,49 @@ def setup_from_dict(name, params=None):
     return cls(**kwargs)
 
 
-def convert_param(key, value, default):
-    """A parameter given as text (command line, yade-batch table) in the type of its default;
-    other values pass unchanged. ValueError names the parameter."""
+def convert_param(key, value, default, *, kind=None):
+    """A parameter given as text (command line, yade-batch table) in the type of its default.
+
+    ``kind`` (``"int"``, ``"float"``, ``"bool"``, ``"str"``, ``"tuple"``) overrides the
+    type taken from ``default``; a default of None takes a number (or "none"). Other
+    values than text pass unchanged. ValueError names the parameter and the value:
+    "none" for a parameter that cannot be None, NaN, inf or 1.5 for a whole number,
+    text for a number.
+    """
     if not isinstance(value, str):
         return value
     text = value.strip()
-    if isinstance(default, str):
+    if kind is None:
+        kind = ("str" if isinstance(default, str) else "bool" if isinstance(default, bool)
+                else "tuple" if isinstance(default, tuple) else "int" if isinstance(default, int)
+                else "float")
+    if kind == "str":
         return text  # text stays text ("none" is a word, e.g. the shape option)
     if text.lower() in ("none", "null"):
-        return None
-    if isinstance(default, bool):
+        if default is None:
+            return None
+        raise ValueError(f"{key} cannot be none; it takes {'a whole number' if kind == 'int' else 'a value'} "
+                         f"(default {default!r}), got {value!r}")
+    if kind == "bool":
         if text.lower() in ("1", "true", "yes", "on"):
             return True
         if text.lower() in ("0", "false", "no", "off"):
             return False
-        raise ValueError(f"{key} must be true/false, got {value!r}")
-    if isinstance(default, tuple):
-        return tuple(float(t) for t in text.replace(",", " ").split())
+        raise ValueError(f"{key} must be true/false (1/0), got {value!r}")
+    if kind == "tuple":
+        try:
+            return tuple(float(t) for t in text.replace(",", " ").split())
+        except ValueError:
+            raise ValueError(f"{key} must be numbers separated by spaces or commas, got {value!r}") from None
     try:
-        if isinstance(default, int):
-            return int(float(text)) if float(text).is_integer() else float(text)
-        return float(text)
+        x = float(text)
     except ValueError:
-        raise ValueError(f"{key} must be a number, got {value!r}") from None
+        raise ValueError(f"{key} must be a {'whole number' if kind == 'int' else 'number'}, got {value!r}") from None
+    if kind == "int":
+        if not (math.isfinite(x) and x.is_integer()):
+            raise ValueError(f"{key} must be a whole number, got {value!r}")
+        try:
+            return int(text)
+        except ValueError:
+            return int(x)  # e.g. "1e6"
+    return x

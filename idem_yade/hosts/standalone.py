@@ -8,9 +8,12 @@ exactly as it drives YADE.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..mechanics.integrator import Engine
+from ..mechanics.scene import Scene
 from .base import BodyView, HostBase, initial_of
 
 __all__ = ["StandaloneHost"]
@@ -26,6 +29,65 @@ class StandaloneHost(HostBase):
         self.top_wall = walls[1] if top_wall is None and len(walls) > 1 else top_wall
         self.bottom_wall = walls[0] if bottom_wall is None and walls else bottom_wall
         self._initial = initial_of(self.bodies())
+
+    # ------------------------------------------------------------------ checkpoints
+    def get_state(self):
+        """The host's whole state for a checkpoint (:mod:`idem_yade.results.checkpoint`): scene, engine, model.
+
+        Bodies (particle, pose, velocities, angular momentum, meta) and walls in the
+        scene's order, the scene's time, step, time step, damping, gravity, material
+        and id counter, the engine's live arrays and the contact model's state
+        (:meth:`~idem_yade.mechanics.integrator.Engine.get_state`).
+        """
+        eng = self.engine
+        engine_state = eng.get_state()  # packs bodies added since the last step first
+        eng.sync()
+        sc = self.scene
+        bodies = [dict(id=b.id, particle=b.particle, pos=b.pos.copy(), quat=b.quat.copy(), vel=b.vel.copy(),
+                       angvel=b.angvel.copy(), angmom=None if b.angmom is None else b.angmom.copy(),
+                       force=b.force.copy(), torque=b.torque.copy(), fixed=bool(b.fixed), meta=dict(b.meta))
+                  for b in sc.bodies.values()]
+        walls = [dict(id=w.id, point=w.point.copy(), normal=w.normal.copy(), velocity=w.velocity.copy(),
+                      initial_point=w.initial_point.copy()) for w in sc.walls.values()]
+        return {
+            "kind": "standalone", "step": int(sc.step), "time": float(sc.time), "dt": float(sc.dt),
+            "bodies": bodies, "walls": walls, "top_wall": self.top_wall, "bottom_wall": self.bottom_wall,
+            "initial": dict(self._initial), "params": eng.params, "contact_nodes": eng.contact_nodes,
+            "scene": {"gravity": sc.gravity.copy(), "damping": float(sc.damping), "material": sc.material,
+                      "next_id": int(sc._next_id), "retired": set(sc._retired)},
+            "engine": engine_state,
+        }
+
+    @classmethod
+    def from_state(cls, state):
+        """The host of :meth:`get_state`'s state, continuing bit for bit (no start-up checks: they ran at the start)."""
+        if state.get("kind") != "standalone":
+            raise ValueError(f"this checkpoint's host is {state.get('kind')!r}, not the standalone engine")
+        sc = state["scene"]
+        scene = Scene(material=sc["material"], gravity=sc["gravity"], dt=state["dt"], damping=sc["damping"])
+        for w in state["walls"]:
+            wall = scene.add_wall(w["point"], w["normal"], w["velocity"], id=w["id"])
+            wall.normal = np.array(w["normal"], dtype=np.float64)
+            wall.initial_point = np.array(w["initial_point"], dtype=np.float64)
+        for b in state["bodies"]:
+            body = scene.add_body(b["particle"], b["pos"], b["quat"], b["vel"], b["angvel"], id=b["id"],
+                                  force=b["force"], torque=b["torque"], fixed=b["fixed"], meta=b["meta"])
+            body.quat = np.array(b["quat"], dtype=np.float64)  # as saved, not normalised again
+            body.angmom = None if b["angmom"] is None else np.array(b["angmom"], dtype=np.float64)
+        # bodies and walls in the saved order (ids were drawn from one counter, in that order)
+        scene.bodies = {b["id"]: scene.bodies[b["id"]] for b in state["bodies"]}
+        scene.walls = {w["id"]: scene.walls[w["id"]] for w in state["walls"]}
+        scene.time = float(state["time"])
+        scene.step = int(state["step"])
+        scene._next_id = int(sc["next_id"])
+        scene._retired = set(sc["retired"])
+        # the run's start-up checks (overlaps, dt) are not repeated mid-run; the state sets allow_large_dt back
+        host = cls(scene, top_wall=state["top_wall"], bottom_wall=state["bottom_wall"], params=state["params"],
+                   contact_nodes=state["contact_nodes"], allow_large_dt=True, allow_overlap=True,
+                   overlap_tolerance=math.inf)
+        host.engine.set_state(state["engine"])
+        host._initial = dict(state["initial"])
+        return host
 
     @property
     def step(self):
@@ -57,6 +119,11 @@ class StandaloneHost(HostBase):
         return [b.id for b in new]
 
     def wall_state(self):
+        eng = self.engine
+        if self.scene.version == eng._version:
+            # the engine's live walls (the scene's are written back only by a sync)
+            for s, i in enumerate(eng.wall_ids.tolist()):
+                self.scene.walls[i].point = eng.wall_pos[s].copy()
         walls = [self.scene.walls[i] for i in sorted(self.scene.walls)]
         res = self.engine.last_contacts
         force = np.zeros((len(walls), 3))

@@ -539,6 +539,58 @@ class ContactModel:
         """Total number of surface nodes of the registered bodies."""
         return int(sum(g.nodes.shape[0] for g in self._geoms.values()))
 
+    # ------------------------------------------------------------------ checkpoints
+    #: Attributes that :meth:`set_state` does not restore: the configuration, the
+    #: registered shapes and everything :meth:`_repack` derives from them (packed
+    #: geometry, parameters, per-step output buffers). Every other attribute of the
+    #: model is state carried from step to step and is saved by :meth:`get_state`.
+    _NOT_STATE = frozenset({
+        "_params", "leaf_size", "_geoms", "_walls", "_ids", "_wall_ids", "_bint", "_bflt", "_axes", "_nodes",
+        "_cl", "_cl_node", "_pool", "_wall_normal", "_radius", "_rot", "_force", "_torque", "_wall_force",
+        "_ipar", "_info", "_fpar", "_skin",
+    })
+    #: Per-step scratch buffers: only their sizes are state (the kernel writes into them).
+    _SCRATCH = {"_rec_int": np.int64, "_rec_flt": np.float64}
+
+    def get_state(self):
+        """The model's state between two steps, as plain values and arrays (copies), for a checkpoint.
+
+        Generic over the model's attributes: everything but :attr:`_NOT_STATE` — the
+        tangential histories (per pair and node, live and saved), the candidate-pair
+        list, the temporal-culling bounds, the Verlet reference states, the step
+        counter — plus the body and wall ids in row order. :meth:`set_state` on a model
+        holding the same bodies and walls (same ids, same order, same particles)
+        continues bit for bit.
+        """
+        import copy
+
+        out = {k: copy.deepcopy(v) for k, v in vars(self).items() if k not in self._NOT_STATE and k not in self._SCRATCH}
+        out["scratch_shapes"] = {k: list(getattr(self, k).shape) for k in self._SCRATCH if hasattr(self, k)}
+        out["ids"] = np.array(self._ids)
+        out["wall_ids"] = np.array(self._wall_ids)
+        return out
+
+    def set_state(self, state):
+        """Restore :meth:`get_state`'s state; the same bodies and walls must be registered, in the same order."""
+        import copy
+
+        state = dict(state)
+        ids, wall_ids = np.asarray(state.pop("ids")), np.asarray(state.pop("wall_ids"))
+        scratch = state.pop("scratch_shapes", {})
+        if not (np.array_equal(ids, self._ids) and np.array_equal(wall_ids, self._wall_ids)):
+            raise ValueError(
+                f"the contact state is for bodies {ids.tolist()} and walls {wall_ids.tolist()}; this model holds "
+                f"bodies {self._ids.tolist()} and walls {self._wall_ids.tolist()}"
+            )
+        if not state.get("_dirty", True) and self._dirty:
+            self._repack()  # the packed geometry the live state refers to
+        for k in [k for k in vars(self) if k not in self._NOT_STATE and k not in self._SCRATCH and k not in state]:
+            delattr(self, k)
+        for k, v in state.items():
+            setattr(self, k, copy.deepcopy(v))
+        for k, shape in scratch.items():
+            setattr(self, k, np.zeros(tuple(shape), dtype=self._SCRATCH[k]))
+
     def reset_history(self):
         """Set every tangential spring to zero."""
         self._hist = {}

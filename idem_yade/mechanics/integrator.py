@@ -379,6 +379,56 @@ class Engine:
             else:
                 log.debug("%s; running anyway", msg)
 
+    # ------------------------------------------------------------------ checkpoints
+    #: Attributes that :meth:`set_state` does not restore: the scene and model objects,
+    #: the configuration and what :meth:`_pack` derives from the scene's bodies (masses,
+    #: inertia, external loads, buffers). Everything else is state and is saved.
+    _NOT_STATE = frozenset({
+        "scene", "params", "model", "contact_nodes", "_version", "_result", "_fast_result_valid", "ids",
+        "wall_ids", "inv_mass", "inertia", "fixed", "ext_force", "ext_torque", "_has_ext", "_force", "_torque",
+        "_gravity", "initial_overlaps",
+    })
+
+    def get_state(self):
+        """The engine's state between two steps (copies): its live arrays, its other state, and the model's.
+
+        Generic over the engine's attributes (all but :attr:`_NOT_STATE`): positions,
+        orientations, velocities, angular velocities and momenta of the bodies in row
+        order, the walls' positions, velocities and last forces, the time-step state;
+        ``model`` is :meth:`ContactModel.get_state`. Bodies changed in the scene since
+        the last step are packed first (what the next step would do), so the state
+        matches the scene.
+        """
+        import copy
+
+        if self.scene.version != self._version:
+            self.sync_from_scene()
+        out = {k: copy.deepcopy(v) for k, v in vars(self).items() if k not in self._NOT_STATE}
+        out["ids"] = np.array(self.ids)
+        out["model"] = self.model.get_state()
+        return out
+
+    def set_state(self, state):
+        """Restore :meth:`get_state`'s state into an engine built on the same scene (same bodies in the same order)."""
+        import copy
+
+        state = dict(state)
+        ids = np.asarray(state.pop("ids"))
+        model = state.pop("model")
+        if self.scene.version != self._version:
+            self.sync_from_scene()
+        if not np.array_equal(ids, self.ids):
+            raise ValueError(f"the engine state is for bodies {ids.tolist()}; this engine holds {self.ids.tolist()}")
+        for k, v in state.items():
+            cur = getattr(self, k, None)
+            if isinstance(cur, np.ndarray) and (not isinstance(v, np.ndarray) or v.shape != cur.shape):
+                raise ValueError(f"engine state {k!r} has shape {np.shape(v)}, the engine's is {cur.shape}")
+        for k in [k for k in vars(self) if k not in self._NOT_STATE and k not in state]:
+            delattr(self, k)
+        for k, v in state.items():
+            setattr(self, k, copy.deepcopy(v))
+        self.model.set_state(model)
+
     def critical_timestep(self):
         """Critical time step estimate of the current bodies, s."""
         return self.model.critical_timestep(contact_nodes=self.contact_nodes)

@@ -46,6 +46,15 @@ to a :class:`Recorder`; it records breakage events with
     0 and stay continuous through breakage (a fragment's principal frame differs from
     its parent's). ``largest_quat`` is that grain's raw orientation.
 
+``<out>/checkpoint.h5``
+    The run's last checkpoint (:mod:`idem_yade.results.checkpoint`), if it writes any.
+
+Overwriting a run: with ``overwrite=True`` and a non-empty ``<out>``, the new run is
+written into ``.<name>.partial`` beside it and moved into ``<out>`` only when it finishes
+(or, with ``keep_partial=True``, when it stops early); a failed overwrite leaves the
+previous run as it was, and an interrupted one keeps its partial folder (with its
+checkpoint) for ``idem-yade resume <out>``.
+
 ``<out>/vtk/grains_NNNNNN.vtu`` and ``<out>/vtk/grains.pvd``
     One XML unstructured grid (binary, zlib) per VTK frame: the marching-cubes surface
     of every grain (triangles, cached per grain id, placed by pos/quat) and each wall
@@ -62,6 +71,7 @@ import json
 import logging
 import math
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -71,7 +81,8 @@ import numpy as np
 from . import analysis as _an
 from .analysis import SHAPE_FIELDS, TIMESERIES_NAME
 
-__all__ = ["Snapshot", "Recorder", "FORMAT_VERSION", "EULER_CONVENTION", "PARAM_KEYS"]
+__all__ = ["Snapshot", "Recorder", "FORMAT_VERSION", "EULER_CONVENTION", "PARAM_KEYS", "CHECKPOINT_NAME",
+           "staging_dir", "check_output_dir"]
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +91,13 @@ FORMAT_VERSION = 1
 
 #: Euler convention of the ``series/euler`` column.
 EULER_CONVENTION = "xyz-extrinsic: R = Rz(gamma) Ry(beta) Rx(alpha); material rotation since t = 0, rad"
+
+#: File name of a run's checkpoint in its output folder (:mod:`idem_yade.results.checkpoint`).
+CHECKPOINT_NAME = "checkpoint.h5"
+
+#: What a run owns in its output folder (an overwrite replaces these and nothing else):
+#: (sub-folder or "", glob pattern).
+_OWN_FILES = (("", TIMESERIES_NAME), ("", CHECKPOINT_NAME), ("vtk", "grains*"), ("plots", "*.png"))
 
 #: Parameter names the plots read from ``params`` for their captions (SI units).
 PARAM_KEYS = {
@@ -305,6 +323,33 @@ class _Table:
                                  chunks=(chunk,) + trail, **kw)
             self.columns[name] = (dtype, trail)
 
+    @classmethod
+    def attach(cls, group, n):
+        """The table of an existing group (a resumed run), cut to its first ``n`` rows."""
+        import h5py
+
+        self = object.__new__(cls)
+        self.group = group
+        self.columns = {}
+        for name, d in group.items():
+            if not isinstance(d, h5py.Dataset):
+                continue
+            base = h5py.check_vlen_dtype(d.dtype)
+            if h5py.check_string_dtype(d.dtype) is not None:
+                dtype = "str"
+            elif base is not None:
+                dtype = "vlen_i8" if np.dtype(base).kind in "iu" else "vlen_f8"
+            else:
+                dtype = d.dtype.name
+            self.columns[name] = (dtype, d.shape[1:])
+            if d.shape[0] < n:
+                raise ValueError(f"table {group.name} of {group.file.filename} has {d.shape[0]} rows in column "
+                                 f"{name!r}; the checkpoint expects {n}: the time series does not belong to it")
+        for name in self.columns:
+            group[name].resize(n, axis=0)
+        self.n = int(n)
+        return self
+
     def append(self, rows):
         missing = set(self.columns) - set(rows)  # extra keys (left-out empty columns) are ignored
         if missing:
@@ -433,6 +478,35 @@ def _write_pvd(path, frames):
 
 
 # ---------------------------------------------------------------------------
+# the output folder
+# ---------------------------------------------------------------------------
+
+def staging_dir(out_dir):
+    """Where an overwrite of ``out_dir`` is written until it finishes: ``.<name>.partial`` beside it."""
+    out = Path(out_dir)
+    return out.parent / f".{out.name}.partial"
+
+
+def check_output_dir(out_dir, overwrite):
+    """Check that a run may write ``out_dir``, touching nothing; returns whether it replaces an earlier run.
+
+    Raises FileExistsError for a path that is a file, or a non-empty folder without
+    ``overwrite``; True means a non-empty folder that the run will replace (through
+    :func:`staging_dir`).
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"output path {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise FileExistsError(
+                f"output directory {out} exists and is not empty; choose another one or pass overwrite=True"
+            )
+        return True
+    return False
+
+
+# ---------------------------------------------------------------------------
 # the recorder
 # ---------------------------------------------------------------------------
 
@@ -449,8 +523,14 @@ class Recorder:
         ``loading_rate``); ``domain`` sets the box the wall quads span.
     overwrite : bool
         An existing non-empty ``out_dir`` is refused (``FileExistsError``) unless True;
-        then only this module's files (``timeseries.h5``, ``vtk/grains*``,
-        ``plots/*.png``) are removed, nothing else.
+        then the run is written into :func:`staging_dir` (``.<name>.partial`` beside
+        ``out_dir``) and replaces this module's files in ``out_dir`` (``timeseries.h5``,
+        ``checkpoint.h5``, ``vtk/grains*``, ``plots/*.png``; nothing else) only when
+        :meth:`close` says it is complete.
+    keep_partial : bool
+        With a staged overwrite: also replace the old run when this one fails or is
+        interrupted (default: a failed one is discarded, an interrupted one is kept in
+        the staging folder, the old run untouched either way).
     h5_every, vtk_every : int or None
         Minimum number of steps between two time-series rows / VTK frames; the first
         snapshot is always written. ``vtk_every=None`` writes no VTK.
@@ -461,12 +541,14 @@ class Recorder:
         Box (m) that the wall quads span; default ``params["domain"]``, else the
         grains' extent (bounding spheres) in the first VTK frame.
 
-    Use it as a context manager, or call :meth:`close`. The file stays consistent
+    Use it as a context manager (an exception marks the run failed, a
+    KeyboardInterrupt interrupted), or call :meth:`close`. The file stays consistent
     after each write, so a run killed between writes leaves every row it wrote.
     Engines should call :meth:`wants` before building a snapshot.
     """
 
-    def __init__(self, out_dir, *, params, overwrite=False, h5_every=1, vtk_every=1, shapes=True, domain=None):
+    def __init__(self, out_dir, *, params, overwrite=False, keep_partial=False, h5_every=1, vtk_every=1, shapes=True,
+                 domain=None):
         import h5py
 
         if not isinstance(params, dict):
@@ -484,8 +566,11 @@ class Recorder:
                 )
         self._box = box
         params_json = json.dumps(self.params, default=_json_default, sort_keys=True)
-        self.out_dir = Path(out_dir)
-        self._prepare_dir(self.out_dir, overwrite)
+        #: the folder the run is for; :attr:`out_dir` is where it writes (the staging folder of an overwrite)
+        self.target = Path(out_dir)
+        self.keep_partial = bool(keep_partial)
+        self.out_dir = self._prepare_dir(self.target, overwrite)
+        self._staged = self.out_dir != self.target
 
         self.h5_path = self.out_dir / TIMESERIES_NAME
         self._file = h5py.File(self.h5_path, "w")
@@ -522,34 +607,78 @@ class Recorder:
 
     @staticmethod
     def _prepare_dir(out, overwrite):
-        if out.exists() and not out.is_dir():
-            raise FileExistsError(f"output path {out} exists and is not a directory")
-        if out.is_dir() and any(out.iterdir()):
-            if not overwrite:
-                raise FileExistsError(
-                    f"output directory {out} exists and is not empty; choose another one or pass overwrite=True"
-                )
-            (out / TIMESERIES_NAME).unlink(missing_ok=True)
-            for sub, pattern in (("vtk", "grains*"), ("plots", "*.png")):
-                for p in (out / sub).glob(pattern) if (out / sub).is_dir() else ():
-                    p.unlink()
-            log.info("overwriting the outputs in %s", out)
+        """The folder to write into: ``out`` itself, or its staging folder for an overwrite."""
+        if check_output_dir(out, overwrite):
+            stage = staging_dir(out)
+            if stage.exists():
+                log.warning("removing %s, the partial run of an earlier overwrite of %s", stage, out)
+                shutil.rmtree(stage)
+            stage.mkdir(parents=True)
+            log.info("overwriting %s: writing into %s until the run is complete", out, stage)
+            return stage
         out.mkdir(parents=True, exist_ok=True)
+        return out
 
     # ------------------------------------------------------------------ context
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            status = "complete"
+        elif issubclass(exc_type, KeyboardInterrupt):  # also checkpoint.RunInterrupted (SIGINT, SIGTERM)
+            status = "interrupted"
+        else:
+            status = "failed"
+        self.close(status)
         return False
 
-    def close(self):
-        """Flush and close the time series (idempotent)."""
-        if not self._closed:
-            self._closed = True
-            self._file.flush()
-            self._file.close()
+    def close(self, status="complete"):
+        """Flush and close the time series (idempotent).
+
+        ``status`` (``"complete"``, ``"interrupted"`` or ``"failed"``) matters for a
+        staged overwrite: a complete run (or any, with ``keep_partial``) replaces the old
+        run's files in :attr:`target`; an interrupted one stays in the staging folder if
+        it wrote a checkpoint (resume it with ``idem-yade resume``); a failed one is
+        removed. The old run is untouched unless replaced.
+        """
+        if status not in ("complete", "interrupted", "failed"):
+            raise ValueError(f"status must be 'complete', 'interrupted' or 'failed', got {status!r}")
+        if self._closed:
+            return
+        self._closed = True
+        self._file.flush()
+        self._file.close()
+        if not self._staged:
+            return
+        if status == "complete" or self.keep_partial:
+            self._swap()
+            if status != "complete":
+                log.warning("the %s run replaced the previous one in %s (keep_partial)", status, self.target)
+        elif status == "interrupted" and (self.out_dir / CHECKPOINT_NAME).is_file():
+            log.warning("the previous run in %s is unchanged; the interrupted run is kept in %s "
+                        "(idem-yade resume %s continues it and then replaces the previous run)",
+                        self.target, self.out_dir, self.target)
+        else:
+            shutil.rmtree(self.out_dir, ignore_errors=True)
+            log.warning("the %s overwrite was discarded; the previous run in %s is unchanged", status, self.target)
+
+    def _swap(self):
+        """Move the staged run into :attr:`target`, replacing the old run's own files (one rename each)."""
+        stage, target = self.out_dir, self.target
+        old = {p.relative_to(target) for sub, pattern in _OWN_FILES
+               for p in ((target / sub).glob(pattern) if (target / sub).is_dir() else ()) if p.is_file()}
+        new = sorted(p.relative_to(stage) for p in stage.rglob("*") if p.is_file())
+        for rel in new:
+            (target / rel).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(stage / rel, target / rel)
+        for rel in old - set(new):
+            (target / rel).unlink(missing_ok=True)
+        shutil.rmtree(stage, ignore_errors=True)
+        self.out_dir = target
+        self.h5_path = target / TIMESERIES_NAME
+        self._staged = False
+        log.info("the run replaced the previous outputs in %s", target)
 
     @property
     def closed(self):
@@ -558,6 +687,87 @@ class Recorder:
     def _check_open(self):
         if self._closed:
             raise RuntimeError(f"the Recorder of {self.out_dir} is closed")
+
+    # ------------------------------------------------------------------ checkpoints
+    #: Attributes that are not the recorder's state (files, caches, where it writes).
+    _NOT_STATE = frozenset({"_file", "_meshes", "out_dir", "target", "h5_path", "_closed", "_staged",
+                            "keep_partial", "params"})
+
+    def get_state(self):
+        """The recorder's state for a checkpoint (flushes the file first).
+
+        Generic over its attributes (all but :attr:`_NOT_STATE`): the cadence, the
+        originals and walls of the run, the last written steps, the material rotations
+        behind ``euler``, the grains whose shapes are done, the VTK frames; each table
+        of ``timeseries.h5`` as its group name and row count (``tables``).
+        """
+        import copy
+
+        self._check_open()
+        self._file.flush()
+        tables, attrs = {}, {}
+        for k, v in vars(self).items():
+            if k in self._NOT_STATE:
+                continue
+            if isinstance(v, _Table):
+                tables[k] = (v.group.name.strip("/"), int(v.n))
+            else:
+                attrs[k] = copy.deepcopy(v)
+        return {"tables": tables, "attrs": attrs}
+
+    @classmethod
+    def resume(cls, out_dir, state, *, target=None, keep_partial=False):
+        """Reopen the ``timeseries.h5`` in ``out_dir`` where :meth:`get_state` left it, to go on appending.
+
+        Every table is cut back to the rows it had at the checkpoint (a run killed
+        later wrote more), the VTK frames after it are removed, and recording continues
+        exactly as if the run had not stopped. ``target``: the folder the run is for,
+        when ``out_dir`` is the staging folder of an overwrite (see :func:`staging_dir`).
+        ValueError names the file when it cannot be read or does not match the state.
+        """
+        import h5py
+
+        self = object.__new__(cls)
+        self.out_dir = Path(out_dir)
+        self.target = Path(out_dir) if target is None else Path(target)
+        self._staged = self.out_dir != self.target
+        self.keep_partial = bool(keep_partial)
+        self.h5_path = self.out_dir / TIMESERIES_NAME
+        if not self.h5_path.is_file():
+            raise FileNotFoundError(f"no {TIMESERIES_NAME} in {self.out_dir} to resume")
+        try:
+            self._file = h5py.File(self.h5_path, "r+")
+        except OSError as exc:
+            raise ValueError(f"{self.h5_path} cannot be opened to resume the run ({exc}); it is damaged") from None
+        f = self._file
+        try:
+            if f.attrs.get("format") != "idem_yade.timeseries":
+                raise ValueError(f"{self.h5_path} is not an idem_yade time series")
+            self.params = json.loads(f.attrs["params"])
+            for k, (group, n) in state["tables"].items():
+                if group not in f:
+                    raise ValueError(f"{self.h5_path} has no table {group!r}: it does not belong to the checkpoint")
+                setattr(self, k, _Table.attach(f[group], n))
+        except (ValueError, KeyError, OSError) as exc:
+            f.close()
+            if isinstance(exc, ValueError):
+                raise
+            raise ValueError(f"{self.h5_path} does not match the checkpoint ({exc})") from None
+        for k, v in state["attrs"].items():
+            setattr(self, k, v)
+        self._meshes = {}
+        self._closed = False
+        f.flush()
+        vtk_dir = self.out_dir / "vtk"
+        if vtk_dir.is_dir():
+            keep = {name for _, name in self._frames}
+            for p in vtk_dir.glob("grains_*.vtu"):
+                if p.name not in keep:
+                    p.unlink()
+            if self._frames:
+                _write_pvd(vtk_dir / "grains.pvd", self._frames)
+        log.info("resuming %s after step %s", self.h5_path, self._last_h5)
+        return self
 
     # ------------------------------------------------------------------ cadence
     def _due(self, last, every, step):
