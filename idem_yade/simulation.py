@@ -123,6 +123,10 @@ class Simulation:
     fines : object or None
         The run's fines record, saved in the checkpoints' ``fines`` slot (through its
         ``get_state``/``set_state`` if it has them).
+    parts : dict
+        ``{name: object}`` of helpers whose ``get_state()`` goes into the checkpoints'
+        ``parts`` group (e.g. the YADE scripts' summary); the driver that resumes a run
+        hands each its ``set_state``.
     """
 
     def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
@@ -146,6 +150,7 @@ class Simulation:
         self.run_info = {} if run_info is None else dict(run_info)
         self.rngs = {}
         self.fines = None
+        self.parts = {}
         self._resumed = False
         self._n_events_before = 0  # breakages before the resume
         self.events = []
@@ -282,7 +287,7 @@ class Simulation:
 
         Parts: ``run`` (:attr:`run_info`), ``simulation`` (this loop), ``host`` (the
         host's ``get_state()``: bodies and particles, walls, contact model, time step),
-        ``recorder`` (its ``get_state()``, or None), ``random`` and ``fines``.
+        ``recorder`` (its ``get_state()``, or None), ``random``, ``fines`` and ``parts``.
         """
         host = self.host
         state = {
@@ -302,6 +307,7 @@ class Simulation:
         }
         fines = self.fines
         state["fines"] = fines.get_state() if hasattr(fines, "get_state") else fines
+        state["parts"] = {k: v.get_state() for k, v in self.parts.items()}
         return state
 
     def write_checkpoint(self):

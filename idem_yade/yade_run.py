@@ -7,12 +7,22 @@ line (and a ``yade-batch`` table line) into an experiment setup and script optio
 (:class:`~idem_yade.hosts.yade_host.YadeSimHost`) and runs
 :class:`idem_yade.simulation.Simulation`, with outputs, progress lines and, with the
 GUI, YADE's 3D view. This is what every script in ``yade_scripts/`` calls.
+
+As in the standalone engine, every parameter and option is checked, the grains built
+and checked (overlaps, time step) before the output folder is touched; an overwrite is
+written beside the old run and replaces it when complete; checkpoints are written every
+``checkpoint_every`` steps / ``checkpoint_seconds`` and at SIGINT or SIGTERM (then the
+script exits with 130 or 143), and ``resume=1`` continues the run of ``out`` from its
+last checkpoint, appending to the same ``timeseries.h5``.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import math
 import os
+import sys
 import time
 
 import numpy as np
@@ -33,13 +43,22 @@ log = logging.getLogger(__name__)
 #: of a ``yade-batch`` table.
 SCRIPT_OPTIONS = {
     "out": ("out/{experiment}", "output directory (timeseries.h5, vtk/, plots/); empty: no outputs"),
-    "overwrite": (False, "replace an existing output directory"),
-    "max_steps": (0, "stop after this many steps (0: at the target displacement); alias steps"),
+    "overwrite": (False, "replace an existing output directory (once the new run is complete)"),
+    "keep_partial": (False, "with overwrite: replace the old run also when the new one stops early"),
+    "resume": (False, "continue the run in out from its last checkpoint"),
+    "max_steps": (None, "steps to run (none: to the target displacement; 0: none); alias steps"),
+    "checkpoint_every": (None, "steps between checkpoints (none: by time only)"),
+    "checkpoint_seconds": (600.0, "wall-clock seconds between checkpoints (none: by steps only)"),
+    "allow_large_dt": (False, "run even if dt is above the critical time step"),
+    "allow_overlap": (False, "start even if grains overlap each other or the walls"),
     "shape": ("levelset", "grain shapes in YADE: 'levelset' (3D view) or 'none'"),
     "progress_seconds": (5.0, "seconds of wall time between progress lines"),
     "summary": ("", "JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
     "summary_every": (100, "steps between summary rows"),
 }
+
+#: Types of the options whose default does not say it (None defaults).
+_OPTION_KINDS = {"max_steps": "int", "checkpoint_every": "int", "checkpoint_seconds": "float"}
 
 
 #: Other names of script options (the ``idem-yade run --engine yade`` command passes ``--steps``).
@@ -113,20 +132,49 @@ def script_params(experiment, argv=()):
     for key, value in _parse_args(argv, experiment, defaults):
         values[key] = value
     setup = setup_from_dict(experiment, {k: values[k] for k in fields})
-    options = {k: convert_param(k, values[k], SCRIPT_OPTIONS[k][0]) for k in SCRIPT_OPTIONS}
-    if options["shape"] not in ("levelset", "none"):
-        raise ValueError(f"shape must be 'levelset' or 'none', got {options['shape']!r}")
-    return setup, options
+    options = {k: convert_param(k, values[k], SCRIPT_OPTIONS[k][0], kind=_OPTION_KINDS.get(k)) for k in SCRIPT_OPTIONS}
+    return setup, _check_options(options)
+
+
+def _check_options(o):
+    """Every script option checked (ValueError naming it and its value)."""
+    from .experiments.setups import _check_bool, _check_int
+
+    for name in ("overwrite", "keep_partial", "resume", "allow_large_dt", "allow_overlap"):
+        o[name] = _check_bool(name, o[name])
+    if o["max_steps"] is not None:
+        o["max_steps"] = _sim.check_steps(o["max_steps"], "max_steps")
+    if o["checkpoint_every"] is not None:
+        o["checkpoint_every"] = _check_int("checkpoint_every", o["checkpoint_every"], 1)
+    o["summary_every"] = _check_int("summary_every", o["summary_every"], 1)
+    v = o["checkpoint_seconds"]
+    if v is not None:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"checkpoint_seconds must be a finite time > 0 s (or none), got {v!r}")
+        o["checkpoint_seconds"] = float(v)
+    v = o["progress_seconds"]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0.0):
+        raise ValueError(f"progress_seconds must be a finite time >= 0 s, got {v!r}")
+    o["progress_seconds"] = float(v)
+    if o["shape"] not in ("levelset", "none"):
+        raise ValueError(f"shape must be 'levelset' or 'none', got {o['shape']!r}")
+    for name in ("out", "summary"):
+        if not isinstance(o[name], str):
+            raise ValueError(f"{name} must be a path, got {o[name]!r}")
+    if o["resume"] and not o["out"]:
+        raise ValueError("resume=1 needs the output directory of the run to continue (out=...)")
+    return o
 
 
 class _Summary:
     """Rows of a script's JSON summary, taken by a host hook every ``every`` steps.
 
     A second hook, every step, sums the work the top wall does on the grains
-    (``-F_wall · v_wall dt``), the energy the kinetic energy must stay below.
+    (``-F_wall · v_wall dt``), the energy the kinetic energy must stay below. Its
+    rows and work go into the run's checkpoints (:meth:`get_state`).
     """
 
-    def __init__(self, sim_host, every):
+    def __init__(self, sim_host, every, *, first_row=True):
         self.sim_host = sim_host
         self.rows = []
         self.work = 0.0
@@ -135,7 +183,15 @@ class _Summary:
         self._top_vel = np.array(O.bodies[sim_host.top_wall].state.vel.__getinitargs__())
         host.add_hook(self._work, every=1, details=False)
         host.add_hook(self._row, every=every, details=False)
-        self._row(host, None)
+        if first_row:
+            self._row(host, None)
+
+    def get_state(self):
+        return {"rows": json.dumps(self.rows), "work": self.work}
+
+    def set_state(self, state):
+        self.rows = json.loads(state["rows"])
+        self.work = float(state["work"])
 
     def _work(self, host, result):
         if result is not None:
@@ -154,7 +210,7 @@ class _Summary:
             behind = -((nodes[:, None, :] - pos[None, :, :]) * normal[None, :, :]).sum(axis=2)
             depth = max(depth, float(behind.max()))
         self.rows.append(dict(
-            step=O.iter, time=O.time,
+            step=self.sim_host.step, time=self.sim_host.time,
             top_displacement=self.sim_host.top_displacement(),
             top_force=float(np.dot(-force[top], normal[top])),
             bottom_force=float(np.dot(-force[bottom], normal[bottom])),
@@ -175,57 +231,146 @@ def _gui():
         return False
 
 
-def run_script(experiment, argv=()):
+def _setup_fields(setup):
+    import dataclasses
+
+    return {f.name: getattr(setup, f.name) for f in dataclasses.fields(setup) if f.name != "name"}
+
+
+def run_script(experiment, argv=(), *, on_checkpoint=None):
     """Run one of the paper's experiments in YADE, as the scripts in yade_scripts/ do.
 
-    Reads the parameters (:func:`script_params`), builds the scene
-    (:mod:`idem_yade.experiments.setups`), copies it into YADE (:class:`YadeSimHost`) and runs
-    :class:`idem_yade.simulation.Simulation` to the target displacement (or
-    ``max_steps``), with breakage if the setup's ``breakage`` is on, printing progress
-    lines (step, time, top-wall displacement and force, grains, steps/s). Returns the
-    Simulation. With YADE's GUI (``yade script.py`` on a display) the run goes on in a
-    thread and the 3D view opens; otherwise (``yade -n -x``, ``yade-batch``) this returns
-    when the run is done.
+    Reads the parameters (:func:`script_params`) and checks them all, builds the scene
+    (:mod:`idem_yade.experiments.setups`), copies it into YADE (:class:`YadeSimHost`,
+    which refuses overlapping grains and a time step above the critical one), and only
+    then opens the outputs and runs :class:`idem_yade.simulation.Simulation` to the
+    target displacement (or ``max_steps`` steps), with breakage if the setup's
+    ``breakage`` is on, printing progress lines (step, time, top-wall displacement and
+    force, grains, steps/s). With ``resume=1`` it continues the run in ``out`` from its
+    last checkpoint instead. Returns the Simulation.
+
+    With YADE's GUI (``yade script.py`` on a display) the run goes on in a thread and
+    the 3D view opens; otherwise (``yade -n -x``, ``yade-batch``) this returns when the
+    run is done, or exits with 130 (SIGINT) or 143 (SIGTERM) after writing a checkpoint.
+    ``on_checkpoint(step, path)`` is called after each checkpoint.
     """
+    from .results.checkpoint import Checkpointer
+    from .results.output import CHECKPOINT_NAME, Recorder, check_output_dir
+
     setup, opt = script_params(experiment, argv)
     opt["out"] = str(opt["out"] or "").format(experiment=experiment)
+    out = opt["out"]
+    if opt["resume"]:
+        return _resume_script(experiment, setup, opt, on_checkpoint)
+    # 1. every check that needs no grain
+    n_steps = setup.n_steps if opt["max_steps"] is None else opt["max_steps"]
+    config = _sim.breakage_config(setup) if setup.breakage else None
+    setup.check_memory()
+    ck = None
+    if out:
+        check_output_dir(out, opt["overwrite"])
+        ck = Checkpointer(CHECKPOINT_NAME, every_steps=opt["checkpoint_every"],
+                          every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint)
+    # 2. the grains in YADE (overlaps, time step)
     t0 = time.perf_counter()
     scene = setup.build()
     params = ContactParams.from_material(scene.material, mu_wall=getattr(setup, "walls_mu", None))
-    sim_host = YadeSimHost(scene, params=params, shape=opt["shape"])
+    sim_host = YadeSimHost(scene, params=params, shape=opt["shape"], allow_overlap=opt["allow_overlap"],
+                           allow_large_dt=opt["allow_large_dt"])
     t_build = time.perf_counter() - t0
-    n_steps = setup.n_steps if opt["max_steps"] <= 0 else min(setup.n_steps, opt["max_steps"])
     print(f"[idem_yade] {experiment}: {len(scene.bodies)} grains, {len(scene.walls)} walls, dt = {setup.dt:.3g} s, "
           f"top wall {setup.top_velocity:g} m/s, {n_steps:,} steps to "
           f"{n_steps * setup.dt * setup.top_velocity * 1e3:.4g} mm; breakage {'on' if setup.breakage else 'off'}; "
           f"scene built in {t_build:.1f} s", flush=True)
     summary = _Summary(sim_host, opt["summary_every"]) if opt["summary"] else None
-    config = _sim.breakage_config(setup) if setup.breakage else None
+    run_info = dict(experiment=experiment, setup=_setup_fields(setup), engine="yade", out_dir=out, n_steps=n_steps,
+                    vtk=True, checkpoint_every=opt["checkpoint_every"], checkpoint_seconds=opt["checkpoint_seconds"],
+                    keep_partial=opt["keep_partial"], engine_options=dict(shape=opt["shape"]))
+    sim = _sim.Simulation(sim_host, n_steps, config=config, check_every=setup.check_every,
+                          output_every=setup.output_every, progress=_progress(sim_host),
+                          progress_seconds=opt["progress_seconds"], checkpointer=ck, run_info=run_info)
+    if summary is not None:
+        sim.parts["summary"] = summary
+    # 3. only now the outputs
     recorder = None
-    if opt["out"]:
-        from .results.output import Recorder
+    if out:
+        recorder = Recorder(out, params=_sim.run_params(setup, "yade"), overwrite=opt["overwrite"],
+                            keep_partial=opt["keep_partial"], h5_every=setup.output_every, vtk_every=setup.vtk_every)
+        sim.recorder = recorder
+        ck.path = recorder.out_dir / CHECKPOINT_NAME
+    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps)
 
-        p = _sim.run_params(setup, "yade")
-        recorder = Recorder(opt["out"], params=p, overwrite=opt["overwrite"], h5_every=setup.output_every,
-                            vtk_every=setup.vtk_every)
 
+def _resume_script(experiment, setup, opt, on_checkpoint):
+    """``resume=1``: the run of ``opt["out"]`` from its last checkpoint, in this (empty) YADE."""
+    from .results.checkpoint import Checkpointer
+    from .results.output import CHECKPOINT_NAME, Recorder
+
+    out = opt["out"]
+    state, folder = _sim.read_resume_state(out)
+    run = state["run"]
+    if run.get("engine") != "yade":
+        raise ValueError(f"the run in {out} ran in the {run.get('engine')!r} engine; resume it with idem-yade resume")
+    if run.get("experiment") != experiment:
+        raise ValueError(f"the run in {out} is a {run.get('experiment')!r} run, not {experiment!r}")
+    from .experiments.setups import setup_from_dict
+
+    default = setup_from_dict(experiment, {})
+    saved = run["setup"]
+    changed = [f"{k}={v!r}" for k, v in _setup_fields(setup).items()
+               if v != getattr(default, k) and (tuple(saved[k]) if isinstance(v, tuple) else saved[k]) != v]
+    if changed:
+        raise ValueError(f"resume=1 continues the run in {out} with its own parameters; these differ from it: "
+                         f"{', '.join(changed)}")
+    setup = setup_from_dict(experiment, saved)
+    sim_host = YadeSimHost.from_state(state["host"], shape=opt["shape"])
+    summary = None
+    if opt["summary"]:
+        summary = _Summary(sim_host, opt["summary_every"], first_row=False)
+        if "summary" in (state.get("parts") or {}):
+            summary.set_state(state["parts"]["summary"])
+    keep = opt["keep_partial"] or bool(run.get("keep_partial"))
+    ck = Checkpointer(os.path.join(folder, CHECKPOINT_NAME), every_steps=run.get("checkpoint_every"),
+                      every_seconds=run.get("checkpoint_seconds"), on_write=on_checkpoint)
+    recorder = Recorder.resume(folder, state["recorder"], target=out, keep_partial=keep)
+    sim = _sim.Simulation.from_state(sim_host, state, recorder=recorder, progress=_progress(sim_host),
+                                     progress_seconds=opt["progress_seconds"], checkpointer=ck)
+    if summary is not None:
+        sim.parts["summary"] = summary
+    end = sim._start_step + sim.n_steps
+    print(f"[idem_yade] {experiment}: resuming {out} at step {sim_host.step:,} of {end:,} "
+          f"({len(sim_host.host.ids)} grains, {sim.n_events} breakages so far)", flush=True)
+    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, end)
+
+
+def _progress(sim_host):
     def progress(info):
         _sim.print_progress(dict(info, top_displacement=sim_host.top_displacement()))
 
-    sim = _sim.Simulation(sim_host, n_steps, config=config, check_every=setup.check_every,
-                          output_every=setup.output_every, recorder=recorder,
-                          progress=progress, progress_seconds=opt["progress_seconds"])
+    return progress
+
+
+def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps):
+    """Run the simulation (in a thread with the GUI), close the outputs, plot, write the summary."""
+    from .results.checkpoint import RunInterrupted
 
     def finish():
         t1 = time.perf_counter()
+        step0 = sim_host.step
+        status = "failed"
         try:
             sim.run()
+            status = "complete"
+        except KeyboardInterrupt:
+            status = "interrupted"
+            raise
         finally:
             if recorder is not None:
-                recorder.close()
+                recorder.close(status)
         wall = time.perf_counter() - t1
-        print(f"[idem_yade] done: {O.iter:,} steps in {wall:.1f} s ({O.iter / max(wall, 1e-9):,.0f} steps/s), "
-              f"{len(sim.events)} breakages, {len(sim_host.host.ids)} grains", flush=True)
+        done = sim_host.step - step0
+        print(f"[idem_yade] done: {done:,} steps in {wall:.1f} s ({done / max(wall, 1e-9):,.0f} steps/s), "
+              f"{sim.n_events} breakages, {len(sim_host.host.ids)} grains", flush=True)
         t = sim.timings
         print(f"[idem_yade] time split: contact+integration {t['contact']:.2f} s, breakage {t['breakage']:.2f} s, "
               f"output {t['output']:.2f} s", flush=True)
@@ -235,11 +380,9 @@ def run_script(experiment, argv=()):
             paths = plot_all(opt["out"])
             print(f"[idem_yade] {len(paths)} figures in {os.path.join(opt['out'], 'plots')}", flush=True)
         if summary is not None:
-            import json
-
             with open(opt["summary"], "w") as fh:
                 json.dump(dict(experiment=experiment, params=setup.to_dict(), n_steps=n_steps, rows=summary.rows,
-                               box=list(getattr(setup, "box", ())), events=len(sim.events), seconds=wall),
+                               box=list(getattr(setup, "box", ())), events=sim.n_events, seconds=wall),
                           fh, indent=1)
 
     if _gui():
@@ -253,6 +396,14 @@ def run_script(experiment, argv=()):
         except Exception as exc:  # the view is a convenience; the run goes on without it
             log.warning("could not open YADE's 3D view: %s", exc)
         threading.Thread(target=finish, name="idem_yade run", daemon=True).start()
-    else:
+        return sim
+    try:
         finish()
+    except RunInterrupted as exc:
+        print(f"[idem_yade] {exc}; continue with: yade -n -x yade_scripts/{experiment}.py out={opt['out']} resume=1",
+              file=sys.stderr, flush=True)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        print("[idem_yade] interrupted", file=sys.stderr, flush=True)
+        sys.exit(130)
     return sim

@@ -10,6 +10,7 @@ both.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -17,7 +18,9 @@ import numpy as np
 
 from ..results.output import Snapshot
 
-__all__ = ["BodyView", "Host", "HostBase", "make_snapshot", "initial_of"]
+__all__ = ["BodyView", "Host", "HostBase", "make_snapshot", "initial_of", "refuse_overlaps", "overlap_tolerance"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -156,3 +159,39 @@ def initial_of(views):
         "pos": np.array([v.pos for v in views]).reshape(-1, 3),
         "mass": np.array([v.particle.mass for v in views]),
     }
+
+
+# ---------------------------------------------------------------------------------------
+# start-up checks both hosts make
+# ---------------------------------------------------------------------------------------
+
+
+def overlap_tolerance(particles, tolerance=None):
+    """Initial overlap tolerated silently, m: ``tolerance``, or a hundredth of the smallest voxel."""
+    if tolerance is not None:
+        return float(tolerance)
+    voxels = [p.voxel_size for p in particles]
+    return 0.01 * min(voxels) if voxels else 0.0
+
+
+def refuse_overlaps(overlaps, tolerance, *, allow_overlap=False):
+    """Refuse initial overlaps (ValueError naming the pairs and depths) unless ``allow_overlap`` (then a warning).
+
+    ``overlaps``: :class:`~idem_yade.mechanics.contact.Overlap` list from
+    :meth:`ContactModel.overlaps <idem_yade.mechanics.contact.ContactModel.overlaps>`;
+    the message is the standalone engine's (:class:`~idem_yade.mechanics.integrator.Engine`).
+    """
+    if not overlaps:
+        return
+    lines = [
+        f"body {o.a} and {'wall' if o.b_is_wall else 'body'} {o.b}: {o.depth:.3g} m deep ({o.n_nodes} nodes)"
+        for o in overlaps[:10]
+    ]
+    more = len(overlaps) - len(lines)
+    text = "; ".join(lines) + (f"; and {more} more" if more > 0 else "")
+    if not allow_overlap:
+        raise ValueError(
+            f"initial overlaps deeper than {tolerance:.3g} m: {text}. Move the bodies apart or pass "
+            "allow_overlap=True (the overlap is then released as a repulsion at the first step)"
+        )
+    log.warning("initial overlaps: %s", text)

@@ -51,7 +51,7 @@ from ..mechanics.contact import ContactModel, ContactParams, ContactResult
 from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
 from ..mechanics.scene import _vec3
-from .base import BodyView, HostBase, initial_of
+from .base import BodyView, HostBase, initial_of, overlap_tolerance, refuse_overlaps
 
 __all__ = [
     "YadeHost",
@@ -356,6 +356,8 @@ class YadeHost:
         self._detail_hooks = []  # every of the hooks that want node details
         self._stop = False
         self._hooks_ran_at = -1
+        #: added to ``O.iter`` for the step count of a resumed run (``O.iter`` cannot be set)
+        self.iter_offset = 0
         self._engine = None
         self._newton = None
         self._sync()
@@ -604,7 +606,7 @@ class YadeHost:
         timing = self.timing
         if timing:
             t0 = time.perf_counter()
-        it = O.iter
+        it = O.iter + self.iter_offset
         if self._hooks:
             self._run_hooks(it)
             details = details or any((it + 1) % every == 0 for every in self._detail_hooks)
@@ -729,7 +731,7 @@ class YadeHost:
         finally:
             self._engine.dead = False
         if self._hooks and not self._stop:
-            self._run_hooks(O.iter)
+            self._run_hooks(O.iter + self.iter_offset)
         if self.timing:
             self._t[5] += time.perf_counter() - t_start
         return done
@@ -757,19 +759,125 @@ class YadeSimHost(HostBase):
         Grain shapes in YADE (for the 3D view).
     top_wall, bottom_wall : int or None
         YADE ids; None → the second and first wall in id order (as ``StandaloneHost``).
+    allow_overlap : bool
+        Start even if grains overlap each other or walls deeper than
+        ``overlap_tolerance`` (otherwise ValueError naming the pairs and depths, as the
+        standalone engine).
+    overlap_tolerance : float or None
+        m; None → a hundredth of the smallest voxel.
+    allow_large_dt : bool
+        Run even if ``scene.dt`` exceeds the critical time step of the node springs
+        (otherwise ValueError giving both, as the standalone engine).
     """
 
-    def __init__(self, scene, *, params=None, shape="levelset", top_wall=None, bottom_wall=None):
+    def __init__(self, scene, *, params=None, shape="levelset", top_wall=None, bottom_wall=None, allow_overlap=False,
+                 overlap_tolerance=None, allow_large_dt=False):
+        if len(O.bodies):
+            raise ValueError(f"YadeSimHost needs an empty O.bodies (it holds {len(O.bodies)}): call O.reset() first")
         self.host, self.ids = YadeHost.from_scene(scene, params, shape=shape)
         self.shape = shape
         self.host.install()
         walls = sorted(self.host.walls)
         self.top_wall = walls[1] if top_wall is None and len(walls) > 1 else top_wall
         self.bottom_wall = walls[0] if bottom_wall is None and walls else bottom_wall
+        self.time_offset = 0.0
+        self._check_start(allow_overlap, overlap_tolerance, allow_large_dt)
         self._initial = initial_of(self.bodies())
         self._top_start = None
         if self.top_wall is not None:
             self._top_start = np.array(O.bodies[self.top_wall].state.pos.__getinitargs__())
+
+    def _check_start(self, allow_overlap, tolerance, allow_large_dt):
+        """The standalone engine's start-up checks: no overlaps, a time step below the critical one."""
+        h = self.host
+        m = h.model
+        tol = overlap_tolerance(h.particles.values(), tolerance)
+        pos, quat, _, _ = h.states()
+        wall_pos, _ = h.wall_states()
+        refuse_overlaps(m.overlaps(m.ids, pos, quat, wall_pos if wall_pos.shape[0] else None, tolerance=tol), tol,
+                        allow_overlap=allow_overlap)
+        dt_c = m.critical_timestep()
+        if O.dt > dt_c:
+            msg = (f"time step dt = {O.dt:.4g} s is above the critical time step {dt_c:.4g} s "
+                   f"(node springs kn = {h.params.kn:.3g} N/m, ks = {h.params.ks:.3g} N/m, all nodes in contact)")
+            if not allow_large_dt:
+                raise ValueError(msg + "; lower scene.dt or pass allow_large_dt=True")
+            log.warning("%s; running anyway", msg)
+
+    # ------------------------------------------------------------------ checkpoints
+    def get_state(self):
+        """The host's whole state for a checkpoint: grains (particles, YADE states, meta), walls, model, offsets.
+
+        Read from YADE exactly (``Vector3``/``Quaternion`` components as doubles), rows in
+        the contact model's order; ``next_id`` is the id ``O.bodies`` gives next.
+        """
+        h = self.host
+        bodies = []
+        for i, s in zip(h._id_list, h._states):
+            bodies.append(dict(id=i, particle=h.particles[i], pos=np.array(s.pos.__getinitargs__()),
+                               quat=np.array(s.ori.__getinitargs__()), vel=np.array(s.vel.__getinitargs__()),
+                               angvel=np.array(s.angVel.__getinitargs__()),
+                               angmom=np.array(s.angMom.__getinitargs__()), meta=dict(h.meta[i])))
+        walls = [dict(id=i, point=np.array(s.pos.__getinitargs__()), normal=np.array(h.walls[i]),
+                      velocity=np.array(s.vel.__getinitargs__())) for i, s in zip(h._wall_list, h._wall_states)]
+        return {
+            "kind": "yade", "step": int(self.step), "time": float(self.time), "dt": float(O.dt),
+            "bodies": bodies, "walls": walls, "next_id": len(O.bodies), "iter_offset": int(self.step),
+            "time_offset": float(self.time), "top_wall": self.top_wall, "bottom_wall": self.bottom_wall,
+            "top_start": self._top_start, "initial": dict(self._initial), "params": h.params,
+            "damping": h.damping, "gravity": np.array(h.gravity), "hooks_ran_at": int(h._hooks_ran_at),
+            "model": h.model.get_state(),
+        }
+
+    @classmethod
+    def from_state(cls, state, *, shape="levelset"):
+        """The host of :meth:`get_state`'s state in an empty ``O``: the same ids, states bit for bit, the step count
+        and time as offsets (``O.iter`` and ``O.time`` cannot be set: the time goes on to round-off)."""
+        if state.get("kind") != "yade":
+            raise ValueError(f"this checkpoint's host is {state.get('kind')!r}, not YADE")
+        if len(O.bodies):
+            raise ValueError(f"resuming needs an empty O.bodies (it holds {len(O.bodies)}): call O.reset() first")
+        self = object.__new__(cls)
+        h = YadeHost(state["params"], dt=state["dt"], damping=state["damping"], gravity=state["gravity"])
+        walls = {w["id"]: w for w in state["walls"]}
+        bodies = {b["id"]: b for b in state["bodies"]}
+        for i in range(int(state["next_id"])):
+            if i in walls:
+                w = walls[i]
+                got = h.add_wall(w["point"], w["normal"], w["velocity"])
+            elif i in bodies:
+                b = bodies[i]
+                got = h.add_particle(b["particle"], b["pos"], b["quat"], b["vel"], b["angvel"], angmom=b["angmom"],
+                                     meta=b["meta"], shape=shape)
+            else:  # an id erased during the run (a grain that broke): YADE never reuses ids
+                got = O.bodies.append(_yw.Body())
+                O.bodies.erase(got)
+            if got != i:
+                raise RuntimeError(f"YADE gave id {got} where the checkpoint has {i}")
+        for b in state["bodies"]:  # exactly as saved (particle_body normalises the quaternion)
+            s = O.bodies[b["id"]].state
+            s.pos = _Vector3(*b["pos"].tolist())
+            s.ori = _Quaternion(*b["quat"].tolist())
+            s.vel = _Vector3(*b["vel"].tolist())
+            s.angVel = _Vector3(*b["angvel"].tolist())
+            s.angMom = _Vector3(*b["angmom"].tolist())
+        for w in state["walls"]:
+            s = O.bodies[w["id"]].state
+            s.pos = _Vector3(*w["point"].tolist())
+            s.vel = _Vector3(*w["velocity"].tolist())
+        h.refresh_walls()
+        h.install()
+        h.iter_offset = int(state["iter_offset"])
+        h._hooks_ran_at = int(state["hooks_ran_at"])
+        h.model.set_state(state["model"])
+        self.host = h
+        self.ids = {i: i for i in bodies}
+        self.shape = shape
+        self.top_wall, self.bottom_wall = state["top_wall"], state["bottom_wall"]
+        self.time_offset = float(state["time_offset"])
+        self._initial = dict(state["initial"])
+        self._top_start = None if state["top_start"] is None else np.array(state["top_start"], dtype=np.float64)
+        return self
 
     def top_displacement(self):
         """Travel of the top wall into the domain since the host was made, m."""
@@ -780,11 +888,11 @@ class YadeSimHost(HostBase):
 
     @property
     def step(self):
-        return O.iter
+        return O.iter + self.host.iter_offset
 
     @property
     def time(self):
-        return O.time
+        return O.time + self.time_offset
 
     def advance(self, n, *, want_details):
         self.host.run(int(n), want_details=want_details)
