@@ -3,7 +3,7 @@
 #
 #   docker build -f docker/Dockerfile -t idem_yade .
 #   docker run --rm -v "$PWD/out:/work/out" idem_yade            # three-particle run
-#   docker run --rm idem_yade bash tools/run_tests.sh              # the test suite
+#   docker run --rm -w /opt/idem_yade idem_yade bash tools/run_tests.sh   # the test suite (from the repo copy)
 FROM debian:bookworm-slim
 
 ENV DEBIAN_FRONTEND=noninteractive \

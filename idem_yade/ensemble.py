@@ -8,6 +8,7 @@ any scheduler given by address — or one after another in this process (``worke
 from __future__ import annotations
 
 import logging
+import numbers
 from pathlib import Path
 
 __all__ = ["run_member", "run_ensemble", "orientation_study"]
@@ -56,14 +57,30 @@ def orientation_study(scene, out_dir, *, seeds, params=None, n_steps=None, worke
     """The paper's orientation study (Figs. 22–23): one run per ``orientation_seed``.
 
     Writes ``out_dir/orientation_<seed>/`` per run and ``out_dir/orientation_study.png``
-    (shape-descriptor distributions over the runs); returns the PNG's path.
+    (shape-descriptor distributions over the runs); returns the PNG's path. The seeds
+    (distinct whole numbers) and every member's parameters are checked before any run
+    starts.
     """
     from .results.plots import plot_orientation_study
 
-    seeds = [int(s) for s in seeds]
+    seeds = list(seeds)
     if not seeds:
         raise ValueError("the orientation study needs at least one orientation seed")
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, numbers.Integral) or s < 0:
+            raise ValueError(f"orientation seeds must be whole numbers >= 0, got {s!r}")
+    seeds = [int(s) for s in seeds]
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise ValueError(f"orientation seeds must be distinct (each is one run folder): {dup} given more than once "
+                         f"in {seeds}")
+    from .experiments.setups import setup_from_dict
+    from .results.output import check_output_dir
+
     out_dir = Path(out_dir)
+    for seed in seeds:  # every member's parameters and folder, before the first run
+        setup_from_dict(scene, dict(params or {}, orientation_seed=seed))
+        check_output_dir(out_dir / f"orientation_{seed}", overwrite)
     out_dir.mkdir(parents=True, exist_ok=True)
     members = []
     for seed in seeds:

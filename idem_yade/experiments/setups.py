@@ -88,7 +88,8 @@ _MASK_RASTER_BYTES = 80
 
 def _read_int(path):
     try:
-        text = open(path).read().strip()
+        with open(path) as fh:
+            text = fh.read().strip()
     except OSError:
         return None
     return int(text) if text.isdigit() else None
@@ -109,9 +110,10 @@ def available_memory(*, proc="/proc", cgroup="/sys/fs/cgroup"):
     """
     found = []
     try:
-        for line in open(os.path.join(proc, "meminfo")):
-            if line.startswith("MemAvailable:"):
-                found.append((int(line.split()[1]) * 1024, "MemAvailable in /proc/meminfo"))
+        with open(os.path.join(proc, "meminfo")) as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    found.append((int(line.split()[1]) * 1024, "MemAvailable in /proc/meminfo"))
     except (OSError, ValueError, IndexError):
         pass
     for limit_f, usage_f, label in (("memory.max", "memory.current", "cgroup v2 memory.max"),
@@ -125,9 +127,10 @@ def available_memory(*, proc="/proc", cgroup="/sys/fs/cgroup"):
     if soft != resource.RLIM_INFINITY:
         vm = 0
         try:
-            for line in open(os.path.join(proc, "self", "status")):
-                if line.startswith("VmSize:"):
-                    vm = int(line.split()[1]) * 1024
+            with open(os.path.join(proc, "self", "status")) as fh:
+                for line in fh:
+                    if line.startswith("VmSize:"):
+                        vm = int(line.split()[1]) * 1024
         except (OSError, ValueError, IndexError):
             pass
         found.append((max(soft - vm, 0), f"the address-space limit (ulimit -v) of {soft / 1e9:.3g} GB less "

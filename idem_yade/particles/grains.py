@@ -409,6 +409,38 @@ def _read_h5(path, dataset):
         return f[dataset][()]
 
 
+def _read_image(path, suffix, dataset):
+    """The array in ``path``; a truncated, garbage or pickled file gives a ValueError naming the path."""
+    try:
+        if suffix == ".npy":
+            image = np.load(path, allow_pickle=False)
+        elif suffix in (".tif", ".tiff"):
+            import tifffile
+
+            image = tifffile.imread(path)
+        else:
+            image = _read_h5(path, dataset)
+        image = np.asarray(image)
+    except ValueError as exc:
+        text = str(exc)
+        if str(path) in text:  # our own message about the file (datasets)
+            raise
+        if "pickled data" in text:
+            text = "it has no .npy header (garbage, or pickled Python objects), so it is not a voxel array"
+        elif "Object arrays" in text:
+            text = "it holds an array of Python objects, not a voxel array"
+        raise ValueError(f"{str(path)!r} cannot be read as a {suffix} image: {text}; is the file complete?") from None
+    except (OSError, EOFError) as exc:
+        raise ValueError(f"{str(path)!r} cannot be read as a {suffix} image ({exc}); it is truncated or not "
+                         f"a {suffix} file") from None
+    except Exception as exc:  # tifffile's own error types (TiffFileError, ...), h5py's KeyError
+        raise ValueError(f"{str(path)!r} cannot be read as a {suffix} image ({type(exc).__name__}: {exc}); "
+                         f"it is truncated or not a {suffix} file") from None
+    if image.dtype.kind not in "biuf":
+        raise ValueError(f"{str(path)!r} holds an array of dtype {image.dtype}, not a voxel image")
+    return image
+
+
 def load_mask(path, *, dataset=None, threshold=None):
     """Read a 3-D binary grain image as a boolean mask.
 
@@ -434,8 +466,9 @@ def load_mask(path, *, dataset=None, threshold=None):
     FileNotFoundError
         If ``path`` does not exist.
     ValueError
-        On an unsupported suffix, an ambiguous or missing HDF5 dataset, an image that
-        is not 3-D, a non-binary image without ``threshold``, or an empty mask.
+        On an unsupported suffix, a truncated, garbage or pickled file (naming it), an
+        ambiguous or missing HDF5 dataset, an image that is not 3-D, a non-binary image
+        without ``threshold``, or an empty mask.
     """
     path = Path(os.fspath(path))
     suffix = _suffix(path)
@@ -443,15 +476,7 @@ def load_mask(path, *, dataset=None, threshold=None):
         raise FileNotFoundError(f"no mask file at {str(path)!r}")
     if dataset is not None and suffix not in (".h5", ".hdf5"):
         raise ValueError(f"dataset={dataset!r} only applies to HDF5 files, not {str(path)!r}")
-    if suffix == ".npy":
-        image = np.load(path, allow_pickle=False)
-    elif suffix in (".tif", ".tiff"):
-        import tifffile
-
-        image = tifffile.imread(path)
-    else:
-        image = _read_h5(path, dataset)
-    image = np.asarray(image)
+    image = _read_image(path, suffix, dataset)
     if image.ndim != 3:
         raise ValueError(
             f"{str(path)!r} holds an image of shape {image.shape}; a grain mask must be 3-D"

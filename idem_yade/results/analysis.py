@@ -370,7 +370,16 @@ def _open(out_dir):
     import h5py
 
     # locking=False: a run still writing the file must not stop a reader
-    return h5py.File(_h5_path(out_dir), "r", locking=False)
+    path = _h5_path(out_dir)
+    try:
+        f = h5py.File(path, "r", locking=False)
+    except OSError as exc:
+        raise ValueError(f"{path} cannot be read as HDF5 ({exc}): it is damaged or not a time series") from None
+    fmt = f.attrs.get("format")
+    if fmt is not None and fmt != "idem_yade.timeseries":
+        f.close()
+        raise ValueError(f"{path} is not an idem_yade time series (format {fmt!r})")
+    return f
 
 
 def _read_table(group):
