@@ -7,7 +7,8 @@ The interrupted run the resume tests (tests/test_checkpoint.py) continue: the ki
 exact (in the checkpoint callback, so after the checkpoint is on disk) and nothing is
 cleaned up, as after a power cut. ``KILL_AT`` < 0 never kills (the uninterrupted run).
 With ``late=1`` the kill comes later, at the first progress report at least 700 steps
-after that checkpoint, so the run has written rows the resume must cut off.
+after that checkpoint, so the run has written rows the resume must cut off. With
+``fail=1`` the run fails there instead (a RuntimeError, as a crash mid-run).
 """
 
 import os
@@ -21,12 +22,15 @@ if ROOT not in sys.path:
 engine, kill_at, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 args = dict(a.split("=", 1) for a in sys.argv[4:])
 late = args.pop("late", "0") == "1"
+fail = args.pop("fail", "0") == "1"
 armed = {"step": None}
 
 
 def on_checkpoint(step, path):
     if 0 <= kill_at <= step and armed["step"] is None:
         armed["step"] = step
+        if fail:
+            raise RuntimeError(f"a failure mid-run, after the checkpoint at step {step}")
         if not late:
             os.kill(os.getpid(), signal.SIGKILL)
 
@@ -42,9 +46,10 @@ if engine == "standalone":
 
     n_steps = int(args.pop("max_steps"))
     every = int(args.pop("checkpoint_every"))
+    overwrite = args.pop("overwrite", "0") == "1"
     setup = setup_from_dict(args.pop("experiment"), args)
     run_standalone(setup, out, n_steps=n_steps, checkpoint_every=every, on_checkpoint=on_checkpoint,
-                   progress=on_progress, progress_seconds=0.0)
+                   progress=on_progress, progress_seconds=0.0, overwrite=overwrite)
 else:
     import idem_yade.simulation as _sim
     from idem_yade.yade_run import run_script

@@ -409,15 +409,39 @@ def _read_h5(path, dataset):
         return f[dataset][()]
 
 
+def _read_tiff(path):
+    """A TIFF stack; tifffile only logs a truncated stack (and returns its first pages): that is an error here."""
+    import logging
+
+    import tifffile
+
+    class _Catch(logging.Handler):
+        def __init__(self):
+            super().__init__(logging.WARNING)
+            self.messages = []
+
+        def emit(self, record):
+            self.messages.append(record.getMessage())
+
+    catch = _Catch()
+    tlog = logging.getLogger("tifffile")
+    tlog.addHandler(catch)
+    try:
+        image = tifffile.imread(path)
+    finally:
+        tlog.removeHandler(catch)
+    if catch.messages:
+        raise ValueError(f"the stack is damaged (tifffile: {catch.messages[0]})")
+    return image
+
+
 def _read_image(path, suffix, dataset):
     """The array in ``path``; a truncated, garbage or pickled file gives a ValueError naming the path."""
     try:
         if suffix == ".npy":
             image = np.load(path, allow_pickle=False)
         elif suffix in (".tif", ".tiff"):
-            import tifffile
-
-            image = tifffile.imread(path)
+            image = _read_tiff(path)
         else:
             image = _read_h5(path, dataset)
         image = np.asarray(image)
