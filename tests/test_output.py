@@ -202,8 +202,16 @@ def test_refuses_existing_output(tmp_path):
 
 
 def test_empty_existing_directory_is_fine(tmp_path):
+    """An empty folder is written into directly (no staging), and the closed file is a valid, empty time series."""
     (tmp_path / "out").mkdir()
-    Recorder(tmp_path / "out", params={}).close()
+    rec = Recorder(tmp_path / "out", params={"a": 1})
+    assert rec.out_dir == tmp_path / "out" and rec.target == tmp_path / "out"
+    rec.close()
+    assert rec.closed and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["timeseries.h5"]
+    assert analysis.load_params(tmp_path / "out") == {"a": 1}
+    assert analysis.load_timeseries(tmp_path / "out") == {}  # no snapshot yet: no series table
+    assert analysis.load_events(tmp_path / "out")["step"].size == 0
 
 
 def test_bad_recorder_arguments(tmp_path):

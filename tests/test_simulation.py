@@ -56,12 +56,18 @@ def test_mass_is_conserved_at_every_recorded_step(sphere_run):
     m = ts["mass_total"]
     assert m.size > 10
     np.testing.assert_allclose(m, m[0], rtol=1e-12, atol=0)
-    with h5py.File(out / "timeseries.h5", "r") as f:
-        ev = f["events"]
-        assert ev["parent"].shape[0] >= 2
-        # each event's fragment masses add up to its parent's mass (the parent's row before it broke)
-        masses = [np.sum(x) for x in ev["masses"][:]]
-        assert all(np.isfinite(masses))
+    events = analysis.load_events(out)
+    grains = analysis.load_grains(out)
+    assert events["parent"].size >= 2
+    # each event's fragment masses add up to its parent's mass: the parent's recorded mass, or (a
+    # fragment that broke again before the next output row) the mass its own breakage event gave it
+    mass_of = dict(zip(grains["id"].tolist(), grains["mass"].tolist()))
+    for frags, masses in zip(events["fragments"], events["masses"]):
+        mass_of.update(zip(frags.tolist(), masses.tolist()))
+    for parent, masses in zip(events["parent"], events["masses"]):
+        parent_mass = mass_of[int(parent)]
+        assert abs(np.sum(masses) - parent_mass) <= 1e-12 * parent_mass
+    assert sum(int(p) in set(grains["id"].tolist()) for p in events["parent"]) >= 1
 
 
 def test_outputs_open_in_h5py_meshio_and_plots_are_written(sphere_run):
@@ -94,9 +100,17 @@ def test_three_particle_short_run_breaks_and_conserves(tmp_path):
     # the top wall carried load before the first breakage
     first = sim.events[0].step
     assert ts["top_force"][ts["step"] <= first].max() > 1.0
-    # lineage: every fragment names a parent that existed, one generation deeper
+    # lineage: every fragment names its parent, which existed, and is one generation deeper
+    grains = analysis.load_grains(tmp_path / "run")
+    generation = dict(zip(grains["id"].tolist(), grains["generation"].tolist()))
+    parent_of = dict(zip(grains["id"].tolist(), grains["parent_id"].tolist()))
     for ev in sim.events:
-        assert ev.parent not in ev.fragments
+        assert ev.parent not in ev.fragments and ev.parent in generation  # recorded before it broke
+        for frag in ev.fragments:
+            if frag in generation:  # recorded in a later row (a fragment may break before the next row)
+                assert parent_of[frag] == ev.parent
+                assert generation[frag] == generation[ev.parent] + 1
+    assert any(f in generation for ev in sim.events for f in ev.fragments)
     summary = analysis.breakage_summary(tmp_path / "run")
     assert summary.originals == (0, 1, 2)
     assert summary.grain_count[0] == 3 and summary.grain_count[1] == counts[-1]
@@ -160,13 +174,27 @@ def test_simulation_checks_every_interval_and_records_events(tmp_path):
 
 
 def test_cli_run_standalone_short(tmp_path):
+    """The CLI runs what it is asked: the parameters reach the run, and another seed gives another run."""
     from idem_yade.cli import main
 
-    out = tmp_path / "cli"
-    code = main(["run", "single-sphere", "--out", str(out), "--steps", "2000",
-                 "--param", "grain_voxels", "16", "--param", "vtk_every", "1000"])
-    assert code == 0
-    assert (out / "timeseries.h5").exists() and (out / "plots" / "force_displacement.png").exists()
+    runs = {}
+    for seed in (0, 0, 5):
+        out = tmp_path / f"cli_{len(runs)}"
+        code = main(["run", "three-particle", "--out", str(out), "--steps", "600", "--param", "grain_voxels", "16",
+                     "--param", "output_every", "200", "--param", "vtk_every", "600",
+                     "--param", "orientation_seed", str(seed)])
+        assert code == 0
+        assert (out / "plots" / "force_displacement.png").stat().st_size > 10_000
+        runs[len(runs)] = analysis.load_run(out)
+    a, b, c = runs[0], runs[1], runs[2]
+    assert a.params["grain_voxels"] == 16 and a.params["orientation_seed"] == 0 and c.params["orientation_seed"] == 5
+    assert a.series["step"].tolist() == [0, 200, 400, 600]
+    # the same seed: the same run, bit for bit; another orientation seed: other initial orientations and motion
+    assert np.array_equal(a.grains["quat"], b.grains["quat"]) and np.array_equal(a.series["top_force"],
+                                                                                 b.series["top_force"])
+    first = a.grains["step"] == 0
+    assert not np.allclose(a.grains["quat"][first], c.grains["quat"][c.grains["step"] == 0])
+    assert not np.array_equal(a.grains["pos"], c.grains["pos"])
 
 
 def test_orientation_study_runs_and_plots(tmp_path):
@@ -176,8 +204,12 @@ def test_orientation_study_runs_and_plots(tmp_path):
                             params={"grain_voxels": 16, "output_every": 500, "vtk_every": 100000},
                             n_steps=1000, workers=0)
     assert Path(png).exists() and Path(png).stat().st_size > 10_000
-    assert (tmp_path / "study" / "orientation_0" / "timeseries.h5").exists()
-    assert (tmp_path / "study" / "orientation_1" / "timeseries.h5").exists()
+    runs = [analysis.load_run(tmp_path / "study" / f"orientation_{seed}") for seed in (0, 1)]
+    # each member ran its own orientation: the seeds reached the runs and changed them
+    assert [r.params["orientation_seed"] for r in runs] == [0, 1]
+    q0, q1 = (r.grains["quat"][r.grains["step"] == 0] for r in runs)
+    assert q0.shape == q1.shape == (3, 4) and not np.allclose(q0, q1)
+    assert not np.array_equal(runs[0].grains["pos"], runs[1].grains["pos"])
 
 
 @pytest.mark.yade
@@ -225,9 +257,12 @@ def test_orientation_study_on_a_local_dask_cluster(tmp_path):
                             params={"grain_voxels": 16, "output_every": 100, "vtk_every": 100000},
                             n_steps=300, workers=1)
     assert Path(png).stat().st_size > 10_000
+    quats = []
     for seed in (3, 4):
-        ts = analysis.load_timeseries(tmp_path / "study" / f"orientation_{seed}")
-        assert ts["step"][-1] == 300
+        run = analysis.load_run(tmp_path / "study" / f"orientation_{seed}")
+        assert run.series["step"][-1] == 300 and run.params["orientation_seed"] == seed
+        quats.append(run.grains["quat"][run.grains["step"] == 0])
+    assert not np.allclose(quats[0], quats[1])  # the workers ran different members
 
 
 @pytest.mark.yade
