@@ -14,7 +14,8 @@ Parameters (``name=value`` arguments, or columns of a yade-batch table; see
 ``idem_yade.experiments.setups.SingleSphereSetup`` and ``idem_yade.yade_run.SCRIPT_OPTIONS``):
 strength (45 MPa), density, kn, ks, mu, weibull_modulus, dt, damping, gravity,
 top_velocity, target_displacement, grain_voxels, breakage, check_every, output_every,
-vtk_every, diameter; out, overwrite, max_steps, shape, progress_seconds, summary,
+vtk_every, diameter; out, overwrite, keep_partial, resume, max_steps, checkpoint_every,
+checkpoint_seconds, allow_large_dt, allow_overlap, shape, progress_seconds, summary,
 summary_every.
 """
 

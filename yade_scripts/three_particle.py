@@ -16,7 +16,8 @@ Parameters (``name=value`` arguments, or columns of a yade-batch table; see
 strength, density, kn, ks, mu, weibull_modulus, dt, damping, gravity, top_velocity,
 target_displacement, grain_voxels, breakage, check_every, output_every, vtk_every, box,
 n_grains, diameter, diameter_spread, angularity, elongation, grain_seed,
-orientation_seed, walls_mu; out, overwrite, max_steps, shape, progress_seconds,
+orientation_seed, walls_mu; out, overwrite, keep_partial, resume, max_steps, checkpoint_every,
+checkpoint_seconds, allow_large_dt, allow_overlap, shape, progress_seconds,
 summary, summary_every.
 
 Progress lines give the step, time, top-wall displacement and force, grain count and
