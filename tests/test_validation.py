@@ -73,9 +73,10 @@ def finished_run(tmp_path_factory):
     (["--param", "min_fragment_voxels", " -3"], 1),
     (["--steps", "-5"], 2),
     (["--param", "dt", "1e-6"], 1),  # above the critical time step: refused after the build, before the folder
-    (["--param", "grain_voxels", "1000"], 1),  # the memory estimate
+    (["--param", "grain_voxels", "64"], 1),  # the memory estimate, under a 1 MB limit (below)
 ])
-def test_a_refused_overwrite_leaves_the_previous_run(finished_run, tmp_path, args, code, capsys):
+def test_a_refused_overwrite_leaves_the_previous_run(finished_run, tmp_path, args, code, capsys, monkeypatch):
+    monkeypatch.setattr(setups, "available_memory", lambda **kw: (1e6, "a test limit"))
     out = tmp_path / "run"
     shutil.copytree(finished_run, out)
     before = _snapshot(out)
@@ -144,7 +145,7 @@ def test_yade_refuses_before_touching_the_previous_run_and_names_everything(fini
     run = r["run"]
     assert "critical time step" in run["dt_above_critical"] and "allow_large_dt" in run["dt_above_critical"]
     assert "min_fragment_voxels" in run["min_fragment_voxels"] and "-3" in run["min_fragment_voxels"]
-    assert "GB" in run["memory"] and "grain_voxels = 1000" in run["memory"]
+    assert "GB" in run["memory"] and "grain_voxels = 64" in run["memory"] and "a test limit" in run["memory"]
     assert "max_steps" in run["max_steps"]
     assert _snapshot(prev) == before and not (tmp_path / ".run.partial").exists()
     for label in ("wall", "grain"):
@@ -172,12 +173,20 @@ def test_yade_run_failing_midway_leaves_the_previous_run(finished_run, tmp_path)
 # ---------------------------------------------------------------------------------------
 
 
-def test_grain_voxels_beyond_the_machines_memory_is_refused_with_the_estimate_and_the_limit():
+def test_grain_voxels_beyond_the_machines_memory_is_refused_with_the_estimate_and_the_limit(monkeypatch):
     setup = ThreeParticleSetup(grain_voxels=1000)
     have, source = available_memory()
     assert have is not None and have > 0
+
+    def no_raster(*args, **kwargs):  # the check must come first: never rasterise a 1000-voxel grain here
+        raise AssertionError("the grains were built before the memory check")
+
+    monkeypatch.setattr(setups.grains, "angular_grain", no_raster)
+    monkeypatch.setattr(setups.grains, "sphere", no_raster)
     with pytest.raises(ValueError, match=r"grain_voxels = 1000 needs about [0-9.]+ GB .* more than the [0-9.]+ GB"):
         setup.build()  # refused before any grid is allocated (it would need > 100 GB)
+    with pytest.raises(ValueError, match="grain_voxels = 1000"):
+        SingleSphereSetup(grain_voxels=1000).build()
     assert setup.memory_estimate() > 1e11
     # and one that fits passes; under a smaller limit it is refused
     small = ThreeParticleSetup(grain_voxels=48)

@@ -19,6 +19,7 @@ import _common  # noqa: E402
 import numpy as np  # noqa: E402
 from yade import O  # noqa: E402
 
+from idem_yade.experiments import setups  # noqa: E402
 from idem_yade.experiments.setups import SingleSphereSetup, ThreeParticleSetup  # noqa: E402
 from idem_yade.hosts.standalone import StandaloneHost  # noqa: E402
 from idem_yade.hosts.yade_host import YadeSimHost  # noqa: E402
@@ -50,17 +51,21 @@ for label, argv in PARAMS.items():
 RUNS = {
     "dt_above_critical": ["dt=1e-6", "grain_voxels=12"],
     "min_fragment_voxels": ["min_fragment_voxels= -3"],
-    "memory": ["grain_voxels=1000"],
+    "memory": ["grain_voxels=64"],  # under a 1 MB limit (below)
     "max_steps": ["max_steps=-5"],
 }
 run = {}
+real_available = setups.available_memory
 for label, argv in RUNS.items():
+    # the memory check under a test limit: a real 1000-voxel grain would need > 100 GB
+    setups.available_memory = (lambda **kw: (1e6, "a test limit")) if label == "memory" else real_available
     try:
         run_script("single_sphere", [f"out={previous}", "overwrite=1", "shape=none", *argv])
         run[label] = None
     except ValueError as exc:
         run[label] = str(exc)
     O.reset()
+setups.available_memory = real_available
 
 overlap = {}
 wall = SingleSphereSetup(grain_voxels=12).build()
