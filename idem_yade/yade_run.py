@@ -34,7 +34,8 @@ from .hosts.yade_host import O, YadeSimHost
 from .mechanics.contact import ContactParams
 from .particles.frames import quat_to_matrix
 
-__all__ = ["script_params", "run_script", "SCRIPT_OPTIONS"]
+__all__ = ["script_params", "run_script", "open_view", "hide_facing_walls", "save_view", "SCRIPT_OPTIONS",
+           "VIEW_DIRECTIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -55,10 +56,15 @@ SCRIPT_OPTIONS = {
     "progress_seconds": (5.0, "seconds of wall time between progress lines"),
     "summary": ("", "JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
     "summary_every": (100, "steps between summary rows"),
+    "view": ("xz", "YADE's 3D view: 'xz' (side view along +y, Fig. 14), 'yz' (along -x, Fig. 13) or 'free'"),
+    "snapshot": ("", "with the GUI: save the 3D view as this image file at the end of the run"),
 }
 
 #: Types of the options whose default does not say it (None defaults).
 _OPTION_KINDS = {"max_steps": "int", "checkpoint_every": "int", "checkpoint_seconds": "float"}
+
+#: Camera of the 3D view per ``view`` option: (view direction, up vector).
+VIEW_DIRECTIONS = {"xz": ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), "yz": ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))}
 
 
 #: Other names of script options (the ``idem-yade run --engine yade`` command passes ``--steps``).
@@ -158,7 +164,9 @@ def _check_options(o):
     o["progress_seconds"] = float(v)
     if o["shape"] not in ("levelset", "none"):
         raise ValueError(f"shape must be 'levelset' or 'none', got {o['shape']!r}")
-    for name in ("out", "summary"):
+    if o["view"] not in (*VIEW_DIRECTIONS, "free"):
+        raise ValueError(f"view must be one of {[*VIEW_DIRECTIONS, 'free']}, got {o['view']!r}")
+    for name in ("out", "summary", "snapshot"):
         if not isinstance(o[name], str):
             raise ValueError(f"{name} must be a path, got {o[name]!r}")
     if o["resume"] and not o["out"]:
@@ -231,6 +239,82 @@ def _gui():
         return False
 
 
+def _scene_box(scene, setup):
+    """(lo, hi) world box of the experiment, m: the setup's ``box`` if it has one, else the grains' extent."""
+    box = getattr(setup, "box", None)
+    if box is not None:
+        return np.zeros(3), np.asarray(box, dtype=np.float64)
+    lo = np.min([b.pos - b.particle.bounding_radius for b in scene.bodies.values()], axis=0)
+    hi = np.max([b.pos + b.particle.bounding_radius for b in scene.bodies.values()], axis=0)
+    pad = 0.1 * float(np.max(hi - lo))
+    return lo - pad, hi + pad
+
+
+def open_view(which, box, walls=None):
+    """Open YADE's 3D view looking at ``box`` ((lo, hi), m) from a side (``which`` in :data:`VIEW_DIRECTIONS`).
+
+    ``"xz"``: along +y, x to the right, z up (the paper's Fig. 14); ``"yz"``: along
+    -x, y to the right (Fig. 13); ``"free"``: YADE's own default camera. Orthographic,
+    fitted to the box. ``walls`` ({YADE id: unit normal}): the walls that face the
+    camera are hidden (:func:`hide_facing_walls`). Returns the view.
+    """
+    import yade.qt
+
+    view = yade.qt.View()
+    if which != "free":
+        direction, up = VIEW_DIRECTIONS[which]
+        view.viewDir = direction
+        view.upVector = up
+        view.ortho = True
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in box)
+        pad = 0.04 * (hi - lo)
+        view.fitAABB(tuple((lo - pad).tolist()), tuple((hi + pad).tolist()))
+        hide_facing_walls(walls, direction)
+    return view
+
+
+def hide_facing_walls(walls, direction):
+    """Hide, in the 3D view, the walls whose normal is along the view ``direction``.
+
+    YADE draws a wall as a grid of lines across the scene, which would cover the grains;
+    the walls seen edge-on (the plates in a side view) stay, as lines. YADE's renderer
+    forgets hidden bodies when ``O.bodies`` changes (a breakage), so this is called
+    again after each output step.
+    """
+    import yade.qt
+
+    renderer = yade.qt.Renderer()
+    for wid, normal in (walls or {}).items():
+        if abs(float(np.dot(normal, direction))) > 0.9:
+            renderer.hideBody(int(wid))
+
+
+def save_view(view, path, *, timeout=30.0):
+    """Save the 3D view to ``path`` (format from its extension) and return True once written.
+
+    YADE's ``GLViewer.saveSnapshot`` only asks for the next frame to be saved (as JPEG,
+    whatever the name); this waits for it and converts it (Pillow).
+    """
+    from PIL import Image
+
+    path = os.path.abspath(path)
+    raw = path + ".snapshot"
+    if os.path.exists(raw):
+        os.unlink(raw)
+    view.saveSnapshot(raw)
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if os.path.exists(raw) and os.path.getsize(raw) > 0:
+            time.sleep(0.3)  # let the writer finish
+            with Image.open(raw) as im:
+                im.convert("RGB").save(path)
+            os.unlink(raw)
+            return True
+        time.sleep(0.1)
+    log.warning("the 3D view was not saved to %s within %.0f s", path, timeout)
+    return False
+
+
 def _setup_fields(setup):
     import dataclasses
 
@@ -250,8 +334,10 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     last checkpoint instead. Returns the Simulation.
 
     With YADE's GUI (``yade script.py`` on a display) the run goes on in a thread and
-    the 3D view opens; otherwise (``yade -n -x``, ``yade-batch``) this returns when the
-    run is done, or exits with 130 (SIGINT) or 143 (SIGTERM) after writing a checkpoint.
+    the 3D view opens (a side view, :func:`open_view`; grains coloured by their original
+    grain); ``snapshot=FILE`` saves it at the end. Otherwise (``yade -n -x``,
+    ``yade-batch``) this returns when the run is done, or exits with 130 (SIGINT) or 143
+    (SIGTERM) after writing a checkpoint.
     ``on_checkpoint(step, path)`` is called after each checkpoint.
     """
     from .results.checkpoint import Checkpointer
@@ -298,7 +384,7 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
                             keep_partial=opt["keep_partial"], h5_every=setup.output_every, vtk_every=setup.vtk_every)
         sim.recorder = recorder
         ck.path = recorder.out_dir / CHECKPOINT_NAME
-    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps)
+    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, _scene_box(scene, setup))
 
 
 def _resume_script(experiment, setup, opt, on_checkpoint):
@@ -340,7 +426,21 @@ def _resume_script(experiment, setup, opt, on_checkpoint):
     end = sim._start_step + sim.n_steps
     print(f"[idem_yade] {experiment}: resuming {out} at step {sim_host.step:,} of {end:,} "
           f"({len(sim_host.host.ids)} grains, {sim.n_events} breakages so far)", flush=True)
-    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, end)
+    views = sim_host.bodies()
+    box = _scene_box(_Grains({v.id: _Grain(v.pos, v.particle) for v in views}), setup)
+    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, end, box)
+
+
+class _Grain:
+    """What :func:`_scene_box` reads of a body (a resumed run has no scene)."""
+
+    def __init__(self, pos, particle):
+        self.pos, self.particle = pos, particle
+
+
+class _Grains:
+    def __init__(self, bodies):
+        self.bodies = bodies
 
 
 def _progress(sim_host):
@@ -350,8 +450,8 @@ def _progress(sim_host):
     return progress
 
 
-def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps):
-    """Run the simulation (in a thread with the GUI), close the outputs, plot, write the summary."""
+def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box):
+    """Run the simulation (in a thread with the GUI, with the 3D view of ``box``), close the outputs, plot, summarise."""
     from .results.checkpoint import RunInterrupted
 
     def finish():
@@ -379,20 +479,26 @@ def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps):
 
             paths = plot_all(opt["out"])
             print(f"[idem_yade] {len(paths)} figures in {os.path.join(opt['out'], 'plots')}", flush=True)
+        if opt["snapshot"] and view is not None:
+            if save_view(view, opt["snapshot"]):
+                print(f"[idem_yade] 3D view saved to {opt['snapshot']}", flush=True)
         if summary is not None:
             with open(opt["summary"], "w") as fh:
                 json.dump(dict(experiment=experiment, params=setup.to_dict(), n_steps=n_steps, rows=summary.rows,
                                box=list(getattr(setup, "box", ())), events=sim.n_events, seconds=wall),
                           fh, indent=1)
 
+    view = None
     if _gui():
         # with the 3D view: run in a thread, so the view and YADE's prompt stay live
         import threading
 
         try:
-            import yade.qt
-
-            yade.qt.View()
+            view = open_view(opt["view"], box, sim_host.host.walls)
+            if opt["view"] != "free":
+                direction = VIEW_DIRECTIONS[opt["view"]][0]
+                sim_host.host.add_hook(lambda host, result: hide_facing_walls(host.walls, direction),
+                                       every=setup.output_every, details=False)
         except Exception as exc:  # the view is a convenience; the run goes on without it
             log.warning("could not open YADE's 3D view: %s", exc)
         threading.Thread(target=finish, name="idem_yade run", daemon=True).start()
