@@ -590,7 +590,8 @@ def resume(out_dir, *, progress=True, keep_partial=None):
         return resume_standalone(out_dir, progress=progress, keep_partial=keep_partial)
     if engine == "yade":
         yade, script = _yade_script(state["run"]["experiment"])
-        cmd = [yade, "-n", "-x", str(script), f"--out={out_dir}", "--resume=1"]
+        shape = (state["run"].get("engine_options") or {}).get("shape", "levelset")
+        cmd = [yade, "-n", "-x", str(script), f"--out={out_dir}", "--resume=1", f"--shape={shape}"]
         if keep_partial is not None:
             cmd.append(f"--keep_partial={int(bool(keep_partial))}")
         return _call_yade(cmd)

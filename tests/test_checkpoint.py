@@ -292,10 +292,9 @@ def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path):
     proc = _run_and_kill("yade", 9000, out, late=True, **extra)
     assert proc.returncode == -signal.SIGKILL, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert analysis.load_timeseries(out)["step"][-1] >= 9500
-    proc = subprocess.run([YADE, "-n", "-x", str(ROOT / "yade_scripts" / "single_sphere.py"), f"out={out}", "resume=1",
-                           "shape=none"], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
+    proc = _cli("resume", out)  # runs yade_scripts/single_sphere.py out=... resume=1 shape=none
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "resuming" in proc.stdout and "at step 9,000" in proc.stdout
+    assert "resume=1" in proc.stdout and "--shape=none" in proc.stdout and "at step 9,000" in proc.stdout
     diffs, n = compare_runs.compare(whole, out)
     # O.time cannot be set in YADE: the resumed time is the checkpoint's plus O.time, equal to round-off
     assert n > 60 and {name for name, _ in diffs} <= {"series/time", "events/time"}
