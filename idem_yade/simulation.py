@@ -106,6 +106,11 @@ class Simulation:
     progress : callable(dict) or None
         Called about every ``progress_seconds`` with step, time, n_steps, top-wall
         displacement and force, grain count, steps/s.
+    end_time : float or None, keyword-only
+        Also run until the host's time reaches this, s: when the adaptive time step
+        (:mod:`idem_yade.mechanics.timestep`) goes below ``dt``, ``n_steps`` steps cover
+        less time, and the run goes on past them (the experiments pass the top wall's
+        travel time, so that it travels ``target_displacement``).
     checkpointer : idem_yade.results.checkpoint.Checkpointer or None
         Writes :meth:`get_state` every so often and at SIGINT/SIGTERM (then the run stops
         with :class:`~idem_yade.results.checkpoint.RunInterrupted`), and once more when
@@ -130,8 +135,10 @@ class Simulation:
     """
 
     def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
-                 recorder=None, progress=None, progress_seconds=5.0, checkpointer=None, run_info=None):
+                 recorder=None, progress=None, progress_seconds=5.0, end_time=None, checkpointer=None, run_info=None):
         n_steps = check_steps(n_steps, "n_steps")
+        if end_time is not None and not (math.isfinite(float(end_time)) and float(end_time) >= 0.0):
+            raise ValueError(f"end_time must be a finite time >= 0 s, got {end_time!r}")
         for name, v in (("check_every", check_every), ("output_every", output_every)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be a whole number of steps >= 1, got {v!r}")
@@ -140,6 +147,8 @@ class Simulation:
             raise ValueError(f"progress_seconds must be a finite time >= 0 s, got {progress_seconds!r}")
         self.host = host
         self.n_steps = int(n_steps)
+        self.end_time = None if end_time is None else float(end_time)
+        self._end = None  # the step the loop runs to (moved on when the adaptive step falls short of end_time)
         self.config = config
         self.check_every = int(check_every)
         self.output_every = int(output_every)
@@ -152,6 +161,7 @@ class Simulation:
         self.fines = None
         self.parts = {}
         self._resumed = False
+        self._complete = False
         self._n_events_before = 0  # breakages before the resume
         self.events = []
         #: ids of grains that met the criterion but were too small to split
@@ -243,7 +253,9 @@ class Simulation:
 
     def _run(self):
         host = self.host
-        end = self._start_step + self.n_steps
+        if self._end is None:
+            self._end = self._start_step + self.n_steps
+        end = self._end
         ck = self.checkpointer
         t_start = _time.perf_counter()
         t_last = t_start
@@ -252,7 +264,13 @@ class Simulation:
             ck.start(host.step)
         if not self._resumed:
             self._record(force=True)
-        while host.step < end:
+        while True:
+            end = self._end
+            if host.step >= end:
+                # adaptive time step: the steps so far may fall short of the time asked for
+                if self.end_time is None or host.time >= self.end_time * (1.0 - 1e-9):
+                    break
+                end = self._end = host.step + max(1, int(math.ceil((self.end_time - host.time) / float(host.dt))))
             s = host.step
             nxt = min(end, (s // self.check_every + 1) * self.check_every, (s // self.output_every + 1) * self.output_every)
             at_check = self.config is not None and nxt % self.check_every == 0
@@ -277,6 +295,7 @@ class Simulation:
                     from .results.checkpoint import RunInterrupted
 
                     raise RunInterrupted(ck.requested, host.step, ck.path)
+        self._complete = True
         if ck is not None:
             self.write_checkpoint()  # the finished state: resume says there is nothing left to do
         return self.events
@@ -294,6 +313,8 @@ class Simulation:
             "run": dict(self.run_info),
             "simulation": {
                 "start_step": int(self._start_step), "end_step": int(self._start_step + self.n_steps),
+                "end": int(self._start_step + self.n_steps if self._end is None else self._end),
+                "end_time": self.end_time, "complete": bool(self._complete),
                 "check_every": self.check_every, "output_every": self.output_every,
                 "n_events": self._n_events_before + len(self.events), "unresolved": set(self.unresolved),
                 "top_start": self._top_start, "config": self.config,
@@ -326,8 +347,10 @@ class Simulation:
         s = state["simulation"]
         self = cls(host, s["end_step"] - s["start_step"], config=s["config"], check_every=s["check_every"],
                    output_every=s["output_every"], recorder=recorder, progress=progress,
-                   progress_seconds=progress_seconds, checkpointer=checkpointer, run_info=state.get("run"))
+                   progress_seconds=progress_seconds, end_time=s["end_time"], checkpointer=checkpointer,
+                   run_info=state.get("run"))
         self._start_step = int(s["start_step"])
+        self._end = int(s["end"])
         self._top_start = None if s["top_start"] is None else np.array(s["top_start"], dtype=np.float64)
         self.unresolved = set(s["unresolved"])
         self._n_events_before = int(s["n_events"])
@@ -465,8 +488,11 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
                     n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
                     checkpoint_seconds=checkpoint_seconds, keep_partial=bool(keep_partial),
                     engine_options=dict(engine_kwargs))
+    # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
+    end_time = setup.target_displacement / setup.top_velocity if n_steps is None else None
     sim = Simulation(host, n, config=config, check_every=setup.check_every, output_every=setup.output_every,
-                     progress=progress_fn, progress_seconds=progress_seconds, checkpointer=ck, run_info=run_info)
+                     progress=progress_fn, progress_seconds=progress_seconds, end_time=end_time, checkpointer=ck,
+                     run_info=run_info)
     # 3. only now the output folder
     rec = Recorder(out_dir, params=run_params(setup, "standalone"), overwrite=overwrite, keep_partial=keep_partial,
                    h5_every=setup.output_every, vtk_every=setup.vtk_every if vtk else None)
@@ -488,9 +514,8 @@ def read_resume_state(out_dir):
     path, folder = find_checkpoint(out_dir)
     state = read_checkpoint(path)
     sim, host = state["simulation"], state["host"]
-    if host["step"] >= sim["end_step"]:
-        raise ValueError(f"the run in {out_dir} is complete (step {host['step']:,} of {sim['end_step']:,}): "
-                         "nothing to resume")
+    if sim.get("complete"):
+        raise ValueError(f"the run in {out_dir} is complete (step {host['step']:,}): nothing to resume")
     return state, folder
 
 
@@ -517,7 +542,7 @@ def resume_standalone(out_dir, *, progress=True, progress_seconds=5.0, keep_part
     rec = Recorder.resume(folder, state["recorder"], target=out_dir, keep_partial=keep)
     sim = Simulation.from_state(host, state, recorder=rec, progress=progress_fn, progress_seconds=progress_seconds,
                                 checkpointer=ck)
-    log.info("resuming %s at step %d of %d", out_dir, host.step, sim._start_step + sim.n_steps)
+    log.info("resuming %s at step %d of %d", out_dir, host.step, sim._end)
     with rec:
         sim.run()
     return sim

@@ -372,9 +372,12 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     run_info = dict(experiment=experiment, setup=_setup_fields(setup), engine="yade", out_dir=out, n_steps=n_steps,
                     vtk=True, checkpoint_every=opt["checkpoint_every"], checkpoint_seconds=opt["checkpoint_seconds"],
                     keep_partial=opt["keep_partial"], engine_options=dict(shape=opt["shape"]))
+    # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
+    end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] is None else None
     sim = _sim.Simulation(sim_host, n_steps, config=config, check_every=setup.check_every,
                           output_every=setup.output_every, progress=_progress(sim_host),
-                          progress_seconds=opt["progress_seconds"], checkpointer=ck, run_info=run_info)
+                          progress_seconds=opt["progress_seconds"], checkpointer=ck, run_info=run_info,
+                          end_time=end_time)
     if summary is not None:
         sim.parts["summary"] = summary
     # 3. only now the outputs
@@ -423,7 +426,7 @@ def _resume_script(experiment, setup, opt, on_checkpoint):
                                      progress_seconds=opt["progress_seconds"], checkpointer=ck)
     if summary is not None:
         sim.parts["summary"] = summary
-    end = sim._start_step + sim.n_steps
+    end = sim._end
     print(f"[idem_yade] {experiment}: resuming {out} at step {sim_host.step:,} of {end:,} "
           f"({len(sim_host.host.ids)} grains, {sim.n_events} breakages so far)", flush=True)
     views = sim_host.bodies()

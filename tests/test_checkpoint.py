@@ -34,7 +34,7 @@ import compare_runs  # noqa: E402
 
 YADE = shutil.which("yade")
 
-#: A single sphere that splits at step 10,600 (checked below), with outputs every 500 steps.
+#: A single sphere that splits at step 10,000 (checked below), with outputs every 500 steps.
 RUN = dict(experiment="single_sphere", grain_voxels="20", strength="10e6", min_fragment_voxels="16",
            output_every="500", vtk_every="2000")
 N_STEPS = 16000
@@ -211,7 +211,7 @@ def uninterrupted(tmp_path_factory):
     proc = _run_and_kill("standalone", -1, out)
     assert proc.returncode == 0, proc.stderr[-3000:]
     events = analysis.load_events(out)
-    assert events["step"].tolist() == [10600]  # the breakage the kills below straddle
+    assert events["step"].tolist() == [10000]  # the breakage the kills below straddle
     return out
 
 
@@ -287,7 +287,7 @@ def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path):
     whole = tmp_path / "whole"
     proc = _run_and_kill("yade", -1, whole, **extra)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert analysis.load_events(whole)["step"].tolist() == [10600]
+    assert analysis.load_events(whole)["step"].tolist() == [10000]
     out = tmp_path / "killed"
     proc = _run_and_kill("yade", 9000, out, late=True, **extra)
     assert proc.returncode == -signal.SIGKILL, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -299,4 +299,4 @@ def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path):
     # O.time cannot be set in YADE: the resumed time is the checkpoint's plus O.time, equal to round-off
     assert n > 60 and {name for name, _ in diffs} <= {"series/time", "events/time"}
     assert compare_runs.compare(whole, out, rtol=1e-12)[0] == []
-    assert analysis.load_events(out)["step"].tolist() == [10600]
+    assert analysis.load_events(out)["step"].tolist() == [10000]

@@ -72,7 +72,7 @@ def finished_run(tmp_path_factory):
 @pytest.mark.parametrize("args, code", [
     (["--param", "min_fragment_voxels", " -3"], 1),
     (["--steps", "-5"], 2),
-    (["--param", "dt", "1e-6"], 1),  # above the critical time step: refused after the build, before the folder
+    (["--param", "dt", "1e-6", "--param", "dt_mode", "fixed"], 1),  # a fixed dt above the stable one
     (["--param", "grain_voxels", "64"], 1),  # the memory estimate, under a 1 MB limit (below)
 ])
 def test_a_refused_overwrite_leaves_the_previous_run(finished_run, tmp_path, args, code, capsys, monkeypatch):
@@ -143,7 +143,7 @@ def test_yade_refuses_before_touching_the_previous_run_and_names_everything(fini
     assert "progress_seconds" in p["progress_seconds_nan"] and "checkpoint_every" in p["checkpoint_every_zero"]
     assert "resume" in p["resume_without_out"] and p["fine"] is None
     run = r["run"]
-    assert "critical time step" in run["dt_above_critical"] and "allow_large_dt" in run["dt_above_critical"]
+    assert "above the stable time step" in run["dt_above_critical"] and "allow_large_dt" in run["dt_above_critical"]
     assert "min_fragment_voxels" in run["min_fragment_voxels"] and "-3" in run["min_fragment_voxels"]
     assert "GB" in run["memory"] and "grain_voxels = 64" in run["memory"] and "a test limit" in run["memory"]
     assert "max_steps" in run["max_steps"]
@@ -372,7 +372,8 @@ def test_a_corrupt_timeseries_is_refused_naming_the_path(tmp_path, capsys):
 
 def test_advice_has_its_command_line_form_and_the_flag_works(tmp_path, capsys):
     out = tmp_path / "x"
-    argv = ["run", "single-sphere", "--out", str(out), "--steps", "20", *SMALL, "--param", "dt", "3e-8"]
+    argv = ["run", "single-sphere", "--out", str(out), "--steps", "20", *SMALL, "--param", "dt", "3e-8",
+            "--param", "dt_mode", "fixed"]
     assert cli.main(argv) == 1
     err = capsys.readouterr().err
     assert "allow_large_dt=True (on the command line: --allow-large-dt)" in err and not out.exists()

@@ -22,6 +22,7 @@ grids would not fit in the machine's memory (:func:`available_memory`).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import resource
@@ -45,6 +46,8 @@ def _number(name, value):
         return float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a number, got {value!r}") from None
+
+log = logging.getLogger(__name__)
 
 
 def _check_positive(name, value):
@@ -146,16 +149,21 @@ class _Common:
 
     strength: float = 100.0e6  # σ_B, Pa (45 MPa for the validation against Cil & Alshibli)
     density: float = 2650.0  # kg/m³
-    kn: float = 7.0e6  # N/m per penetrating node
-    ks: float = 7.0e6  # N/m per penetrating node
+    kn: float = 7.0e6  # N/m: K of a node of the reference area (stiffness="per_area") or of every node ("per_node")
+    ks: float = 7.0e6  # N/m, the same way
     mu: float = 0.4
+    walls_mu: float | None = None  # friction on walls (None: same as grains), both engines
+    stiffness: str = "per_area"  # "per_area": the law does not depend on the node spacing; "per_node": the paper's
     weibull_modulus: float = 3.0
-    dt: float = 1.0e-9  # s
+    dt: float = 1.0e-9  # s: the upper bound of the step (dt_mode="adaptive") or the step ("fixed")
+    dt_mode: str = "adaptive"  # "adaptive": lowered when the contacts need it; "fixed": refused if above stable
+    dt_safety: float = 0.7  # the fraction of the critical step of the bodies in contact never exceeded
     damping: float = 0.5  # local damping (YADE formula); 0.5: quasi-static practice, see README
     gravity: float = 9.81  # m/s², acting along -z
     top_velocity: float = 2.0  # m/s, top wall moving down
     target_displacement: float = 0.4e-3  # m
     grain_voxels: int = 48  # voxels across a grain's volume-equivalent diameter
+    node_spacing: float = 31.25e-6  # m, surface-node spacing (the reference sampling); at least one voxel
     breakage: bool = True
     min_fragment_voxels: int = 64  # smaller pieces join a neighbour; grains below twice this never break
     random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength, m)
@@ -168,7 +176,8 @@ class _Common:
         object.__setattr__(self, name, value)
 
     def __post_init__(self):
-        for name in ("strength", "density", "kn", "ks", "weibull_modulus", "dt", "top_velocity", "target_displacement"):
+        for name in ("strength", "density", "kn", "ks", "weibull_modulus", "dt", "top_velocity", "target_displacement",
+                     "node_spacing"):
             self._set(name, _check_positive(name, getattr(self, name)))
         for name in ("mu", "damping", "gravity"):
             v = _number(name, getattr(self, name))
@@ -177,6 +186,19 @@ class _Common:
             self._set(name, v)
         if not 0.0 <= self.damping < 1.0:
             raise ValueError(f"damping must be in [0, 1), got {self.damping!r}")
+        if self.walls_mu is not None:
+            v = _number("walls_mu", self.walls_mu)
+            if not math.isfinite(v) or v < 0.0:
+                raise ValueError(f"walls_mu must be finite and >= 0 (or None: the grains' mu), got {self.walls_mu!r}")
+            self._set("walls_mu", v)
+        if self.stiffness not in ("per_area", "per_node"):
+            raise ValueError(f"stiffness must be 'per_area' or 'per_node', got {self.stiffness!r}")
+        if self.dt_mode not in ("adaptive", "fixed"):
+            raise ValueError(f"dt_mode must be 'adaptive' or 'fixed', got {self.dt_mode!r}")
+        v = _number("dt_safety", self.dt_safety)
+        if not (math.isfinite(v) and 0.0 < v <= 1.0):
+            raise ValueError(f"dt_safety must be in (0, 1], got {self.dt_safety!r}")
+        self._set("dt_safety", v)
         self._set("grain_voxels", _check_int("grain_voxels", self.grain_voxels, 8))
         self._set("min_fragment_voxels", _check_int("min_fragment_voxels", self.min_fragment_voxels, 1))
         self._set("strength_seed", _check_int("strength_seed", self.strength_seed, 0))
@@ -229,7 +251,7 @@ class _Common:
 
     @property
     def n_steps(self):
-        """Steps for the top wall to travel ``target_displacement``."""
+        """Steps for the top wall to travel ``target_displacement`` at the step ``dt``."""
         return int(math.ceil(self.target_displacement / (self.top_velocity * self.dt)))
 
     def initial_strengths(self, n):
@@ -241,6 +263,19 @@ class _Common:
             return sample_weibull_strength(self.strength, self.weibull_modulus, int(n), seed=self.strength_seed)
         return np.full(int(n), float(self.strength))
 
+    def particle(self, mask, voxel_size):
+        """An :class:`ImageParticle` of ``mask`` at ``voxel_size`` (m) with this set-up's density and node spacing.
+
+        The node spacing is a length (``node_spacing``, m), so that refining the image does
+        not change how finely the nodes sample a contact (DESIGN.md §2); it is never finer
+        than one voxel (the marching-cubes vertices are about a voxel apart), and that floor
+        is logged when it binds.
+        """
+        spacing = max(float(self.node_spacing), float(voxel_size))
+        if spacing > self.node_spacing:
+            log.info("node spacing %.3g m is below one voxel (%.3g m): using one voxel", self.node_spacing, voxel_size)
+        return ImageParticle.from_mask(mask, voxel_size, density=self.density, node_spacing=spacing)
+
     def material(self, reference_diameter):
         return Material(
             density=self.density,
@@ -250,6 +285,19 @@ class _Common:
             strength=self.strength,
             weibull_modulus=self.weibull_modulus,
             reference_diameter=reference_diameter,
+            mu_wall=None if self.walls_mu is None else float(self.walls_mu),
+            stiffness=self.stiffness,
+        )
+
+    def scene(self, reference_diameter):
+        """An empty :class:`~idem_yade.mechanics.scene.Scene` with this set-up's material, gravity, time step and damping."""
+        return Scene(
+            material=self.material(reference_diameter),
+            gravity=(0.0, 0.0, -self.gravity),
+            dt=self.dt,
+            damping=self.damping,
+            dt_mode=self.dt_mode,
+            dt_safety=self.dt_safety,
         )
 
     def to_dict(self):
@@ -313,7 +361,6 @@ class ThreeParticleSetup(_Common):
     grain_seed: int = 1  # shapes
     orientation: str = "resting"  # "resting", "random" or "aligned" (see orientations())
     orientation_seed: int = 0
-    walls_mu: float | None = None  # friction on walls (None: same as grains)
 
     def __post_init__(self):
         super().__post_init__()
@@ -343,11 +390,6 @@ class ThreeParticleSetup(_Common):
             self._set(name, _check_int(name, getattr(self, name), 0))
         if self.orientation not in ("resting", "random", "aligned"):
             raise ValueError(f"orientation must be 'resting', 'random' or 'aligned', got {self.orientation!r}")
-        if self.walls_mu is not None:
-            v = _number("walls_mu", self.walls_mu)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"walls_mu must be finite and >= 0 (or None: as mu), got {self.walls_mu!r}")
-            self._set("walls_mu", v)
 
     def _grid_voxels(self):
         d = self.grain_voxels * (1.0 + self.diameter_spread)
@@ -409,12 +451,7 @@ class ThreeParticleSetup(_Common):
             masks, h = self.grain_masks()
             particles = [_particle(m, h, self) for m in masks]
         h = particles[0].voxel_size
-        scene = Scene(
-            material=self.material(self.diameter),
-            gravity=(0.0, 0.0, -self.gravity),
-            dt=self.dt,
-            damping=self.damping,
-        )
+        scene = self.scene(self.diameter)
         lx, ly, lz = self.box
         centre = np.array([0.5 * lx, 0.5 * ly])
         gap = 0.25 * h
@@ -481,12 +518,7 @@ class SingleSphereSetup(_Common):
         (p,) = particles
         h = p.voxel_size
         gap = 0.25 * h
-        scene = Scene(
-            material=self.material(self.diameter),
-            gravity=(0.0, 0.0, -self.gravity),
-            dt=self.dt,
-            damping=self.damping,
-        )
+        scene = self.scene(self.diameter)
         lo, hi = p.nodes.min(axis=0), p.nodes.max(axis=0)
         pos = np.array([0.0, 0.0, gap - lo[2]])
         scene.add_body(p, pos, meta={"parent": -1, "generation": 0, "original": 0,
@@ -497,8 +529,9 @@ class SingleSphereSetup(_Common):
 
 
 def _particle(mask, h, setup):
+    """``setup.particle(mask, h)``; running out of memory says which parameter to lower."""
     try:
-        return ImageParticle.from_mask(mask, h, density=setup.density)
+        return setup.particle(mask, h)
     except MemoryError as exc:
         raise MemoryError(f"out of memory building a grain of grain_voxels = {setup.grain_voxels} (estimated "
                           f"{setup.memory_estimate() / 1e9:.3g} GB in all); lower grain_voxels") from exc

@@ -35,9 +35,10 @@ class StandaloneHost(HostBase):
         """The host's whole state for a checkpoint (:mod:`idem_yade.results.checkpoint`): scene, engine, model.
 
         Bodies (particle, pose, velocities, angular momentum, meta) and walls in the
-        scene's order, the scene's time, step, time step, damping, gravity, material
-        and id counter, the engine's live arrays and the contact model's state
-        (:meth:`~idem_yade.mechanics.integrator.Engine.get_state`).
+        scene's order, the scene's time, step, time step (``dt``, the upper bound or fixed
+        step, with its mode and safety fraction), damping, gravity, material and id
+        counter, the engine's live arrays, its time-step rule (the step in force) and the
+        contact model's state (:meth:`~idem_yade.mechanics.integrator.Engine.get_state`).
         """
         eng = self.engine
         engine_state = eng.get_state()  # packs bodies added since the last step first
@@ -52,8 +53,9 @@ class StandaloneHost(HostBase):
         return {
             "kind": "standalone", "step": int(sc.step), "time": float(sc.time), "dt": float(sc.dt),
             "bodies": bodies, "walls": walls, "top_wall": self.top_wall, "bottom_wall": self.bottom_wall,
-            "initial": dict(self._initial), "params": eng.params, "contact_nodes": eng.contact_nodes,
+            "initial": dict(self._initial), "params": eng.params,
             "scene": {"gravity": sc.gravity.copy(), "damping": float(sc.damping), "material": sc.material,
+                      "dt_mode": sc.dt_mode, "dt_safety": float(sc.dt_safety),
                       "next_id": int(sc._next_id), "retired": set(sc._retired)},
             "engine": engine_state,
         }
@@ -64,7 +66,8 @@ class StandaloneHost(HostBase):
         if state.get("kind") != "standalone":
             raise ValueError(f"this checkpoint's host is {state.get('kind')!r}, not the standalone engine")
         sc = state["scene"]
-        scene = Scene(material=sc["material"], gravity=sc["gravity"], dt=state["dt"], damping=sc["damping"])
+        scene = Scene(material=sc["material"], gravity=sc["gravity"], dt=state["dt"], damping=sc["damping"],
+                      dt_mode=sc["dt_mode"], dt_safety=sc["dt_safety"])
         for w in state["walls"]:
             wall = scene.add_wall(w["point"], w["normal"], w["velocity"], id=w["id"])
             wall.normal = np.array(w["normal"], dtype=np.float64)
@@ -83,8 +86,7 @@ class StandaloneHost(HostBase):
         scene._retired = set(sc["retired"])
         # the run's start-up checks (overlaps, dt) are not repeated mid-run; the state sets allow_large_dt back
         host = cls(scene, top_wall=state["top_wall"], bottom_wall=state["bottom_wall"], params=state["params"],
-                   contact_nodes=state["contact_nodes"], allow_large_dt=True, allow_overlap=True,
-                   overlap_tolerance=math.inf)
+                   allow_large_dt=True, allow_overlap=True, overlap_tolerance=math.inf)
         host.engine.set_state(state["engine"])
         host._initial = dict(state["initial"])
         return host
@@ -96,6 +98,15 @@ class StandaloneHost(HostBase):
     @property
     def time(self):
         return self.scene.time
+
+    @property
+    def dt(self):
+        """The step in force, s."""
+        return self.engine.dt
+
+    def dt_range(self):
+        """``(smallest, largest)`` step since the last call, s."""
+        return self.engine.dt_range()
 
     def advance(self, n, *, want_details):
         self.engine.step(int(n), want_details=want_details)

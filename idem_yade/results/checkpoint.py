@@ -75,8 +75,10 @@ Generic values: ``kind`` is ``int``, ``float``, ``bool``, ``str``, ``bigint`` (a
 integer beyond 64 bits, as text), ``none``, ``ndarray`` (a dataset), ``dict`` (members
 by key), ``map`` (``keys`` and ``values`` lists, for non-text keys), ``list``/``tuple``/
 ``set`` (members ``0``, ``1``, …, or one dataset with ``packed`` = ``scalars``,
-``tuples`` (rows of an int array) or ``arrays`` (stacked along axis 0)) and
-``dataclass`` (a frozen dataclass of the package, by ``class`` name).
+``tuples`` (rows of an int array) or ``arrays`` (stacked along axis 0)),
+``dataclass`` (a frozen dataclass of the package, by ``class`` name) and ``object``
+(a small object of the package, such as the time-step rule, by ``class`` name with its
+attributes).
 """
 
 from __future__ import annotations
@@ -218,9 +220,40 @@ def _put(parent, name, value, *, fields=False):
         g.attrs["class"] = f"{cls.__module__}:{cls.__qualname__}"
         for f in dataclasses.fields(value):
             _put(g, f.name, getattr(value, f.name), fields=fields)
+    elif type(value).__module__.startswith("idem_yade.") and _attributes(value) is not None:
+        # a small object of the package's (e.g. mechanics.timestep.TimeStep): its attributes by name
+        cls = type(value)
+        g = parent.create_group(name)
+        g.attrs["kind"] = "object"
+        g.attrs["class"] = f"{cls.__module__}:{cls.__qualname__}"
+        for k, v in _attributes(value).items():
+            _put(g, k, v, fields=fields)
     else:
         raise TypeError(f"cannot store a {type(value).__name__} in a checkpoint (at {parent.name}/{name}): "
                         "give the object get_state()/set_state() over plain values and arrays")
+
+
+def _attributes(obj):
+    """``{name: value}`` of an object's ``__slots__`` (every class in its MRO) and ``__dict__``, or None."""
+    out = {}
+    for cls in type(obj).__mro__:
+        for slot in getattr(cls, "__slots__", ()):
+            if slot not in ("__dict__", "__weakref__") and hasattr(obj, slot):
+                out[slot] = getattr(obj, slot)
+    out.update(getattr(obj, "__dict__", {}))
+    return out if out or hasattr(type(obj), "__slots__") else None
+
+
+def _class(node):
+    path = node.attrs["class"]
+    path = path.decode() if isinstance(path, bytes) else path
+    module, _, qual = path.partition(":")
+    if not module.startswith("idem_yade."):
+        raise ValueError(f"checkpoint names a class outside idem_yade ({path!r}) at {node.name}")
+    cls = importlib.import_module(module)
+    for part in qual.split("."):
+        cls = getattr(cls, part)
+    return cls
 
 
 def _get(node):
@@ -262,15 +295,12 @@ def _get(node):
             items = [_get(node[str(k)]) for k in range(int(node.attrs["n"]))]
         return {"list": list, "tuple": tuple, "set": set}[kind](items)
     if kind == "dataclass":
-        path = node.attrs["class"]
-        path = path.decode() if isinstance(path, bytes) else path
-        module, _, qual = path.partition(":")
-        if not module.startswith("idem_yade."):
-            raise ValueError(f"checkpoint names a class outside idem_yade ({path!r}) at {node.name}")
-        cls = importlib.import_module(module)
-        for part in qual.split("."):
-            cls = getattr(cls, part)
-        return cls(**{k: _get(v) for k, v in node.items()})
+        return _class(node)(**{k: _get(v) for k, v in node.items()})
+    if kind == "object":
+        obj = object.__new__(_class(node))
+        for k, v in node.items():
+            object.__setattr__(obj, k, _get(v))
+        return obj
     raise ValueError(f"unknown kind {kind!r} at {node.name}")
 
 

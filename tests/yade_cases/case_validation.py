@@ -49,7 +49,7 @@ for label, argv in PARAMS.items():
         params[label] = str(exc)
 
 RUNS = {
-    "dt_above_critical": ["dt=1e-6", "grain_voxels=12"],
+    "dt_above_critical": ["dt=1e-6", "dt_mode=fixed", "grain_voxels=12"],
     "min_fragment_voxels": ["min_fragment_voxels= -3"],
     "memory": ["grain_voxels=64"],  # under a 1 MB limit (below)
     "max_steps": ["max_steps=-5"],
