@@ -104,12 +104,15 @@ def test_three_particle_short_run_breaks_and_conserves(tmp_path):
     grains = analysis.load_grains(tmp_path / "run")
     generation = dict(zip(grains["id"].tolist(), grains["generation"].tolist()))
     parent_of = dict(zip(grains["id"].tolist(), grains["parent_id"].tolist()))
+    known = dict(generation)  # the recorded grains, and (below) the fragments of earlier events
     for ev in sim.events:
-        assert ev.parent not in ev.fragments and ev.parent in generation  # recorded before it broke
+        # the parent existed: recorded, or made by an earlier breakage (and broken before the next row)
+        assert ev.parent not in ev.fragments and ev.parent in known
         for frag in ev.fragments:
-            if frag in generation:  # recorded in a later row (a fragment may break before the next row)
+            if frag in generation:  # its own rows name this parent, one generation deeper
                 assert parent_of[frag] == ev.parent
-                assert generation[frag] == generation[ev.parent] + 1
+                assert generation[frag] == known[ev.parent] + 1
+            known[frag] = known[ev.parent] + 1
     assert any(f in generation for ev in sim.events for f in ev.fragments)
     summary = analysis.breakage_summary(tmp_path / "run")
     assert summary.originals == (0, 1, 2)
