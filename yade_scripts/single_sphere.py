@@ -15,7 +15,8 @@ Parameters (``name=value`` arguments, or columns of a yade-batch table; see
 strength (45 MPa), density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt,
 dt_mode, dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
 node_spacing, breakage, check_every, output_every, vtk_every, diameter; out, overwrite,
-max_steps, shape, progress_seconds, summary, summary_every.
+keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, allow_large_dt,
+allow_overlap, shape, progress_seconds, summary, summary_every.
 """
 
 import os
