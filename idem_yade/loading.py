@@ -82,6 +82,9 @@ class _Recorder:
     def record_event(self, *a, **kw):
         return self.recorder.record_event(*a, **kw)
 
+    def __getattr__(self, name):  # everything else is the Recorder's
+        return getattr(self.recorder, name)
+
 
 class OedometerRun:
     """An oedometer's loading programme over a host (see the module docstring).
@@ -147,14 +150,20 @@ class OedometerRun:
         self.stage = 0
         self.sim = sim
         self._start = host.step
-        recorder = sim.recorder
+        self.recorder = None
+        if sim.recorder is not None:
+            self.attach(sim.recorder)
+
+    def attach(self, recorder):
+        """Write the run's outputs with ``recorder`` (a :class:`~idem_yade.results.output.Recorder`):
+        the Simulation records through it, with the ``oedometer`` row after each series row."""
         self.recorder = recorder
-        if recorder is not None:
-            sim.recorder = _Recorder(recorder, self)
-            recorder._file.attrs["oedometer_grading_sizes"] = self.sizes
-            recorder._file.attrs["oedometer_area"] = self.area
-            recorder._file.attrs["oedometer_initial_height"] = self.height0
-            recorder._file.attrs["oedometer_solid_volume"] = self.solid_volume
+        self.sim.recorder = _Recorder(recorder, self)
+        attrs = recorder._file.attrs
+        attrs["oedometer_grading_sizes"] = self.sizes
+        attrs["oedometer_area"] = self.area
+        attrs["oedometer_initial_height"] = self.height0
+        attrs["oedometer_solid_volume"] = self.solid_volume
 
     # ------------------------------------------------------------------ geometry
     def _height(self, pos, normal):
@@ -281,9 +290,8 @@ class OedometerRun:
                 if n <= 0:
                     break
                 # Strategy: one Simulation over the whole programme, run one interval at a
-                # time (its n_steps counts from its start), so every stage shares Algorithm 1
-                sim.n_steps = self.host.step - self._start + n
-                sim.run()
+                # time, so every stage shares Algorithm 1 (checks, replacement, records)
+                sim.run_for(n)
                 done += n
                 if stage.kind == "stress":
                     ok = abs(self.vertical_stress() - stage.stress) <= stage.tolerance * stage.stress

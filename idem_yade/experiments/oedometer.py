@@ -325,6 +325,18 @@ class OedometerSetup(_Common):
         steps = self.target_strain * h / (self.top_velocity * self.dt)
         return int(math.ceil(steps * (2.0 if self.unload else 1.0)))
 
+    def _grid_voxels(self):
+        """Estimated voxels of each grain's padded grid (for :meth:`check_memory`)."""
+        if self.source == "grading":
+            d = self.grain_sizes() / self.voxel_size
+            return [1.2 * (v * (self.elongation / 1.25) ** (1.0 / 3.0) + 11.0) ** 3 for v in d]
+        if self.source == "copies":
+            shape = np.array(grains.load_mask(self.grain_image).shape, dtype=float)
+            return [float(np.prod(shape + 11.0))] * int(self.n_grains)
+        lab = _read_labels(self)
+        counts = np.bincount(lab.ravel())[1:]
+        return [1.2 * (np.cbrt(c) * 1.3 + 11.0) ** 3 for c in counts[counts > 0]]
+
     # ------------------------------------------------------------------ stages
     def stages(self):
         """The loading as a tuple of :class:`Stage`.
