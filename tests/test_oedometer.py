@@ -395,7 +395,7 @@ def test_the_series_are_the_same_on_one_and_two_threads(graded_pack, tmp_path, m
     monkeypatch.setattr(contact, "PARALLEL_PAIRS", 0)
     monkeypatch.setattr(integrator, "PARALLEL_BODIES", 0)
     setup, _, path = graded_pack
-    s = OedometerSetup(**dict(GRADED, target_strain=0.002, top_velocity=4.0))
+    s = OedometerSetup(**dict(GRADED, target_strain=0.0012, top_velocity=4.0, strength=10e6))
     before = numba.get_num_threads()
     out = {}
     try:

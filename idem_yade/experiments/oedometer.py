@@ -472,7 +472,7 @@ class OedometerSetup(_Common):
 def _read_labels(setup):
     from ..particles.labels import load_labels
 
-    return load_labels(setup.labels, dataset=setup.label_dataset)
+    return load_labels(setup.labels, dataset=setup.label_dataset or None)
 
 
 # ---------------------------------------------------------------------------------------
