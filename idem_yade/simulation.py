@@ -175,13 +175,49 @@ class Simulation:
             self._top_start = pos[list(ids).index(host.top_wall)].copy()
 
     # ------------------------------------------------------------------ breakage
+    def _may_fail(self, contacts, views):
+        """Ids of the grains whose stress may meet the criterion: a superset of those that do.
+
+        Strategy: every grain's stress (Eq. 10) at once from the contact records
+        (:meth:`~idem_yade.mechanics.contact.ContactResult.stress_tensors`), and its von
+        Mises and Tresca stresses; a grain with both below 0.99 of its strength cannot fail
+        (whatever the criterion), and only the others get the exact check. This keeps a
+        check where nothing breaks cheaper than a step.
+        """
+        if not views:
+            return set()
+        rows = {int(i): k for k, i in enumerate(contacts.ids)}
+        order = [rows.get(int(v.id)) for v in views]
+        if any(k is None for k in order):  # a body the contacts do not know: check them all
+            return {v.id for v in views}
+        n = len(contacts.ids)
+        centroids = np.zeros((n, 3))
+        volumes = np.ones(n)
+        for k, v in zip(order, views):
+            centroids[k] = v.pos
+            volumes[k] = v.particle.volume
+        sig = contacts.stress_tensors(centroids, volumes)
+        p = np.linalg.eigvalsh(sig)  # ascending
+        tresca = 0.5 * (p[:, 2] - p[:, 0])
+        mises = np.sqrt(0.5 * ((p[:, 0] - p[:, 1]) ** 2 + (p[:, 1] - p[:, 2]) ** 2 + (p[:, 2] - p[:, 0]) ** 2))
+        out = set()
+        for k, v in zip(order, views):
+            strength = float(v.meta.get("strength", self.config.strength))
+            if max(tresca[k], mises[k]) >= 0.99 * strength:
+                out.add(v.id)
+        return out
+
     def check_breakage(self):
         """Check every grain in contact; replace the broken ones. Returns the new events."""
         contacts = self.host.contacts()
         if contacts is None or not contacts.has_details:
             raise RuntimeError("breakage check needs the contact details of the last step")
         new_events = []
-        for view in self.host.bodies():
+        views = self.host.bodies()
+        candidates = self._may_fail(contacts, views)
+        for view in views:
+            if view.id not in candidates:
+                continue
             try:
                 nodes = contacts.node_forces(view.id)
             except KeyError:

@@ -411,3 +411,29 @@ def test_the_series_are_the_same_on_one_and_two_threads(graded_pack, tmp_path, m
     assert out[1].keys() == out[2].keys()
     for key in out[1]:
         assert np.array_equal(out[1][key], out[2][key], equal_nan=True), key
+
+
+def test_all_grains_stresses_at_once_match_each_grains_own(graded_pack):
+    # the breakage check's screen: every grain's stress (Eq. 10) from the contact records in
+    # one pass equals the stress of its node forces, grain by grain (to round-off)
+    from idem_yade.breakage.stress import stress_tensor
+
+    setup, _, path = graded_pack
+    scene = load_pack(path, setup)
+    engine = Engine(scene)
+    engine.set_wall_velocity(scene.top_wall, (0.0, 0.0, -2.0))
+    engine.step(400)
+    engine.step(1, want_details=True)
+    res = engine.last_contacts
+    ids = [int(i) for i in res.ids]
+    pos = np.array([engine.pos[list(engine.ids).index(i)] for i in ids])
+    vol = np.array([scene.bodies[i].particle.volume for i in ids])
+    sig = res.stress_tensors(pos, vol)
+    loaded = 0
+    for k, i in enumerate(ids):
+        nf = res.node_forces(i)
+        ref = stress_tensor(nf.point, nf.force, pos[k], vol[k]) if nf.n else np.zeros((3, 3))
+        scale = max(np.abs(ref).max(), 1.0)
+        assert np.abs(sig[k] - ref).max() <= 1e-10 * scale
+        loaded += nf.n > 0
+    assert loaded >= 5  # enough grains carry load for the comparison to mean something

@@ -427,6 +427,46 @@ class ContactResult:
         hi = np.where(body, np.maximum(a, b), b)
         return np.unique(np.stack([lo, hi], axis=1).astype(np.int64), axis=0)
 
+    def stress_tensors(self, centroids, volumes):
+        """Average stress (Eq. 10) of every body at once, from the node forces on it.
+
+        ``σ_b = (1/V_b) Σ_n sym(f_n ⊗ (p_n − c_b))`` over the node forces on body ``b`` as
+        :meth:`node_forces` gives them (the springs of its own nodes and, with the
+        opposite force, those of the other body's nodes inside it): the same tensor as
+        :func:`idem_yade.breakage.stress.stress_tensor` of ``node_forces(id)``, summed in
+        another order.
+
+        Parameters
+        ----------
+        centroids : (B, 3) float
+            World centroids of the bodies, rows in :attr:`ids` order, m.
+        volumes : (B,) float
+            m³.
+
+        Returns
+        -------
+        (B, 3, 3) float
+            Pa; zero for a body without contact. Needs ``want_details=True``.
+        """
+        if not self.has_details:
+            raise ValueError("contact details were not kept: call compute(..., want_details=True)")
+        rec_int, rec_flt, slot_ids, _ = self._records
+        nb = slot_ids.size
+        c = np.asarray(centroids, dtype=np.float64).reshape(nb, 3)
+        v = np.asarray(volumes, dtype=np.float64).reshape(nb)
+        # Strategy: each record acts on its owner (+f) and, between bodies, on the other (-f)
+        own = rec_int[:, 0]
+        body = rec_int[:, 2] == 0
+        slots = np.concatenate([own, rec_int[body, 1]])
+        f = np.concatenate([rec_flt[:, 0:3], -rec_flt[body, 0:3]])
+        r = np.concatenate([rec_flt[:, 3:6], rec_flt[body, 3:6]]) - c[slots]
+        out = np.zeros((nb, 3, 3))
+        for a in range(3):
+            for b in range(3):
+                out[:, a, b] = np.bincount(slots, weights=f[:, a] * r[:, b], minlength=nb)
+        out = 0.5 * (out + np.transpose(out, (0, 2, 1)))
+        return out / v[:, None, None]
+
     def coordination_number(self, *, mechanical=False):
         """Grain–grain contacts per grain (walls left out); see :func:`coordination_number`."""
         pairs = self.pairs()
