@@ -397,9 +397,9 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
     The phases:
 
     1. Radius expansion in the closed box of the target porosity, with the softer
-       contact. As soon as the pack jams (a wall carries more than the seating stress),
-       the top and side walls are servo-controlled to the seating stress, so no stress
-       builds up beyond it, and the growth goes on.
+       contact. As soon as the pack jams (the walls carry more than the seating stress on
+       average), the top and side walls are servo-controlled to the seating stress, so no
+       stress builds up beyond it, and the growth goes on.
     2. At full size, the pack comes to rest under the seating stress on all five walls;
        the friction is then lowered in steps (× 0.6, then 0) while the pack is looser
        than the target, each time until it is at rest again ("friction control", as in
@@ -484,7 +484,8 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
             box_.servo(seating_stress, max(seating_speed, 2.0 * growth_speed * max(nx, ny, nz)), sides=True)
         engine.step(m)
         steps += m
-        if jammed_at is None and max(box_.stress(w) for w in [box_.top] + box_.x + box_.y) > seating_stress:
+        # jammed: the walls' mean stress passes the seating stress (one grain poking a wall is not)
+        if jammed_at is None and np.mean([box_.stress(w) for w in [box_.top] + box_.x + box_.y]) > seating_stress:
             jammed_at = float(s)
         if steps > max_steps:
             raise ValueError(f"packing needs more than max_steps = {max_steps:,} steps; raise growth_speed or max_steps")

@@ -387,6 +387,18 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
 
 
 @numba.njit(cache=True)
+def _live_slabs(stamp, starts, sizes, step):
+    """(P,) bool: whether slab p (``stamp[starts[p]:starts[p] + sizes[p]]``) holds a spring of ``step``."""
+    out = np.zeros(starts.shape[0], dtype=np.bool_)
+    for p in range(starts.shape[0]):
+        for h in range(starts[p], starts[p] + sizes[p]):
+            if stamp[h] == step:
+                out[p] = True
+                break
+    return out
+
+
+@numba.njit(cache=True)
 def _prologue(bflt, wall_normal, pos, quat, vel, angvel, wall_pos, wall_vel, ref_pos, ref_quat, ref_wall, fpar, ipar,
               rot, info):
     """State check, rotation matrices and the Verlet-skin test of a contact step.

@@ -82,7 +82,7 @@ from scipy.spatial import cKDTree
 
 from ..particles.particle import ImageParticle
 from ._contact_kernel import (_BAD_BODY, _BAD_WALL, _NO_STAMP, _REBUILD, F_DISSIPATION, F_DT_CRIT, F_ELASTIC,
-                              F_MAX_OVERLAP, N_FPAR, POUT, _contact_kernel, _contact_kernel_parallel)
+                              F_MAX_OVERLAP, N_FPAR, POUT, _contact_kernel, _contact_kernel_parallel, _live_slabs)
 
 __all__ = [
     "REFERENCE_NODE_AREA",
@@ -551,6 +551,21 @@ def effective_mass(particle):
     return 1.0 / (1.0 / particle.mass + particle.bounding_radius**2 / float(np.min(particle.inertia)))
 
 
+def _pair_key(kind, a, b):
+    """One int64 for the pair key ``(kind, id a, id b)`` (ids below 2**31)."""
+    return (int(kind) << 62) | (int(a) << 31) | int(b)
+
+
+def _pair_keys(kind, a, b):
+    """:func:`_pair_key` of arrays."""
+    return (np.asarray(kind, np.int64) << 62) | (np.asarray(a, np.int64) << 31) | np.asarray(b, np.int64)
+
+
+def _key_tuple(key):
+    """The ``(kind, id a, id b)`` of an int key."""
+    return (key >> 62, (key >> 31) & 0x7FFFFFFF, key & 0x7FFFFFFF)
+
+
 def _kd_clusters(points, leaf):
     """Split points recursively at the median of their longest extent until <= leaf per group.
 
@@ -636,6 +651,9 @@ class ContactModel:
         self._hist = {}  # pair key -> (hist (n, 6), stamp (n,)) kept across repacks
         self._areas = {}  # id(particle) -> (particle, node areas): computed once per particle
         self._frag_pose = {}  # fragment id -> (pos, rot) it had as part of its parent at the last step
+        self._pending = None  # row order of the live pair table when bodies were replaced (incremental update)
+        #: pair-list updates around replaced bodies (instead of a rebuild)
+        self.n_updates = 0
         self._step = 0
         self._dirty = True
         self._pairs_valid = False
@@ -677,12 +695,13 @@ class ContactModel:
         id = int(id)
         if id not in self._geoms:
             raise KeyError(f"no body with id {id}")
-        self._save_history()
+        if self._dirty or not self._pairs_valid:
+            self._save_history()
         del self._geoms[id]
         self._hist = {k: v for k, v in self._hist.items() if id not in (k[1], k[2])}
         self._frag_pose.pop(id, None)
         self._forget_areas()
-        self._structure_changed()
+        self._structure_changed(incremental=True)
 
     def add_wall(self, id, normal):
         """Register plane wall ``id`` with its unit ``normal`` towards the grains (fixed)."""
@@ -708,10 +727,20 @@ class ContactModel:
         """The :class:`ImageParticle` of body ``id``."""
         return self._geoms[int(id)].particle
 
-    def _structure_changed(self):
-        self._save_history()
-        self._dirty = True
-        self._pairs_valid = False
+    def _structure_changed(self, *, incremental=False):
+        """Bodies or walls changed: the packed arrays and the pair list follow at the next step.
+
+        ``incremental`` (bodies removed or replaced, the live list valid): the list is
+        updated around the changed bodies (:meth:`_apply_pending`); otherwise rebuilt.
+        """
+        if incremental and not self._dirty and self._pairs_valid:
+            if self._pending is None:
+                self._pending = self._ids  # the row order the live pair table refers to
+        else:
+            self._save_history()
+            self._dirty = True
+            self._pairs_valid = False
+            self._pending = None
         self._ids = np.fromiter(self._geoms.keys(), dtype=np.int64, count=len(self._geoms))
         self._wall_ids = np.fromiter(self._walls.keys(), dtype=np.int64, count=len(self._walls))
         self._ids.flags.writeable = False
@@ -740,10 +769,10 @@ class ContactModel:
     _NOT_STATE = frozenset({
         "_params", "leaf_size", "_geoms", "_walls", "_ids", "_wall_ids", "_bint", "_bflt", "_axes", "_nodes",
         "_cl", "_cl_node", "_pool", "_wall_normal", "_radius", "_rot", "_force", "_torque", "_wall_force",
-        "_ipar", "_info", "_fpar", "_skin", "_areas",
+        "_ipar", "_info", "_fpar", "_skin", "_areas", "_store", "_place", "_pending", "_caps",
     })
     #: Per-step scratch buffers: only their sizes are state (the kernel writes into them).
-    _SCRATCH = {"_rec_int": np.int64, "_rec_flt": np.float64}
+    _SCRATCH = {"_rec_int": np.int64, "_rec_flt": np.float64, "_pout": np.float64}
 
     def get_state(self):
         """The model's state between two steps, as plain values and arrays (copies), for a checkpoint.
@@ -792,17 +821,79 @@ class ContactModel:
             self._histbuf[:] = 0.0
 
     # ------------------------------------------------------------------ packing
+    def _store_geometry(self, g):
+        """Append ``g``'s nodes, clusters and field to the persistent packed arrays; returns its offsets.
+
+        Strategy (incremental updates): the big packed arrays (every body's nodes, clusters
+        and field) only grow, by whole bodies appended at their end, with room to spare, so a
+        breakage copies the fragments' data and not everyone's; a removed body leaves a hole
+        that :meth:`_repack` squeezes out once holes are half the arrays.
+        """
+        st = self._store
+        nn = g.nodes.shape[0]
+        nc = g.cl_count.size
+        nf = g.field.size
+        need = {"nodes": st["n_nodes"] + nn, "cl": st["n_cl"] + nc, "pool": st["n_pool"] + nf}
+        for name, n in need.items():
+            arr = st[name]
+            if arr.shape[0] < n:
+                grown = np.zeros((max(n, int(1.5 * arr.shape[0]) + 16),) + arr.shape[1:], dtype=arr.dtype)
+                grown[: arr.shape[0]] = arr
+                st[name] = grown
+                if name == "cl":
+                    nodes_of = np.zeros((grown.shape[0], 2), dtype=np.int64)
+                    nodes_of[: st["cl_node"].shape[0]] = st["cl_node"]
+                    st["cl_node"] = nodes_of
+        n0, c0, f0 = st["n_nodes"], st["n_cl"], st["n_pool"]
+        w = g.area / self.params.reference_area if self.params.stiffness == "per_area" else np.ones(nn)
+        st["nodes"][n0:n0 + nn, :3] = g.nodes
+        st["nodes"][n0:n0 + nn, 3] = w
+        st["cl"][c0:c0 + nc, :3] = g.cl_center
+        st["cl"][c0:c0 + nc, 3] = g.cl_radius
+        ends = n0 + np.cumsum(g.cl_count)
+        st["cl_node"][c0:c0 + nc, 0] = ends - g.cl_count
+        st["cl_node"][c0:c0 + nc, 1] = ends
+        st["pool"][f0:f0 + nf] = g.field
+        st["n_nodes"], st["n_cl"], st["n_pool"] = n0 + nn, c0 + nc, f0 + nf
+        place = (n0, nn, c0, nc, f0, nf)
+        self._place[id(g)] = (g, place)
+        return place
+
+    def _new_store(self):
+        self._store = {"nodes": np.zeros((0, 4)), "cl": np.zeros((0, 4)), "cl_node": np.zeros((0, 2), dtype=np.int64),
+                       "pool": np.zeros(1), "n_nodes": 0, "n_cl": 0, "n_pool": 0}
+        self._place = {}
+
     def _repack(self):
+        """Pack every body (:meth:`_pack_bodies`) and start a new pair list."""
+        self._pack_bodies()
+        self._reset_pairs()
+        self._dirty = False
+        self._pairs_valid = False
+        self._pending = None
+
+    def _pack_bodies(self, *, keep_skin=False):
+        """The per-body packed arrays in row order, and the persistent node/cluster/field arrays.
+
+        ``keep_skin``: keep the Verlet skin of the live pair list (or a smaller one), as an
+        incremental update must.
+        """
         geoms = list(self._geoms.values())
         nb = len(geoms)
+        if not hasattr(self, "_store"):
+            self._new_store()
+        # squeeze the holes of removed bodies out once they are half the field pool
+        live = {id(g) for g in geoms}
+        self._place = {k: v for k, v in self._place.items() if k in live}
+        used = sum(v[1][5] for v in self._place.values())
+        if self._store["n_pool"] > 2 * max(used, 1) + 1024:
+            self._new_store()
         self._bint = np.zeros((nb, 8), dtype=np.int64)
         self._bflt = np.zeros((nb, 7))
         self._axes = np.zeros((nb, 3, 3))
-        node_lists, cl_rows, cl_nodes, fields, weights = [], [], [], [], []
-        n0 = c0 = f0 = 0
         for s, g in enumerate(geoms):
-            nn = g.nodes.shape[0]
-            nc = g.cl_count.size
+            hit = self._place.get(id(g))
+            n0, nn, c0, nc, f0, nf = self._store_geometry(g) if hit is None or hit[0] is not g else hit[1]
             self._bint[s] = (n0, n0 + nn, c0, c0 + nc, f0, *g.shape)
             self._bflt[s, 0:3] = g.goff
             self._bflt[s, 3] = g.inv_h
@@ -810,22 +901,13 @@ class ContactModel:
             self._bflt[s, 5] = g.radius
             self._bflt[s, 6] = g.m_eff
             self._axes[s] = g.particle.axes
-            node_lists.append(g.nodes)
-            weights.append(g.area / self.params.reference_area if self.params.stiffness == "per_area"
-                           else np.ones(nn))
-            cl_rows.append(np.column_stack([g.cl_center, g.cl_radius]))
-            ends = n0 + np.cumsum(g.cl_count)
-            cl_nodes.append(np.column_stack([ends - g.cl_count, ends]))
-            fields.append(g.field)
-            n0 += nn
-            c0 += nc
-            f0 += g.field.size
-        # nodes: body-frame position and stiffness weight (one array: one kernel argument)
-        self._nodes = (np.ascontiguousarray(np.column_stack([np.concatenate(node_lists), np.concatenate(weights)]))
-                       if nb else np.zeros((0, 4)))
-        self._cl = np.ascontiguousarray(np.concatenate(cl_rows)) if nb else np.zeros((0, 4))
-        self._cl_node = np.ascontiguousarray(np.concatenate(cl_nodes).astype(np.int64)) if nb else np.zeros((0, 2), np.int64)
-        self._pool = np.concatenate(fields) if nb else np.zeros(1)
+        st = self._store
+        # nodes: body-frame position and stiffness weight (one array: one kernel argument);
+        # views of the persistent arrays (C-contiguous prefixes)
+        self._nodes = st["nodes"][: st["n_nodes"]]
+        self._cl = st["cl"][: st["n_cl"]]
+        self._cl_node = st["cl_node"][: st["n_cl"]]
+        self._pool = st["pool"][: max(st["n_pool"], 1)]
         nw = len(self._walls)
         self._wall_normal = np.ascontiguousarray(np.array(list(self._walls.values())).reshape(nw, 3))
         self._radius = self._bflt[:, 5].copy()
@@ -840,17 +922,22 @@ class ContactModel:
         self._wall_force = np.zeros((nw, 3))
         self._ipar = np.zeros(5, dtype=np.int64)
         self._info = np.zeros(6, dtype=np.int64)
-        self._skin = self.params.skin
-        if self._skin is None:
-            self._skin = 0.1 * float(self._radius.min()) if nb else 1.0
+        skin = self.params.skin
+        if skin is None:
+            skin = 0.1 * float(self._radius.min()) if nb else 1.0
+        self._skin = min(skin, self._skin) if keep_skin else skin
         p = self.params
         # kn, ks, mu, mu_wall, dt (per call), half skin; out: max overlap, elastic energy,
         # slip work, critical step (_contact_kernel.F_*)
         self._fpar = np.zeros(N_FPAR + nw)  # then each wall's contact stiffness, out
         self._fpar[:6] = (p.kn, p.ks, p.mu, p.wall_friction, 0.0, 0.5 * self._skin)
         self._fpar[F_DT_CRIT] = math.inf
+
+    def _reset_pairs(self):
+        """An empty pair list (its buffers)."""
         self._pairs = np.zeros((0, 4), dtype=np.int64)
-        self._keys = []
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._sizes = np.zeros(0, dtype=np.int64)
         self._histbuf = np.zeros((0, 6))
         self._stamp = np.zeros(0, dtype=np.int64)
         self._travel = np.zeros(0)
@@ -858,28 +945,34 @@ class ContactModel:
         self._pout = np.zeros((0, POUT))
         self._rec_int = np.zeros((0, 3), dtype=np.int64)
         self._rec_flt = np.zeros((0, 10))
-        self._dirty = False
-        self._pairs_valid = False
 
-    def _save_history(self):
-        """Move the live history slabs back into the per-pair dict (before a rebuild)."""
-        if self._dirty or not self._pairs_valid:
+    def _save_history(self, involving=None):
+        """Move the live history slabs back into the per-pair dict (before a rebuild).
+
+        ``involving`` (a body id): only that body's pairs (a replacement that updates the
+        list incrementally: the other pairs' springs stay live in their slabs).
+        """
+        if self._dirty or not self._pairs_valid or self._pairs.shape[0] == 0:
             return
-        for p, key in enumerate(self._keys):
-            off = self._pairs[p, 3]
-            size = self._slab_size(p)
-            st = self._stamp[off : off + size]
-            if np.any(st == self._step):
-                self._hist[key] = (self._histbuf[off : off + size].copy(), st.copy())
-            else:
-                self._hist.pop(key, None)
-
-    def _slab_size(self, p):
-        a, b, kind = self._pairs[p, :3]
-        na = self._bint[a, 1] - self._bint[a, 0]
-        if kind == 1:
-            return int(na)
-        return int(na + self._bint[b, 1] - self._bint[b, 0])
+        # Strategy: which slabs hold a spring of this step, in one compiled pass; only those
+        # are copied out, pair by pair
+        live = _live_slabs(self._stamp, self._pairs[:, 3], self._sizes, self._step)
+        keys = self._keys
+        if involving is not None:
+            a_id = (keys >> 31) & 0x7FFFFFFF
+            b_id = keys & 0x7FFFFFFF
+            mine = (a_id == involving) | ((self._pairs[:, 2] == 0) & (b_id == involving))
+            live &= mine
+            self._hist = {k: v for k, v in self._hist.items() if involving not in (k[1], k[2])}
+        else:
+            in_list = set(keys.tolist())
+            # saved histories of listed pairs that are no longer in contact go
+            self._hist = {k: v for k, v in self._hist.items() if _pair_key(*k) not in in_list}
+        for p in np.flatnonzero(live).tolist():
+            off = int(self._pairs[p, 3])
+            size = int(self._sizes[p])
+            self._hist[_key_tuple(int(keys[p]))] = (self._histbuf[off : off + size].copy(),
+                                                    self._stamp[off : off + size].copy())
 
     def _rebuild(self, pos, quat, wall_pos):
         """New candidate-pair list (bounding spheres + margin + skin); histories carried over.
@@ -891,57 +984,62 @@ class ContactModel:
         nb = ids.size
         reach = self.params.margin + self._skin
         rad = self._radius
-        rows = []
+        ia = ib = np.zeros(0, dtype=np.int64)
         if nb > 1:
             if nb <= 64:
                 ia, ib = np.triu_indices(nb, 1)
             else:
                 cand = cKDTree(pos).query_pairs(2.0 * float(rad.max()) + reach, output_type="ndarray")
-                ia, ib = (cand[:, 0], cand[:, 1]) if cand.size else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+                ia, ib = (cand[:, 0], cand[:, 1]) if cand.size else (ia, ib)
             d = np.linalg.norm(pos[ia] - pos[ib], axis=1)
             keep = d <= rad[ia] + rad[ib] + reach
             ia, ib = ia[keep], ib[keep]
             # order each pair by id, so a pair's key and slab layout do not depend on rows
             swap = ids[ia] > ids[ib]
             ia, ib = np.where(swap, ib, ia), np.where(swap, ia, ib)
-            rows += [(int(a), int(b), 0) for a, b in zip(ia, ib)]
         nw = self._wall_ids.size
+        ba = wa = np.zeros(0, dtype=np.int64)
         if nw and nb:
             height = np.einsum("bwk,wk->bw", pos[:, None, :] - wall_pos[None, :, :], self._wall_normal)
             ba, wa = np.nonzero(height <= rad[:, None] + reach)
-            rows += [(int(a), int(w), 1) for a, w in zip(ba, wa)]
-        keys = []
-        table = np.zeros((len(rows), 4), dtype=np.int64)
-        off = 0
-        sizes = []
-        for p, (a, b, kind) in enumerate(rows):
-            na = int(self._bint[a, 1] - self._bint[a, 0])
-            if kind == 0:
-                keys.append((0, int(ids[a]), int(ids[b])))
-                size = na + int(self._bint[b, 1] - self._bint[b, 0])
-            else:
-                keys.append((1, int(ids[a]), int(self._wall_ids[b])))
-                size = na
-            table[p] = (a, b, kind, off)
-            sizes.append(size)
-            off += size
-        hist = np.zeros((off, 6))
-        stamp = np.full(off, _NO_STAMP, dtype=np.int64)
-        for p, key in enumerate(keys):
-            old = self._hist.pop(key, None)
-            if old is not None:
-                o = table[p, 3]
-                hist[o : o + sizes[p]] = old[0]
-                stamp[o : o + sizes[p]] = old[1]
+        # Strategy: the whole table at once: rows (a, b, kind, slab offset), slab sizes, keys
+        a = np.concatenate([ia, ba]).astype(np.int64)
+        b = np.concatenate([ib, wa]).astype(np.int64)
+        kind = np.concatenate([np.zeros(ia.size, np.int64), np.ones(ba.size, np.int64)])
+        nodes_of = self._bint[:, 1] - self._bint[:, 0]
+        sizes = nodes_of[a] + np.where(kind == 0, nodes_of[np.minimum(b, max(nb - 1, 0))] if nb else 0, 0)
+        offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if sizes.size else np.zeros(0, np.int64)
+        off = int(sizes.sum())
+        table = np.column_stack([a, b, kind, offs]).astype(np.int64).reshape(-1, 4)
+        other = np.where(kind == 0, ids[np.minimum(b, max(nb - 1, 0))] if nb else 0,
+                         self._wall_ids[np.minimum(b, max(nw - 1, 0))] if nw else 0)
+        keys = _pair_keys(kind, ids[a] if nb else a, other)
+        # the slab buffers with room for the pairs of later fragments (:meth:`_append`)
+        caps = self.__dict__.setdefault("_caps", {})
+        room = int(1.25 * off) + 1024
+        caps["_histbuf"] = np.zeros((room, 6))
+        caps["_stamp"] = np.full(room, _NO_STAMP, dtype=np.int64)
+        caps["_recheck"] = np.full(room, -1.0)
+        hist = caps["_histbuf"][:off]
+        stamp = caps["_stamp"][:off]
+        if self._hist:
+            row_of = dict(zip(keys.tolist(), range(keys.size)))
+            for key, (h, st) in self._hist.items():
+                p = row_of.get(_pair_key(*key))
+                if p is not None and h.shape[0] == sizes[p]:
+                    o = int(offs[p])
+                    hist[o : o + h.shape[0]] = h
+                    stamp[o : o + h.shape[0]] = st
         self._hist = {}  # histories of pairs that left the list were not in contact
-        self._pairs = table
+        self._pairs = np.ascontiguousarray(table)
         self._keys = keys
+        self._sizes = sizes.astype(np.int64)
         self._histbuf = hist
         self._stamp = stamp
         # temporal culling state: every node is queried on the first step of a new list
-        self._travel = np.zeros(len(rows))
-        self._recheck = np.full(off, -1.0)
-        self._pout = np.zeros((len(rows), POUT))  # the kernel's per-pair outputs
+        self._travel = np.zeros(table.shape[0])
+        self._recheck = caps["_recheck"][:off]
+        self._pout = np.zeros((table.shape[0], POUT))  # the kernel's per-pair outputs
         if self._rec_int.shape[0] < off:
             self._rec_int = np.zeros((off, 3), dtype=np.int64)
             self._rec_flt = np.zeros((off, 10))
@@ -950,6 +1048,124 @@ class ContactModel:
         self._ref_wall = wall_pos.copy()
         self._pairs_valid = True
         self.n_rebuilds += 1
+
+    def _apply_pending(self, pos, quat, wall_pos):
+        """Bring the pair list up to date after bodies were replaced or removed, without rebuilding it.
+
+        Strategy (incremental updates, DESIGN.md §8): the pairs of the bodies that stay
+        keep their rows, slabs, histories and culling state (their slots are renumbered);
+        the removed bodies' rows go (their slabs are left as holes until the next full
+        rebuild); the new bodies' pairs are searched around them only, with twice the skin
+        (the other bodies' Verlet references are older: they may move by up to a skin from
+        the new ones' before a rebuild), and appended with the histories the new bodies
+        inherited. ``pos``, ``quat`` (rows in :attr:`ids` order) and ``wall_pos`` are the
+        state of this step.
+        """
+        old_ids = self._pending
+        self._pending = None
+        new_ids = self._ids
+        nb = new_ids.size
+        if nb == 0 or self._pairs.shape[0] == 0 and old_ids.size == 0:
+            self._repack()
+            return
+        # old slot -> new slot (-1: removed)
+        where = {int(i): k for k, i in enumerate(new_ids.tolist())}
+        remap = np.array([where.get(int(i), -1) for i in old_ids.tolist()], dtype=np.int64)
+        if old_ids.size == 0:
+            remap = np.zeros(0, dtype=np.int64)
+        table = self._pairs
+        body = table[:, 2] == 0
+        a_new = remap[table[:, 0]]
+        b_new = np.where(body, remap[np.minimum(table[:, 1], max(old_ids.size - 1, 0))], table[:, 1])
+        keep = (a_new >= 0) & (~body | (b_new >= 0))
+        kept = np.column_stack([a_new, b_new, table[:, 2], table[:, 3]])[keep]
+        keys, sizes = self._keys[keep], self._sizes[keep]
+        travel = self._travel[keep]
+        ref_pos = np.zeros((nb, 3))
+        ref_quat = np.zeros((nb, 4))
+        alive = remap >= 0
+        ref_pos[remap[alive]] = self._ref_pos[alive]
+        ref_quat[remap[alive]] = self._ref_quat[alive]
+        fresh = np.setdiff1d(np.arange(nb), remap[alive])
+        ref_pos[fresh] = pos[fresh]
+        ref_quat[fresh] = quat[fresh]
+        old_skin = self._skin
+        self._pack_bodies(keep_skin=True)
+        reach = self.params.margin + old_skin + self._skin
+        rad = self._radius
+        ids = new_ids
+        rows = []
+        if fresh.size:
+            # the new bodies' neighbours among all bodies (and among themselves, once)
+            cand = cKDTree(pos).query_ball_point(pos[fresh], 2.0 * float(rad.max()) + reach)
+            is_fresh = np.zeros(nb, dtype=bool)
+            is_fresh[fresh] = True
+            for f, near in zip(fresh.tolist(), cand):
+                near = np.asarray(near, dtype=np.int64)
+                near = near[(near != f) & (~is_fresh[near] | (near > f))]
+                d = np.linalg.norm(pos[near] - pos[f], axis=1)
+                near = near[d <= rad[near] + rad[f] + reach]
+                lo = np.where(ids[near] < ids[f], near, f)
+                hi = np.where(ids[near] < ids[f], f, near)
+                rows.append(np.column_stack([lo, hi, np.zeros_like(lo)]))
+            nw = self._wall_ids.size
+            if nw:
+                height = np.einsum("bwk,wk->bw", pos[fresh][:, None, :] - wall_pos[None, :, :], self._wall_normal)
+                fa, wa = np.nonzero(height <= rad[fresh][:, None] + reach)
+                rows.append(np.column_stack([fresh[fa], wa, np.ones_like(wa)]))
+        add = np.concatenate(rows).astype(np.int64).reshape(-1, 3) if rows else np.zeros((0, 3), np.int64)
+        nodes_of = self._bint[:, 1] - self._bint[:, 0]
+        akind = add[:, 2]
+        asizes = nodes_of[add[:, 0]] + np.where(akind == 0, nodes_of[np.minimum(add[:, 1], nb - 1)], 0)
+        total = self._histbuf.shape[0]
+        aoffs = total + np.concatenate([[0], np.cumsum(asizes)[:-1]]) if asizes.size else np.zeros(0, np.int64)
+        nw = self._wall_ids.size
+        aother = np.where(akind == 0, ids[np.minimum(add[:, 1], nb - 1)],
+                          self._wall_ids[np.minimum(add[:, 1], max(nw - 1, 0))] if nw else 0)
+        akeys = _pair_keys(akind, ids[add[:, 0]], aother)
+        extra = int(asizes.sum())
+        hist = np.zeros((extra, 6))
+        stamp = np.full(extra, _NO_STAMP, dtype=np.int64)
+        if self._hist and akeys.size:
+            row_of = dict(zip(akeys.tolist(), range(akeys.size)))
+            for key, (h, st) in self._hist.items():
+                p = row_of.get(_pair_key(*key))
+                if p is not None and h.shape[0] == asizes[p]:
+                    o = int(aoffs[p]) - total
+                    hist[o : o + h.shape[0]] = h
+                    stamp[o : o + h.shape[0]] = st
+        self._hist = {}  # the kept pairs' springs are live in their slabs; the new ones' are in place
+        self._pairs = np.ascontiguousarray(np.vstack([kept, np.column_stack([add, aoffs])]).astype(np.int64))
+        self._keys = np.concatenate([keys, akeys])
+        self._sizes = np.concatenate([sizes, asizes]).astype(np.int64)
+        self._append("_histbuf", hist)
+        self._append("_stamp", stamp)
+        self._append("_recheck", np.full(extra, -1.0))
+        self._travel = np.concatenate([travel, np.zeros(add.shape[0])])
+        self._pout = np.zeros((self._pairs.shape[0], POUT))
+        if self._rec_int.shape[0] < self._histbuf.shape[0]:
+            self._rec_int = np.zeros((self._histbuf.shape[0], 3), dtype=np.int64)
+            self._rec_flt = np.zeros((self._histbuf.shape[0], 10))
+        self._ref_pos = ref_pos
+        self._ref_quat = ref_quat
+        self.n_updates += 1
+
+    def _append(self, name, rows):
+        """Append ``rows`` to the slab array ``name`` (a view of a buffer with room to spare).
+
+        Strategy: the buffer grows by half when full, so appending a few new pairs' slabs
+        copies nothing most of the time (the slabs of a thousand grains' pairs are tens of MB).
+        """
+        caps = self.__dict__.setdefault("_caps", {})
+        arr = getattr(self, name)
+        n, k = arr.shape[0], rows.shape[0]
+        cap = caps.get(name)
+        if cap is None or arr.base is not cap or cap.shape[0] < n + k:
+            cap = np.empty((max(n + k, int(1.5 * n) + 1024),) + arr.shape[1:], dtype=arr.dtype)
+            cap[:n] = arr
+            caps[name] = cap
+        cap[n:n + k] = rows
+        setattr(self, name, cap[:n + k])
 
     # ------------------------------------------------------------------ per step
     def _rows(self, ids):
@@ -973,6 +1189,8 @@ class ContactModel:
     def _run_kernel(self, pos, quat, vel, angvel, wall_pos, wall_vel, dt, update, want_rec):
         if self._dirty:
             self._repack()
+        elif self._pending is not None:
+            self._apply_pending(pos, quat, wall_pos)
         fpar = self._fpar
         fpar[4] = dt
         ipar = self._ipar
@@ -1232,8 +1450,10 @@ class ContactModel:
         """
         k = max(self.params.kn, self.params.ks)
         dt = math.inf
-        for i, g in self._geoms.items():
-            dt = min(dt, math.sqrt(g.m_eff / (k * float(self.node_weights(i).sum()))))
+        per_area = self.params.stiffness == "per_area"
+        for g in self._geoms.values():
+            w = float(g.area.sum()) / self.params.reference_area if per_area else float(g.area.size)
+            dt = min(dt, math.sqrt(g.m_eff / (k * w)))
         return dt
 
     # ------------------------------------------------------------------ breakage
@@ -1271,9 +1491,8 @@ class ContactModel:
                 raise TypeError(f"fragment {i}: particle must be an ImageParticle, got {type(p).__name__}")
         parent = self._geoms[parent_id]
         geoms = {i: self._geometry(p) for i, p in frags}
-        self._save_history()
-        self._dirty = True  # the live slabs are saved: the structure changes from here on
-        self._pairs_valid = False
+        # incremental (the live list stays): only the parent's springs are needed here
+        self._save_history(involving=parent_id if not self._dirty and self._pairs_valid else None)
         new_hist = _inherit_histories(parent_id, parent, geoms, self._hist, self._geoms, self._walls,
                                       self._pose, self._step)
         pose = self._pose(parent_id)
@@ -1286,7 +1505,7 @@ class ContactModel:
             if pose is not None:
                 self._frag_pose[i] = _fragment_pose(pose, parent.particle, g.particle)
         self._forget_areas()
-        self._structure_changed()
+        self._structure_changed(incremental=True)
 
     def _pose(self, id):
         """``(pos (3,), rot (3, 3))`` of body ``id`` at the last updating step, or None."""

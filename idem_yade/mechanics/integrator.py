@@ -375,38 +375,39 @@ class Engine:
         self.wall_ids = model.wall_ids
         bodies = [scene.bodies[i] for i in self.ids.tolist()]
         nb = len(bodies)
-        self.pos = np.zeros((nb, 3))
-        self.quat = np.zeros((nb, 4))
-        self.vel = np.zeros((nb, 3))
-        self.angvel = np.zeros((nb, 3))
-        self.angmom = np.zeros((nb, 3))
-        self.inv_mass = np.zeros(nb)
-        self.inertia = np.zeros((nb, 3))
-        self.fixed = np.zeros(nb, dtype=np.bool_)
-        self.ext_force = np.zeros((nb, 3))
-        self.ext_torque = np.zeros((nb, 3))
-        for s, b in enumerate(bodies):
-            m = float(b.particle.mass)
-            if not (math.isfinite(m) and m > 0.0):
-                raise ValueError(f"body {b.id}: mass must be finite and > 0, got {m!r}")
-            inertia = np.asarray(b.particle.inertia, dtype=np.float64)
-            if not (np.all(np.isfinite(inertia)) and np.all(inertia > 0.0)):
-                raise ValueError(f"body {b.id}: principal inertia must be finite and > 0, got {inertia.tolist()}")
-            for name in ("pos", "quat", "vel", "angvel", "force", "torque"):
-                v = np.asarray(getattr(b, name), dtype=np.float64)
-                if not np.all(np.isfinite(v)):
-                    raise ValueError(f"body {b.id}: {name} must be finite, got {v.tolist()}")
-            self.pos[s] = b.pos
-            q = np.asarray(b.quat, dtype=np.float64)
-            self.quat[s] = q / np.linalg.norm(q)
-            self.vel[s] = b.vel
-            self.angvel[s] = b.angvel
-            self.angmom[s] = b.angular_momentum()
-            self.inv_mass[s] = 1.0 / m
-            self.inertia[s] = inertia
-            self.fixed[s] = b.fixed
-            self.ext_force[s] = b.force
-            self.ext_torque[s] = b.torque
+        # Strategy: gather every body's state into arrays at once, then check them at once
+        # (a breakage repacks this: it must not cost a loop of numpy calls per body)
+        def rows(name, width):
+            return np.array([getattr(b, name) for b in bodies], dtype=np.float64).reshape(nb, width)
+
+        mass = np.array([b.particle.mass for b in bodies], dtype=np.float64).reshape(nb)
+        inertia = np.array([b.particle.inertia for b in bodies], dtype=np.float64).reshape(nb, 3)
+        bad = ~(np.isfinite(mass) & (mass > 0.0))
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise ValueError(f"body {bodies[k].id}: mass must be finite and > 0, got {mass[k]!r}")
+        bad = ~np.all(np.isfinite(inertia) & (inertia > 0.0), axis=1)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise ValueError(f"body {bodies[k].id}: principal inertia must be finite and > 0, got {inertia[k].tolist()}")
+        state = {name: rows(name, w) for name, w in (("pos", 3), ("quat", 4), ("vel", 3), ("angvel", 3), ("force", 3),
+                                                    ("torque", 3))}
+        for name, v in state.items():
+            bad = ~np.all(np.isfinite(v), axis=1)
+            if np.any(bad):
+                k = int(np.argmax(bad))
+                raise ValueError(f"body {bodies[k].id}: {name} must be finite, got {v[k].tolist()}")
+        self.pos = state["pos"]
+        self.quat = state["quat"] / np.linalg.norm(state["quat"], axis=1, keepdims=True)
+        self.vel = state["vel"]
+        self.angvel = state["angvel"]
+        self.angmom = np.array([b.angmom if b.angmom is not None else b.angular_momentum() for b in bodies],
+                               dtype=np.float64).reshape(nb, 3)
+        self.inv_mass = 1.0 / mass
+        self.inertia = inertia
+        self.fixed = np.array([b.fixed for b in bodies], dtype=np.bool_).reshape(nb)
+        self.ext_force = state["force"]
+        self.ext_torque = state["torque"]
         self._has_ext = bool(np.any(self.ext_force) or np.any(self.ext_torque))
         walls = [scene.walls[i] for i in self.wall_ids.tolist()]
         self.wall_pos = np.array([w.point for w in walls], dtype=np.float64).reshape(len(walls), 3)
