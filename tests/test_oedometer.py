@@ -437,3 +437,37 @@ def test_all_grains_stresses_at_once_match_each_grains_own(graded_pack):
         assert np.abs(sig[k] - ref).max() <= 1e-10 * scale
         loaded += nf.n > 0
     assert loaded >= 5  # enough grains carry load for the comparison to mean something
+
+
+def test_two_grains_broken_at_one_check_update_the_contacts_incrementally(graded_pack):
+    # two breakages at one check: the pair list is updated around the fragments instead of
+    # rebuilt, and the run goes on as with a rebuild: the same forces, histories included
+    from idem_yade.simulation import Simulation, breakage_config
+
+    setup, _, path = graded_pack
+    forces = {}
+    for incremental in (True, False):
+        scene = load_pack(path, setup)
+        host = StandaloneHost(scene)
+        model = host.engine.model
+        model.incremental_updates = incremental
+        host.set_wall_velocity(scene.top_wall, (0.0, 0.0, -2.0))
+        host.advance(600, want_details=True)
+        res = host.contacts()
+        loaded = sorted((res.patches(v.id).n, v.id) for v in host.bodies())[-4:]
+        for _, i in loaded:
+            scene.bodies[i].meta["strength"] = 1.0  # the most loaded grains break at the next check
+        sim = Simulation(host, 0, config=breakage_config(setup, strength=1e12))
+        rebuilds, updates = model.n_rebuilds, model.n_updates
+        assert len(sim.check_breakage()) >= 2
+        host.advance(200, want_details=True)
+        if incremental:
+            assert model.n_updates == updates + 1 and model.n_rebuilds == rebuilds  # in place, not rebuilt
+        else:
+            assert model.n_updates == updates and model.n_rebuilds > rebuilds
+        forces[incremental] = dict(zip(host.engine.ids.tolist(), host.contacts().force))
+    assert forces[True].keys() == forces[False].keys()
+    scale = max(np.abs(f).max() for f in forces[False].values())
+    for i, f in forces[False].items():
+        # the same springs, summed in another order of pairs
+        assert np.abs(forces[True][i] - f).max() <= 1e-9 * scale, i

@@ -652,6 +652,9 @@ class ContactModel:
         self._areas = {}  # id(particle) -> (particle, node areas): computed once per particle
         self._frag_pose = {}  # fragment id -> (pos, rot) it had as part of its parent at the last step
         self._pending = None  # row order of the live pair table when bodies were replaced (incremental update)
+        #: update the pair list around replaced or removed bodies instead of rebuilding it
+        #: (the same contacts either way; off only to test it)
+        self.incremental_updates = True
         #: pair-list updates around replaced bodies (instead of a rebuild)
         self.n_updates = 0
         self._step = 0
@@ -695,7 +698,7 @@ class ContactModel:
         id = int(id)
         if id not in self._geoms:
             raise KeyError(f"no body with id {id}")
-        if self._dirty or not self._pairs_valid:
+        if self._dirty or not self._pairs_valid or not self.incremental_updates:
             self._save_history()
         del self._geoms[id]
         self._hist = {k: v for k, v in self._hist.items() if id not in (k[1], k[2])}
@@ -733,7 +736,7 @@ class ContactModel:
         ``incremental`` (bodies removed or replaced, the live list valid): the list is
         updated around the changed bodies (:meth:`_apply_pending`); otherwise rebuilt.
         """
-        if incremental and not self._dirty and self._pairs_valid:
+        if incremental and self.incremental_updates and not self._dirty and self._pairs_valid:
             if self._pending is None:
                 self._pending = self._ids  # the row order the live pair table refers to
         else:
@@ -827,7 +830,8 @@ class ContactModel:
         Strategy (incremental updates): the big packed arrays (every body's nodes, clusters
         and field) only grow, by whole bodies appended at their end, with room to spare, so a
         breakage copies the fragments' data and not everyone's; a removed body leaves a hole
-        that :meth:`_repack` squeezes out once holes are half the arrays.
+        that :meth:`_repack` squeezes out once holes are half the arrays. Bodies of one
+        particle object (copies of one grain image) share one copy.
         """
         st = self._store
         nn = g.nodes.shape[0]
@@ -856,7 +860,7 @@ class ContactModel:
         st["pool"][f0:f0 + nf] = g.field
         st["n_nodes"], st["n_cl"], st["n_pool"] = n0 + nn, c0 + nc, f0 + nf
         place = (n0, nn, c0, nc, f0, nf)
-        self._place[id(g)] = (g, place)
+        self._place[id(g.particle)] = (g.particle, place)
         return place
 
     def _new_store(self):
@@ -883,7 +887,7 @@ class ContactModel:
         if not hasattr(self, "_store"):
             self._new_store()
         # squeeze the holes of removed bodies out once they are half the field pool
-        live = {id(g) for g in geoms}
+        live = {id(g.particle) for g in geoms}
         self._place = {k: v for k, v in self._place.items() if k in live}
         used = sum(v[1][5] for v in self._place.values())
         if self._store["n_pool"] > 2 * max(used, 1) + 1024:
@@ -892,8 +896,8 @@ class ContactModel:
         self._bflt = np.zeros((nb, 7))
         self._axes = np.zeros((nb, 3, 3))
         for s, g in enumerate(geoms):
-            hit = self._place.get(id(g))
-            n0, nn, c0, nc, f0, nf = self._store_geometry(g) if hit is None or hit[0] is not g else hit[1]
+            hit = self._place.get(id(g.particle))
+            n0, nn, c0, nc, f0, nf = self._store_geometry(g) if hit is None or hit[0] is not g.particle else hit[1]
             self._bint[s] = (n0, n0 + nn, c0, c0 + nc, f0, *g.shape)
             self._bflt[s, 0:3] = g.goff
             self._bflt[s, 3] = g.inv_h
@@ -968,11 +972,14 @@ class ContactModel:
             in_list = set(keys.tolist())
             # saved histories of listed pairs that are no longer in contact go
             self._hist = {k: v for k, v in self._hist.items() if _pair_key(*k) not in in_list}
+        geoms = self._geoms
         for p in np.flatnonzero(live).tolist():
+            key = _key_tuple(int(keys[p]))
+            if key[1] not in geoms or (key[0] == 0 and key[2] not in geoms):
+                continue  # a body removed since the list was made (two breakages at one check)
             off = int(self._pairs[p, 3])
             size = int(self._sizes[p])
-            self._hist[_key_tuple(int(keys[p]))] = (self._histbuf[off : off + size].copy(),
-                                                    self._stamp[off : off + size].copy())
+            self._hist[key] = (self._histbuf[off : off + size].copy(), self._stamp[off : off + size].copy())
 
     def _rebuild(self, pos, quat, wall_pos):
         """New candidate-pair list (bounding spheres + margin + skin); histories carried over.
@@ -1492,7 +1499,8 @@ class ContactModel:
         parent = self._geoms[parent_id]
         geoms = {i: self._geometry(p) for i, p in frags}
         # incremental (the live list stays): only the parent's springs are needed here
-        self._save_history(involving=parent_id if not self._dirty and self._pairs_valid else None)
+        inc = self.incremental_updates and not self._dirty and self._pairs_valid
+        self._save_history(involving=parent_id if inc else None)
         new_hist = _inherit_histories(parent_id, parent, geoms, self._hist, self._geoms, self._walls,
                                       self._pose, self._step)
         pose = self._pose(parent_id)
