@@ -9,9 +9,18 @@ the two.
 from __future__ import annotations
 
 import math
+import os
 
 import numba
 import numpy as np
+
+# Threads: numba's OpenMP layer (its default here) leaves its threads spinning after each
+# parallel step, which starves the serial parts of the step and every other process on a
+# shared machine (measured: 2 threads 4x slower than one, and YADE's NewtonIntegrator 1000x
+# slower in the same process). The work-queue layer sleeps instead. An explicit
+# NUMBA_THREADING_LAYER is respected.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 from ..particles.field import OUTSIDE, trilinear_point
 

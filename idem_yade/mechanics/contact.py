@@ -1023,12 +1023,14 @@ class ContactModel:
         keys = _pair_keys(kind, ids[a] if nb else a, other)
         # the slab buffers with room for the pairs of later fragments (:meth:`_append`)
         caps = self.__dict__.setdefault("_caps", {})
-        room = int(1.25 * off) + 1024
-        caps["_histbuf"] = np.zeros((room, 6))
-        caps["_stamp"] = np.full(room, _NO_STAMP, dtype=np.int64)
-        caps["_recheck"] = np.full(room, -1.0)
+        room = int(1.5 * off) + 1024
+        caps["_histbuf"] = np.zeros((room, 6))  # (lazily zeroed pages)
+        caps["_stamp"] = np.empty(room, dtype=np.int64)
+        caps["_recheck"] = np.empty(room)
         hist = caps["_histbuf"][:off]
         stamp = caps["_stamp"][:off]
+        stamp[:] = _NO_STAMP
+        caps["_recheck"][:off] = -1.0
         if self._hist:
             row_of = dict(zip(keys.tolist(), range(keys.size)))
             for key, (h, st) in self._hist.items():
@@ -1160,7 +1162,7 @@ class ContactModel:
     def _append(self, name, rows):
         """Append ``rows`` to the slab array ``name`` (a view of a buffer with room to spare).
 
-        Strategy: the buffer grows by half when full, so appending a few new pairs' slabs
+        Strategy: the buffer doubles when full, so appending a few new pairs' slabs
         copies nothing most of the time (the slabs of a thousand grains' pairs are tens of MB).
         """
         caps = self.__dict__.setdefault("_caps", {})
@@ -1168,7 +1170,7 @@ class ContactModel:
         n, k = arr.shape[0], rows.shape[0]
         cap = caps.get(name)
         if cap is None or arr.base is not cap or cap.shape[0] < n + k:
-            cap = np.empty((max(n + k, int(1.5 * n) + 1024),) + arr.shape[1:], dtype=arr.dtype)
+            cap = np.empty((max(n + k, 2 * n + 1024),) + arr.shape[1:], dtype=arr.dtype)
             cap[:n] = arr
             caps[name] = cap
         cap[n:n + k] = rows
