@@ -124,7 +124,7 @@ def main(argv=None):
     kernel_args = (m._bint, m._bflt, m._axes, m._nodes, m._cl, m._cl_node, m._pool, m._wall_normal,
                    m._pairs, m._histbuf, m._stamp, pos, quats, vel, angvel, wall_pos, wall_vel, m._ref_pos,
                    m._ref_quat, m._ref_wall, m._fpar, m._ipar, m._rot, m._force, m._torque, m._wall_force,
-                   m._bout, m._rec_int, m._rec_flt, m._info, m._travel, m._recheck, m._pout)
+                   m._bout, m._rec_int, m._rec_flt, m._info, m._travel, m._recheck, m._pout, m._recheck_cl)
 
     def kernel():
         _contact_kernel(*kernel_args)

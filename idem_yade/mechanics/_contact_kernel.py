@@ -169,9 +169,9 @@ def _record(rec_int, rec_flt, k, owner, other, kind, fx, fy, fz, px, py, pz, nx,
 
 
 @numba.njit(cache=True)
-def _nodes_in_body(i, j, si, sj, hbase, rbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+def _nodes_in_body(i, j, si, sj, hbase, rbase, cbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
                    pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                   out, rec_int, rec_flt, cull, travel, recheck):
+                   out, rec_int, rec_flt, cull, travel, recheck, recheck_cl):
     """Nodes of body j in the field of body i; springs act on j (+F) and i (-F).
 
     Everything goes to the pair's output row ``out`` (:data:`POUT` columns): force and
@@ -185,8 +185,20 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, bint, bflt, axes, nodes, cl, cl_n
     Temporal culling (``cull``): ``travel`` bounds how far any node of j has moved in
     i's frame since the pair list was built. A node found outside i at depth -d, when
     the bound was t0, is skipped while the bound now is below d / lip − t0: it has moved
-    by at most t0 + t < d / lip since, so it cannot have reached i's surface.
+    by at most t0 + t < d / lip since, so it cannot have reached i's surface. The same
+    holds for a whole cluster of j's nodes (``recheck_cl[cbase + k]`` for j's k-th
+    cluster): one found out of i's bounding sphere by a distance d, or with all its nodes
+    provably outside i's field by d / lip, is skipped the same way; a pair whose clusters
+    are all skipped costs a few loads.
     """
+    if cull:
+        busy = False
+        for k in range(bint[j, 3] - bint[j, 2]):
+            if travel >= recheck_cl[cbase + k]:
+                busy = True
+                break
+        if not busy:
+            return
     # world -> i-grid (index units): f = inv_h (A_i R_i^T (p - x_i) + goff_i)
     inv_h = bflt[i, 3]
     lip = bflt[i, 4]
@@ -229,7 +241,11 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, bint, bflt, axes, nodes, cl, cl_n
     oj = 6 * sj
     oi = 6 * si
     energy = out[P_ENERGY:P_ENERGY + 2]
+    c0 = bint[j, 2]
     for c in range(bint[j, 2], bint[j, 3]):
+        kc = cbase + (c - c0)
+        if cull and travel < recheck_cl[kc]:
+            continue  # the whole cluster cannot have reached i since it was last found clear of it
         cx = cl[c, 0]
         cy = cl[c, 1]
         cz = cl[c, 2]
@@ -239,7 +255,10 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, bint, bflt, axes, nodes, cl, cl_n
         wy = rj[1, 0] * cx + rj[1, 1] * cy + rj[1, 2] * cz + dy
         wz = rj[2, 0] * cx + rj[2, 1] * cy + rj[2, 2] * cz + dz
         reach = rad_i + cr
-        if wx * wx + wy * wy + wz * wz > reach * reach:
+        d2 = wx * wx + wy * wy + wz * wz
+        if d2 > reach * reach:
+            if cull:
+                recheck_cl[kc] = math.sqrt(d2) - reach - travel
             continue
         fx = tm[0, 0] * cx + tm[0, 1] * cy + tm[0, 2] * cz + t0
         fy = tm[1, 0] * cx + tm[1, 1] * cy + tm[1, 2] * cz + t1
@@ -247,10 +266,17 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, bint, bflt, axes, nodes, cl, cl_n
         dc, _, _, _ = trilinear_point(fld, 0.0, 0.0, 0.0, 1.0, fx, fy, fz)
         n_query += 1
         if dc != OUTSIDE and dc + lip * cr < 0.0:
+            if cull:
+                recheck_cl[kc] = -(dc + lip * cr) / lip - travel
             continue  # no node of the cluster can be inside i (|∇D| <= lip)
+        # the cluster may be skipped as long as every one of its nodes may (the smallest of
+        # their bounds), unless one of them is in contact
+        cmin = math.inf
         for n in range(cl_node[c, 0], cl_node[c, 1]):
             h = hbase + (n - node0)
             if cull and travel < recheck[h]:
+                if recheck[h] < cmin:
+                    cmin = recheck[h]
                 continue  # cannot have reached i since it was last found outside
             bx = nodes[n, 0]
             by = nodes[n, 1]
@@ -265,7 +291,10 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, bint, bflt, axes, nodes, cl, cl_n
                     # outside the grid box the padding (>= 3 voxels of background) is a
                     # margin of more than one voxel; inside it, |∇D| <= lip
                     recheck[h] = (1.0 / inv_h if d == OUTSIDE else -d / lip) - travel
+                    if recheck[h] < cmin:
+                        cmin = recheck[h]
                 continue
+            cmin = -math.inf  # a node in contact: the cluster is looked at again next step
             # Eq. 1: n = -grad D_i / |grad D_i|, outward of i, in the world frame
             ux = -(g[0, 0] * gx + g[0, 1] * gy + g[0, 2] * gz)
             uy = -(g[1, 0] * gx + g[1, 1] * gy + g[1, 2] * gz)
@@ -313,6 +342,8 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, bint, bflt, axes, nodes, cl, cl_n
                 _record(rec_int, rec_flt, rbase + int(out[P_NREC]), j, i, 0, fx, fy, fz,
                         pos[j, 0] + ajx, pos[j, 1] + ajy, pos[j, 2] + ajz, ux, uy, uz, d)
                 out[P_NREC] += 1.0
+        if cull:
+            recheck_cl[kc] = cmin
     out[P_K] += ksum
     out[P_NCONTACT] += n_contact
     out[P_NQUERY] += n_query
@@ -509,7 +540,7 @@ def _prologue(bflt, wall_normal, pos, quat, vel, angvel, wall_pos, wall_vel, ref
 @numba.njit(cache=True)
 def _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
                 angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu, mu_wall,
-                dt, step, update, want_rec, cull):
+                dt, step, update, want_rec, cull, recheck_cl):
     """The pairs ``ch, ch + nchunk, ...``: each into its own row of ``pout``."""
     npairs = pairs.shape[0]
     for p in range(ch, npairs, nchunk):
@@ -533,12 +564,14 @@ def _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_nor
                 travel[p] = rel + max(mov[b, 3] * rb + mov[a, 3] * (sep + rb),
                                       mov[a, 3] * ra + mov[b, 3] * (sep + ra))
             # nodes of b in a, then nodes of a in b (Eq. 4 both ways, half the stiffness each)
-            _nodes_in_body(a, b, 0, 1, hbase, hbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
+            cbase = pairs[p, 4]
+            _nodes_in_body(a, b, 0, 1, hbase, hbase, cbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
                            pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                           out, rec_int, rec_flt, cull, travel[p], recheck)
-            _nodes_in_body(b, a, 1, 0, hbase + bint[b, 1] - bint[b, 0], hbase, bint, bflt, axes, nodes, cl,
-                           cl_node, pool, hist, stamp, pos, vel, angvel, rot, kn, ks, mu, dt, step, update,
-                           want_rec, out, rec_int, rec_flt, cull, travel[p], recheck)
+                           out, rec_int, rec_flt, cull, travel[p], recheck, recheck_cl)
+            _nodes_in_body(b, a, 1, 0, hbase + bint[b, 1] - bint[b, 0], hbase, cbase + bint[b, 3] - bint[b, 2],
+                           bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp, pos, vel, angvel, rot, kn, ks,
+                           mu, dt, step, update, want_rec, out, rec_int, rec_flt, cull, travel[p], recheck,
+                           recheck_cl)
         else:
             _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                            wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
@@ -625,7 +658,7 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                     pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
                     ref_pos, ref_quat, ref_wall, fpar, ipar,
                     rot, force, torque, wall_force, bout,
-                    rec_int, rec_flt, info, travel, recheck, pout):
+                    rec_int, rec_flt, info, travel, recheck, pout, recheck_cl):
     """One contact step over all candidate pairs; see ContactModel.compute.
 
     ``fpar`` (float64, :data:`N_FPAR` + W): ``kn, ks, mu, mu_wall, dt, half_skin`` in; out:
@@ -638,6 +671,9 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     summed node stiffness ``Σ max(kn_node, ks_node)`` (N/m) in column 0 and, on an
     updating step, the position and rotation matrix the forces were computed at in
     columns 1–3 and 4–12. ``pout`` (P, :data:`POUT`) is scratch: one row per pair.
+    ``pairs`` rows are ``(a, b, kind, node slab offset, cluster slab offset)``;
+    ``recheck``/``recheck_cl`` hold the temporal-culling bounds of each pair's nodes and
+    clusters (:func:`_nodes_in_body`).
 
     Strategy (threads): the pairs are dealt to ``NCHUNK`` strided chunks (so that threads
     get a like mix of costly and cheap pairs); :func:`_contact_kernel_parallel` runs the
@@ -668,7 +704,7 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     for ch in range(nchunk):
         _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
                     angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu,
-                    mu_wall, dt, step, update, want_rec, cull)
+                    mu_wall, dt, step, update, want_rec, cull, recheck_cl)
     _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
             want_rec)
 
@@ -678,7 +714,7 @@ def _contact_kernel_parallel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_no
                              pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
                              ref_pos, ref_quat, ref_wall, fpar, ipar,
                              rot, force, torque, wall_force, bout,
-                             rec_int, rec_flt, info, travel, recheck, pout):
+                             rec_int, rec_flt, info, travel, recheck, pout, recheck_cl):
     """:func:`_contact_kernel` with the pairs' chunks on numba's threads (``prange``); the same results."""
     kn = fpar[F_KN]
     ks = fpar[F_KS]
@@ -701,6 +737,6 @@ def _contact_kernel_parallel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_no
     for ch in numba.prange(nchunk):
         _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
                     angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu,
-                    mu_wall, dt, step, update, want_rec, cull)
+                    mu_wall, dt, step, update, want_rec, cull, recheck_cl)
     _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
             want_rec)

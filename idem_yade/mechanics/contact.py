@@ -939,8 +939,9 @@ class ContactModel:
 
     def _reset_pairs(self):
         """An empty pair list (its buffers)."""
-        self._pairs = np.zeros((0, 4), dtype=np.int64)
+        self._pairs = np.zeros((0, 5), dtype=np.int64)
         self._keys = np.zeros(0, dtype=np.int64)
+        self._recheck_cl = np.zeros(0)
         self._sizes = np.zeros(0, dtype=np.int64)
         self._histbuf = np.zeros((0, 6))
         self._stamp = np.zeros(0, dtype=np.int64)
@@ -1017,7 +1018,11 @@ class ContactModel:
         sizes = nodes_of[a] + np.where(kind == 0, nodes_of[np.minimum(b, max(nb - 1, 0))] if nb else 0, 0)
         offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if sizes.size else np.zeros(0, np.int64)
         off = int(sizes.sum())
-        table = np.column_stack([a, b, kind, offs]).astype(np.int64).reshape(-1, 4)
+        # cluster slabs (temporal culling of whole clusters; body pairs only)
+        clusters_of = self._bint[:, 3] - self._bint[:, 2]
+        csizes = np.where(kind == 0, clusters_of[a] + clusters_of[np.minimum(b, max(nb - 1, 0))] if nb else 0, 0)
+        coffs = np.concatenate([[0], np.cumsum(csizes)[:-1]]) if csizes.size else np.zeros(0, np.int64)
+        table = np.column_stack([a, b, kind, offs, coffs]).astype(np.int64).reshape(-1, 5)
         other = np.where(kind == 0, ids[np.minimum(b, max(nb - 1, 0))] if nb else 0,
                          self._wall_ids[np.minimum(b, max(nw - 1, 0))] if nw else 0)
         keys = _pair_keys(kind, ids[a] if nb else a, other)
@@ -1048,6 +1053,10 @@ class ContactModel:
         # temporal culling state: every node is queried on the first step of a new list
         self._travel = np.zeros(table.shape[0])
         self._recheck = caps["_recheck"][:off]
+        ncl = int(csizes.sum())
+        caps["_recheck_cl"] = np.empty(int(1.5 * ncl) + 256)
+        self._recheck_cl = caps["_recheck_cl"][:ncl]
+        self._recheck_cl[:] = -1.0
         self._pout = np.zeros((table.shape[0], POUT))  # the kernel's per-pair outputs
         if self._rec_int.shape[0] < off:
             self._rec_int = np.zeros((off, 3), dtype=np.int64)
@@ -1087,7 +1096,7 @@ class ContactModel:
         a_new = remap[table[:, 0]]
         b_new = np.where(body, remap[np.minimum(table[:, 1], max(old_ids.size - 1, 0))], table[:, 1])
         keep = (a_new >= 0) & (~body | (b_new >= 0))
-        kept = np.column_stack([a_new, b_new, table[:, 2], table[:, 3]])[keep]
+        kept = np.column_stack([a_new, b_new, table[:, 2], table[:, 3], table[:, 4]])[keep]
         keys, sizes = self._keys[keep], self._sizes[keep]
         travel = self._travel[keep]
         ref_pos = np.zeros((nb, 3))
@@ -1144,7 +1153,12 @@ class ContactModel:
                     hist[o : o + h.shape[0]] = h
                     stamp[o : o + h.shape[0]] = st
         self._hist = {}  # the kept pairs' springs are live in their slabs; the new ones' are in place
-        self._pairs = np.ascontiguousarray(np.vstack([kept, np.column_stack([add, aoffs])]).astype(np.int64))
+        clusters_of = self._bint[:, 3] - self._bint[:, 2]
+        acs = np.where(akind == 0, clusters_of[add[:, 0]] + clusters_of[np.minimum(add[:, 1], nb - 1)], 0)
+        ctotal = self._recheck_cl.shape[0]
+        acoffs = ctotal + np.concatenate([[0], np.cumsum(acs)[:-1]]) if acs.size else np.zeros(0, np.int64)
+        self._append("_recheck_cl", np.full(int(acs.sum()), -1.0))
+        self._pairs = np.ascontiguousarray(np.vstack([kept, np.column_stack([add, aoffs, acoffs])]).astype(np.int64))
         self._keys = np.concatenate([keys, akeys])
         self._sizes = np.concatenate([sizes, asizes]).astype(np.int64)
         self._append("_histbuf", hist)
@@ -1224,7 +1238,8 @@ class ContactModel:
                    self._ref_quat if self._pairs_valid else quat,
                    self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
                    self._rot, self._force, self._torque, self._wall_force, self._bout,
-                   self._rec_int, self._rec_flt, self._info, self._travel, self._recheck, self._pout)
+                   self._rec_int, self._rec_flt, self._info, self._travel, self._recheck, self._pout,
+                   self._recheck_cl)
             status = self._info[0]
             if status == _REBUILD:
                 self._save_history()
