@@ -150,6 +150,10 @@ class OedometerRun:
         self.stage = 0
         self.sim = sim
         self._start = host.step
+        # progress lines come from the programme (strain, stress, stage), not from each interval
+        self.progress = sim.progress
+        self.progress_seconds = float(sim.progress_seconds)
+        sim.progress = None
         self.recorder = None
         if sim.recorder is not None:
             self.attach(sim.recorder)
@@ -263,6 +267,23 @@ class OedometerRun:
         """The host's time step now, s."""
         return float(self.host.dt)
 
+    def _progress_info(self, stage, done, elapsed):
+        """The dict of :func:`idem_yade.simulation.print_progress`, for the programme so far."""
+        steps = self.host.step - self._start
+        rate = steps / elapsed if elapsed > 0 else math.nan
+        left = math.nan
+        if stage.kind == "strain" and stage.velocity > 0.0:
+            left = max(0.0, (stage.until_strain - self.axial_strain()) * self.height0 / (stage.velocity * self.host_dt()))
+        ids, pos, normal, vel, force = self.host.wall_state()
+        t = self._walls[self.host.top_wall]
+        return {
+            "step": self.host.step, "n_steps": self.host.step + (0 if math.isnan(left) else int(left)),
+            "time": self.host.time, "top_displacement": self.axial_strain() * self.height0,
+            "top_force": -float(force[t] @ normal[t]), "grains": len(self.host.particles()),
+            "breakages": len(self.sim.events), "steps_per_second": rate,
+            "eta": left / rate if rate > 0 and not math.isnan(left) else math.nan,
+        }
+
     def _finished(self, stage, done, calm):
         if done >= stage.max_steps:
             log.info("stage %r ends at its step budget (%d steps)", stage.label, stage.max_steps)
@@ -276,6 +297,7 @@ class OedometerRun:
     def run(self):
         """Run every stage; returns the breakage events (``sim.events``)."""
         t0 = _time.perf_counter()
+        t_last = t0
         sim = self.sim
         # one step at rest with contact details, so the first row has the pack's contacts
         self.host.advance(1, want_details=True)
@@ -293,6 +315,10 @@ class OedometerRun:
                 # time, so every stage shares Algorithm 1 (checks, replacement, records)
                 sim.run_for(n)
                 done += n
+                now = _time.perf_counter()
+                if self.progress is not None and now - t_last >= self.progress_seconds:
+                    t_last = now
+                    self.progress(self._progress_info(stage, done, now - t0))
                 if stage.kind == "stress":
                     ok = abs(self.vertical_stress() - stage.stress) <= stage.tolerance * stage.stress
                     calm = calm + 1 if ok else 0

@@ -622,7 +622,8 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     run.packing = scene.info.get("packing")
     params = oedometer_params(setup, scene, run_params(setup, "standalone"))
     rec = Recorder(out_dir, params=params, overwrite=overwrite, keep_partial=keep_partial,
-                   h5_every=setup.output_every, vtk_every=setup.vtk_every if vtk else None)
+                   h5_every=setup.output_every, vtk_every=setup.vtk_every if vtk else None,
+                   shapes=bool(getattr(setup, "record_shapes", True)))
     run.attach(rec)
     with rec:
         run.run()

@@ -399,7 +399,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
 
             params = oedometer_params(setup, scene, params)
         recorder = Recorder(out, params=params, overwrite=opt["overwrite"],
-                            keep_partial=opt["keep_partial"], h5_every=setup.output_every, vtk_every=setup.vtk_every)
+                            keep_partial=opt["keep_partial"], h5_every=setup.output_every, vtk_every=setup.vtk_every,
+                            shapes=bool(getattr(setup, "record_shapes", True)))
         if programme is not None:
             programme.attach(recorder)
         else:

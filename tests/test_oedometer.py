@@ -471,3 +471,60 @@ def test_two_grains_broken_at_one_check_update_the_contacts_incrementally(graded
     for i, f in forces[False].items():
         # the same springs, summed in another order of pairs
         assert np.abs(forces[True][i] - f).max() <= 1e-9 * scale, i
+
+
+# ---------------------------------------------------------------------------------------
+# the command and the YADE script
+# ---------------------------------------------------------------------------------------
+
+def test_cli_runs_an_oedometer_from_a_pack_file_and_plots_it(graded_pack, tmp_path):
+    from idem_yade.cli import main
+    from idem_yade.results.pack_plots import OEDOMETER_PLOTS
+
+    _, _, path = graded_pack
+    out = tmp_path / "cli"
+    code = main(["run", "oedometer", "--out", str(out), "--param", "n_grains", "27", "--param", "grain_voxels", "10",
+                 "--param", "uniformity", "1.15", "--param", "pack_file", str(path), "--param", "target_strain",
+                 "0.001", "--param", "output_every", "250", "--param", "breakage", "0"])
+    assert code == 0
+    for name in OEDOMETER_PLOTS:
+        assert (out / "plots" / name).stat().st_size > 10_000
+    t, attrs = rp.load_oedometer(out)
+    assert t["axial_strain"][-1] == pytest.approx(0.001, abs=1e-5)
+    assert attrs["stage_labels"] == ["compression"]
+
+
+def test_the_yade_script_compresses_the_same_pack(graded_pack, tmp_path):
+    import os
+    import subprocess
+    from pathlib import Path
+
+    _, _, path = graded_pack
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("DISPLAY", None)
+    proc = subprocess.run(
+        ["yade", "-n", "-x", str(root / "yade_scripts" / "oedometer.py"), "n_grains=27", "grain_voxels=10",
+         "uniformity=1.15", f"pack_file={path}", "target_strain=0.001", "output_every=250", "breakage=0",
+         "vtk_every=100000", f"out={tmp_path / 'y'}"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    t, attrs = rp.load_oedometer(tmp_path / "y")
+    assert t["axial_strain"][-1] == pytest.approx(0.001, abs=1e-5)
+    assert t["sigma_v"].max() > 10 * 20e3  # the pack is loaded in YADE too
+    with h5py.File(tmp_path / "y" / "timeseries.h5", "r") as f:
+        assert "yade" in f.attrs["params"]
+
+
+def test_bilinear_yield_finds_the_corner_of_two_straight_branches():
+    # a log-linear curve that changes slope at 10 MPa, and one that turns vertical there (a
+    # crushing pack's envelope): the corner at 10 MPa within round-off, with the slopes
+    s = np.logspace(5, 8, 30)
+    e = np.where(s < 1e7, 0.74 - 0.01 * np.log10(s / 1e5), 0.72 - 0.2 * np.log10(s / 1e7))
+    sy, s1, s2 = rp.bilinear_yield(s, e)
+    assert sy == pytest.approx(1e7, rel=1e-9)
+    assert s1 == pytest.approx(-0.01 / math.log(10), rel=1e-9) and s2 == pytest.approx(-0.2 / math.log(10), rel=1e-9)
+    s = np.r_[np.logspace(4, 7, 10), np.full(10, 1e7)]
+    e = np.r_[np.linspace(0.74, 0.735, 10), np.linspace(0.734, 0.70, 10)]
+    assert rp.bilinear_yield(s, e)[0] == pytest.approx(1e7, rel=1e-9)

@@ -256,6 +256,7 @@ class OedometerSetup(_Common):
     stage_tolerance: float = 0.02  # stress control: relative tolerance on the target
     stage_steps: int = 400_000  # stress control: most steps per stage
     random_strength: bool = True  # Weibull strengths (scale strength, modulus weibull_modulus)
+    record_shapes: bool = False  # shape descriptors of every new grain in the outputs (slow with many fragments)
     output_every: int = 1000
     vtk_every: int = 20000
     check_every: int = 500

@@ -215,9 +215,11 @@ def bilinear_yield(stress, void_ratio, *, min_points=3):
     """Yield stress of a compression curve: the corner of the best two-line fit of ``e`` against ``log σ``.
 
     Every split of the points (sorted by stress, at least ``min_points`` on each side) is
-    fitted by two least-squares lines in ``(ln σ, e)``; the split of smallest total squared
-    error wins and the yield stress is where its two lines cross (clipped to the points'
-    range).
+    fitted by two straight lines in the plane ``(ln σ, e)``, each scaled by its range; the
+    lines are total-least-squares fits (orthogonal distances: a branch at a constant
+    stress, as a crushing pack's envelope, is a vertical line), and the split of smallest
+    total squared distance wins. The yield stress is where its two lines cross (clipped to
+    the points' range).
 
     Parameters
     ----------
@@ -228,29 +230,47 @@ def bilinear_yield(stress, void_ratio, *, min_points=3):
     Returns
     -------
     (float, float, float)
-        ``(σ_y Pa, slope before, slope after)`` — the slopes are ``de / d ln σ`` (the
-        compression index is ``-slope ln 10``); NaNs when there are too few points.
+        ``(σ_y Pa, slope before, slope after)``, the slopes ``de / d ln σ`` (the
+        compression index is ``-slope ln 10``; ``-inf`` for a vertical branch); NaNs when
+        there are too few points.
     """
     s = np.asarray(stress, dtype=np.float64).reshape(-1)
     e = np.asarray(void_ratio, dtype=np.float64).reshape(-1)
     keep = (s > 0.0) & np.isfinite(s) & np.isfinite(e)
     x, y = np.log(s[keep]), e[keep]
-    order = np.argsort(x, kind="stable")
+    order = np.lexsort((-y, x))
     x, y = x[order], y[order]
     k = int(min_points)
     if x.size < 2 * k:
         return math.nan, math.nan, math.nan
+    sx = max(float(np.ptp(x)), 1e-300)
+    sy = max(float(np.ptp(y)), 1e-300)
+    pts = np.column_stack([x / sx, y / sy])
+
+    def line(q):
+        c = q.mean(axis=0)
+        _, sv, vt = np.linalg.svd(q - c, full_matrices=False)
+        return c, vt[0], float(sv[1] ** 2) if sv.size > 1 else 0.0
+
     best = None
     for i in range(k, x.size - k + 1):
-        fits = [np.polyfit(x[:i], y[:i], 1), np.polyfit(x[i:], y[i:], 1)]
-        err = sum(float(np.sum((np.polyval(f, xx) - yy) ** 2)) for f, xx, yy in ((fits[0], x[:i], y[:i]),
-                                                                              (fits[1], x[i:], y[i:])))
+        l1, l2 = line(pts[:i]), line(pts[i:])
+        err = l1[2] + l2[2]
         if best is None or err < best[0]:
-            best = (err, fits)
-    (a1, b1), (a2, b2) = best[1]
-    xc = (b2 - b1) / (a1 - a2) if a1 != a2 else x[x.size // 2]
-    xc = float(np.clip(xc, x[0], x[-1]))
-    return math.exp(xc), float(a1), float(a2)
+            best = (err, l1, l2)
+    (c1, d1, _), (c2, d2, _) = best[1], best[2]
+    m = np.column_stack([d1, -d2])
+    if abs(np.linalg.det(m)) < 1e-12:
+        xc = 0.5 * (c1[0] + c2[0])
+    else:
+        t = np.linalg.solve(m, c2 - c1)
+        xc = float(c1[0] + t[0] * d1[0])
+    xc = float(np.clip(xc * sx, x[0], x[-1]))
+
+    def slope(d):
+        return float(d[1] * sy / (d[0] * sx)) if d[0] != 0.0 else -math.inf
+
+    return math.exp(xc), slope(d1), slope(d2)
 
 
 def load_oedometer(out_dir):

@@ -8,7 +8,8 @@ calls it for every run that has the table. Figures are built on
 
 - ``oedometer_compression.png``: void ratio against log vertical stress (the yield of the
   curve: where crushing starts, marked with the bilinear yield stress and the stress of the
-  first breakage), and stress against axial strain;
+  first breakage; dotted, the loading envelope, the largest stress so far), and stress
+  against axial strain;
 - ``oedometer_grading.png``: the grading curves as the test goes (initial, at a few
   strains, final) beside the ultimate fractal grading (D = 2.5);
 - ``oedometer_breakage.png``: B_r against vertical stress and against strain, grain count
@@ -91,26 +92,30 @@ def _rate_label(params):
 
 
 def _compression(t, attrs, params, path, label, compare):
-    fig, (a, b) = _figure("Oedometric compression", params, 2, (11.0, 4.6))
     runs = [(t, label or _rate_label(params))]
     for other, name in compare:
         runs.append((_pack.load_oedometer(other)[0], name))
+    fig, (a, b, c) = _figure("Oedometric compression", params, 3, (15.0, 4.6))
     for k, (tt, name) in enumerate(runs):
         s = tt["sigma_v"]
         ok = s > 0.0
-        a.semilogx(s[ok] / 1e6, tt["void_ratio"][ok], "-", lw=1.4 if k == 0 else 1.0, label=name, color=f"C{k}")
-        b.plot(tt["axial_strain"] * 100, s / 1e6, "-", lw=1.4 if k == 0 else 1.0, label=name, color=f"C{k}")
+        a.semilogx(s[ok] / 1e6, tt["void_ratio"][ok], "-", lw=1.2 if k == 0 else 0.9, label=name, color=f"C{k}",
+                   alpha=0.8)
+        # the loading envelope: the largest stress so far (a crushing pack's stress drops at each breakage)
+        env = np.maximum.accumulate(np.where(ok, s, 0.0))
+        a.semilogx(env[ok] / 1e6, tt["void_ratio"][ok], ":", lw=1.0, color=f"C{k}")
+        for ax in (b, c):
+            ax.plot(tt["axial_strain"] * 100, s / 1e6, "-", lw=1.2 if k == 0 else 0.9, label=name, color=f"C{k}")
+        kb = _first_break(tt)
+        if kb is not None and s[kb] > 0.0:
+            a.plot([s[kb] / 1e6], [tt["void_ratio"][kb]], "v", color=f"C{k}", ms=7,
+                   label=f"first breakage ({name}), {s[kb] / 1e6:.3g} MPa")
+            c.plot([tt["axial_strain"][kb] * 100], [s[kb] / 1e6], "v", color=f"C{k}", ms=7)
     ok = t["sigma_v"] > 0.0
-    comp = ok & (np.r_[0.0, np.diff(t["axial_strain"])] >= 0.0)  # the loading branch
-    sy, s1, s2 = _pack.bilinear_yield(t["sigma_v"][comp], t["void_ratio"][comp])
+    env = np.maximum.accumulate(np.where(ok, t["sigma_v"], 0.0))
+    sy, s1, s2 = _pack.bilinear_yield(env[ok], t["void_ratio"][ok])
     if np.isfinite(sy):
-        a.axvline(sy / 1e6, color="k", ls="--", lw=0.8,
-                  label=f"bilinear yield {sy / 1e6:.3g} MPa (C_c {-s1 * np.log(10):.3f} → {-s2 * np.log(10):.3f})")
-    k = _first_break(t)
-    if k is not None and t["sigma_v"][k] > 0.0:
-        a.plot([t["sigma_v"][k] / 1e6], [t["void_ratio"][k]], "rv", ms=7,
-               label=f"first breakage, {t['sigma_v'][k] / 1e6:.3g} MPa")
-        b.axvline(t["axial_strain"][k] * 100, color="r", lw=0.8, ls=":")
+        a.axvline(sy / 1e6, color="k", ls="--", lw=0.8, label=f"yield of the envelope {sy / 1e6:.3g} MPa (bilinear)")
     ends = attrs.get("stage_ends")
     if ends is not None and len(ends) > 1:
         e = np.asarray(ends, dtype=int)
@@ -123,6 +128,12 @@ def _compression(t, attrs, params, path, label, compare):
     b.set_xlabel("axial strain, %")
     b.set_ylabel("σ_v, MPa")
     b.grid(True, alpha=0.3)
+    kb = _first_break(t)
+    zoom = 3.0 * t["axial_strain"][kb] if kb is not None and t["axial_strain"][kb] > 0 else 0.2 * t["axial_strain"].max()
+    c.set_xlim(0.0, zoom * 100)
+    c.set_xlabel("axial strain, %  (up to the yield)")
+    c.set_ylabel("σ_v, MPa")
+    c.grid(True, alpha=0.3)
     if len(runs) > 1:
         b.legend(fontsize=7)
     return _save(fig, path)
