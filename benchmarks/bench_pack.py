@@ -40,7 +40,8 @@ import subprocess
 import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(globals().get("__file__") or sys.argv[0]))
+HERE = os.path.dirname(os.path.abspath(sys.argv[0] if sys.argv and sys.argv[0].endswith("bench_pack.py")
+                                       else globals().get("__file__", sys.argv[0])))
 ROOT = os.path.abspath(os.path.join(HERE, ".."))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)

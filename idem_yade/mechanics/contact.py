@@ -102,7 +102,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: Default :attr:`ContactModel.parallel_pairs`.
-PARALLEL_PAIRS = 512
+PARALLEL_PAIRS = 1500
 
 
 # =======================================================================================
@@ -640,8 +640,9 @@ class ContactModel:
         #: outside it (exact: a bound on their motion from the states); off only to test it
         self.temporal_culling = bool(temporal_culling)
         #: from this many candidate pairs on, a step runs on all of numba's threads
-        #: (``numba.set_num_threads``); below, one thread (the threads' start-up costs more
-        #: than a few hundred pairs). The results are the same either way.
+        #: (``numba.set_num_threads``); below, one thread (measured: 125 grains, 661 pairs,
+        #: are a little slower on two threads; 1,000 grains, 5,328 pairs, 1.8× faster).
+        #: The results are the same either way.
         self.parallel_pairs = PARALLEL_PAIRS
         self.leaf_size = int(leaf_size)
         if self.leaf_size < 1:
@@ -860,7 +861,8 @@ class ContactModel:
         st["pool"][f0:f0 + nf] = g.field
         st["n_nodes"], st["n_cl"], st["n_pool"] = n0 + nn, c0 + nc, f0 + nf
         place = (n0, nn, c0, nc, f0, nf)
-        self._place[id(g.particle)] = (g.particle, place)
+        row = (*g.goff, g.inv_h, g.lipschitz, g.radius, g.m_eff)
+        self._place[id(g.particle)] = (g.particle, place, row, np.asarray(g.particle.axes, dtype=np.float64))
         return place
 
     def _new_store(self):
@@ -892,19 +894,20 @@ class ContactModel:
         used = sum(v[1][5] for v in self._place.values())
         if self._store["n_pool"] > 2 * max(used, 1) + 1024:
             self._new_store()
-        self._bint = np.zeros((nb, 8), dtype=np.int64)
-        self._bflt = np.zeros((nb, 7))
-        self._axes = np.zeros((nb, 3, 3))
-        for s, g in enumerate(geoms):
+        # Strategy: each particle's rows are made once, when it is stored; a repack stacks them
+        bint, bflt, axes = [], [], []
+        for g in geoms:
             hit = self._place.get(id(g.particle))
-            n0, nn, c0, nc, f0, nf = self._store_geometry(g) if hit is None or hit[0] is not g.particle else hit[1]
-            self._bint[s] = (n0, n0 + nn, c0, c0 + nc, f0, *g.shape)
-            self._bflt[s, 0:3] = g.goff
-            self._bflt[s, 3] = g.inv_h
-            self._bflt[s, 4] = g.lipschitz
-            self._bflt[s, 5] = g.radius
-            self._bflt[s, 6] = g.m_eff
-            self._axes[s] = g.particle.axes
+            if hit is None or hit[0] is not g.particle:
+                self._store_geometry(g)
+                hit = self._place[id(g.particle)]
+            n0, nn, c0, nc, f0, nf = hit[1]
+            bint.append((n0, n0 + nn, c0, c0 + nc, f0, *g.shape))
+            bflt.append(hit[2])
+            axes.append(hit[3])
+        self._bint = np.array(bint, dtype=np.int64).reshape(nb, 8)
+        self._bflt = np.array(bflt, dtype=np.float64).reshape(nb, 7)
+        self._axes = np.array(axes, dtype=np.float64).reshape(nb, 3, 3)
         st = self._store
         # nodes: body-frame position and stiffness weight (one array: one kernel argument);
         # views of the persistent arrays (C-contiguous prefixes)
@@ -961,15 +964,16 @@ class ContactModel:
             return
         # Strategy: which slabs hold a spring of this step, in one compiled pass; only those
         # are copied out, pair by pair
-        live = _live_slabs(self._stamp, self._pairs[:, 3], self._sizes, self._step)
         keys = self._keys
         if involving is not None:
             a_id = (keys >> 31) & 0x7FFFFFFF
             b_id = keys & 0x7FFFFFFF
-            mine = (a_id == involving) | ((self._pairs[:, 2] == 0) & (b_id == involving))
-            live &= mine
+            rows = np.flatnonzero((a_id == involving) | ((self._pairs[:, 2] == 0) & (b_id == involving)))
+            live = np.zeros(keys.size, dtype=bool)
+            live[rows] = _live_slabs(self._stamp, self._pairs[rows, 3], self._sizes[rows], self._step)
             self._hist = {k: v for k, v in self._hist.items() if involving not in (k[1], k[2])}
         else:
+            live = _live_slabs(self._stamp, self._pairs[:, 3], self._sizes, self._step)
             in_list = set(keys.tolist())
             # saved histories of listed pairs that are no longer in contact go
             self._hist = {k: v for k, v in self._hist.items() if _pair_key(*k) not in in_list}
@@ -1473,11 +1477,18 @@ class ContactModel:
         run (:mod:`idem_yade.mechanics.timestep`); ``inf`` without bodies.
         """
         k = max(self.params.kn, self.params.ks)
-        dt = math.inf
         per_area = self.params.stiffness == "per_area"
+        cache = self.__dict__.setdefault("_dt_of", {})  # particle id -> (particle, its bound)
+        dt = math.inf
         for g in self._geoms.values():
-            w = float(g.area.sum()) / self.params.reference_area if per_area else float(g.area.size)
-            dt = min(dt, math.sqrt(g.m_eff / (k * w)))
+            hit = cache.get(id(g.particle))
+            if hit is None or hit[0] is not g.particle:
+                w = float(g.area.sum()) / self.params.reference_area if per_area else float(g.area.size)
+                hit = cache[id(g.particle)] = (g.particle, math.sqrt(g.m_eff / (k * w)))
+            dt = min(dt, hit[1])
+        if len(cache) > 2 * len(self._geoms) + 64:  # forget the particles of removed bodies
+            live = {id(g.particle) for g in self._geoms.values()}
+            self.__dict__["_dt_of"] = {i: v for i, v in cache.items() if i in live}
         return dt
 
     # ------------------------------------------------------------------ breakage

@@ -626,11 +626,16 @@ def _choose(frames, run):
     return chosen
 
 
+#: Above this many original grains (a pack) the legend names no grain, only the fracture faces.
+LEGEND_GRAINS = 12
+
+
 def _legend_handles(scene):
     from matplotlib.patches import Patch
 
     originals = sorted({s.original_id for s in scene.surfaces})
-    handles = [Patch(facecolor=grain_colour(o), label=f"grain {o}") for o in originals]
+    handles = ([Patch(facecolor=grain_colour(o), label=f"grain {o}") for o in originals]
+               if len(originals) <= LEGEND_GRAINS else [])
     if any(s.fracture.any() for s in scene.surfaces):
         handles.append(Patch(facecolor=tuple(FRACTURE_SHADE * c for c in grain_colour(originals[0])),
                              label="fracture faces (darker)"))
