@@ -528,3 +528,18 @@ def test_bilinear_yield_finds_the_corner_of_two_straight_branches():
     s = np.r_[np.logspace(4, 7, 10), np.full(10, 1e7)]
     e = np.r_[np.linspace(0.74, 0.735, 10), np.linspace(0.734, 0.70, 10)]
     assert rp.bilinear_yield(s, e)[0] == pytest.approx(1e7, rel=1e-9)
+
+
+def test_readme_ct_image_example_runs(tmp_path, monkeypatch):
+    # the README's worked example of the CT-image path, as written (a README that lies is a bug)
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = re.search(r"### Your own CT image\n.*?```python\n(.*?)```", text, re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    env = {}
+    exec(compile(code, "README.md", "exec"), env)  # noqa: S102 - our own README
+    run = env["run"]
+    assert run.packing.method == "settling" and run.packing.n_grains == 8
+    assert run.rows[-1]["axial_strain"] == pytest.approx(0.002, abs=1e-5)

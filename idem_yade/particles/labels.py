@@ -138,11 +138,12 @@ def save_labels(path, labels, *, dataset="labels"):
     """Write a labelled image so that :func:`load_labels` reads it back exactly.
 
     ``.npy`` keeps the integer dtype; ``.tif`` a uint16 (or uint32) stack; ``.h5`` a
-    gzip-compressed dataset named ``dataset``. Returns the path.
+    gzip-compressed dataset named ``dataset``. The folder is made if needed. Returns the path.
     """
     path = Path(os.fspath(path))
     suffix = _suffix(path)
     lab = _check_labels(np.asarray(labels))
+    path.parent.mkdir(parents=True, exist_ok=True)
     small = lab.astype(np.uint16) if lab.max() < 2**16 else lab.astype(np.uint32)
     if suffix == ".npy":
         with open(path, "wb") as f:
