@@ -18,21 +18,25 @@ expansion", YADE's ``growParticles``; e.g. Itasca, *PFC3D manual*; Thornton 2000
    regular lattice filling the box, in random cells, turned as given; ``s0`` is chosen so
    that no grain can reach the next cell (bounding spheres), and the start is checked for
    overlaps as every engine start is (overlapping grains are refused).
-3. **Expansion.** The grains grow back to full size in small steps (a few tenths of a
-   voxel of surface growth per step, at about ``growth_speed``), with a softer contact
+3. **Expansion.** The grains grow back to full size in small steps (a quarter voxel of
+   surface growth per step, at about ``growth_speed``), with a softer contact
    (``packing_stiffness`` × the node stiffness: a larger stable time step), a packing
    friction and a higher local damping, so that they push each other into a random pack
    instead of building deep overlaps. A grain's image is grown by scaling its voxel
-   size (:func:`scaled_particle`): the same image, the same nodes, larger.
-4. **Seating.** At full size the top wall is servo-controlled to a small seating stress
-   (``seating_stress``), so it rests on the pack; the contacts are switched back to the
-   real stiffness and friction, and the pack settles again; velocities are then zeroed.
+   size (:func:`scaled_particle`): the same image, the same nodes, larger. Once the pack
+   jams, the top and side walls hold the seating stress (servos), so that no stress
+   builds up beyond it.
+4. **Friction control.** At rest under the seating stress, the friction is lowered step
+   by step while the pack is looser than the target (as in YADE's triaxial tutorial).
+5. **The real law.** The loads (the walls' stress and gravity) are lowered slowly to
+   ``packing_stiffness`` times the real ones, so the soft overlaps become those of the
+   real contacts under the real loads; then the real stiffness, friction, time step and
+   damping take over, the side walls stand still (the oedometer's ring), the top wall
+   rests on the pack at the seating stress, and the velocities are zeroed.
 
 With a packing friction the pack jams at a porosity that depends on it (frictionless
-grains jam densest). A target denser than the jammed pack at the seating stress is
-reached with a little elastic expansion; a looser target cannot hold and the top wall
-follows the pack down: the report gives the porosity reached, and a warning says so
-when it misses the target by more than ``porosity_tolerance``.
+grains jam densest): the report gives the porosity reached, and a warning says so when
+it misses the target by more than ``porosity_tolerance``.
 """
 
 from __future__ import annotations
