@@ -297,6 +297,6 @@ def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path):
     assert "resume=1" in proc.stdout and "--shape=none" in proc.stdout and "at step 9,000" in proc.stdout
     diffs, n = compare_runs.compare(whole, out)
     # O.time cannot be set in YADE: the resumed time is the checkpoint's plus O.time, equal to round-off
-    assert n > 60 and {name for name, _ in diffs} <= {"series/time", "events/time"}
+    assert n > 60 and {name for name, _ in diffs} <= {"series/time", "events/time"}, diffs
     assert compare_runs.compare(whole, out, rtol=1e-12)[0] == []
     assert analysis.load_events(out)["step"].tolist() == [10000]

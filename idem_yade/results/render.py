@@ -15,7 +15,7 @@ in the side views), the loading plates also filled in translucent grey.
 
 Display: Debian's VTK (python3-vtk9) draws through an X server even off-screen. Where
 ``DISPLAY`` names no usable server, a private virtual one is started for the time of
-the first rendering (``Xvfb -displayfd``, Debian package xvfb) and kept for the
+the first rendering (``Xvfb :N``, Debian package xvfb, on a display number of its own) and kept for the
 process's lifetime (VTK keeps its X connection), ended with it. The
 display is checked with libX11 before VTK touches it (VTK aborts the process on a bad
 display); with neither a display nor Xvfb, :class:`RenderUnavailable` says so.
@@ -282,26 +282,7 @@ class _Display:
             raise RenderUnavailable(
                 f"no X display to render on (DISPLAY={current!r}) and no Xvfb to start one: "
                 "install the Debian package xvfb, or run under xvfb-run")
-        read_fd, write_fd = os.pipe()
-        try:
-            proc = subprocess.Popen(
-                [xvfb, "-displayfd", str(write_fd), "-screen", "0", "1600x1200x24", "-nolisten", "tcp"],
-                pass_fds=(write_fd,), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)
-        finally:
-            os.close(write_fd)
-        number = b""
-        with os.fdopen(read_fd, "rb") as pipe:
-            while not number.endswith(b"\n"):
-                chunk = pipe.read(1)
-                if not chunk:
-                    break
-                number += chunk
-        name = f":{number.decode().strip()}"
-        if not number.strip() or not _x_display_works(name):
-            proc.terminate()
-            proc.wait(timeout=10)
-            raise RenderUnavailable(f"Xvfb started but its display {name!r} cannot be opened")
+        proc, name = _start_xvfb(xvfb)
         cls.proc, cls.saved, cls.name = proc, current, name
         atexit.register(cls._stop)
         os.environ["DISPLAY"] = name
@@ -330,6 +311,44 @@ class _Display:
             cls.proc.kill()
             cls.proc.wait()
         cls.proc = None
+
+
+def _start_xvfb(xvfb, *, tries=40):
+    """Start a private Xvfb on a display number of its own; return ``(process, ":N")``.
+
+    Strategy: several processes may start one at the same moment (a test suite, an
+    ensemble), and two ``Xvfb -displayfd`` started together can both report the same
+    display, the loser exiting at once — its parent would then draw on the other's
+    server and abort when that one stops. So each process tries explicit numbers from
+    one derived from its pid, and takes a number only when *its own* server is still
+    running once the display answers. ``-noreset``: by default an X server resets when
+    its last client leaves, and a window opened during that reset (slow on a loaded
+    machine) makes VTK abort.
+    """
+    import time
+
+    first = 100 + (os.getpid() * 7) % 800
+    for k in range(tries):
+        number = first + k
+        if os.path.exists(f"/tmp/.X{number}-lock"):
+            continue
+        proc = subprocess.Popen(
+            [xvfb, f":{number}", "-screen", "0", "1600x1200x24", "-nolisten", "tcp", "-noreset"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent)
+        name = f":{number}"
+        deadline = time.monotonic() + 10.0
+        while proc.poll() is None and time.monotonic() < deadline:
+            if os.path.exists(f"/tmp/.X11-unix/X{number}") and _x_display_works(name):
+                time.sleep(0.05)
+                if proc.poll() is None:
+                    return proc, name
+                break
+            time.sleep(0.05)
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(timeout=10)
+    raise RenderUnavailable(f"could not start a private Xvfb on displays :{first} to :{first + tries - 1}")
 
 
 def _die_with_parent():
