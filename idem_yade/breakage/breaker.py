@@ -26,6 +26,8 @@ from . import stress as _st
 
 __all__ = [
     "STAGES",
+    "COSTS",
+    "FIELD_LOADS",
     "BreakageConfig",
     "CriterionCheck",
     "BreakResult",
@@ -37,6 +39,10 @@ log = logging.getLogger(__name__)
 
 #: Stage names of :attr:`BreakResult.timings`, in pipeline order.
 STAGES = ("stress", "field", "dijkstra", "sheet", "split", "particles")
+#: Values of :attr:`BreakageConfig.cost`.
+COSTS = ("stress", "uniform")
+#: Values of :attr:`BreakageConfig.field_loads`.
+FIELD_LOADS = ("couple", "all")
 
 
 @dataclass(frozen=True)
@@ -60,12 +66,25 @@ class BreakageConfig:
     n_angles : int
         Orientations of the sheet's plane tried about the contact axis (in [0, π)).
     sheet_smoothing : float
-        Gaussian sigma of the sheet's height field, voxels.
+        Gaussian sigma of the sheet's height field as a fraction of the grain's
+        volume-equivalent diameter, in [0, 0.25] (0.02: one voxel at 48 voxels across).
     flatness_penalty : float
-        Cost per voxel of change of the sheet's height (cost scale 1), so that equal
-        costs resolve to the flattest sheet.
+        Cost per voxel of change of the sheet's height (cost scale 1: a slope of 1
+        costs this fraction of a unit cost per length), so that equal costs resolve to
+        the flattest sheet; the same at any resolution.
     epsilon : float
         Least cost of a voxel (the most stressed), > 0.
+    cost : {"stress", "uniform"}
+        "stress": the inverted Boussinesq stress on a log scale
+        (:func:`~idem_yade.breakage.fracture.stress_cost`); "uniform": the same cost
+        everywhere, so the path is the shortest one and the sheet the flattest — the
+        geodesic reference, to see what the stress adds.
+    field_loads : {"couple", "all"}
+        The loads whose Boussinesq fields add up in a couple's field: "couple" — the
+        couple's two and every load that is in no couple (they stress the grain and
+        bend its fractures, but start none); "all" — every load.
+    cost_percentiles : (float, float)
+        Percentiles of S over the grain (0–100) that map to C = 1 + ε and C = ε.
     random_strength : bool
         If True, :meth:`initial_strengths` draws σ_B per grain from a Weibull
         distribution of scale ``strength`` and modulus ``weibull_m``; off by default.
@@ -79,9 +98,12 @@ class BreakageConfig:
     coupling_fraction: float = 0.5
     min_fragment_voxels: int = 64
     n_angles: int = 24
-    sheet_smoothing: float = 1.0
+    sheet_smoothing: float = 0.02
     flatness_penalty: float = 2e-3
     epsilon: float = 1e-3
+    cost: str = "stress"
+    field_loads: str = "couple"
+    cost_percentiles: tuple = (1.0, 99.0)
     random_strength: bool = False
     seed: int | None = None
 
@@ -102,6 +124,17 @@ class BreakageConfig:
             raise ValueError(f"min_fragment_voxels must be an int >= 1, got {self.min_fragment_voxels!r}")
         if not (isinstance(self.n_angles, int) and self.n_angles >= 1):
             raise ValueError(f"n_angles must be an int >= 1, got {self.n_angles!r}")
+        if self.sheet_smoothing > 0.25:
+            raise ValueError(
+                f"sheet_smoothing is a fraction of the grain's diameter, at most 0.25, got {self.sheet_smoothing!r}"
+            )
+        if self.cost not in COSTS:
+            raise ValueError(f"cost must be one of {COSTS}, got {self.cost!r}")
+        if self.field_loads not in FIELD_LOADS:
+            raise ValueError(f"field_loads must be one of {FIELD_LOADS}, got {self.field_loads!r}")
+        pc = tuple(self.cost_percentiles)
+        if len(pc) != 2 or not all(isinstance(x, (int, float)) for x in pc) or not (0.0 <= pc[0] < pc[1] <= 100.0):
+            raise ValueError(f"cost_percentiles must be (lo, hi) with 0 <= lo < hi <= 100, got {self.cost_percentiles!r}")
 
     def initial_strengths(self, n):
         """(n,) σ_B of n new grains: ``strength`` each, or Weibull draws if ``random_strength``."""
@@ -149,6 +182,13 @@ class BreakResult:
         Seconds per stage (``STAGES``).
     grid_rotation, grid_translation : (3, 3), (3,) float64
         ``world = grid_rotation @ x_grid + grid_translation`` for the parent.
+    loads : fracture.Loads or None
+        The point loads the fields were built from, one per patch (zero forces
+        included), in the parent's grid frame, each inside the grain; None when the
+        grain stopped before the fracture stage.
+    field_members : tuple of tuple of int
+        Per sheet, the loads (indices into ``loads``) whose Boussinesq fields make its
+        cost.
     """
 
     broken: bool
@@ -164,6 +204,8 @@ class BreakResult:
     timings: dict = field(default_factory=dict)
     grid_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     grid_translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    loads: _fr.Loads | None = None
+    field_members: tuple = ()
 
     def to_world(self, points_grid):
         """(..., 3) points in the parent's grid frame → world frame, m."""
@@ -222,6 +264,15 @@ def _pairs(name_p, points, name_f, forces):
     return p, f
 
 
+def _radii(radii, n):
+    r = np.asarray(radii, dtype=np.float64)
+    if r.ndim == 0:
+        r = np.full(n, float(r))
+    if r.shape != (n,) or not np.all(np.isfinite(r)) or np.any(r < 0.0):
+        raise ValueError(f"patch_radii must be {n} finite lengths >= 0 (m) or one, got {np.asarray(radii).tolist()!r}")
+    return r
+
+
 def _strength(strength, config):
     s = config.strength if strength is None else float(strength)
     if not (math.isfinite(s) and s > 0.0):
@@ -275,6 +326,7 @@ def break_particle(
     patch_forces,
     node_points=None,
     node_forces=None,
+    patch_radii=None,
     strength=None,
     config=None,
 ):
@@ -295,10 +347,16 @@ def break_particle(
     vel, angvel : (3,) float
         World velocity (m/s) and angular velocity (rad/s).
     patch_points, patch_forces : (P, 3) float
-        One row per touching neighbour or wall: the contact location (force-weighted
-        mean of its nodes) in the world, m, and the total force **on this particle**, N.
+        One row per contact spot (a connected patch of contact nodes:
+        :meth:`~idem_yade.mechanics.contact.ContactResult.patches`): its location
+        (force-weighted mean of its nodes) in the world, m, and its total force **on
+        this particle**, N. Each becomes one point load, moved inside the grain if it
+        lies outside.
     node_points, node_forces : (K, 3) float or None
         Per-node points and forces for Eq. 10; None → the patches.
+    patch_radii : (P,) float, float or None
+        Radius of each patch (the spread of its nodes), m: Eq. 13's r is clipped
+        below at it. None → one voxel; smaller values are raised to one voxel.
     strength : float or None
         σ_B of this grain, Pa; None → ``config.strength``.
     config : BreakageConfig or None
@@ -354,48 +412,60 @@ def break_particle(
         return no_break(f"no contact within the coupling fraction {config.coupling_fraction} of the strongest")
     t = time.perf_counter()
     grain = _fr.GrainVoxels.from_particle(particle)
-    snapped = _fr.snap_to_grain(grain, cp)
+    radii = None if patch_radii is None else _radii(patch_radii, pp.shape[0])
+    loads = _fr.Loads.inside(grain, cp, cf, radii)
+    snapped = _fr.snap_to_grain(grain, loads.points)
     couples = []
     for i, j in candidates:
-        if np.all(snapped[i] == snapped[j]) or np.linalg.norm(cp[i] - cp[j]) < h:
+        if np.all(snapped[i] == snapped[j]) or np.linalg.norm(loads.points[i] - loads.points[j]) < h:
             continue
         couples.append((i, j))
     timings["field"] += time.perf_counter() - t
+    common["loads"] = loads
     if not couples:
         return no_break("contact points coincide (no couple of distinct contact voxels)")
+    in_couple = {k for c in couples for k in c}
+    free = [k for k in np.flatnonzero(loaded) if k not in in_couple]
+    smoothing = config.sheet_smoothing * particle.equivalent_diameter
 
-    paths, sheets, used = [], [], []
+    paths, sheets, used, members_used = [], [], [], []
     for i, j in couples:
         t = time.perf_counter()
-        field_s = _fr.boussinesq_field(grain.points, cp[[i, j]], cf[[i, j]], min_distance=h)
-        cost = np.full(grain.mask.shape, np.inf)
-        cost[grain.mask] = _fr.stress_cost(field_s, epsilon=config.epsilon)
+        if config.field_loads == "all":
+            members = tuple(int(k) for k in np.flatnonzero(loaded))
+        else:
+            members = (i, j, *(int(k) for k in free))
+        if config.cost == "uniform":
+            cost = _fr.Cost.uniform(grain, epsilon=config.epsilon)
+        else:
+            cost = _fr.Cost.stress(grain, loads.subset(members), epsilon=config.epsilon,
+                                   percentiles=config.cost_percentiles)
         t1 = time.perf_counter()
         timings["field"] += t1 - t
-        vox, total = _fr.shortest_path(cost, snapped[i], snapped[j])
+        path = _fr.fracture_path(grain, cost, loads.points[[i, j]])
         t2 = time.perf_counter()
         timings["dijkstra"] += t2 - t1
-        if vox.shape[0] < 2:
+        if path is None:
             continue
         sheet = _fr.fracture_sheet(
             grain,
-            vox,
-            field_s,
+            path.points,
             cost,
-            ends=cp[[i, j]],
             n_angles=config.n_angles,
             penalty=config.flatness_penalty,
-            smoothing=config.sheet_smoothing,
+            smoothing=smoothing,
         )
         timings["sheet"] += time.perf_counter() - t2
-        paths.append(_fr.Path(voxels=vox + grain.lo, points=grain.to_grid(vox), cost=total))
+        paths.append(path)
         sheets.append(sheet)
         used.append((i, j))
+        members_used.append(members)
     extra = dict(
         couples=tuple(used),
         paths=tuple(paths),
         path_points=tuple(p.points @ g_rot.T + g_trans for p in paths),
         sheets=tuple(sheets),
+        field_members=tuple(members_used),
     )
     if not sheets:
         return no_break("no fracture path between the contacts", **extra)

@@ -3,23 +3,33 @@
 Contract: the functions here work on one particle's voxels in the particle's **grid
 frame**, in metres (a :class:`GrainVoxels` holds the grain's voxels in the bounding box
 of its mask). Voxel indices appear only where the algorithm is a voxel-graph one
-(:func:`shortest_path`, :attr:`Path.voxels`) and say which grid they index. Nothing here
-changes a particle. DESIGN.md §5 fixes how each step of the method is read:
+(:func:`shortest_path`, :attr:`Path.voxels`) and say which grid they index. Every
+parameter that sets a length is in metres, so the same grain under the same loads gives
+the same fracture at any resolution; voxels enter only as resolvability floors. Nothing
+here changes a particle. DESIGN.md §5 fixes how each step of the method is read:
 
 1. :func:`couple_contacts` — the strongest contact paired with every other one whose
    force is at least a fraction of it.
-2. :func:`boussinesq_field` — ``S(x) = Σ_c 3 Q_c cos θ_c / (2π r_c²)`` (Eq. 13) on the
-   grain's voxels.
-3. :func:`stress_cost` — ``C = ε + (S_max − S)/(S_max − S_min)`` inside, not traversable
-   outside.
-4. :func:`shortest_path` — Dijkstra on the 26-connected voxel graph (numba kernel; the
-   edge weight from voxel a to its neighbour b is ``½ (C_a + C_b) |b − a|``, the rule of
-   ``skimage.graph.MCP_Geometric``, which the tests compare it with).
-5. :func:`fracture_sheet` — the path as the spine of a height field ``w = h(u, v)``
-   grown outward by the cumulative-minimum recursion (Eq. 14) and smoothed; it separates
-   the grain into the sides ``w ≥ h`` and ``w < h``.
+2. :class:`Loads` — one point load per contact spot, moved inside the grain, with the
+   radius of its patch.
+3. :func:`boussinesq_field` — ``S(x) = Σ_c 3 Q_c cos θ_c / (2π r_c²)`` (Eq. 13) on the
+   grain's voxels, r_c clipped below at the load's patch radius.
+4. :func:`stress_cost` — the inverted stress on a logarithmic scale between the 1st and
+   99th percentiles of S: ``C = ε + (ln S_hi − ln S)/(ln S_hi − ln S_lo)`` inside, not
+   traversable outside (:func:`uniform_cost`: the geodesic reference).
+5. :func:`fracture_path` — Dijkstra on the 26-connected voxel graph
+   (:func:`shortest_path`; the edge weight from voxel a to its neighbour b is
+   ``½ (C_a + C_b) |b − a|``, the rule of ``skimage.graph.MCP_Geometric``, which the
+   tests compare it with), then :func:`refine_path`: the voxel path relaxed into the
+   continuous curve of least ``∫ C ds`` from one load point to the other.
+6. :func:`fracture_sheet` — the path as the spine of a height field ``w = h(u, v)``
+   over the plane of lowest mean cost, grown outward by the cumulative-minimum
+   recursion (Eq. 14) and smoothed; it separates the grain into the sides ``w ≥ h``
+   and ``w < h``.
 
-A picture of the steps on a grain: ``idem-yade demo out.png`` or ``python3 -m idem_yade.breakage --demo out.png``
+The kernels (numba) and their plain-numpy references are in the private
+``_fracture_kernel`` module. A picture of the steps on a grain: ``idem-yade demo
+out.png`` or ``python3 -m idem_yade.breakage --demo out.png``
 (:mod:`idem_yade.results.fracture_demo`).
 """
 
@@ -29,20 +39,30 @@ import logging
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from scipy import ndimage
 
+from . import _fracture_kernel as _k
+
 __all__ = [
     "GrainVoxels",
+    "Loads",
     "Path",
     "Sheet",
     "couple_contacts",
     "boussinesq_field",
     "boussinesq_field_numpy",
     "stress_cost",
+    "uniform_cost",
+    "cost_range",
+    "cost_box",
+    "Cost",
     "snap_to_grain",
     "shortest_path",
+    "refine_path",
+    "fracture_path",
+    "plane_costs",
+    "best_angle",
     "fracture_sheet",
 ]
 
@@ -50,7 +70,7 @@ log = logging.getLogger(__name__)
 
 
 # ---------------------------------------------------------------------------------------
-# the grain's voxels
+# the grain's voxels and its loads
 # ---------------------------------------------------------------------------------------
 
 
@@ -123,6 +143,16 @@ class GrainVoxels:
         """Box indices (fractional allowed) → grid-frame points (m)."""
         return self.origin + self.voxel_size * np.asarray(index, dtype=np.float64)
 
+    def contains(self, points_grid):
+        """(N,) bool: whether grid-frame points (m) lie inside the voxel grain.
+
+        Inside means the trilinear interpolation of the mask (1 in a grain voxel, 0
+        outside) is at least ½ there: the voxel surface, with no tie on a voxel's face.
+        """
+        f = self.to_index(np.asarray(points_grid, dtype=np.float64).reshape(-1, 3))
+        m = ndimage.map_coordinates(self.mask.astype(np.float64), f.T, order=1, mode="constant", cval=0.0)
+        return m >= 0.5
+
     def scatter(self, values, fill=0.0):
         """Per-voxel values (n,) → box-shaped array with ``fill`` outside the grain."""
         out = np.full(self.mask.shape, fill, dtype=np.float64)
@@ -131,22 +161,113 @@ class GrainVoxels:
 
 
 @dataclass(frozen=True)
+class Loads:
+    """The point loads on a grain, one per contact spot, each inside the grain (grid frame).
+
+    Attributes
+    ----------
+    points : (C, 3) float64
+        Load points, grid frame, m. Each lies in a grain voxel: a contact point whose
+        nearest voxel is not the grain's is moved to the nearest grain voxel's centre.
+    forces : (C, 3) float64
+        Force on the grain at each point, N.
+    radii : (C,) float64
+        Radius of each load's contact patch, m, at least one voxel: Eq. 13's r is
+        clipped below at it.
+    moved : (C,) float64
+        How far each point was moved to bring it inside, m.
+    floor_bound : (C,) bool
+        Whether the one-voxel floor of the radius bound (the given radius was smaller).
+    """
+
+    points: np.ndarray
+    forces: np.ndarray
+    radii: np.ndarray
+    moved: np.ndarray
+    floor_bound: np.ndarray
+
+    @property
+    def n(self):
+        return int(self.points.shape[0])
+
+    @classmethod
+    def inside(cls, grain, points, forces, radii=None):
+        """Loads at grid-frame ``points`` (m) with ``forces`` (N), moved into ``grain``.
+
+        Parameters
+        ----------
+        grain : GrainVoxels
+        points, forces : (C, 3) float
+            Contact points (grid frame, m) and the forces on the grain there (N).
+        radii : (C,) float, float or None
+            Patch radius of each contact, m; None → one voxel. Values below one voxel
+            are raised to it (the field cannot resolve a smaller patch).
+        """
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        f = np.ascontiguousarray(forces, dtype=np.float64).reshape(-1, 3)
+        if f.shape != pts.shape:
+            raise ValueError(f"forces must have the shape of points {pts.shape}, got {f.shape}")
+        if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(f))):
+            raise ValueError("load points and forces must be finite")
+        h = grain.voxel_size
+        if radii is None:
+            r = np.full(pts.shape[0], h)
+        else:
+            r = np.broadcast_to(np.asarray(radii, dtype=np.float64), (pts.shape[0],)).copy()
+            if not np.all(np.isfinite(r)) or np.any(r < 0.0):
+                raise ValueError(f"patch radii must be finite and >= 0 (m), got {np.asarray(radii).tolist()!r}")
+        floor = r < h
+        r = np.maximum(r, h)
+        moved_pts = pts.copy()
+        out = ~grain.contains(pts)
+        if out.any():
+            # Strategy: march each outside point along its force (the direction it pushes
+            # into the grain; toward the centroid for a zero force) in tenths of a voxel,
+            # up to 4 voxels; one still outside goes to the nearest grain voxel's centre.
+            centre = grain.points.mean(axis=0)
+            for n in np.flatnonzero(out):
+                q = np.linalg.norm(f[n])
+                d = f[n] / q if q > 0.0 else centre - pts[n]
+                d = d / max(np.linalg.norm(d), 1e-300)
+                trial = pts[n] + h * np.arange(1, 41)[:, None] * 0.1 * d
+                hit = np.flatnonzero(grain.contains(trial))
+                moved_pts[n] = trial[hit[0]] if hit.size else grain.to_grid(snap_to_grain(grain, pts[n:n + 1]))[0]
+        moved = np.linalg.norm(moved_pts - pts, axis=1)
+        if floor.any():
+            log.debug("patch radius raised to one voxel (%.3g m) for %d of %d loads", h, int(floor.sum()), len(r))
+        return cls(points=moved_pts, forces=f, radii=r, moved=moved, floor_bound=floor)
+
+    def subset(self, index):
+        """The loads ``index`` (a sequence of ints) as a new :class:`Loads`."""
+        i = np.asarray(index, dtype=np.int64)
+        return Loads(points=self.points[i], forces=self.forces[i], radii=self.radii[i], moved=self.moved[i],
+                     floor_bound=self.floor_bound[i])
+
+
+@dataclass(frozen=True)
 class Path:
-    """A Dijkstra path between two contacts.
+    """A fracture path between two loads.
 
     Attributes
     ----------
     voxels : (N, 3) int64
-        Indices into the particle's ``mask`` grid, from the first contact to the second.
-    points : (N, 3) float64
-        Their centres in the particle's grid frame, m.
+        The Dijkstra path: indices into the particle's ``mask`` grid, from the first
+        load's voxel to the second's.
+    points : (M, 3) float64
+        The path relaxed into a continuous curve (:func:`refine_path`), from the first
+        load point to the second, spaced about a voxel apart; grid frame, m. This is
+        the sheet's spine.
     cost : float
-        Sum of edge weights ``½ (C_a + C_b) |b − a|`` (``|b − a|`` in voxels).
+        Dijkstra cost of ``voxels``: sum of ``½ (C_a + C_b) |b − a|`` (lengths in voxels).
+    energy : float
+        ``∫ C ds`` along ``points`` (trapezoid rule, ds in voxels); at most the voxel
+        path's.
     """
 
     voxels: np.ndarray
     points: np.ndarray
     cost: float
+    energy: float
 
 
 @dataclass(frozen=True)
@@ -160,9 +281,9 @@ class Sheet:
     Attributes
     ----------
     origin : (3,) float64
-        Grid-frame point with (u, v, w) = 0 (the first contact's voxel), m.
+        Grid-frame point with (u, v, w) = 0 (the first load point), m.
     frame : (3, 3) float64
-        Columns e1 (first contact → second), e2, e3 (normal of the plane), right-handed.
+        Columns e1 (first load → second), e2, e3 (normal of the plane), right-handed.
     u, v : (nu,), (nv,) float64
         Coordinates of the height field's nodes, m (spacing one voxel).
     height : (nu, nv) float64
@@ -171,8 +292,9 @@ class Sheet:
         Whether the sheet's node lies inside the grain (the part that matters).
     angle : float
         The chosen orientation of e3 about e1, rad (among ``n_angles`` in [0, π)).
-    mean_stress : float
-        Mean Boussinesq stress over the grain's section by the chosen plane, Pa.
+    mean_cost : float
+        Mean cost C over the grain's section by the chosen plane (the lowest of all
+        angles tried).
     spine : (N, 3) float64
         The path the sheet was grown from, grid frame, m.
     """
@@ -184,7 +306,7 @@ class Sheet:
     height: np.ndarray
     inside: np.ndarray
     angle: float
-    mean_stress: float
+    mean_cost: float
     spine: np.ndarray
 
     def local(self, points_grid):
@@ -215,8 +337,8 @@ class Sheet:
             raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
         hs = self.u[1] - self.u[0] if self.u.size > 1 else 1.0
         out = np.empty(pts.shape[0], dtype=np.bool_)
-        _side_kernel(pts, self.origin, np.ascontiguousarray(self.frame), self.u[0], self.v[0], hs,
-                     np.ascontiguousarray(self.height), out)
+        _k.side_kernel(pts, self.origin, np.ascontiguousarray(self.frame), self.u[0], self.v[0], hs,
+                       np.ascontiguousarray(self.height), out)
         return out
 
     def side_numpy(self, points_grid):
@@ -230,28 +352,14 @@ class Sheet:
         loc = np.stack([uu, vv, self.height], axis=-1)
         return self.origin + loc @ self.frame.T
 
-
-@numba.njit(cache=True)
-def _side_kernel(pts, origin, frame, u0, v0, hs, height, out):
-    nu, nv = height.shape
-    for n in range(pts.shape[0]):
-        dx = pts[n, 0] - origin[0]
-        dy = pts[n, 1] - origin[1]
-        dz = pts[n, 2] - origin[2]
-        u = dx * frame[0, 0] + dy * frame[1, 0] + dz * frame[2, 0]
-        v = dx * frame[0, 1] + dy * frame[1, 1] + dz * frame[2, 1]
-        w = dx * frame[0, 2] + dy * frame[1, 2] + dz * frame[2, 2]
-        fu = min(max((u - u0) / hs, 0.0), nu - 1.0)
-        fv = min(max((v - v0) / hs, 0.0), nv - 1.0)
-        iu = min(int(fu), max(nu - 2, 0))
-        iv = min(int(fv), max(nv - 2, 0))
-        tu = fu - iu
-        tv = fv - iv
-        iu1 = min(iu + 1, nu - 1)
-        iv1 = min(iv + 1, nv - 1)
-        h0 = height[iu, iv] + tv * (height[iu, iv1] - height[iu, iv])
-        h1 = height[iu1, iv] + tv * (height[iu1, iv1] - height[iu1, iv])
-        out[n] = w >= h0 + tu * (h1 - h0)
+    def plane_deviation(self):
+        """Rms distance of the sheet's inside nodes from their best-fit plane, m."""
+        x = self.surface()[self.inside]
+        if x.shape[0] < 3:
+            return 0.0
+        x = x - x.mean(axis=0)
+        normal = np.linalg.svd(x, full_matrices=False)[2][2]
+        return float(np.sqrt(np.mean((x @ normal) ** 2)))
 
 
 # ---------------------------------------------------------------------------------------
@@ -292,103 +400,95 @@ def couple_contacts(forces, *, fraction=0.5):
 
 
 # ---------------------------------------------------------------------------------------
-# 2. Boussinesq field (Eq. 13)
+# 3. Boussinesq field (Eq. 13)
 # ---------------------------------------------------------------------------------------
 
 
-def _check_loads(points, contact_points, contact_forces, min_distance):
+def _check_loads(points, load_points, load_forces, radii):
     x = np.ascontiguousarray(points, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {x.shape}")
-    cp = np.ascontiguousarray(contact_points, dtype=np.float64)
-    cf = np.ascontiguousarray(contact_forces, dtype=np.float64)
+    cp = np.ascontiguousarray(load_points, dtype=np.float64)
+    cf = np.ascontiguousarray(load_forces, dtype=np.float64)
     if cp.ndim != 2 or cp.shape[1] != 3 or cf.shape != cp.shape:
-        raise ValueError(f"contact_points and contact_forces must both be (C, 3), got {cp.shape} and {cf.shape}")
-    rmin = float(min_distance)
-    if not math.isfinite(rmin) or rmin <= 0.0:
-        raise ValueError(f"min_distance must be finite and positive (m), got {min_distance!r}")
+        raise ValueError(f"load_points and load_forces must both be (C, 3), got {cp.shape} and {cf.shape}")
+    r = np.asarray(radii, dtype=np.float64)
+    if r.ndim > 1 or (r.ndim == 1 and r.shape[0] != cp.shape[0]):
+        raise ValueError(f"radii must be a length (m) or one per load ({cp.shape[0]}), got shape {r.shape}")
+    r = np.ascontiguousarray(np.broadcast_to(r, (cp.shape[0],)))
+    if not np.all(np.isfinite(r)) or np.any(r <= 0.0):
+        raise ValueError(f"radii must be finite and positive (m), got {np.asarray(radii).tolist()!r}")
     q = np.linalg.norm(cf, axis=1)
     d = cf / np.where(q > 0.0, q, 1.0)[:, None]
-    return x, cp, q, np.ascontiguousarray(d), rmin
+    return x, cp, q, np.ascontiguousarray(d), r
 
 
-@numba.njit(cache=True)
-def _boussinesq_kernel(x, cp, q, d, rmin, out):
-    inv2pi = 1.0 / (2.0 * math.pi)
-    for n in range(x.shape[0]):
-        s = 0.0
-        for c in range(cp.shape[0]):
-            dx = x[n, 0] - cp[c, 0]
-            dy = x[n, 1] - cp[c, 1]
-            dz = x[n, 2] - cp[c, 2]
-            r = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if r > 0.0:
-                cos = (dx * d[c, 0] + dy * d[c, 1] + dz * d[c, 2]) / r
-            else:
-                cos = 1.0
-            if cos > 0.0:
-                rr = max(r, rmin)
-                s += 3.0 * q[c] * cos * inv2pi / (rr * rr)
-        out[n] = s
-
-
-def boussinesq_field(points, contact_points, contact_forces, *, min_distance):
+def boussinesq_field(points, load_points, load_forces, *, radii):
     """Boussinesq stress of point loads at points inside a grain (Eq. 13; numba kernel).
 
     ``S(x) = Σ_c 3 Q_c cos θ_c / (2π r_c²)`` with ``Q_c = |f_c|``, ``r_c = |x − x_c|``
-    clipped below at ``min_distance``, θ_c the angle between ``x − x_c`` and the
-    direction ``f_c/|f_c|`` in which the load pushes into the grain, ``cos θ_c`` clipped
-    at 0 (no stress behind a load); at ``x = x_c`` cos θ = 1.
+    clipped below at the load's patch radius ``a_c``, θ_c the angle between ``x − x_c``
+    and the direction ``f_c/|f_c|`` in which the load pushes into the grain, ``cos θ_c``
+    clipped at 0 (no stress behind a load); at ``x = x_c`` cos θ = 1. With a physical
+    ``a_c``, S at and near a load is the same at any resolution (a one-voxel clip makes
+    S_max grow as 1/h²).
 
     Parameters
     ----------
     points : (N, 3) float
         Where to evaluate, m.
-    contact_points : (C, 3) float
+    load_points : (C, 3) float
         Load points, m (same frame).
-    contact_forces : (C, 3) float
+    load_forces : (C, 3) float
         Force on the grain at each load point, N.
-    min_distance : float, keyword-only
-        Lower clip of r, m (one voxel).
+    radii : float or (C,) float, keyword-only
+        The loads' patch radii a_c, m (> 0).
 
     Returns
     -------
     (N,) float64
         S, Pa (≥ 0).
     """
-    x, cp, q, d, rmin = _check_loads(points, contact_points, contact_forces, min_distance)
+    x, cp, q, d, r = _check_loads(points, load_points, load_forces, radii)
     out = np.empty(x.shape[0])
-    _boussinesq_kernel(x, cp, q, d, rmin, out)
+    _k.boussinesq_kernel(x, cp, q, d, r, out)
     return out
 
 
-def boussinesq_field_numpy(points, contact_points, contact_forces, *, min_distance):
+def boussinesq_field_numpy(points, load_points, load_forces, *, radii):
     """Plain-numpy reference of :func:`boussinesq_field` (same arguments and result)."""
-    x, cp, q, d, rmin = _check_loads(points, contact_points, contact_forces, min_distance)
-    out = np.zeros(x.shape[0])
-    for c in range(cp.shape[0]):
-        dx = x - cp[c]
-        r = np.linalg.norm(dx, axis=1)
-        cos = np.where(r > 0.0, dx @ d[c] / np.where(r > 0.0, r, 1.0), 1.0)
-        rr = np.maximum(r, rmin)
-        out += np.where(cos > 0.0, 3.0 * q[c] * cos / (2.0 * math.pi * rr * rr), 0.0)
-    return out
+    return _k.boussinesq_numpy(*_check_loads(points, load_points, load_forces, radii))
 
 
 # ---------------------------------------------------------------------------------------
-# 3. cost
+# 4. cost
 # ---------------------------------------------------------------------------------------
 
+#: Lowest S_lo relative to S_hi, so that voxels with no stress (behind every load) get a
+#: finite logarithm; below it C is 1 + ε.
+S_FLOOR = 1e-6
 
-def stress_cost(stress, *, epsilon=1e-3):
-    """Inverted, normalised stress: ``C = ε + (S_max − S)/(S_max − S_min)`` (DESIGN.md §5).
+
+def stress_cost(stress, *, epsilon=1e-3, percentiles=(1.0, 99.0)):
+    """Inverted stress on a logarithmic scale (DESIGN.md §5).
+
+    ``C = ε + (ln S_hi − ln S′)/(ln S_hi − ln S_lo)`` with ``S′ = clip(S, S_lo, S_hi)``,
+    S_lo and S_hi the given percentiles of S over the grain's voxels (S_lo at least
+    ``S_FLOOR · S_hi``). C is monotone in S, ε at the most stressed percent of the
+    grain, 1 + ε at the least stressed. S falls as 1/r² away from a load, so a linear
+    inversion ``(S_max − S)/(S_max − S_min)`` is within a few percent of 1 on all but
+    the voxels next to the loads and makes the path a geodesic; on the log scale the
+    whole grain has contrast, and percentiles (not the extremes, which depend on the
+    clipping and the voxel next to a load) make C the same at any resolution.
 
     Parameters
     ----------
     stress : (N,) float
-        S on the grain's voxels, Pa.
+        S on the grain's voxels, Pa (≥ 0).
     epsilon : float, keyword-only
-        > 0: the cost of the most stressed voxel, so every step costs something.
+        > 0: the cost of the most stressed voxels, so every step costs something.
+    percentiles : (float, float), keyword-only
+        The percentiles of S (0–100) that map to C = 1 + ε and C = ε.
 
     Returns
     -------
@@ -401,15 +501,157 @@ def stress_cost(stress, *, epsilon=1e-3):
         raise ValueError(f"epsilon must be finite and positive, got {epsilon!r}")
     if s.size == 0:
         return s.copy()
-    smax = float(s.max())
-    smin = float(s.min())
-    if not smax > smin:
+    if not np.all(np.isfinite(s)) or np.any(s < 0.0):
+        raise ValueError("stress must be finite and >= 0")
+    s_lo, s_hi = cost_range(s, percentiles=percentiles)
+    if not s_hi > s_lo:
         return np.full(s.shape, 1.0 + eps)
-    return eps + (smax - s) / (smax - smin)
+    ls = np.log(np.clip(s, s_lo, s_hi))
+    return eps + (math.log(s_hi) - ls) / (math.log(s_hi) - math.log(s_lo))
+
+
+def cost_range(stress, *, percentiles=(1.0, 99.0)):
+    """``(S_lo, S_hi)`` of :func:`stress_cost`: the percentiles of S, S_lo ≥ ``S_FLOOR · S_hi``, Pa."""
+    s = np.asarray(stress, dtype=np.float64)
+    lo_p, hi_p = (float(x) for x in percentiles)
+    if not (0.0 <= lo_p < hi_p <= 100.0):
+        raise ValueError(f"percentiles must satisfy 0 <= lo < hi <= 100, got {percentiles!r}")
+    if s.size == 0:
+        raise ValueError("stress is empty")
+    s_lo, s_hi = np.percentile(s, [lo_p, hi_p])
+    return max(float(s_lo), S_FLOOR * float(s_hi)), float(s_hi)
+
+
+def uniform_cost(n_voxels, *, epsilon=1e-3):
+    """The same cost ``1 + ε`` on every voxel: the geodesic reference (no stress)."""
+    eps = float(epsilon)
+    if not math.isfinite(eps) or eps <= 0.0:
+        raise ValueError(f"epsilon must be finite and positive, got {epsilon!r}")
+    return np.full(int(n_voxels), 1.0 + eps)
+
+
+def cost_box(grain, cost):
+    """Per-voxel costs ``(n,)`` (order of ``grain.index``) → the box array, inf outside the grain."""
+    c = np.asarray(cost, dtype=np.float64)
+    if c.shape != (grain.n_voxels,):
+        raise ValueError(f"cost must have one value per grain voxel ({grain.n_voxels}), got shape {c.shape}")
+    return grain.scatter(c, fill=np.inf)
+
+
+@dataclass(frozen=True)
+class Cost:
+    """The cost of a fracture through a grain: on its voxels and anywhere inside it.
+
+    Dijkstra and the plane search use the voxel values; the path's refinement and the
+    sheet's recursion sample the cost between voxel centres. Two kinds:
+
+    - ``"stress"`` (:meth:`stress`): the log stress cost of :func:`stress_cost`, and
+      between voxels the same formula with S evaluated from the loads themselves
+      (Eq. 13 at the point), not interpolated between voxels: the cost is then the same
+      function of position at every resolution, and only the grain's outline is
+      voxelised. Outside the grain (trilinear mask < ½) it is ``1 + ε``.
+    - ``"voxels"`` (:meth:`from_voxels`, :meth:`uniform`): any positive cost given on
+      the voxels, trilinear between their centres (a corner outside the grain takes the
+      mean of its cell's inside corners; a cell with no inside corner costs the highest
+      value).
+
+    Attributes
+    ----------
+    kind : {"stress", "voxels"}
+    voxels : (n,) float64
+        C on the grain's voxels (order of ``GrainVoxels.index``).
+    box : (bx, by, bz) float64
+        The same on the grain's box, inf outside the grain.
+    epsilon : float
+        Least cost.
+    loads : Loads or None
+        The loads of a ``"stress"`` cost (grid frame).
+    s_range : (float, float)
+        ``(S_lo, S_hi)`` of a ``"stress"`` cost, Pa; NaN otherwise.
+    """
+
+    kind: str
+    voxels: np.ndarray
+    box: np.ndarray
+    epsilon: float
+    loads: Loads | None
+    s_range: tuple
+    _model: tuple
+
+    @classmethod
+    def stress(cls, grain, loads, *, epsilon=1e-3, percentiles=(1.0, 99.0)):
+        """The log stress cost of the Boussinesq field of ``loads`` (a :class:`Loads`) in ``grain``."""
+        s = boussinesq_field(grain.points, loads.points, loads.forces, radii=loads.radii)
+        c = stress_cost(s, epsilon=epsilon, percentiles=percentiles)
+        s_lo, s_hi = cost_range(s, percentiles=percentiles)
+        h = grain.voxel_size
+        q = np.linalg.norm(loads.forces, axis=1)
+        d = loads.forces / np.where(q > 0.0, q, 1.0)[:, None]
+        eps = float(epsilon)
+        # S with r in voxels is S in Pa times h²
+        if s_hi > s_lo:
+            lhi, llo = math.log(s_hi * h * h), math.log(s_lo * h * h)
+        else:  # a uniform field: every point costs 1 + ε
+            lhi, llo = math.inf, math.inf
+        par = np.array([1.0 + eps, eps, lhi, llo])
+        box = cost_box(grain, c)
+        model = (
+            _k.KIND_STRESS,
+            box,
+            grain.mask.astype(np.float64),
+            np.ascontiguousarray(grain.to_index(loads.points)),
+            np.ascontiguousarray(d),
+            np.ascontiguousarray(q),
+            np.ascontiguousarray(loads.radii / h),
+            par,
+        )
+        return cls(kind="stress", voxels=c, box=box, epsilon=eps, loads=loads, s_range=(s_lo, s_hi), _model=model)
+
+    @classmethod
+    def from_voxels(cls, grain, values):
+        """A cost given on the grain's voxels ``(n,)``, > 0, trilinear between them."""
+        c = np.asarray(values, dtype=np.float64)
+        if c.shape != (grain.n_voxels,):
+            raise ValueError(f"cost must have one value per grain voxel ({grain.n_voxels}), got shape {c.shape}")
+        if not (np.all(np.isfinite(c)) and np.all(c > 0.0)):
+            raise ValueError("voxel costs must be finite and > 0")
+        box = cost_box(grain, c)
+        cmax = float(c.max())
+        model = (
+            _k.KIND_VOXELS,
+            box,
+            grain.mask.astype(np.float64),
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros(0),
+            np.zeros(0),
+            np.array([cmax, float(c.min()), 0.0, 0.0]),
+        )
+        return cls(kind="voxels", voxels=c, box=box, epsilon=float(c.min()), loads=None,
+                   s_range=(math.nan, math.nan), _model=model)
+
+    @classmethod
+    def uniform(cls, grain, *, epsilon=1e-3):
+        """``1 + ε`` everywhere: the shortest path and the flattest sheet (the geodesic reference)."""
+        return cls.from_voxels(grain, uniform_cost(grain.n_voxels, epsilon=epsilon))
+
+    def at(self, grain, points_grid, *, gradient=False, _reference=False):
+        """C at grid-frame points (m) of ``grain``, as the path and the sheet sample it.
+
+        Returns (N,) C, and with ``gradient`` also (N, 3) dC/dx per voxel (box axes).
+        """
+        pts = np.ascontiguousarray(grain.to_index(np.asarray(points_grid, dtype=np.float64).reshape(-1, 3)))
+        if _reference:
+            c, g = _k.cost_grad_numpy(self._model, pts)
+        else:
+            c = np.empty(pts.shape[0])
+            g = np.empty((pts.shape[0], 3))
+            _k.cost_points_kernel(self._model, pts, c, g)
+        return (c, g) if gradient else c
 
 
 # ---------------------------------------------------------------------------------------
-# 4. Dijkstra
+# 5. path: Dijkstra, then the continuous curve
 # ---------------------------------------------------------------------------------------
 
 
@@ -457,135 +699,6 @@ def snap_to_grain(grain, points_grid):
     return out
 
 
-_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)])
-
-
-@numba.njit(cache=True)
-def _dijkstra_kernel(cost, start, goal, offsets, lengths):
-    """Bidirectional Dijkstra on a flat cost array whose border cells are all inf.
-
-    Strategy: two searches (from start and from goal; the graph is undirected with
-    symmetric weights) on indexed binary heaps with decrease-key, so each node is in a
-    heap at most once; the side with the smaller top key advances; the search stops
-    when the two top keys add up to at least the best start–goal connection seen, which
-    is then the least cost (exact). Per-node state of both sides is interleaved
-    (index 2·node + side), so one cache line serves both.
-    """
-    n = cost.size
-    dist = np.full(2 * n, np.inf)
-    prev = np.full(2 * n, -1, dtype=np.int32)
-    where = np.full(2 * n, -1, dtype=np.int32)  # -1 never seen, -2 settled, else heap slot
-    keys = np.empty((2, n))
-    nodes = np.empty((2, n), dtype=np.int32)
-    size = np.zeros(2, dtype=np.int64)
-    if start == goal:
-        out = np.empty(1, dtype=np.int64)
-        out[0] = start
-        return out, 0.0
-    dist[2 * start] = 0.0
-    dist[2 * goal + 1] = 0.0
-    keys[0, 0] = 0.0
-    nodes[0, 0] = start
-    keys[1, 0] = 0.0
-    nodes[1, 0] = goal
-    size[0] = 1
-    size[1] = 1
-    where[2 * start] = 0
-    where[2 * goal + 1] = 0
-    best = np.inf
-    meet = -1
-    while size[0] > 0 and size[1] > 0:
-        if keys[0, 0] + keys[1, 0] >= best:
-            break
-        side = 0 if keys[0, 0] <= keys[1, 0] else 1
-        other = 1 - side
-        d = keys[side, 0]
-        u = nodes[side, 0]
-        where[2 * u + side] = -2
-        # pop: sift the last element down from the root
-        sz = size[side] - 1
-        if sz > 0:
-            key = keys[side, sz]
-            node = nodes[side, sz]
-            i = 0
-            while True:
-                left = 2 * i + 1
-                if left >= sz:
-                    break
-                small = left
-                if left + 1 < sz and keys[side, left + 1] < keys[side, left]:
-                    small = left + 1
-                if key <= keys[side, small]:
-                    break
-                keys[side, i] = keys[side, small]
-                nodes[side, i] = nodes[side, small]
-                where[2 * nodes[side, i] + side] = i
-                i = small
-            keys[side, i] = key
-            nodes[side, i] = node
-            where[2 * node + side] = i
-        size[side] = sz
-        cu = cost[u]
-        for k in range(offsets.size):
-            w = u + offsets[k]
-            cw = cost[w]
-            if not (cw < np.inf):
-                continue
-            ws = 2 * w + side
-            slot = where[ws]
-            if slot == -2:
-                continue
-            nd = d + 0.5 * (cu + cw) * lengths[k]
-            if nd < dist[ws]:
-                dist[ws] = nd
-                prev[ws] = u
-                if slot < 0:
-                    slot = size[side]
-                    size[side] = slot + 1
-                # decrease-key: sift up from the slot
-                i = slot
-                while i > 0:
-                    parent = (i - 1) >> 1
-                    if keys[side, parent] <= nd:
-                        break
-                    keys[side, i] = keys[side, parent]
-                    nodes[side, i] = nodes[side, parent]
-                    where[2 * nodes[side, i] + side] = i
-                    i = parent
-                keys[side, i] = nd
-                nodes[side, i] = w
-                where[ws] = i
-            dother = dist[2 * w + other]
-            if dother < np.inf:
-                total = dist[ws] + dother
-                if total < best:
-                    best = total
-                    meet = w
-    if meet < 0:
-        return np.empty(0, dtype=np.int64), np.inf
-    # the forward chain start .. meet, then the backward chain meet .. goal
-    nf = 1
-    v = meet
-    while v != start:
-        v = prev[2 * v]
-        nf += 1
-    nb = 0
-    v = meet
-    while v != goal:
-        v = prev[2 * v + 1]
-        nb += 1
-    path = np.empty(nf + nb, dtype=np.int64)
-    v = meet
-    for j in range(nf - 1, -1, -1):
-        path[j] = v
-        v = prev[2 * v]
-    v = meet
-    for j in range(nf, nf + nb):
-        v = prev[2 * v + 1]
-        path[j] = v
-    return path, dist[2 * meet] + dist[2 * meet + 1]
-
-
 def shortest_path(cost, start, end):
     """Least-cost path on the 26-connected voxel graph (Dijkstra; numba kernel).
 
@@ -628,206 +741,134 @@ def shortest_path(cost, start, end):
     padded = np.pad(c, 1, constant_values=np.inf)
     shape = np.array(padded.shape)
     strides = np.array([shape[1] * shape[2], shape[2], 1])
-    offsets = _OFFSETS @ strides
-    lengths = np.sqrt(np.sum(_OFFSETS**2, axis=1).astype(np.float64))
+    offsets = _k.OFFSETS @ strides
+    lengths = np.sqrt(np.sum(_k.OFFSETS**2, axis=1).astype(np.float64))
     if padded.size >= 2**31 - 1:
         raise ValueError(f"cost array of {padded.size} cells is too large for the int32 kernel")
     s = int(ends[0] @ strides)
     g = int(ends[1] @ strides)
-    flat, total = _dijkstra_kernel(padded.ravel(), s, g, offsets, lengths)
+    flat, total = _k.dijkstra_kernel(padded.ravel(), s, g, offsets, lengths)
     path = np.stack(np.unravel_index(flat, padded.shape), axis=1) - 1
     return path.astype(np.int64), float(total)
 
 
+def refine_path(grain, cost, path_index, *, ends=None, tolerance=1e-3, max_steps=2000, _reference=False):
+    """Relax a voxel path into the continuous curve of least ``∫ C ds`` (numba kernel).
+
+    A Dijkstra path on the voxel graph is a geodesic of the graph, not of the grain: its
+    steps are the 26 lattice directions (lengths off by up to 8 % with direction), and
+    on a flat cost many paths tie, so the one found zigzags by several voxels. Here the
+    path is a polyline in box indices whose energy ``Σ ½ (C_i + C_{i+1}) |x_{i+1} − x_i|``
+    (C sampled by :meth:`Cost.at`) is lowered by gradient descent, coarse to fine: 2, 4,
+    8, … segments, each level started from the one before, up to segments of about a
+    voxel. The descent is also run from the voxel path itself, and the curve of lower
+    energy is kept. Points never leave the grain. On a uniform cost the result is the
+    straight chord where the grain lets it be; on a stress cost it follows the stress,
+    the same curve at any resolution.
+
+    Parameters
+    ----------
+    grain : GrainVoxels
+    cost : Cost
+    path_index : (N, 3) int
+        The Dijkstra path in box indices of ``grain.mask``.
+    ends : (2, 3) float or None, keyword-only
+        The two load points, grid frame, m (inside the grain); None → the path's end voxels.
+    tolerance : float, keyword-only
+        A level stops when a step moves no point by more than this, voxels.
+    max_steps : int, keyword-only
+        Most descent steps per level.
+    _reference : bool
+        Use the plain-numpy reference of the kernels (for the tests).
+
+    Returns
+    -------
+    points : (M, 3) float64
+        The curve in the grid frame, m, from the first end to the second.
+    energy : float
+        Its ``∫ C ds`` (ds in voxels).
+    """
+    path = np.asarray(path_index, dtype=np.float64)
+    if path.ndim != 2 or path.shape[1] != 3 or path.shape[0] < 1:
+        raise ValueError(f"path must be (N >= 1, 3) voxel indices, got shape {path.shape}")
+    if not isinstance(cost, Cost):
+        raise TypeError(f"cost must be a fracture.Cost, got {type(cost).__name__}")
+    if ends is not None:
+        e = grain.to_index(np.asarray(ends, dtype=np.float64).reshape(2, 3))
+        path = np.concatenate([e[:1], path, e[1:]])
+    path = path[np.r_[True, np.any(np.diff(path, axis=0) != 0.0, axis=1)]]  # no zero-length steps
+    if path.shape[0] < 2:
+        return grain.to_grid(np.repeat(path, 2, axis=0)), 0.0
+    cm = cost._model
+    maskf = cm[2]
+    if _reference:
+        refine, resample, energy = _k.refine_numpy, _k.resample_numpy, _k.polyline_energy_numpy
+    else:
+        refine, resample, energy = _k.refine_kernel, _k.resample_kernel, _k.polyline_energy
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+    n_final = max(2, int(math.ceil(arc[-1])))
+
+    def start_from(curve, n):
+        """n + 1 points at equal arc length along ``curve``; any that falls outside the
+        grain (a resampled chord can cut a corner) goes back to the voxel path."""
+        x = resample(np.ascontiguousarray(curve), n + 1)
+        bad = _k.mask_value_numpy(maskf, x) < 0.5
+        bad[[0, -1]] = False
+        if bad.any():
+            k = np.searchsorted(arc, np.linspace(0.0, arc[-1], n + 1)[bad]).clip(0, path.shape[0] - 1)
+            x[bad] = path[k]
+        return np.ascontiguousarray(x)
+
+    curve = path
+    n = 2
+    while True:
+        n = min(n, n_final)
+        curve = refine(cm, start_from(curve, n), int(max_steps), float(tolerance))[0]
+        if n == n_final:
+            break
+        n *= 2
+    e_c2f = energy(cm, curve)
+    direct = refine(cm, start_from(path, n_final), int(max_steps), float(tolerance))[0]
+    e_direct = energy(cm, direct)
+    best, e_best = (curve, e_c2f) if e_c2f <= e_direct else (direct, e_direct)
+    return grain.to_grid(best), float(e_best)
+
+
+def fracture_path(grain, cost, ends, *, refine=True, **refine_kw):
+    """The fracture path between two load points: Dijkstra on the voxels, then :func:`refine_path`.
+
+    Parameters
+    ----------
+    grain : GrainVoxels
+    cost : Cost
+    ends : (2, 3) float
+        The two load points, grid frame, m (inside the grain: :class:`Loads`).
+    refine : bool, keyword-only
+        False: the spine is the voxel path itself, its ends moved to the load points.
+    **refine_kw
+        Passed to :func:`refine_path`.
+
+    Returns
+    -------
+    Path or None
+        None when the second point cannot be reached from the first.
+    """
+    ends = np.asarray(ends, dtype=np.float64).reshape(2, 3)
+    a, b = snap_to_grain(grain, ends)
+    vox, total = shortest_path(cost.box, a, b)
+    if vox.shape[0] == 0:
+        return None
+    if refine:
+        points, energy = refine_path(grain, cost, vox, ends=ends, **refine_kw)
+    else:
+        points = np.concatenate([ends[:1], grain.to_grid(vox[1:-1]), ends[1:]])
+        energy = total
+    return Path(voxels=vox + grain.lo, points=points, cost=float(total), energy=float(energy))
+
+
 # ---------------------------------------------------------------------------------------
-# 5. fracture sheet (Eq. 14)
+# 6. fracture sheet (Eq. 14)
 # ---------------------------------------------------------------------------------------
-
-
-@numba.njit(cache=True)
-def _plane_scores(rel, stress, p, q, cos_a, sin_a, half):
-    n_ang = cos_a.size
-    total = np.zeros(n_ang)
-    count = np.zeros(n_ang, dtype=np.int64)
-    for n in range(rel.shape[0]):
-        a = rel[n, 0] * p[0] + rel[n, 1] * p[1] + rel[n, 2] * p[2]
-        b = rel[n, 0] * q[0] + rel[n, 1] * q[1] + rel[n, 2] * q[2]
-        for k in range(n_ang):
-            if abs(cos_a[k] * a + sin_a[k] * b) <= half:
-                total[k] += stress[n]
-                count[k] += 1
-    return total, count
-
-
-@numba.njit(cache=True, inline="always")
-def _sample(cost, cout, x, y, z):
-    """Trilinear cost at a box-index point; outside corners take the mean of the cell's
-    inside corners (so the grain's surface is sampled at inside values, and outside
-    never pulls the sheet), and a cell with no inside corner costs ``cout``."""
-    nx, ny, nz = cost.shape
-    if not (x >= 0.0 and y >= 0.0 and z >= 0.0 and x <= nx - 1 and y <= ny - 1 and z <= nz - 1):
-        return cout
-    i = min(int(x), nx - 2)
-    j = min(int(y), ny - 2)
-    k = min(int(z), nz - 2)
-    tx = x - i
-    ty = y - j
-    tz = z - k
-    acc = 0.0
-    w_in = 0.0
-    s_in = 0.0
-    n_in = 0
-    for a in range(2):
-        wa = tx if a else 1.0 - tx
-        for b in range(2):
-            wb = ty if b else 1.0 - ty
-            for c in range(2):
-                wc = tz if c else 1.0 - tz
-                v = cost[i + a, j + b, k + c]
-                if v < np.inf:
-                    acc += wa * wb * wc * v
-                    w_in += wa * wb * wc
-                    s_in += v
-                    n_in += 1
-    if n_in == 0:
-        return cout
-    return acc + (1.0 - w_in) * (s_in / n_in)
-
-
-@numba.njit(cache=True)
-def _sheet_kernel(cost, cout, o, e1, e2, e3, u0, v0, nv, wlo, whi, spine_v, spine_w, order, parent, penalty, coupling):
-    nu = spine_v.size
-    height = np.zeros((nu, nv))
-    for t in range(nu):
-        iu = order[t]
-        ip = parent[t]
-        ws = spine_w[iu]
-        kmin = int(math.floor(wlo - ws))
-        kmax = int(math.ceil(whi - ws))
-        nk = kmax - kmin + 1
-        ks = -kmin
-        js = int(round(spine_v[iu] - v0))
-        js = min(max(js, 0), nv - 1)
-        u = u0 + iu
-        table = np.empty((nv, nk))
-        for j in range(nv):
-            v = v0 + j
-            for kk in range(nk):
-                w = ws + kmin + kk
-                x = o[0] + u * e1[0] + v * e2[0] + w * e3[0]
-                y = o[1] + u * e1[1] + v * e2[1] + w * e3[1]
-                z = o[2] + u * e1[2] + v * e2[2] + w * e3[2]
-                c = _sample(cost, cout, x, y, z)
-                if ip >= 0:
-                    c += coupling * abs(w - height[ip, j])
-                table[j, kk] = c
-        height[iu, js] = ws
-        back = np.zeros((nv, nk), dtype=np.int8)
-        for direction in (1, -1):
-            energy = np.full(nk, np.inf)
-            energy[ks] = 0.0
-            j = js
-            while 0 <= j + direction < nv:
-                jn = j + direction
-                nxt = np.empty(nk)
-                for kk in range(nk):
-                    best = energy[kk]
-                    step = 0
-                    if kk > 0 and energy[kk - 1] + penalty < best:
-                        best = energy[kk - 1] + penalty
-                        step = -1
-                    if kk < nk - 1 and energy[kk + 1] + penalty < best:
-                        best = energy[kk + 1] + penalty
-                        step = 1
-                    nxt[kk] = best + table[jn, kk]
-                    back[jn, kk] = step
-                energy = nxt
-                j = jn
-            if j == js:
-                continue
-            # the end with the least cumulative cost; ties go to the flattest (nearest ks)
-            kbest = -1
-            for kk in range(nk):
-                if kbest < 0 or energy[kk] < energy[kbest] or (
-                    energy[kk] == energy[kbest] and abs(kk - ks) < abs(kbest - ks)
-                ):
-                    kbest = kk
-            kk = kbest
-            while j != js:
-                height[iu, j] = ws + kmin + kk
-                kk += back[j, kk]
-                j -= direction
-    return height
-
-
-def _sample_numpy(cost, cout, pts):
-    """Plain-numpy reference of :func:`_sample` at (N, 3) box-index points."""
-    shape = np.array(cost.shape)
-    ok = np.all((pts >= 0.0) & (pts <= shape - 1), axis=1)
-    f = np.where(ok[:, None], pts, 0.0)
-    i0 = np.minimum(f.astype(np.int64), shape - 2)
-    t = f - i0
-    acc = np.zeros(len(pts))
-    w_in = np.zeros(len(pts))
-    s_in = np.zeros(len(pts))
-    n_in = np.zeros(len(pts))
-    for a in (0, 1):
-        for b in (0, 1):
-            for c in (0, 1):
-                v = cost[i0[:, 0] + a, i0[:, 1] + b, i0[:, 2] + c]
-                w = (t[:, 0] if a else 1 - t[:, 0]) * (t[:, 1] if b else 1 - t[:, 1]) * (t[:, 2] if c else 1 - t[:, 2])
-                fin = np.isfinite(v)
-                acc += np.where(fin, w * np.where(fin, v, 0.0), 0.0)
-                w_in += np.where(fin, w, 0.0)
-                s_in += np.where(fin, v, 0.0)
-                n_in += fin
-    out = acc + (1.0 - w_in) * s_in / np.maximum(n_in, 1)
-    return np.where(ok & (n_in > 0), out, cout)
-
-
-def _sheet_kernel_numpy(cost, cout, o, e1, e2, e3, u0, v0, nv, wlo, whi, spine_v, spine_w, order, parent, penalty,
-                        coupling):
-    """Plain-numpy reference of :func:`_sheet_kernel` (same arguments, same heights)."""
-    nu = spine_v.size
-    height = np.zeros((nu, nv))
-    for iu, ip in zip(order, parent):
-        ws = spine_w[iu]
-        kmin = int(math.floor(wlo - ws))
-        kmax = int(math.ceil(whi - ws))
-        nk = kmax - kmin + 1
-        ks = -kmin
-        js = min(max(int(round(spine_v[iu] - v0)), 0), nv - 1)
-        vv, kk = np.meshgrid(v0 + np.arange(nv), ws + kmin + np.arange(nk), indexing="ij")
-        pts = o + (u0 + iu) * e1 + vv[..., None] * e2 + kk[..., None] * e3
-        table = _sample_numpy(cost, cout, pts.reshape(-1, 3)).reshape(nv, nk)
-        if ip >= 0:
-            table = table + coupling * np.abs(kk - height[ip][:, None])
-        height[iu, js] = ws
-        for direction in (1, -1):
-            energy = np.full(nk, np.inf)
-            energy[ks] = 0.0
-            back = np.zeros((nv, nk), dtype=np.int64)
-            j = js
-            while 0 <= j + direction < nv:
-                j += direction
-                stay = energy
-                down = np.r_[np.inf, energy[:-1]] + penalty  # from kk - 1
-                up = np.r_[energy[1:], np.inf] + penalty  # from kk + 1
-                step = np.where(down < stay, -1, 0)
-                best = np.minimum(stay, down)
-                step = np.where(up < best, 1, step)
-                best = np.minimum(best, up)
-                back[j] = step
-                energy = best + table[j]
-            if j == js:
-                continue
-            order_k = np.lexsort((np.abs(np.arange(nk) - ks), energy))
-            k = int(order_k[0])
-            while j != js:
-                height[iu, j] = ws + kmin + k
-                k += back[j, k]
-                j -= direction
-    return height
 
 
 def _perpendicular_basis(e1):
@@ -848,74 +889,137 @@ def _inside_nodes(mask, points_index):
     return out
 
 
+def plane_costs(grain, cost, origin, e1, n_angles, *, _reference=False):
+    """Mean cost over the grain's section by each plane through ``origin`` containing ``e1``.
+
+    The planes have normals ``cos φ p + sin φ q`` (p, q: :func:`_perpendicular_basis` of
+    e1) at ``φ_k = (k + ½) π / n_angles``. A section weighs each grain voxel by the tent
+    ``max(0, 1 − d)`` of its distance d to the plane in voxels, so the weights sum to
+    the section's area (voxels²) and the mean varies smoothly with the angle.
+
+    Parameters
+    ----------
+    grain : GrainVoxels
+    cost : Cost
+    origin : (3,) float
+        A point of every plane, box indices.
+    e1 : (3,) float
+        Unit vector in every plane.
+    n_angles : int
+
+    Returns
+    -------
+    angles : (n_angles,) float64
+        φ_k, rad.
+    mean : (n_angles,) float64
+        Mean C over each section (inf for an empty one).
+    area : (n_angles,) float64
+        Each section's area, voxels².
+    """
+    c = np.ascontiguousarray(cost.voxels)
+    p, q = _perpendicular_basis(np.asarray(e1, dtype=np.float64))
+    # Strategy: half-step offset, so no candidate plane is a lattice plane (whose voxel
+    # centres would all lie exactly on it and go to one side) when e1 is a lattice axis.
+    angles = np.pi * (np.arange(n_angles) + 0.5) / n_angles
+    rel = np.ascontiguousarray(grain.index - np.asarray(origin, dtype=np.float64))
+    fn = _k.plane_sums_numpy if _reference else _k.plane_sums_kernel
+    total, area = fn(rel, c, p, q, np.cos(angles), np.sin(angles), 1.0)
+    mean = np.where(area > 0, total / np.where(area > 0, area, 1.0), np.inf)
+    return angles, mean, area
+
+
+def best_angle(angles, mean, area):
+    """The angle of lowest mean cost, refined between the sampled angles.
+
+    The sampled minimum is picked first (ties within 1e-9 relative: the smaller
+    section, then the lower angle); then, unless it ties with a neighbour, the vertex of
+    the parabola through it and its two neighbours (the angles are periodic in π)
+    moves it by at most half a step, so the orientation varies continuously with the
+    stress instead of jumping between sampled angles as the resolution changes.
+
+    Returns
+    -------
+    angle : float
+        rad.
+    index : int
+        The sampled angle it was refined from.
+    """
+    best = mean.min()
+    tied = np.flatnonzero(mean <= best + 1e-9 * abs(best))
+    pick = int(tied[np.lexsort((tied, area[tied]))[0]])
+    n = angles.size
+    if n < 3 or tied.size > 1:
+        return float(angles[pick]), pick
+    m0, mm, mp = mean[pick], mean[(pick - 1) % n], mean[(pick + 1) % n]
+    curv = mm - 2.0 * m0 + mp
+    if not (np.isfinite(curv) and curv > 0.0):
+        return float(angles[pick]), pick
+    step = math.pi / n
+    shift = float(np.clip(0.5 * step * (mm - mp) / curv, -0.5 * step, 0.5 * step))
+    return float(angles[pick] + shift), pick
+
+
 def fracture_sheet(
     grain,
-    path_index,
-    stress,
+    spine,
     cost,
     *,
-    ends=None,
     n_angles=24,
     penalty=2e-3,
     coupling=None,
-    smoothing=1.0,
+    smoothing=0.0,
     _reference=False,
 ):
     """Extend a path into a sheet that separates the grain (Eq. 14, "3D minimum error cut").
 
     Construction (DESIGN.md §5):
 
-    - Spine: the path, moved by less than a voxel so that it ends at the contact points
-      themselves (``ends``; the shift blends linearly along the path from the first
-      end's to the second's, each clipped to one voxel), so the sheet does not inherit
-      the half-voxel offsets of snapping.
     - Frame: e1 along the spine's first → last point; e3 ⟂ e1 is the normal, among
       ``n_angles`` angles ``(k + ½) π / n_angles`` about e1, of the plane through the
-      spine's ends with the highest mean ``stress`` over the grain's section (voxels
-      within half a voxel of the plane); ties within 1e-9 relative go to the smaller
-      section, then the lower angle; e2 = e3 × e1.
-    - Cost on a (u, v, w) grid of one-voxel spacing, trilinear; a corner outside the
-      grain takes the mean of its cell's inside corners and a cell wholly outside costs
-      the highest inside cost, so outside never pulls the sheet.
+      spine's ends with the **lowest mean cost** over the grain's section
+      (:func:`plane_costs`): on the log cost this weighs the stress over the whole
+      section, not only next to the loads. Ties within 1e-9 relative go to the smaller
+      section (less new surface), then the lower angle; e2 = e3 × e1.
+    - Cost on a (u, v, w) grid of one-voxel spacing, sampled by :meth:`Cost.at`
+      (outside the grain: the highest cost, flat, so outside never pulls the sheet).
     - Height field ``w = h(u, v)``: in each layer u it is pinned at the spine (the
       spine's mean v, w in that layer; beyond the spine's ends, those of its nearest
       end) and grown outward in +v and −v by the cumulative-minimum recursion
       ``E(v, w) = C(u, v, w) + min_{dw ∈ {−1, 0, 1}} (E(v ∓ 1, w + dw) + penalty |dw|)``,
       then backtracked from the cheapest end (ties: the flattest). Layers are done from
       the middle of the spine outward, each coupled to its finished neighbour by
-      ``coupling · |w − h_neighbour(v)|``.
-    - Last, h is smoothed by a Gaussian weighted by whether the sheet is inside the
-      grain (a normalised convolution), so only the part inside shapes it.
+      ``coupling · |w − h_neighbour(v)|``. Costs and penalties are both summed per
+      voxel, so their ratio — and the sheet — does not change with the resolution.
+    - Last, h is smoothed by a Gaussian of ``smoothing`` (m) weighted by whether the
+      sheet is inside the grain (a normalised convolution), so only the part inside
+      shapes it.
 
     Parameters
     ----------
     grain : GrainVoxels
-    path_index : (N, 3) int
-        The spine: a path in box indices of ``grain.mask`` (first → last contact).
-    ends : (2, 3) float or None, keyword-only
-        The two contact points, grid frame, m; None → the path's end voxels.
-    stress : (n,) float
-        S on the grain's voxels (order of ``grain.index``), Pa.
-    cost : (bx, by, bz) float
-        The box cost array the path was found on (inf outside the grain).
+    spine : (N, 3) float
+        The path, grid frame, m (:attr:`Path.points`), first → last load point.
+    cost : Cost
+        The cost the path was found on.
     n_angles : int, keyword-only
         Orientations of the plane tried, ≥ 1.
-    penalty : float
-        Cost per voxel of change of w between neighbouring columns (cost scale 1).
-    coupling : float or None
+    penalty : float, keyword-only
+        Cost per voxel of change of w between neighbouring columns (cost scale 1):
+        a slope of 1 costs ``penalty`` per unit length as a cost of 1 does.
+    coupling : float or None, keyword-only
         Cost per voxel of distance from the neighbouring layer's sheet; None → penalty.
-    smoothing : float
-        Gaussian sigma of the final smoothing of h, voxels (0: none).
+    smoothing : float, keyword-only
+        Gaussian sigma of the final smoothing of h, m (0: none).
     _reference : bool
-        Use the plain-numpy reference of the recursion kernel (for the tests).
+        Use the plain-numpy reference of the kernels (for the tests).
 
     Returns
     -------
     Sheet
     """
-    path = np.asarray(path_index)
-    if path.ndim != 2 or path.shape[1] != 3 or path.shape[0] < 2:
-        raise ValueError(f"path must be (N >= 2, 3) voxel indices, got shape {path.shape}")
+    spine = np.asarray(spine, dtype=np.float64)
+    if spine.ndim != 2 or spine.shape[1] != 3 or spine.shape[0] < 2:
+        raise ValueError(f"spine must be (N >= 2, 3) grid-frame points, got shape {spine.shape}")
     n_angles = int(n_angles)
     if n_angles < 1:
         raise ValueError(f"n_angles must be >= 1, got {n_angles}")
@@ -923,41 +1027,23 @@ def fracture_sheet(
         if not (math.isfinite(float(val)) and float(val) >= 0.0):
             raise ValueError(f"{name} must be finite and >= 0, got {val!r}")
     coupling = float(penalty if coupling is None else coupling)
-    stress = np.asarray(stress, dtype=np.float64)
-    if stress.shape != (grain.n_voxels,):
-        raise ValueError(f"stress must have one value per grain voxel ({grain.n_voxels}), got {stress.shape}")
-    cost = np.ascontiguousarray(cost, dtype=np.float64)
-    if cost.shape != grain.mask.shape:
-        raise ValueError(f"cost must have the box shape {grain.mask.shape}, got {cost.shape}")
+    if not isinstance(cost, Cost):
+        raise TypeError(f"cost must be a fracture.Cost, got {type(cost).__name__}")
 
-    spine = path.astype(np.float64)
-    if ends is not None:
-        ends = grain.to_index(np.asarray(ends, dtype=np.float64).reshape(2, 3))
-        shift = ends - spine[[0, -1]]
-        shift /= np.maximum(np.linalg.norm(shift, axis=1, keepdims=True), 1.0)
-        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(spine, axis=0), axis=1))]
-        t = (arc / arc[-1])[:, None] if arc[-1] > 0 else np.zeros((spine.shape[0], 1))
-        spine = spine + (1.0 - t) * shift[0] + t * shift[1]
+    spine = grain.to_index(spine)
     a = spine[0]
     b = spine[-1]
     if np.linalg.norm(b - a) < 1e-9:
         raise ValueError("the spine starts and ends at the same point; no sheet direction")
     e1 = (b - a) / np.linalg.norm(b - a)
     p, q = _perpendicular_basis(e1)
-    # Strategy: half-step offset, so no candidate plane is a lattice plane (whose voxel
-    # centres would all lie exactly on it and go to one side) when e1 is a lattice axis.
-    angles = np.pi * (np.arange(n_angles) + 0.5) / n_angles
-    rel = grain.index - a
-    total, count = _plane_scores(rel, stress, p, q, np.cos(angles), np.sin(angles), 0.5)
-    mean = np.where(count > 0, total / np.maximum(count, 1), -np.inf)
-    best = mean.max()
-    tied = np.flatnonzero(mean >= best - 1e-9 * abs(best))
-    pick = int(tied[np.lexsort((tied, count[tied]))[0]])
-    phi = float(angles[pick])
+    angles, mean, area = plane_costs(grain, cost, a, e1, n_angles, _reference=_reference)
+    phi, pick = best_angle(angles, mean, area)
     e3 = math.cos(phi) * p + math.sin(phi) * q
     e2 = np.cross(e3, e1)
     frame = np.stack([e1, e2, e3], axis=1)
 
+    rel = grain.index - a
     loc = rel @ frame
     lo = np.floor(loc.min(axis=0)) - 1.0
     hi = np.ceil(loc.max(axis=0)) + 1.0
@@ -979,11 +1065,9 @@ def fracture_sheet(
     mid = int(round(0.5 * (have[0] + have[-1])))
     order = np.r_[np.arange(mid, nu), np.arange(mid - 1, -1, -1)].astype(np.int64)
     parent = np.r_[-1, np.arange(mid, nu - 1), np.arange(mid, 0, -1)].astype(np.int64)
-    cout = float(np.max(cost[np.isfinite(cost)]))
-
-    kernel = _sheet_kernel_numpy if _reference else _sheet_kernel
+    kernel = _k.sheet_kernel_numpy if _reference else _k.sheet_kernel
     height = kernel(
-        cost, cout, a, e1, e2, e3, u0, v0, nv, lo[2], hi[2], spine_v, spine_w, order, parent, float(penalty), coupling
+        cost._model, a, e1, e2, e3, u0, v0, nv, lo[2], hi[2], spine_v, spine_w, order, parent, float(penalty), coupling
     )
 
     uu, vv = np.meshgrid(u0 + np.arange(nu), v0 + np.arange(nv), indexing="ij")
@@ -992,24 +1076,24 @@ def fracture_sheet(
         pts = a + np.stack([uu, vv, hgt], axis=-1) @ frame.T
         return _inside_nodes(grain.mask, pts)
 
-    if smoothing > 0.0:
+    sigma = float(smoothing) / grain.voxel_size
+    if sigma > 0.0:
         wt = inside_of(height).astype(np.float64)
-        num = ndimage.gaussian_filter(height * wt, smoothing, mode="nearest")
-        den = ndimage.gaussian_filter(wt, smoothing, mode="nearest")
-        plain = ndimage.gaussian_filter(height, smoothing, mode="nearest")
+        num = ndimage.gaussian_filter(height * wt, sigma, mode="nearest")
+        den = ndimage.gaussian_filter(wt, sigma, mode="nearest")
+        plain = ndimage.gaussian_filter(height, sigma, mode="nearest")
         height = np.where(den > 1e-6, num / np.maximum(den, 1e-300), plain)
     inside = inside_of(height)
 
     hvox = grain.voxel_size
-    origin = grain.to_grid(a)
     return Sheet(
-        origin=origin,
+        origin=grain.to_grid(a),
         frame=frame,
         u=hvox * (u0 + np.arange(nu)),
         v=hvox * (v0 + np.arange(nv)),
         height=hvox * height,
         inside=inside,
         angle=phi,
-        mean_stress=float(mean[pick]),
+        mean_cost=float(mean[pick]),
         spine=grain.to_grid(spine),
     )

@@ -1,11 +1,12 @@
 """The fracture demo figure: the steps of the method drawn on sections of one angular grain.
 
-Contract: :func:`demo_breakage` breaks a seeded angular grain under three oblique loads
-(the same shape at every resolution, voxel size = 0.75 mm / ``size``) with
-:func:`idem_yade.breakage.break_particle`; :func:`demo_figure` draws the Boussinesq
-stress, the Dijkstra path, the sheets and the fragments on sections through the grain
-and writes a PNG. ``idem-yade demo out.png`` and ``python3 -m idem_yade.breakage --demo
-out.png`` call it.
+Contract: :func:`demo_breakage` breaks a seeded angular grain (0.75 mm, the same shape at
+every resolution: voxel size = 0.75 mm / ``size``) under three oblique loads with
+:func:`idem_yade.breakage.break_particle`, with the stress cost or the uniform one;
+:func:`demo_figure` draws the Boussinesq stress on a log colour scale, the paths, the
+sheets and the fragments of both on sections through the grain, so the figure shows
+what the stress adds to the geodesic, and writes a PNG. ``idem-yade demo out.png`` and
+``python3 -m idem_yade.breakage --demo out.png`` call it.
 """
 
 from __future__ import annotations
@@ -21,78 +22,183 @@ from ..breakage.fracture import GrainVoxels, boussinesq_field
 from ..particles import grains
 from ..particles.particle import ImageParticle
 
-__all__ = ["demo_breakage", "demo_figure", "main"]
+__all__ = ["DEMO_DIAMETER", "DEMO_PATCH_RADIUS", "demo_loads", "demo_breakage", "demo_figure", "main"]
 
 log = logging.getLogger(__name__)
 
+#: The demo grain's volume-equivalent diameter, m.
+DEMO_DIAMETER = 0.75e-3
+#: The radius of its contact patches, m.
+DEMO_PATCH_RADIUS = 30e-6
+#: Directions (grid frame) along which the three loads sit on the grain's surface.
+DEMO_DIRECTIONS = np.array([(0.15, 0.1, 1.0), (-0.8, 0.1, -1.0), (0.8, -0.1, -1.0)])
 
-def _surface_point(mask, direction):
-    """Index of the grain voxel farthest along ``direction`` (ties: first in C order)."""
-    idx = np.argwhere(mask)
-    return idx[int(np.argmax(idx @ np.asarray(direction, dtype=np.float64)))]
+
+def demo_particle(size=48, *, seed=3):
+    """The demo grain, ``size`` voxels across its volume-equivalent diameter of 0.75 mm."""
+    mask = grains.angular_grain(size, angularity=0.7, elongation=1.4, seed=seed)
+    return ImageParticle.from_mask(mask, DEMO_DIAMETER / size, density=2650.0)
 
 
-def demo_breakage(*, size=48, seed=3, voxel_size=1e-5):
+def _surface_point(p, direction):
+    """Grid-frame centre of the grain voxel farthest along ``direction``, about the centroid, m."""
+    idx = np.argwhere(p.mask)
+    best = idx[int(np.argmax(idx @ np.asarray(direction, dtype=np.float64)))]
+    return p.field_origin + p.voxel_size * best - p.centroid
+
+
+def demo_loads(p, *, total=80.0):
+    """The three loads: ``(points (3, 3) m about the centroid, grid axes; forces (3, 3) N on the grain)``.
+
+    A top load of ``total`` newtons pushing down and a little sideways, carried by two
+    bottom contacts; the forces balance along the vertical.
+    """
+    pts = np.array([_surface_point(p, d) for d in DEMO_DIRECTIONS])
+    forces = np.array([[-0.25, 0.1, -2.0], [0.35, -0.05, 1.0], [-0.1, -0.05, 1.0]])
+    forces[1:] *= -forces[0, 2] / forces[1:, 2].sum()
+    forces *= total / np.linalg.norm(forces[0])
+    return pts, forces
+
+
+def demo_breakage(*, size=48, seed=3, cost="stress", points=None):
     """The demo case: an angular grain pressed at its top, resting on two bottom contacts.
 
-    Returns ``(particle, BreakResult, contact_points, contact_forces)`` with the particle
-    at the world origin, unrotated (world = grid − centroid, as seen along its axes).
+    Parameters
+    ----------
+    size : int
+        Voxels across the grain's diameter.
+    seed : int
+        Seed of the grain's shape.
+    cost : {"stress", "uniform"}
+        :attr:`~idem_yade.breakage.BreakageConfig.cost`.
+    points : (3, 3) float or None
+        Load points about the centroid (grid axes), m; None → :func:`demo_loads`'s.
+        Give the points of another resolution to load the same physical points.
+
+    Returns
+    -------
+    ``(particle, BreakResult, load_points, load_forces)``, with the particle at the
+    world origin, unrotated (world = grid − centroid, as seen along its axes).
     """
-    mask = grains.angular_grain(size, angularity=0.7, elongation=1.4, seed=seed)
-    p = ImageParticle.from_mask(mask, voxel_size, density=2650.0)
-    h = voxel_size
-    rot = p.axes.copy()  # body → world = body → grid: the world is the grid about the centroid
-    top = _surface_point(p.mask, (0.15, 0.1, 1.0))
-    left = _surface_point(p.mask, (-0.8, 0.1, -1.0))
-    right = _surface_point(p.mask, (0.8, -0.1, -1.0))
-    pts_grid = p.field_origin + h * np.array([top, left, right], dtype=np.float64)
-    pts = pts_grid - p.centroid
-    f = 1.0
-    forces = np.array([[-0.25 * f, 0.1 * f, -2.0 * f], [0.35 * f, -0.05 * f, 1.0 * f], [-0.1 * f, -0.05 * f, 1.0 * f]])
-    forces[1:] *= -forces[0, 2] / forces[1:, 2].sum()
+    p = demo_particle(size, seed=seed)
+    pts, forces = demo_loads(p)
+    if points is not None:
+        pts = np.asarray(points, dtype=np.float64).reshape(3, 3)
     res = breakage.break_particle(
         p,
         pos=np.zeros(3),
-        rot=rot,
+        rot=p.axes.copy(),  # body → world = body → grid: the world is the grid about the centroid
         vel=np.zeros(3),
         angvel=np.zeros(3),
         patch_points=pts,
         patch_forces=forces,
+        patch_radii=np.full(3, DEMO_PATCH_RADIUS),
         strength=1e-3,
-        config=breakage.BreakageConfig(coupling_fraction=0.4),
+        config=breakage.BreakageConfig(coupling_fraction=0.4, cost=cost),
     )
     return p, res, pts, forces
 
 
+def _labels(grain, res):
+    labels = np.zeros(grain.mask.shape, dtype=np.int64)
+    for k, frag in enumerate(res.fragments, start=1):
+        idx = np.rint((frag.particle.voxel_centres("grid") - grain.origin) / grain.voxel_size).astype(np.int64)
+        labels[tuple(idx.T)] = k
+    return labels
+
+
+def _sheet_offset(sheet, pts):
+    """Signed ``w − h(u, v)`` of grid-frame points (..., 3) for ``sheet``, m."""
+    shp = pts.shape[:-1]
+    loc = sheet.local(pts.reshape(-1, 3))
+    return (loc[:, 2] - sheet.height_at(loc[:, 0], loc[:, 1])).reshape(shp)
+
+
 def demo_figure(out, *, size=48, seed=3):
-    """Draw the demo breakage: stress, paths, sheets and fragments on slices (PNG)."""
+    """Draw the demo breakage, stress cost beside uniform cost: stress, paths, sheets, fragments (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 
-    p, res, pts, forces = demo_breakage(size=size, seed=seed)
-    if not res.broken:
-        raise RuntimeError(f"demo grain did not break: {res.reason}")
+    p, res, pts, forces = demo_breakage(size=size, seed=seed, cost="stress")
+    _, uni, _, _ = demo_breakage(size=size, seed=seed, cost="uniform")
+    for r, what in ((res, "stress"), (uni, "uniform")):
+        if not r.broken:
+            raise RuntimeError(f"demo grain did not break with the {what} cost: {r.reason}")
     grain = GrainVoxels.from_particle(p)
     h = grain.voxel_size
     um = 1e6
-    cp = pts + p.centroid  # world = grid − centroid in the demo
-    fields = [boussinesq_field(grain.points, cp[[i, j]], forces[[i, j]], min_distance=h) for i, j in res.couples]
-    s_boxes = [grain.scatter(f, fill=0.0) for f in fields]
-    labels = np.zeros(grain.mask.shape, dtype=np.int64)
-    for k, frag in enumerate(res.fragments, start=1):
-        idx = np.rint((frag.particle.voxel_centres("grid") - grain.origin) / h).astype(np.int64)
-        labels[tuple(idx.T)] = k
+    loads = res.loads
+    total = boussinesq_field(grain.points, loads.points, loads.forces, radii=loads.radii)
+    s_box = grain.scatter(total, fill=np.nan)
+    lab_s, lab_u = _labels(grain, res), _labels(grain, uni)
     mask_f = grain.mask.astype(np.float64)
     colours = ["#ffffff", "#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c"]
-    cmap_frag = ListedColormap(colours[: len(res.fragments) + 1])
-    n_sheets = min(len(res.sheets), 2)
-    fig, axes = plt.subplots(2, 2 + n_sheets, figsize=(5.0 * (2 + n_sheets), 9.0))
+    n_col = max(len(res.fragments), len(uni.fragments)) + 1
+    cmap_frag = ListedColormap(colours[:n_col])
+    vals = np.log10(total[total > 0])
+    lo, hi = np.percentile(vals, [1, 99.9])
+    fig, axes = plt.subplots(2, 4, figsize=(21.0, 10.0))
 
-    def section(ax, k, show):
-        """Slice through sheet k's spine, spanned by e1 and the sheet normal e3."""
+    # the x–z grid slice through the centroid
+    j = int(round((p.centroid[1] - grain.origin[1]) / h))
+    xs = grain.origin[0] + h * np.arange(grain.mask.shape[0])
+    zs = grain.origin[2] + h * np.arange(grain.mask.shape[2])
+    X, Z = np.meshgrid(xs, zs, indexing="ij")
+    slice_pts = np.stack([X, np.full(X.shape, grain.origin[1] + j * h), Z], axis=-1)
+    inside = grain.mask[:, j, :]
+    xp, zp = (X - p.centroid[0]) * um, (Z - p.centroid[2]) * um
+
+    def sheet_traces(ax, r, style, colour):
+        for sheet in r.sheets:
+            g = np.where(inside, _sheet_offset(sheet, slice_pts), np.nan)
+            ax.contour(xp, zp, g, levels=[0.0], colors=colour, linestyles=style, linewidths=2.2)
+
+    def paths(ax, r, style, colour, label):
+        y0 = grain.origin[1] + j * h
+        for k, path in enumerate(r.paths):
+            pp = path.points
+            near = np.abs(pp[:, 1] - y0) < 3 * h
+            ax.plot((pp[:, 0] - p.centroid[0]) * um, (pp[:, 2] - p.centroid[2]) * um, ":", color=colour, lw=1)
+            ax.plot(np.where(near, pp[:, 0] - p.centroid[0], np.nan) * um, (pp[:, 2] - p.centroid[2]) * um, style,
+                    color=colour, lw=1.6, label=label if k == 0 else None)
+
+    def arrows(ax):
+        for x, f in zip(pts, forces):
+            d = -f / np.linalg.norm(f) * 0.18 * p.equivalent_diameter
+            ax.annotate("", xy=(x[0] * um, x[2] * um), xytext=((x[0] + d[0]) * um, (x[2] + d[2]) * um),
+                        arrowprops=dict(arrowstyle="->", color="lime", lw=2))
+
+    def finish(ax, title):
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (µm)")
+        ax.set_ylabel("z (µm)")
+        ax.set_title(title, fontsize=10)
+
+    ax = axes[0, 0]
+    img = np.where(inside, np.log10(np.maximum(s_box[:, j, :], 1e-300)), np.nan)
+    im = ax.pcolormesh(xp, zp, img, cmap="magma", vmin=lo, vmax=hi, shading="auto")
+    fig.colorbar(im, ax=ax, label="log10 S (Pa), all loads", shrink=0.75)
+    sheet_traces(ax, res, "-", "cyan")
+    sheet_traces(ax, uni, "--", "white")
+    paths(ax, res, "-", "cyan", "stress cost")
+    paths(ax, uni, "-", "white", "uniform cost")
+    arrows(ax)
+    ax.legend(loc="lower center", fontsize=7, framealpha=0.7, ncol=2)
+    finish(ax, "x–z slice through the centroid: Boussinesq S (Eq. 13),\nsheets (lines) and paths, stress vs uniform")
+
+    for ax, r, what in ((axes[1, 0], res, "stress cost"), (axes[1, 1], uni, "uniform cost")):
+        lab = lab_s if r is res else lab_u
+        ax.pcolormesh(xp, zp, lab[:, j, :], cmap=cmap_frag, vmin=0, vmax=cmap_frag.N - 1, shading="auto")
+        sheet_traces(ax, r, "-", "k")
+        arrows(ax)
+        masses = ", ".join(f"{f.mass / p.mass:.0%}" for f in r.fragments)
+        finish(ax, f"fragments, {what}: {r.mechanism}\ninto {len(r.fragments)} ({masses})")
+
+    def section(ax, k):
+        """Slice through sheet k's spine, spanned by e1 and the sheet normal e3 (stress cost)."""
         sheet = res.sheets[k]
         e1, e2, e3 = sheet.frame.T
         o = (sheet.origin - grain.origin) / h
@@ -101,32 +207,28 @@ def demo_figure(out, *, size=48, seed=3):
         ext = 0.5 * (sheet.v[-1] - sheet.v[0]) / h
         ww = np.arange(-ext, ext + 1)
         U, W = np.meshgrid(uu, ww, indexing="ij")
-        coords = np.moveaxis(o + U[..., None] * e1 + vmid * e2 + W[..., None] * e3, -1, 0)
-        inside = ndimage.map_coordinates(mask_f, coords, order=1) > 0.5
-        if show == "stress":
-            val = ndimage.map_coordinates(s_boxes[k], coords, order=1)
-            img = np.where(inside, np.log10(np.maximum(val, 1e-300)), np.nan)
-            lo, hi = np.nanpercentile(img, [2, 99.5])
-            im = ax.pcolormesh(U * h * um, W * h * um, img, cmap="magma", vmin=lo, vmax=hi, shading="auto")
-            fig.colorbar(im, ax=ax, label="log10 S (Pa)", shrink=0.75)
-        else:
-            val = ndimage.map_coordinates(labels.astype(np.float64), coords, order=0)
-            ax.pcolormesh(U * h * um, W * h * um, np.where(inside, val, 0), cmap=cmap_frag, vmin=0,
-                          vmax=cmap_frag.N - 1, shading="auto")
-        hv = sheet.height_at(sheet.u, np.full(sheet.u.shape, vmid * h)) / h
-        line = np.stack([o[a] + uu * e1[a] + vmid * e2[a] + hv * e3[a] for a in range(3)])
-        on = ndimage.map_coordinates(mask_f, line, order=1) > 0.5
-        ax.plot(np.where(on, uu, np.nan) * h * um, hv * h * um, "-", color="cyan", lw=2.5, label="fracture sheet")
+        coords = o + U[..., None] * e1 + vmid * e2 + W[..., None] * e3
+        inside_s = ndimage.map_coordinates(mask_f, np.moveaxis(coords, -1, 0), order=1) > 0.5
+        val = ndimage.map_coordinates(np.nan_to_num(s_box), np.moveaxis(coords, -1, 0), order=1)
+        img = np.where(inside_s, np.log10(np.maximum(val, 1e-300)), np.nan)
+        im = ax.pcolormesh(U * h * um, W * h * um, img, cmap="magma", vmin=lo, vmax=hi, shading="auto")
+        fig.colorbar(im, ax=ax, label="log10 S (Pa)", shrink=0.75)
+        grid_pts = grain.origin + h * coords
+        for r, style, colour, label in ((res, "-", "cyan", "stress cost"), (uni, "--", "white", "uniform cost")):
+            kk = min(k, len(r.sheets) - 1)
+            g = np.where(inside_s, _sheet_offset(r.sheets[kk], grid_pts), np.nan)
+            ax.contour(U * h * um, W * h * um, g, levels=[0.0], colors=colour, linestyles=style, linewidths=2.2)
+            sp = sheet.local(r.paths[kk].points)
+            ax.plot(sp[:, 0] * um, sp[:, 2] * um, "-", color=colour, lw=1.2, alpha=0.8,
+                    label=f"path and sheet, {label}")
         sp = sheet.local(sheet.spine)
-        ax.plot(sp[:, 0] * um, sp[:, 2] * um, ".", color="white", mec="k", mew=0.3, ms=5, label="Dijkstra path")
-        ax.plot(sp[[0, -1], 0] * um, sp[[0, -1], 2] * um, "o", mfc="none", mec="lime", ms=10, mew=2, label="contacts")
+        ax.plot(sp[[0, -1], 0] * um, sp[[0, -1], 2] * um, "o", mfc="none", mec="lime", ms=10, mew=2, label="loads")
         ax.set_aspect("equal")
-        ax.set_xlabel("u along the contact axis (µm)")
+        ax.set_xlabel("u along the load axis (µm)")
         ax.set_ylabel("w along the sheet normal (µm)")
-        what = "its Boussinesq stress S (Eq. 13)" if show == "stress" else "the fragments"
-        ax.set_title(f"couple {k + 1}, section through the path:\n{what}", fontsize=10)
-        if show == "stress":
-            ax.legend(loc="lower center", fontsize=7, framealpha=0.7, ncol=3)
+        ax.set_title(f"couple {k + 1}, section through its path: S on a log scale;\n"
+                     "sheets (lines) of the stress and the uniform cost", fontsize=10)
+        ax.legend(loc="lower center", fontsize=7, framealpha=0.7)
 
     def height_map(ax, k):
         sheet = res.sheets[k]
@@ -136,60 +238,37 @@ def demo_figure(out, *, size=48, seed=3):
         A = np.c_[uu[sel], vv[sel], np.ones(sel.sum())]
         coef, *_ = np.linalg.lstsq(A, sheet.height[sel], rcond=None)
         dev = (hgt - (coef[0] * uu + coef[1] * vv + coef[2])) * um
-        lim = np.nanmax(np.abs(dev))
+        lim = max(float(np.nanmax(np.abs(dev))), 1e-3)
         im = ax.pcolormesh(uu * um, vv * um, dev, cmap="coolwarm", vmin=-lim, vmax=lim, shading="auto")
         ax.contour(uu * um, vv * um, np.nan_to_num(dev), levels=np.linspace(-lim, lim, 9), colors="k",
                    linewidths=0.4)
         fig.colorbar(im, ax=ax, label="µm", shrink=0.75)
         sp = sheet.local(sheet.spine)
-        ax.plot(sp[:, 0] * um, sp[:, 1] * um, "k.", ms=3, label="path")
+        ax.plot(sp[:, 0] * um, sp[:, 1] * um, "k-", lw=1, label="path")
         ax.set_aspect("equal")
         ax.set_xlabel("u (µm)")
         ax.set_ylabel("v (µm)")
-        rng_vox = 2 * lim / (h * um)
-        ax.set_title(f"sheet {k + 1} inside the grain: height above its\nbest plane (range {rng_vox:.1f} voxels)",
-                     fontsize=10)
+        rms_s = sheet.plane_deviation() / h
+        rms_u = uni.sheets[min(k, len(uni.sheets) - 1)].plane_deviation() / h
+        ax.set_title(f"sheet {k + 1} (stress cost): height above its best plane;\n"
+                     f"rms {rms_s:.1f} voxels (uniform cost: {rms_u:.1f})", fontsize=10)
 
+    n_sheets = min(len(res.sheets), 2)
     for k in range(n_sheets):
-        section(axes[0, k], k, "stress")
-        section(axes[1, k], k, "fragments")
-    height_map(axes[0, n_sheets], 0)
-    if n_sheets > 1:
-        height_map(axes[1, n_sheets], 1)
+        section(axes[0, 1 + k], k)
+        height_map(axes[1, 2 + k], k)
+    for k in range(n_sheets, 2):
+        axes[0, 1 + k].axis("off")
+        axes[1, 2 + k].axis("off")
+    if n_sheets < 2:
+        axes[0, 3].axis("off")
     else:
-        axes[1, n_sheets].axis("off")
-
-    # the x–z grid slice through the centroid: total stress with the paths, and fragments
-    j = int(round((p.centroid[1] - grain.origin[1]) / h))
-    xs = (grain.origin[0] + h * np.arange(grain.mask.shape[0]) - p.centroid[0]) * um
-    zs = (grain.origin[2] + h * np.arange(grain.mask.shape[2]) - p.centroid[2]) * um
-    total = np.sum(s_boxes, axis=0)[:, j, :].T
-    img = np.where(grain.mask[:, j, :].T, np.log10(np.maximum(total, 1e-300)), np.nan)
-    lo, hi = np.nanpercentile(img, [2, 99.5])
-    ax = axes[0, -1]
-    im = ax.pcolormesh(xs, zs, img, cmap="magma", vmin=lo, vmax=hi, shading="auto")
-    fig.colorbar(im, ax=ax, label="log10 S, all couples (Pa)", shrink=0.75)
-    ax.set_title("x–z slice through the centroid: stress,\npaths (solid within 3 voxels of the slice)", fontsize=10)
-    ax2 = axes[1, -1]
-    ax2.pcolormesh(xs, zs, labels[:, j, :].T, cmap=cmap_frag, vmin=0, vmax=cmap_frag.N - 1, shading="auto")
-    ax2.set_title("x–z slice through the centroid: fragments", fontsize=10)
-    y0 = grain.origin[1] + j * h - p.centroid[1]
-    for a in (ax, ax2):
-        for pp in res.path_points:
-            near = np.abs(pp[:, 1] - y0) < 3 * h
-            a.plot(pp[:, 0] * um, pp[:, 2] * um, ":", color="cyan", lw=1)
-            a.plot(np.where(near, pp[:, 0], np.nan) * um, pp[:, 2] * um, "-", color="cyan", lw=2)
-        for x, f in zip(pts, forces):
-            d = -f / np.linalg.norm(f) * 0.18 * p.equivalent_diameter
-            a.annotate("", xy=(x[0] * um, x[2] * um), xytext=((x[0] + d[0]) * um, (x[2] + d[2]) * um),
-                       arrowprops=dict(arrowstyle="->", color="lime", lw=2))
-        a.set_aspect("equal")
-        a.set_xlabel("x (µm)")
-        a.set_ylabel("z (µm)")
-    masses = ", ".join(f"{f.mass / p.mass:.0%}" for f in res.fragments)
+        axes[0, 3].axis("off")
+        axes[0, 3].text(0.0, 0.95, _caption(p, res, uni, h), va="top", ha="left", fontsize=10, wrap=True,
+                        transform=axes[0, 3].transAxes)
     fig.suptitle(
-        f"Graph-based breakage of an angular grain ({p.n_voxels} voxels, three loads → {len(res.sheets)} couples): "
-        f"{res.mechanism} into {len(res.fragments)} fragments ({masses})",
+        f"Graph-based breakage of an angular grain ({p.n_voxels} voxels, {size} across 0.75 mm; three loads → "
+        f"{len(res.sheets)} couples): what the stress adds to the shortest path",
         fontsize=12,
     )
     fig.tight_layout()
@@ -198,6 +277,22 @@ def demo_figure(out, *, size=48, seed=3):
     t = res.timings
     log.info("%s; stages (s): %s", res.reason, ", ".join(f"{k} {v:.3f}" for k, v in t.items()))
     return Path(out)
+
+
+def _caption(p, res, uni, h):
+    lines = [
+        "Cost: C = ε + (ln S_hi − ln S)/(ln S_hi − ln S_lo),",
+        "S clipped to its 1st–99th percentiles over the grain;",
+        f"S's r clipped at the patch radius ({DEMO_PATCH_RADIUS * 1e6:.0f} µm).",
+        "",
+        "Uniform cost: C = 1 + ε everywhere — the shortest",
+        "path and the flattest sheet (the geodesic reference).",
+        "",
+    ]
+    for k, (s, u) in enumerate(zip(res.sheets, uni.sheets)):
+        lines.append(f"sheet {k + 1}: mean C over the plane {s.mean_cost:.2f};")
+        lines.append(f"   rms from its plane {s.plane_deviation() / h:.1f} vs {u.plane_deviation() / h:.1f} voxels")
+    return "\n".join(lines)
 
 
 def main(argv=None):
