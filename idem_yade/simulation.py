@@ -21,6 +21,7 @@ import numpy as np
 
 from .breakage import breaker as _bk
 from .hosts.standalone import StandaloneHost
+from .mechanics.contact import spot_link_distance
 from .particles.frames import matrix_to_quat, quat_to_matrix
 
 __all__ = [
@@ -128,10 +129,11 @@ class Simulation:
                                         strength=strength, config=self.config)
             if not check.failed:
                 continue
-            patches = contacts.patches(view.id)
+            # one load per connected spot of contact, with its patch radius (DESIGN.md §5)
+            patches = contacts.patches(view.id, link_distance=spot_link_distance(view.particle.node_spacing))
             res = _bk.break_particle(
                 view.particle, pos=view.pos, rot=quat_to_matrix(view.quat), vel=view.vel, angvel=view.angvel,
-                patch_points=patches.point, patch_forces=patches.force,
+                patch_points=patches.point, patch_forces=patches.force, patch_radii=patches.radius,
                 node_points=nodes.point, node_forces=nodes.force, strength=strength, config=self.config,
             )
             if not res.broken:

@@ -8,8 +8,11 @@ import pytest
 from idem_yade.breakage import breaker as bk
 from idem_yade.breakage import fracture as fr
 from idem_yade.breakage import fragment as fg
+from idem_yade.mechanics.contact import ContactModel, ContactParams, spot_link_distance
 from idem_yade.particles import grains
+from idem_yade.particles.frames import matrix_to_quat
 from idem_yade.particles.particle import ImageParticle
+from idem_yade.results import fracture_demo
 
 H = 1e-5
 RHO = 2650.0
@@ -40,7 +43,7 @@ class Placed:
     def vec(self, v):
         return np.asarray(v, dtype=np.float64) @ self.g2w.T
 
-    def brk(self, points_idx, forces, *, vel=(0, 0, 0), angvel=(0, 0, 0), strength=1e-3, **cfg):
+    def brk(self, points_idx, forces, *, vel=(0, 0, 0), angvel=(0, 0, 0), strength=1e-3, radii=None, **cfg):
         return bk.break_particle(
             self.p,
             pos=self.pos,
@@ -49,6 +52,7 @@ class Placed:
             angvel=np.asarray(angvel, dtype=np.float64),
             patch_points=self.world(points_idx),
             patch_forces=self.vec(forces),
+            patch_radii=radii,
             strength=strength,
             config=bk.BreakageConfig(**cfg),
         )
@@ -72,7 +76,7 @@ def test_sphere_loaded_at_two_poles_splits_in_two_equal_halves_along_a_plane(d):
     assert res.mechanism == "splitting"
     assert len(res.fragments) == 2
     m = sorted(f.mass for f in res.fragments)
-    assert (m[1] - m[0]) / m[1] <= 0.05
+    assert (m[1] - m[0]) / (m[1] + m[0]) <= 0.02  # two equal halves within 2 %
     # σ by Eq. 10 is the closed form, in the world frame
     R = 0.5 * d * H
     n = sp.vec([0, 0, 1.0])
@@ -96,9 +100,15 @@ def _notched_block():
 
 
 def test_three_loads_whose_sheets_cross_give_five_fragments_fig6():
+    # the set operations and the labelling of Fig. 6 (Eq. 15), on sheets that cross as the
+    # paper draws them: straight, so with the uniform cost (the stress cost bends them
+    # so that they cross below the keyhole and the two horns join: four pieces)
     blk = Placed(_notched_block())
     pts = [(23.5, 7.5, 17.5), (6, 7.5, -0.5), (41, 7.5, -0.5)]  # keyhole floor, two bottom supports
-    res = blk.brk(pts, [(0, 0, -2.0), (0, 0, 1.0), (0, 0, 1.0)])
+    stress = blk.brk(pts, [(0, 0, -2.0), (0, 0, 1.0), (0, 0, 1.0)])
+    assert stress.mechanism == "fragmentation" and len(stress.fragments) >= 3
+    assert sum(f.n_voxels for f in stress.fragments) == blk.p.n_voxels
+    res = blk.brk(pts, [(0, 0, -2.0), (0, 0, 1.0), (0, 0, 1.0)], cost="uniform")
     assert res.broken, res.reason
     assert res.couples == ((0, 1), (0, 2))
     assert len(res.sheets) == 2
@@ -140,12 +150,14 @@ def test_a_load_pair_close_to_an_edge_chips_off_a_small_piece():
     assert res.mechanism == "chipping"
     small = min(res.fragments, key=lambda f: f.mass)
     assert small.mass < 0.2 * blk.p.mass
-    # the chip is the edge: its voxels lie near the edge line x = z = 39 (the grain is
-    # 40 voxels across), and at the loads' section it ends at the chord AB (4.24 voxels in)
+    # the chip is the edge: at the loads' section it ends at the chord AB (4.24 voxels in
+    # from the edge line x = z = 39; the grain is 40 voxels across) and it holds the edge
+    # there; away from the loads the stress pulls the sheet in, toward the loads' lines
     v = small.particle.voxel_centres("grid") / H
     depth = (39 + 39 - v[:, 0] - v[:, 2]) / math.sqrt(2)  # distance in from the edge, voxels
-    assert depth.max() <= 12.0
-    assert depth[v[:, 1] == 20].max() <= 6 / math.sqrt(2) + 1.0
+    at_loads = v[:, 1] == 20
+    assert depth[at_loads].max() <= 6 / math.sqrt(2) + 1.0
+    assert depth[at_loads].min() <= 1.0
     assert np.ptp(v[:, 1]) >= 30  # along (most of) the edge
 
 
@@ -246,11 +258,11 @@ def test_pieces_below_the_minimum_size_do_not_make_a_break(sphere30):
     res = sp.brk(poles, [(0, 0, -1.0), (0, 0, 1.0)], min_fragment_voxels=sp.p.n_voxels // 2 + 100)
     _unchanged(res, sp, before)
     assert res.reason.startswith("grain too small")
-    # the edge chip of the angular block (< 5 % of it) is below a 10 % minimum: it rejoins
+    # the edge chip of the angular block (< 20 % of it) is below a 20 % minimum: it rejoins
     blk = Placed(_angular_block())
     before = _snapshot(blk)
     pts = [(33, 20, 39.5), (39.5, 20, 33)]
-    res = blk.brk(pts, [(0, 0, -1.0), (-1.0, 0, 0)], min_fragment_voxels=blk.p.n_voxels // 10)
+    res = blk.brk(pts, [(0, 0, -1.0), (-1.0, 0, 0)], min_fragment_voxels=blk.p.n_voxels // 5)
     _unchanged(res, blk, before)
     assert res.reason.startswith("fragments below minimum size")
 
@@ -294,7 +306,11 @@ def test_config_checks_and_initial_strengths():
         dict(min_fragment_voxels=0),
         dict(n_angles=0),
         dict(sheet_smoothing=-1.0),
+        dict(sheet_smoothing=1.0),  # a fraction of the grain, not voxels
         dict(epsilon=0.0),
+        dict(cost="linear"),
+        dict(field_loads="some"),
+        dict(cost_percentiles=(99.0, 1.0)),
     ):
         with pytest.raises(ValueError):
             bk.BreakageConfig(**bad)
@@ -317,4 +333,189 @@ def test_entry_point_input_errors(sphere30):
     kw["pos"] = np.zeros(2)
     with pytest.raises(ValueError, match="pos must be a finite 3-vector"):
         bk.break_particle(sp.p, rot=np.eye(3), **kw)
+    poles = [(14.5, 14.5, 29.5), (14.5, 14.5, -0.5)]
+    for bad in ([H, -H], [H, H, H], [H, np.nan]):
+        with pytest.raises(ValueError, match="patch_radii"):
+            sp.brk(poles, [(0, 0, -1.0), (0, 0, 1.0)], radii=bad)
     assert math.isfinite(fr.GrainVoxels.from_particle(sp.p).voxel_size)
+
+
+# --------------------------------------------------------------------------- loads and spots
+
+
+def test_patch_radii_clip_the_field_and_a_voxel_is_the_floor(sphere30):
+    sp = sphere30
+    poles = [(14.5, 14.5, 29.5), (14.5, 14.5, -0.5)]
+    forces = [(0, 0, -1.0), (0, 0, 1.0)]
+    res = sp.brk(poles, forces)
+    np.testing.assert_allclose(res.loads.radii, H)  # default: one voxel
+    assert not res.loads.floor_bound.any()
+    res = sp.brk(poles, forces, radii=[3 * H, 0.2 * H])
+    np.testing.assert_allclose(res.loads.radii, [3 * H, H])
+    np.testing.assert_array_equal(res.loads.floor_bound, [False, True])
+    res = sp.brk(poles, forces, radii=2 * H)  # one radius for all
+    np.testing.assert_allclose(res.loads.radii, 2 * H)
+
+
+def test_patch_radius_of_a_sphere_on_a_wall_is_its_contact_circle():
+    # a sphere of radius R pressed δ into a plane touches it on a disc of radius √(2Rδ)
+    d, h = 40, H
+    p = ImageParticle.from_mask(grains.sphere(d), h, density=RHO)
+    model = ContactModel(ContactParams())
+    model.add_body(1, p)
+    model.add_wall(2, (0.0, 0.0, 1.0))
+    delta = 1.0 * h
+    pos = np.array([[0.0, 0.0, -p.nodes[:, 2].min() - delta]])
+    z = np.zeros((1, 3))
+    res = model.compute(model.ids, pos, np.array([[1.0, 0, 0, 0]]), z, z, z, z, 1e-9, want_details=True)
+    patch = res.patches(1, link_distance=spot_link_distance(p.node_spacing))
+    assert patch.n == 1 and patch.n_nodes[0] >= 20
+    assert patch.radius[0] == pytest.approx(math.sqrt(2 * 0.5 * d * h * delta), rel=0.15)
+    whole = res.patches(1)
+    np.testing.assert_allclose(whole.radius, patch.radius, rtol=1e-12)  # one spot: the same patch
+
+
+def _u_grain():
+    m = np.zeros((40, 16, 24), dtype=bool)
+    m[:, :, 8:] = True  # the bar
+    m[:10, :, :8] = True  # its legs
+    m[30:, :, :8] = True
+    return m
+
+
+def test_a_grain_touching_a_neighbour_at_two_spots_gets_two_loads_inside_it():
+    # a U standing on a wall: one neighbour, two spots of contact under its legs
+    p = ImageParticle.from_mask(_u_grain(), H, density=RHO)
+    quat = matrix_to_quat(p.axes)  # body → world = body → grid: the world is the grid about the centroid
+    pos = np.array([[0.0, 0.0, -(p.nodes @ p.axes.T)[:, 2].min() - 0.3 * H]])
+    model = ContactModel(ContactParams())
+    model.add_body(1, p)
+    model.add_wall(2, (0.0, 0.0, 1.0))
+    z = np.zeros((1, 3))
+    res = model.compute(model.ids, pos, quat[None], z, z, z, z, 1e-9, want_details=True)
+    whole = res.patches(1)
+    spots = res.patches(1, link_distance=spot_link_distance(p.node_spacing))
+    assert whole.n == 1 and spots.n == 2
+    assert np.all(spots.other == 2) and spots.is_wall.all()
+    np.testing.assert_allclose(spots.force.sum(axis=0), whole.force[0], rtol=1e-12)
+    assert spots.n_nodes.sum() == whole.n_nodes[0]
+    grain = fr.GrainVoxels.from_particle(p)
+    to_grid = lambda x: x - pos[0] + p.centroid  # noqa: E731
+    # the one-patch point lies under the gap, outside the grain; each spot's is under a leg
+    assert not grain.contains(to_grid(whole.point))[0]
+    legs = to_grid(spots.point)[:, 0] / H - p.field_origin[0] / H
+    assert sorted(np.round(legs).tolist()) == pytest.approx([p.pad + 4.5, p.pad + 34.5], abs=1.5)
+    # through break_particle: with a load on the bar's top, three loads, each inside
+    top = np.array([[0.0, 0.0, (p.nodes @ p.axes.T)[:, 2].max()]]) + pos
+    f_top = -spots.force.sum(axis=0, keepdims=True)
+    brk = bk.break_particle(
+        p, pos=pos[0], rot=p.axes.copy(), vel=np.zeros(3), angvel=np.zeros(3),
+        patch_points=np.r_[top, spots.point], patch_forces=np.r_[f_top, spots.force],
+        patch_radii=np.r_[0.0, spots.radius], strength=1e-3,
+    )
+    assert brk.loads.n == 3
+    assert np.all(grain.contains(brk.loads.points))
+    assert brk.loads.moved.max() < 1.5 * H
+    assert brk.broken, brk.reason
+
+
+# --------------------------------------------------------------------------- what the stress does
+
+
+def _sphere_with_lateral(d, lateral):
+    """A sphere with polar loads ±1 N along grid z and a lateral load at +y pushing −y."""
+    sp = Placed(grains.sphere(d))
+    c = (d - 1) / 2.0
+    pts = [(c, c, c + d / 2), (c, c, c - d / 2), (c, c + d / 2, c)]
+    forces = [(0, 0, -1.0), (0, 0, 1.0), (0, -lateral, 0)]
+    return sp, pts, forces
+
+
+def test_a_lateral_load_moves_the_path_and_the_sheet_toward_it():
+    # the polar couple's sheet with its orientation pinned (one angle: normal along y,
+    # toward the lateral load), against the uniform cost's, which the lateral load does
+    # not touch; coupling 0.7 keeps every lateral load out of the couples
+    sp, pts, forces = _sphere_with_lateral(32, 0.0)
+    y0 = sp.world([((32 - 1) / 2.0,) * 3])[0, 1]
+
+    def towards(res):
+        x = res.to_world(res.sheets[0].surface()[res.sheets[0].inside])
+        return (x[:, 1].mean() - y0) / H, (res.path_points[0][:, 1] - y0) / H
+
+    ref, _ = towards(sp.brk(pts, forces, n_angles=1, coupling_fraction=0.7, cost="uniform"))
+    moves, path_moves = [], []
+    for lateral in (0.0, 0.25, 0.45, 0.65):
+        sp, pts, forces = _sphere_with_lateral(32, lateral)
+        res = sp.brk(pts, forces, n_angles=1, coupling_fraction=0.7)
+        assert res.couples == ((0, 1),) and res.field_members == (((0, 1, 2),) if lateral else ((0, 1),))
+        assert np.allclose(res.sheets[0].frame[:, 2], [0, -1, 0])
+        sheet_y, path_y = towards(res)
+        moves.append(sheet_y - ref)
+        path_moves.append(path_y.max())
+    assert abs(moves[0]) < 0.25  # no lateral load: where the uniform cost puts it
+    assert moves[2] > 1.0  # 45 % of the polar load: more than a voxel toward it
+    assert np.all(np.diff(moves) > 0.0)  # and more with more load
+    assert path_moves[0] == pytest.approx(0.0, abs=0.1)
+    assert path_moves[2] > 0.5 and np.all(np.diff(path_moves) > 0.0)
+
+
+def test_three_oblique_loads_give_non_planar_sheets_and_the_uniform_cost_planes():
+    p, res, _, _ = fracture_demo.demo_breakage(size=48)
+    _, uni, _, _ = fracture_demo.demo_breakage(size=48, cost="uniform")
+    assert len(res.sheets) == len(uni.sheets) == 2
+    h = p.voxel_size
+    for s, u in zip(res.sheets, uni.sheets):
+        assert s.plane_deviation() >= 1.5 * h  # 3 % of the 48-voxel diameter
+        assert u.plane_deviation() <= 0.5 * h
+
+
+def _iou_against(fine, coarse):
+    """Each fine fragment's best intersection over union with a coarse one, on the
+    voxels of the fine grid inside both grains (nearest-voxel resampling)."""
+    pf, rf = fine
+    pc, rc = coarse
+
+    def labels(p, res):
+        lab = np.zeros(p.mask.shape, dtype=np.int64)
+        for k, f in enumerate(res.fragments, start=1):
+            idx = np.rint((f.particle.voxel_centres("grid") - p.field_origin) / p.voxel_size).astype(np.int64)
+            lab[tuple(idx.T)] = k
+        return lab
+
+    lf, lc = labels(pf, rf), labels(pc, rc)
+    idx = np.argwhere(lf > 0)
+    rel = pf.field_origin + pf.voxel_size * idx - pf.centroid
+    ci = np.rint((rel + pc.centroid - pc.field_origin) / pc.voxel_size).astype(np.int64)
+    ok = np.all((ci >= 0) & (ci < lc.shape), axis=1)
+    coarse_lab = np.zeros(len(ci), dtype=np.int64)
+    coarse_lab[ok] = lc[tuple(ci[ok].T)]
+    fine_lab = lf[tuple(idx.T)]
+    both = coarse_lab > 0
+    out = []
+    for k in range(1, len(rf.fragments) + 1):
+        a = (fine_lab == k) & both
+        out.append(max(np.sum(a & (coarse_lab == m) & both) / np.sum(a | ((coarse_lab == m) & both))
+                       for m in range(1, len(rc.fragments) + 1)))
+    return np.array(out)
+
+
+def test_the_same_grain_under_the_same_loads_breaks_the_same_at_32_48_and_96_voxels():
+    # the demo grain (0.75 mm) imaged at three resolutions, loaded at the same physical
+    # points (taken on the finest) with a 30 µm patch radius; pieces under 3 % of the
+    # grain join a neighbour at every resolution (a voxel count would be another
+    # physical size at each)
+    fine = fracture_demo.demo_particle(96)
+    pts, _ = fracture_demo.demo_loads(fine)
+    runs = {}
+    for n in (32, 48, 96):
+        p = fine if n == 96 else fracture_demo.demo_particle(n)
+        p, res, _, _ = fracture_demo.demo_breakage(size=n, points=pts,
+                                                   min_fragment_voxels=int(math.ceil(0.03 * p.n_voxels)))
+        assert res.broken and len(res.fragments) == 3, res.reason
+        grain = fr.GrainVoxels.from_particle(p)
+        assert np.all(grain.contains(res.loads.points))  # every load inside the grain
+        runs[n] = (p, res)
+    frac = {n: np.sort([f.n_voxels / p.n_voxels for f in res.fragments]) for n, (p, res) in runs.items()}
+    for n in (32, 48):
+        assert np.abs(frac[n] - frac[96]).max() <= 0.03
+        assert _iou_against(runs[96], runs[n]).min() >= 0.9

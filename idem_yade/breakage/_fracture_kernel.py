@@ -336,8 +336,31 @@ def sample_grad(cost, cout, x, y, z):
 
 
 def sample_numpy(cost, cout, pts):
-    """Plain-numpy reference of :func:`sample` at (N, 3) box-index points."""
-    return sample_grad_numpy(cost, cout, pts)[0]
+    """Plain-numpy reference of :func:`sample` at (N, 3) box-index points (the same sums)."""
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    shape = np.array(cost.shape)
+    ok = np.all((pts >= 0.0) & (pts <= shape - 1), axis=1)
+    f = np.where(ok[:, None], pts, 0.0)
+    i0 = np.minimum(f.astype(np.int64), shape - 2)
+    t = f - i0
+    acc = np.zeros(len(pts))
+    w_in = np.zeros(len(pts))
+    s_in = np.zeros(len(pts))
+    n_in = np.zeros(len(pts))
+    for a in (0, 1):
+        wa = t[:, 0] if a else 1.0 - t[:, 0]
+        for b in (0, 1):
+            wb = t[:, 1] if b else 1.0 - t[:, 1]
+            for c in (0, 1):
+                wc = t[:, 2] if c else 1.0 - t[:, 2]
+                v = cost[i0[:, 0] + a, i0[:, 1] + b, i0[:, 2] + c]
+                fin = v < np.inf
+                acc += np.where(fin, wa * wb * wc * np.where(fin, v, 0.0), 0.0)
+                w_in += np.where(fin, wa * wb * wc, 0.0)
+                s_in += np.where(fin, v, 0.0)
+                n_in += fin
+    out = acc + (1.0 - w_in) * (s_in / np.maximum(n_in, 1))
+    return np.where(ok & (n_in > 0), out, cout)
 
 
 def sample_grad_numpy(cost, cout, pts):
@@ -537,7 +560,7 @@ def cost_grad_numpy(cm, pts):
     """Plain-numpy reference of :func:`cost_grad` at (N, 3) points: ``(C (N,), grad (N, 3))``."""
     kind, box, maskf, lp, ld, lq, la, par = cm
     if kind == KIND_VOXELS:
-        return sample_grad_numpy(box, par[0], pts)
+        return sample_numpy(box, par[0], pts), sample_grad_numpy(box, par[0], pts)[1]
     pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
     c, g = stress_cost_grad_numpy(lp, ld, lq, la, par, pts)
     out = mask_value_numpy(maskf, pts) < 0.5

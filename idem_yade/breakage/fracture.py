@@ -932,10 +932,12 @@ def best_angle(angles, mean, area):
     """The angle of lowest mean cost, refined between the sampled angles.
 
     The sampled minimum is picked first (ties within 1e-9 relative: the smaller
-    section, then the lower angle); then, unless it ties with a neighbour, the vertex of
-    the parabola through it and its two neighbours (the angles are periodic in π)
-    moves it by at most half a step, so the orientation varies continuously with the
-    stress instead of jumping between sampled angles as the resolution changes.
+    section, within 1e-9 relative too, then the lower angle); then the vertex of the parabola through it and its
+    two neighbours (the angles are periodic in π) moves it by at most half a step, so
+    the orientation varies continuously with the stress instead of jumping between
+    sampled angles as the resolution changes. A tie with a neighbour (a grain and loads
+    symmetric about the plane midway, whose voxel centres the plane would pass through)
+    keeps the sampled angle, which is never a lattice plane.
 
     Returns
     -------
@@ -946,13 +948,15 @@ def best_angle(angles, mean, area):
     """
     best = mean.min()
     tied = np.flatnonzero(mean <= best + 1e-9 * abs(best))
-    pick = int(tied[np.lexsort((tied, area[tied]))[0]])
+    small = area[tied].min()
+    pick = int(tied[area[tied] <= small + 1e-9 * abs(small)][0])
     n = angles.size
-    if n < 3 or tied.size > 1:
+    if n < 3:
         return float(angles[pick]), pick
     m0, mm, mp = mean[pick], mean[(pick - 1) % n], mean[(pick + 1) % n]
     curv = mm - 2.0 * m0 + mp
-    if not (np.isfinite(curv) and curv > 0.0):
+    tol = 1e-9 * abs(m0)
+    if not (np.isfinite(curv) and mm > m0 + tol and mp > m0 + tol):
         return float(angles[pick]), pick
     step = math.pi / n
     shift = float(np.clip(0.5 * step * (mm - mp) / curv, -0.5 * step, 0.5 * step))
@@ -1011,7 +1015,7 @@ def fracture_sheet(
     smoothing : float, keyword-only
         Gaussian sigma of the final smoothing of h, m (0: none).
     _reference : bool
-        Use the plain-numpy reference of the kernels (for the tests).
+        Use the plain-numpy reference of the recursion kernel (for the tests).
 
     Returns
     -------
@@ -1037,7 +1041,7 @@ def fracture_sheet(
         raise ValueError("the spine starts and ends at the same point; no sheet direction")
     e1 = (b - a) / np.linalg.norm(b - a)
     p, q = _perpendicular_basis(e1)
-    angles, mean, area = plane_costs(grain, cost, a, e1, n_angles, _reference=_reference)
+    angles, mean, area = plane_costs(grain, cost, a, e1, n_angles)
     phi, pick = best_angle(angles, mean, area)
     e3 = math.cos(phi) * p + math.sin(phi) * q
     e2 = np.cross(e3, e1)

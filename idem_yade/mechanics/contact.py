@@ -55,6 +55,7 @@ __all__ = [
     "NodeForces",
     "Overlap",
     "critical_timestep",
+    "spot_link_distance",
 ]
 
 log = logging.getLogger(__name__)
@@ -155,7 +156,8 @@ class NodeForces:
 
 @dataclass(frozen=True)
 class ContactPatches:
-    """The contacts of one body: one patch per touching body or wall (DESIGN.md §4).
+    """The contacts of one body: one patch per touching body or wall, or per connected
+    spot of contact (DESIGN.md §4–5; see :meth:`ContactResult.patches`).
 
     Attributes
     ----------
@@ -172,6 +174,10 @@ class ContactPatches:
         Number of penetrating nodes.
     max_overlap : (P,) float
         Largest node overlap, m.
+    radius : (P,) float
+        Spread of the patch's node points: the radius ``√(2 ⟨|p − p̄|²⟩)`` of the disc
+        with the same second moment (p̄ their plain mean), m; 0 for one node (breakage
+        raises it to a voxel).
     """
 
     other: np.ndarray
@@ -181,6 +187,7 @@ class ContactPatches:
     normal: np.ndarray
     n_nodes: np.ndarray
     max_overlap: np.ndarray
+    radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def n(self):
@@ -196,6 +203,45 @@ class Overlap:
     b_is_wall: bool
     depth: float
     n_nodes: int
+
+
+def spot_link_distance(node_spacing):
+    """The distance (m) that links the contact nodes of one spot: ``2√3 × node_spacing``.
+
+    Surface nodes are thinned to one per cubic cell of edge ``node_spacing``; two nodes
+    in 26-neighbouring cells are at most ``2√3`` spacings apart, so the nodes of one
+    contiguous spot are linked, and two spots farther apart than that stay two.
+    """
+    s = float(node_spacing)
+    if not (math.isfinite(s) and s > 0.0):
+        raise ValueError(f"node_spacing must be a finite length > 0 (m), got {node_spacing!r}")
+    return 2.0 * math.sqrt(3.0) * s
+
+
+def _split_spots(points, inv, others, link):
+    """Relabel the nodes of each other body by connected spot (nodes closer than ``link``).
+
+    Returns ``(inv, others)``: the new patch index of each node and the other id of
+    each patch, patches numbered by (other id, first node of the spot).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = points.shape[0]
+    pairs = cKDTree(points).query_pairs(link, output_type="ndarray")
+    same = inv[pairs[:, 0]] == inv[pairs[:, 1]] if pairs.size else np.zeros(0, dtype=bool)
+    pairs = pairs[same]
+    graph = coo_matrix((np.ones(pairs.shape[0]), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    # number the spots by their other id, then by their first node (deterministic)
+    first = np.full(comp.max() + 1, n, dtype=np.int64)
+    np.minimum.at(first, comp, np.arange(n))
+    spot_other = np.empty(comp.max() + 1, dtype=np.int64)
+    spot_other[comp] = inv
+    order = np.lexsort((first, spot_other))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return rank[comp], others[spot_other[order]]
 
 
 @dataclass(frozen=True)
@@ -277,19 +323,31 @@ class ContactResult:
         self._cache[key] = out
         return out
 
-    def patches(self, body_id):
+    def patches(self, body_id, *, link_distance=None):
         """:class:`ContactPatches` of body ``body_id`` (needs ``want_details=True``).
 
-        One patch per touching body or wall: force = sum of the node forces on this
-        body, point = mean of the node points weighted by the node force magnitudes.
-        Patches are sorted by decreasing force magnitude.
+        With ``link_distance=None``, one patch per touching body or wall. With a
+        distance (m), one patch per connected spot: the nodes of one pair are linked
+        when closer than ``link_distance`` and each connected group is a patch, so a
+        concave grain that touches one neighbour at two places gets two (breakage
+        needs one load per spot: the mean of two spots can lie outside the grain).
+        :func:`spot_link_distance` gives the distance that links nodes of neighbouring
+        sampling cells. A patch's force is the sum of its node forces on this body, its
+        point the mean of the node points weighted by the node force magnitudes.
+        Patches are sorted by decreasing force magnitude (ties: as found).
         """
-        key = ("patches", int(body_id))
+        link = None if link_distance is None else float(link_distance)
+        if link is not None and not (math.isfinite(link) and link > 0.0):
+            raise ValueError(f"link_distance must be a finite length > 0 (m) or None, got {link_distance!r}")
+        key = ("patches", int(body_id), link)
         if key in self._cache:
             return self._cache[key]
         nf = self.node_forces(body_id)
         # Strategy: walls and bodies share one id space, so the other id alone names a patch.
         others, inv = np.unique(nf.other, return_inverse=True)
+        inv = inv.reshape(-1)
+        if link is not None and nf.n > 1:
+            inv, others = _split_spots(nf.point, inv, others, link)
         p = others.size
         force = np.zeros((p, 3))
         np.add.at(force, inv, nf.force)
@@ -308,6 +366,12 @@ class ContactResult:
         np.maximum.at(max_overlap, inv, nf.overlap)
         is_wall = np.zeros(p, dtype=bool)
         is_wall[inv] = nf.is_wall
+        centre = np.zeros((p, 3))
+        np.add.at(centre, inv, nf.point)
+        centre /= np.maximum(n_nodes, 1)[:, None]
+        m2 = np.zeros(p)
+        np.add.at(m2, inv, np.sum((nf.point - centre[inv]) ** 2, axis=1))
+        radius = np.sqrt(2.0 * m2 / np.maximum(n_nodes, 1))
         order = np.argsort(-np.linalg.norm(force, axis=1), kind="stable")
         out = ContactPatches(
             other=others[order].astype(np.int64),
@@ -317,6 +381,7 @@ class ContactResult:
             normal=normal[order],
             n_nodes=n_nodes[order],
             max_overlap=max_overlap[order],
+            radius=radius[order],
         )
         self._cache[key] = out
         return out

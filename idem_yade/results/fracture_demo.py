@@ -60,7 +60,7 @@ def demo_loads(p, *, total=80.0):
     return pts, forces
 
 
-def demo_breakage(*, size=48, seed=3, cost="stress", points=None):
+def demo_breakage(*, size=48, seed=3, cost="stress", points=None, **config):
     """The demo case: an angular grain pressed at its top, resting on two bottom contacts.
 
     Parameters
@@ -74,6 +74,8 @@ def demo_breakage(*, size=48, seed=3, cost="stress", points=None):
     points : (3, 3) float or None
         Load points about the centroid (grid axes), m; None → :func:`demo_loads`'s.
         Give the points of another resolution to load the same physical points.
+    **config
+        Further :class:`~idem_yade.breakage.BreakageConfig` fields.
 
     Returns
     -------
@@ -94,7 +96,7 @@ def demo_breakage(*, size=48, seed=3, cost="stress", points=None):
         patch_forces=forces,
         patch_radii=np.full(3, DEMO_PATCH_RADIUS),
         strength=1e-3,
-        config=breakage.BreakageConfig(coupling_fraction=0.4, cost=cost),
+        config=breakage.BreakageConfig(**{"coupling_fraction": 0.4, "cost": cost, **config}),
     )
     return p, res, pts, forces
 
