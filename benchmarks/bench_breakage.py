@@ -13,10 +13,17 @@ For grains whose bounding box is about N³ voxels (N = 32, 64, 128) it times
   top and resting on two bottom contacts (three contacts, two sheets, fragmentation).
 
 Stages (``BreakResult.timings``): stress (Eq. 10–12 and the criterion), field (voxels,
-snapping, Boussinesq field and cost), dijkstra, sheet, split (sides, labelling, merging),
-particles (one ``ImageParticle`` per fragment). Targets (issue 4), per breakage:
-<= 0.3 s at 64³ and <= 3 s at 128³. The machine is shared: the table shows the best of
-``--repeat`` runs (numba compilation happens in a warm-up run first).
+loads, snapping, Boussinesq field and cost), dijkstra (the voxel path and its
+refinement), sheet, split (sides, labelling, merging), particles (one ``ImageParticle``
+per fragment). Targets (issue 4), per breakage: <= 0.3 s at 64³ and <= 3 s at 128³. The
+machine is shared: the table shows the best of ``--repeat`` runs (numba compilation
+happens in a warm-up run first).
+
+Then, for the demo grain (``idem_yade.results.fracture_demo``, 48 voxels, three loads),
+what the cost does, for the stress cost and the uniform one: the cost contrast (the
+fraction of the grain's voxels with C > 0.9 in each couple's cost; the linear inversion
+of DESIGN.md §5's first reading beside it) and each sheet's rms distance from its
+best-fit plane, in voxels.
 """
 
 from __future__ import annotations
@@ -107,7 +114,33 @@ def main(argv=None):
             row += " ".join(f"{res.timings[s]:>9.4f}" for s in stages)
             row += f" {wall:>8.3f} {mark:>7}"
             print(row, flush=True)
+    contrast()
     return 0 if ok else 1
+
+
+def contrast(size=48):
+    """Print the demo grain's cost contrast and sheet planarity for both costs."""
+    from idem_yade.breakage import fracture as fr
+    from idem_yade.results import fracture_demo
+
+    p = fracture_demo.demo_particle(size)
+    grain = fr.GrainVoxels.from_particle(p)
+    print(f"\ndemo grain, {size} voxels, three loads:")
+    print(f"{'cost':>8} {'C > 0.9 per couple':>22} {'(linear form)':>16} {'sheet rms from plane (voxels)':>32}")
+    for cost in ("stress", "uniform"):
+        _, res, _, _ = fracture_demo.demo_breakage(particle=p, cost=cost)
+        fracs, linear = [], []
+        for members in res.field_members:
+            sub = res.loads.subset(members)
+            if cost == "stress":
+                c = fr.Cost.stress(grain, sub).voxels
+            else:
+                c = fr.Cost.uniform(grain).voxels
+            s = fr.boussinesq_field(grain.points, sub.points, sub.forces, radii=sub.radii)
+            fracs.append(f"{np.mean(c > 0.9):.1%}")
+            linear.append(f"{np.mean((s.max() - s) / (s.max() - s.min()) > 0.9):.1%}")
+        rms = ", ".join(f"{sh.plane_deviation() / p.voxel_size:.2f}" for sh in res.sheets)
+        print(f"{cost:>8} {', '.join(fracs):>22} {', '.join(linear):>16} {rms:>32}", flush=True)
 
 
 if __name__ == "__main__":

@@ -461,7 +461,7 @@ def test_a_lateral_load_moves_the_path_and_the_sheet_toward_it():
 
 def test_three_oblique_loads_give_non_planar_sheets_and_the_uniform_cost_planes():
     p, res, _, _ = fracture_demo.demo_breakage(size=48)
-    _, uni, _, _ = fracture_demo.demo_breakage(size=48, cost="uniform")
+    _, uni, _, _ = fracture_demo.demo_breakage(particle=p, cost="uniform")
     assert len(res.sheets) == len(uni.sheets) == 2
     h = p.voxel_size
     for s, u in zip(res.sheets, uni.sheets):
@@ -509,7 +509,7 @@ def test_the_same_grain_under_the_same_loads_breaks_the_same_at_32_48_and_96_vox
     runs = {}
     for n in (32, 48, 96):
         p = fine if n == 96 else fracture_demo.demo_particle(n)
-        p, res, _, _ = fracture_demo.demo_breakage(size=n, points=pts,
+        p, res, _, _ = fracture_demo.demo_breakage(particle=p, points=pts,
                                                    min_fragment_voxels=int(math.ceil(0.03 * p.n_voxels)))
         assert res.broken and len(res.fragments) == 3, res.reason
         grain = fr.GrainVoxels.from_particle(p)

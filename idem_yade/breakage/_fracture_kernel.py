@@ -231,19 +231,21 @@ def plane_sums_kernel(rel, values, p, q, cos_a, sin_a, width):
     n_ang = cos_a.size
     total = np.zeros(n_ang)
     weight = np.zeros(n_ang)
+    inv_w = 1.0 / width
     for n in range(rel.shape[0]):
         a = rel[n, 0] * p[0] + rel[n, 1] * p[1] + rel[n, 2] * p[2]
         b = rel[n, 0] * q[0] + rel[n, 1] * q[1] + rel[n, 2] * q[2]
+        v = values[n]
         for k in range(n_ang):
-            t = 1.0 - abs(cos_a[k] * a + sin_a[k] * b) / width
+            t = 1.0 - abs(cos_a[k] * a + sin_a[k] * b) * inv_w
             if t > 0.0:
-                total[k] += t * values[n]
+                total[k] += t * v
                 weight[k] += t
     return total, weight
 
 
 def plane_sums_numpy(rel, values, p, q, cos_a, sin_a, width):
-    """Plain-numpy reference of :func:`plane_sums_kernel`."""
+    """Plain-numpy reference of :func:`plane_sums_kernel` (every point, every angle)."""
     t = np.maximum(1.0 - np.abs(np.outer(rel @ p, cos_a) + np.outer(rel @ q, sin_a)) / width, 0.0)
     return (t * values[:, None]).sum(axis=0), t.sum(axis=0)
 
@@ -253,7 +255,7 @@ def plane_sums_numpy(rel, values, p, q, cos_a, sin_a, width):
 # ---------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def sample(cost, cout, x, y, z):
     """Trilinear cost at a box-index point; outside corners take the mean of the cell's
     inside corners (so the grain's surface is sampled at inside values, and outside
@@ -483,6 +485,40 @@ def stress_cost_grad(lp, ld, lq, la, par, x, y, z):
 
 
 @numba.njit(cache=True)
+def stress_cost_only(lp, ld, lq, la, par, x, y, z):
+    """The value of :func:`stress_cost_grad` alone (no gradient: the sheet's recursion)."""
+    s = 0.0
+    k = 3.0 / (2.0 * math.pi)
+    for c in range(lp.shape[0]):
+        dx = x - lp[c, 0]
+        dy = y - lp[c, 1]
+        dz = z - lp[c, 2]
+        r2 = dx * dx + dy * dy + dz * dz
+        if r2 == 0.0:
+            s += k * lq[c] / (la[c] * la[c])
+            continue
+        proj = dx * ld[c, 0] + dy * ld[c, 1] + dz * ld[c, 2]
+        if proj <= 0.0:
+            continue
+        r = math.sqrt(r2)
+        if r > la[c]:
+            f = k * lq[c] / (r2 * r)
+        else:
+            f = k * lq[c] / (r * la[c] * la[c])
+        s += f * proj
+    eps = par[1]
+    lhi = par[2]
+    llo = par[3]
+    if s <= 0.0 or math.log(s) <= llo:
+        return 1.0 + eps
+    ls = math.log(s)
+    if ls >= lhi:
+        return eps
+    inv = 1.0 / (lhi - llo)
+    return eps + (lhi - ls) * inv
+
+
+@numba.njit(cache=True)
 def cost_grad(cm, x, y, z):
     """``(C, dC/dx, dC/dy, dC/dz)`` of the cost model ``cm`` at a box-index point."""
     if cm[0] == KIND_VOXELS:
@@ -497,7 +533,9 @@ def cost_value(cm, x, y, z):
     """C of the cost model ``cm`` at a box-index point."""
     if cm[0] == KIND_VOXELS:
         return sample(cm[1], cm[7][0], x, y, z)
-    return cost_grad(cm, x, y, z)[0]
+    if mask_value(cm[2], x, y, z) < 0.5:
+        return cm[7][0]
+    return stress_cost_only(cm[3], cm[4], cm[5], cm[6], cm[7], x, y, z)
 
 
 @numba.njit(cache=True)
@@ -532,14 +570,15 @@ def stress_cost_grad_numpy(lp, ld, lq, la, par, pts):
     g = np.zeros((len(pts), 3))
     for c in range(lp.shape[0]):
         dx = pts - lp[c]
-        r2 = np.sum(dx * dx, axis=1)
+        # Strategy: the sums written out in the kernel's order (a BLAS product may fuse them)
+        r2 = dx[:, 0] * dx[:, 0] + dx[:, 1] * dx[:, 1] + dx[:, 2] * dx[:, 2]
         r = np.sqrt(r2)
-        proj = dx @ ld[c]
+        proj = dx[:, 0] * ld[c, 0] + dx[:, 1] * ld[c, 1] + dx[:, 2] * ld[c, 2]
         at = r == 0.0
         far = (r > la[c]) & (proj > 0.0) & ~at
         near = (r <= la[c]) & (proj > 0.0) & ~at
         rs = np.where(at, 1.0, r)
-        f_far = k * lq[c] / (rs * rs * rs)
+        f_far = k * lq[c] / (np.where(at, 1.0, r2) * rs)
         f_near = k * lq[c] / (rs * la[c] * la[c])
         s += np.where(far, f_far * proj, 0.0) + np.where(near, f_near * proj, 0.0)
         s += np.where(at, k * lq[c] / (la[c] * la[c]), 0.0)
@@ -547,11 +586,13 @@ def stress_cost_grad_numpy(lp, ld, lq, la, par, pts):
         g += np.where(far[:, None], f_far[:, None] * (ld[c] - (3.0 * proj / r2s)[:, None] * dx), 0.0)
         g += np.where(near[:, None], f_near[:, None] * (ld[c] - (proj / r2s)[:, None] * dx), 0.0)
     eps, lhi, llo = par[1], par[2], par[3]
-    ls = np.log(np.where(s > 0.0, s, 1.0))
+    # the C library's log, as numba's math.log (numpy's own may differ in the last bit)
+    ls = np.fromiter((math.log(v) for v in np.where(s > 0.0, s, 1.0)), dtype=np.float64, count=s.size)
     low = (s <= 0.0) | (ls <= llo)
     high = ~low & (ls >= lhi)
     mid = ~low & ~high
-    cval = np.where(low, 1.0 + eps, np.where(high, eps, eps + (lhi - ls) / (lhi - llo)))
+    inv = 1.0 / (lhi - llo) if lhi > llo else 0.0
+    cval = np.where(low, 1.0 + eps, np.where(high, eps, eps + (lhi - ls) * inv))
     grad = np.where(mid[:, None], -g / (np.where(s > 0.0, s, 1.0) * (lhi - llo))[:, None], 0.0)
     return cval, grad
 
@@ -796,10 +837,13 @@ def sheet_kernel(cm, o, e1, e2, e3, u0, v0, nv, wlo, whi, spine_v, spine_w, orde
         js = int(round(spine_v[iu] - v0))
         js = min(max(js, 0), nv - 1)
         u = u0 + iu
-        table = np.empty((nv, nk))
+        table = np.zeros((nv, nk))
         for j in range(nv):
             v = v0 + j
-            for kk in range(nk):
+            # Strategy: from the spine's node, column j can only reach w within |j − js|
+            # steps of it; the others keep an infinite energy, so their cost is not needed.
+            reach = abs(j - js)
+            for kk in range(max(0, ks - reach), min(nk, ks + reach + 1)):
                 w = ws + kmin + kk
                 x = o[0] + u * e1[0] + v * e2[0] + w * e3[0]
                 y = o[1] + u * e1[1] + v * e2[1] + w * e3[1]

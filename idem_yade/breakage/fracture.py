@@ -35,6 +35,7 @@ out.png`` or ``python3 -m idem_yade.breakage --demo out.png``
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -143,6 +144,13 @@ class GrainVoxels:
         """Box indices (fractional allowed) → grid-frame points (m)."""
         return self.origin + self.voxel_size * np.asarray(index, dtype=np.float64)
 
+    @functools.cached_property
+    def mask_f(self):
+        """(bx, by, bz) float64: 1.0 on the grain's voxels, 0.0 outside (read-only)."""
+        m = self.mask.astype(np.float64)
+        m.flags.writeable = False
+        return m
+
     def contains(self, points_grid):
         """(N,) bool: whether grid-frame points (m) lie inside the voxel grain.
 
@@ -150,7 +158,7 @@ class GrainVoxels:
         outside) is at least ½ there: the voxel surface, with no tie on a voxel's face.
         """
         f = self.to_index(np.asarray(points_grid, dtype=np.float64).reshape(-1, 3))
-        m = ndimage.map_coordinates(self.mask.astype(np.float64), f.T, order=1, mode="constant", cval=0.0)
+        m = ndimage.map_coordinates(self.mask_f, f.T, order=1, mode="constant", cval=0.0)
         return m >= 0.5
 
     def scatter(self, values, fill=0.0):
@@ -469,7 +477,7 @@ def boussinesq_field_numpy(points, load_points, load_forces, *, radii):
 S_FLOOR = 1e-6
 
 
-def stress_cost(stress, *, epsilon=1e-3, percentiles=(1.0, 99.0)):
+def stress_cost(stress, *, epsilon=1e-3, percentiles=(1.0, 99.0), s_range=None):
     """Inverted stress on a logarithmic scale (DESIGN.md §5).
 
     ``C = ε + (ln S_hi − ln S′)/(ln S_hi − ln S_lo)`` with ``S′ = clip(S, S_lo, S_hi)``,
@@ -489,6 +497,9 @@ def stress_cost(stress, *, epsilon=1e-3, percentiles=(1.0, 99.0)):
         > 0: the cost of the most stressed voxels, so every step costs something.
     percentiles : (float, float), keyword-only
         The percentiles of S (0–100) that map to C = 1 + ε and C = ε.
+    s_range : (float, float) or None, keyword-only
+        ``(S_lo, S_hi)`` already found by :func:`cost_range` (Pa); None → from
+        ``percentiles``.
 
     Returns
     -------
@@ -503,7 +514,7 @@ def stress_cost(stress, *, epsilon=1e-3, percentiles=(1.0, 99.0)):
         return s.copy()
     if not np.all(np.isfinite(s)) or np.any(s < 0.0):
         raise ValueError("stress must be finite and >= 0")
-    s_lo, s_hi = cost_range(s, percentiles=percentiles)
+    s_lo, s_hi = cost_range(s, percentiles=percentiles) if s_range is None else (float(x) for x in s_range)
     if not s_hi > s_lo:
         return np.full(s.shape, 1.0 + eps)
     ls = np.log(np.clip(s, s_lo, s_hi))
@@ -582,8 +593,8 @@ class Cost:
     def stress(cls, grain, loads, *, epsilon=1e-3, percentiles=(1.0, 99.0)):
         """The log stress cost of the Boussinesq field of ``loads`` (a :class:`Loads`) in ``grain``."""
         s = boussinesq_field(grain.points, loads.points, loads.forces, radii=loads.radii)
-        c = stress_cost(s, epsilon=epsilon, percentiles=percentiles)
         s_lo, s_hi = cost_range(s, percentiles=percentiles)
+        c = stress_cost(s, epsilon=epsilon, s_range=(s_lo, s_hi))
         h = grain.voxel_size
         q = np.linalg.norm(loads.forces, axis=1)
         d = loads.forces / np.where(q > 0.0, q, 1.0)[:, None]
@@ -598,7 +609,7 @@ class Cost:
         model = (
             _k.KIND_STRESS,
             box,
-            grain.mask.astype(np.float64),
+            grain.mask_f,
             np.ascontiguousarray(grain.to_index(loads.points)),
             np.ascontiguousarray(d),
             np.ascontiguousarray(q),
@@ -620,7 +631,7 @@ class Cost:
         model = (
             _k.KIND_VOXELS,
             box,
-            grain.mask.astype(np.float64),
+            grain.mask_f,
             np.zeros((0, 3)),
             np.zeros((0, 3)),
             np.zeros(0),
@@ -761,8 +772,9 @@ def refine_path(grain, cost, path_index, *, ends=None, tolerance=1e-3, max_steps
     path is a polyline in box indices whose energy ``Σ ½ (C_i + C_{i+1}) |x_{i+1} − x_i|``
     (C sampled by :meth:`Cost.at`) is lowered by gradient descent, coarse to fine: 2, 4,
     8, … segments, each level started from the one before, up to segments of about a
-    voxel. The descent is also run from the voxel path itself, and the curve of lower
-    energy is kept. Points never leave the grain. On a uniform cost the result is the
+    voxel. Should the result cost more than the voxel path itself (the coarse levels
+    found another valley), the descent is run from the voxel path too and the curve of
+    lower energy is kept. Points never leave the grain. On a uniform cost the result is the
     straight chord where the grain lets it be; on a stress cost it follows the stress,
     the same curve at any resolution.
 
@@ -828,7 +840,11 @@ def refine_path(grain, cost, path_index, *, ends=None, tolerance=1e-3, max_steps
             break
         n *= 2
     e_c2f = energy(cm, curve)
-    direct = refine(cm, start_from(path, n_final), int(max_steps), float(tolerance))[0]
+    lattice = start_from(path, n_final)
+    if e_c2f <= energy(cm, lattice):
+        return grain.to_grid(curve), float(e_c2f)
+    # the coarse levels found a worse valley than Dijkstra's: descend from its path instead
+    direct = refine(cm, lattice, int(max_steps), float(tolerance))[0]
     e_direct = energy(cm, direct)
     best, e_best = (curve, e_c2f) if e_c2f <= e_direct else (direct, e_direct)
     return grain.to_grid(best), float(e_best)

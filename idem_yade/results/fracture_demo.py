@@ -60,7 +60,7 @@ def demo_loads(p, *, total=80.0):
     return pts, forces
 
 
-def demo_breakage(*, size=48, seed=3, cost="stress", points=None, **config):
+def demo_breakage(*, size=48, seed=3, cost="stress", points=None, particle=None, **config):
     """The demo case: an angular grain pressed at its top, resting on two bottom contacts.
 
     Parameters
@@ -74,6 +74,9 @@ def demo_breakage(*, size=48, seed=3, cost="stress", points=None, **config):
     points : (3, 3) float or None
         Load points about the centroid (grid axes), m; None → :func:`demo_loads`'s.
         Give the points of another resolution to load the same physical points.
+    particle : ImageParticle or None
+        The grain, if already built by :func:`demo_particle` (``size`` and ``seed``
+        are then not used).
     **config
         Further :class:`~idem_yade.breakage.BreakageConfig` fields.
 
@@ -82,7 +85,7 @@ def demo_breakage(*, size=48, seed=3, cost="stress", points=None, **config):
     ``(particle, BreakResult, load_points, load_forces)``, with the particle at the
     world origin, unrotated (world = grid − centroid, as seen along its axes).
     """
-    p = demo_particle(size, seed=seed)
+    p = demo_particle(size, seed=seed) if particle is None else particle
     pts, forces = demo_loads(p)
     if points is not None:
         pts = np.asarray(points, dtype=np.float64).reshape(3, 3)
@@ -125,7 +128,7 @@ def demo_figure(out, *, size=48, seed=3):
     from matplotlib.colors import ListedColormap
 
     p, res, pts, forces = demo_breakage(size=size, seed=seed, cost="stress")
-    _, uni, _, _ = demo_breakage(size=size, seed=seed, cost="uniform")
+    _, uni, _, _ = demo_breakage(particle=p, cost="uniform")
     for r, what in ((res, "stress"), (uni, "uniform")):
         if not r.broken:
             raise RuntimeError(f"demo grain did not break with the {what} cost: {r.reason}")
