@@ -519,3 +519,24 @@ def test_the_same_grain_under_the_same_loads_breaks_the_same_at_32_48_and_96_vox
     for n in (32, 48):
         assert np.abs(frac[n] - frac[96]).max() <= 0.03
         assert _iou_against(runs[96], runs[n]).min() >= 0.9
+
+
+def test_the_papers_von_mises_and_tresca_rule_is_the_tresca_condition():
+    # σ_T = ½ max |σ_a − σ_b| and σ_v (Eq. 12) satisfy √3 σ_T ≤ σ_v ≤ 2 σ_T, so σ_v > σ_B
+    # follows from σ_T > σ_B: "both" decides as "tresca" does, "either" as "von_mises"
+    from idem_yade.breakage import stress as st
+
+    rng = np.random.default_rng(11)
+    for _ in range(500):
+        a = rng.normal(scale=50e6, size=(3, 3))
+        state = st.stress_state(np.eye(3), a, np.zeros(3), 1.0)  # σ = sym(a)
+        assert math.sqrt(3) * state.tresca <= state.von_mises * (1 + 1e-12)
+        assert state.von_mises <= 2 * state.tresca * (1 + 1e-12)
+        s = float(rng.uniform(0.2, 1.2) * state.von_mises)
+        assert st.criterion_met(state, s, "both") == st.criterion_met(state, s, "tresca")
+        assert st.criterion_met(state, s, "either") == st.criterion_met(state, s, "von_mises")
+    # the bounds are reached: pure shear (√3) and uniaxial stress (2)
+    shear = st.stress_state(np.eye(3), np.diag([1.0, -1.0, 0.0]), np.zeros(3), 1.0)
+    uniaxial = st.stress_state(np.eye(3), np.diag([1.0, 0.0, 0.0]), np.zeros(3), 1.0)
+    assert shear.von_mises == pytest.approx(math.sqrt(3) * shear.tresca, rel=1e-12)
+    assert uniaxial.von_mises == pytest.approx(2 * uniaxial.tresca, rel=1e-12)

@@ -26,7 +26,8 @@ __all__ = [
     "sample_weibull_strength",
 ]
 
-#: Names accepted by :func:`criterion_met`. ``"both"`` is the paper's rule (Algorithm 1).
+#: Names accepted by :func:`criterion_met`. ``"both"`` is the paper's rule (Algorithm 1);
+#: it is the Tresca condition (see :func:`criterion_met`).
 CRITERIA = ("both", "tresca", "von_mises", "either")
 
 
@@ -135,6 +136,15 @@ def criterion_met(state, strength, criterion="both"):
     criterion : {"both", "tresca", "von_mises", "either"}
         ``"both"`` (the paper's rule): σ_v > σ_B **and** σ_T > σ_B; ``"tresca"``:
         σ_T > σ_B; ``"von_mises"``: σ_v > σ_B; ``"either"``: one of them.
+
+    Notes
+    -----
+    With σ_T the maximum shear stress ``½ max |σ_a − σ_b|`` (Eq. 11) and σ_v of Eq. 12,
+    ``√3 σ_T ≤ σ_v ≤ 2 σ_T`` for every stress state (pure shear gives √3, uniaxial stress
+    2). So σ_v > σ_T always, and the paper's "von Mises and Tresca" rule is the Tresca
+    condition alone: ``"both"`` and ``"tresca"`` decide alike, and ``"either"`` is the
+    von Mises condition. Under a two-point load (uniaxial, σ_T = σ/2) a grain breaks
+    when its axial stress exceeds 2 σ_B.
     """
     s = float(strength)
     if not math.isfinite(s) or s <= 0.0:

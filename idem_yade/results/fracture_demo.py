@@ -191,7 +191,7 @@ def demo_figure(out, *, size=48, seed=3):
     paths(ax, res, "-", "cyan", "stress cost")
     paths(ax, uni, "-", "white", "uniform cost")
     arrows(ax)
-    ax.legend(loc="lower center", fontsize=7, framealpha=0.7, ncol=2)
+    ax.legend(loc="lower center", fontsize=7, facecolor="0.3", labelcolor="white", framealpha=0.8, ncol=2)
     finish(ax, "x–z slice through the centroid: Boussinesq S (Eq. 13),\nsheets (lines) and paths, stress vs uniform")
 
     for ax, r, what in ((axes[1, 0], res, "stress cost"), (axes[1, 1], uni, "uniform cost")):
@@ -233,7 +233,7 @@ def demo_figure(out, *, size=48, seed=3):
         ax.set_ylabel("w along the sheet normal (µm)")
         ax.set_title(f"couple {k + 1}, section through its path: S on a log scale;\n"
                      "sheets (lines) of the stress and the uniform cost", fontsize=10)
-        ax.legend(loc="lower center", fontsize=7, framealpha=0.7)
+        ax.legend(loc="lower center", fontsize=7, facecolor="0.3", labelcolor="white", framealpha=0.8)
 
     def height_map(ax, k):
         sheet = res.sheets[k]
