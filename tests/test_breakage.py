@@ -509,8 +509,7 @@ def test_the_same_grain_under_the_same_loads_breaks_the_same_at_32_48_and_96_vox
     runs = {}
     for n in (32, 48, 96):
         p = fine if n == 96 else fracture_demo.demo_particle(n)
-        p, res, _, _ = fracture_demo.demo_breakage(particle=p, points=pts,
-                                                   min_fragment_voxels=int(math.ceil(0.03 * p.n_voxels)))
+        p, res, _, _ = fracture_demo.demo_breakage(particle=p, points=pts)  # pieces < 3 % join (the demo's rule)
         assert res.broken and len(res.fragments) == 3, res.reason
         grain = fr.GrainVoxels.from_particle(p)
         assert np.all(grain.contains(res.loads.points))  # every load inside the grain

@@ -32,7 +32,7 @@ def _plane_sheet(grain, point, normal):
         height=np.zeros((u.size, v.size)),
         inside=np.ones((u.size, v.size), dtype=bool),
         angle=0.0,
-        mean_stress=0.0,
+        mean_cost=0.0,
         spine=np.asarray(point, dtype=np.float64)[None, :],
     )
 

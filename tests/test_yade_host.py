@@ -330,7 +330,8 @@ def test_levelset_shapes_are_principal_for_yade(tmp_path):
     Our replica of YADE's computation agrees with YADE to rounding; every grain and
     fragment has a principal frame by YADE's measure (non-diagonality below its 0.005)
     and the voxels' volume. With the smoothed field, as before, most fragments did not
-    (the demo's three: 0.0057, 0.0064, 0.0077, the numbers YADE printed).
+    (the demo's three: 0.0316, 0.0040, 0.0205, the numbers YADE printed; 0.0057, 0.0064,
+    0.0077 for the demo's fragments before issue 10 changed the fracture cost).
     """
     env = dict(os.environ, OMP_NUM_THREADS="1")
     env.pop("PYTHONPATH", None)
@@ -349,7 +350,7 @@ def test_levelset_shapes_are_principal_for_yade(tmp_path):
         assert p["nondiagonality"] < 0.6 * limit, p["name"]
         assert p["yade_volume"] == pytest.approx(p["volume"], rel=0.03), p["name"]
     smoothed = [p["smoothed_nondiagonality"] for p in r["pieces"] if "demo fragment" in p["name"]]
-    np.testing.assert_allclose(smoothed, [0.00569, 0.00640, 0.00769], atol=5e-5)
+    np.testing.assert_allclose(smoothed, [0.03163, 0.00403, 0.02047], atol=5e-5)
     assert sum(p["smoothed_nondiagonality"] > limit for p in r["pieces"]) >= 5
 
 

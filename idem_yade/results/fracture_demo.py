@@ -12,6 +12,7 @@ what the stress adds to the geodesic, and writes a PNG. ``idem-yade demo out.png
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,8 @@ from ..breakage.fracture import GrainVoxels, boussinesq_field
 from ..particles import grains
 from ..particles.particle import ImageParticle
 
-__all__ = ["DEMO_DIAMETER", "DEMO_PATCH_RADIUS", "demo_loads", "demo_breakage", "demo_figure", "main"]
+__all__ = ["DEMO_DIAMETER", "DEMO_PATCH_RADIUS", "DEMO_MIN_FRAGMENT", "demo_particle", "demo_loads", "demo_breakage",
+           "demo_figure", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -30,14 +32,21 @@ log = logging.getLogger(__name__)
 DEMO_DIAMETER = 0.75e-3
 #: The radius of its contact patches, m.
 DEMO_PATCH_RADIUS = 30e-6
+#: Pieces below this fraction of the demo grain join a neighbour (the same physical size at
+#: every resolution; ``BreakageConfig.min_fragment_voxels`` is a voxel count).
+DEMO_MIN_FRAGMENT = 0.03
 #: Directions (grid frame) along which the three loads sit on the grain's surface.
 DEMO_DIRECTIONS = np.array([(0.15, 0.1, 1.0), (-0.8, 0.1, -1.0), (0.8, -0.1, -1.0)])
 
 
-def demo_particle(size=48, *, seed=3):
-    """The demo grain, ``size`` voxels across its volume-equivalent diameter of 0.75 mm."""
+def demo_particle(size=48, *, seed=3, voxel_size=None):
+    """The demo grain, ``size`` voxels across its volume-equivalent diameter.
+
+    ``voxel_size`` (m) None → 0.75 mm / ``size`` (the same grain at every resolution).
+    """
     mask = grains.angular_grain(size, angularity=0.7, elongation=1.4, seed=seed)
-    return ImageParticle.from_mask(mask, DEMO_DIAMETER / size, density=2650.0)
+    h = DEMO_DIAMETER / size if voxel_size is None else float(voxel_size)
+    return ImageParticle.from_mask(mask, h, density=2650.0)
 
 
 def _surface_point(p, direction):
@@ -60,7 +69,7 @@ def demo_loads(p, *, total=80.0):
     return pts, forces
 
 
-def demo_breakage(*, size=48, seed=3, cost="stress", points=None, particle=None, **config):
+def demo_breakage(*, size=48, seed=3, voxel_size=None, cost="stress", points=None, particle=None, **config):
     """The demo case: an angular grain pressed at its top, resting on two bottom contacts.
 
     Parameters
@@ -69,6 +78,8 @@ def demo_breakage(*, size=48, seed=3, cost="stress", points=None, particle=None,
         Voxels across the grain's diameter.
     seed : int
         Seed of the grain's shape.
+    voxel_size : float or None
+        m; None → 0.75 mm / ``size``.
     cost : {"stress", "uniform"}
         :attr:`~idem_yade.breakage.BreakageConfig.cost`.
     points : (3, 3) float or None
@@ -78,17 +89,19 @@ def demo_breakage(*, size=48, seed=3, cost="stress", points=None, particle=None,
         The grain, if already built by :func:`demo_particle` (``size`` and ``seed``
         are then not used).
     **config
-        Further :class:`~idem_yade.breakage.BreakageConfig` fields.
+        Further :class:`~idem_yade.breakage.BreakageConfig` fields; by default pieces
+        under :data:`DEMO_MIN_FRAGMENT` of the grain join a neighbour.
 
     Returns
     -------
     ``(particle, BreakResult, load_points, load_forces)``, with the particle at the
     world origin, unrotated (world = grid − centroid, as seen along its axes).
     """
-    p = demo_particle(size, seed=seed) if particle is None else particle
+    p = demo_particle(size, seed=seed, voxel_size=voxel_size) if particle is None else particle
     pts, forces = demo_loads(p)
     if points is not None:
         pts = np.asarray(points, dtype=np.float64).reshape(3, 3)
+    config.setdefault("min_fragment_voxels", max(1, int(math.ceil(DEMO_MIN_FRAGMENT * p.n_voxels))))
     res = breakage.break_particle(
         p,
         pos=np.zeros(3),
