@@ -175,8 +175,9 @@ class Loads:
     Attributes
     ----------
     points : (C, 3) float64
-        Load points, grid frame, m. Each lies in a grain voxel: a contact point whose
-        nearest voxel is not the grain's is moved to the nearest grain voxel's centre.
+        Load points, grid frame, m, each inside the grain (:meth:`GrainVoxels.contains`):
+        a contact point outside is moved along its force (into the grain) until it is
+        inside, by at most 4 voxels, else to the nearest grain voxel's centre.
     forces : (C, 3) float64
         Force on the grain at each point, N.
     radii : (C,) float64
