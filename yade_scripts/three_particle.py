@@ -17,7 +17,8 @@ strength, density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt, dt_mode
 dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
 node_spacing, breakage, check_every, output_every, vtk_every, box, n_grains, diameter,
 diameter_spread, angularity, elongation, grain_seed, orientation_seed; out, overwrite,
-max_steps, shape, progress_seconds, summary, summary_every.
+keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, allow_large_dt,
+allow_overlap, shape, progress_seconds, summary, summary_every.
 
 Progress lines give the step, time, top-wall displacement and force, grain count and
 steps per second; the run stops at the target displacement.
