@@ -219,12 +219,55 @@ def test_below_criterion_fewer_than_two_contacts_and_coincident_points(sphere30)
     assert res.reason.startswith("contact points coincide")
 
 
-def test_a_grain_of_a_few_voxels_does_not_break():
+def _rigid_ke(mass, inertia_world, v, w):
+    return 0.5 * mass * float(v @ v) + 0.5 * float(w @ inertia_world @ w)
+
+
+def _world_inertia(placed_or_frag_particle, rot):
+    return rot @ np.diag(placed_or_frag_particle.inertia) @ rot.T
+
+
+def test_a_grain_of_a_few_voxels_is_comminuted_and_the_voxel_floor_is_reported():
+    """65 voxels < 2 × the 64-voxel floor (1 % of the grain is less than a voxel): all fines."""
     tiny = Placed(grains.sphere(5))
     before = _snapshot(tiny)
-    res = tiny.brk([(2, 2, 4.5), (2, 2, -0.5)], [(0, 0, -1.0), (0, 0, 1.0)])
-    _unchanged(res, tiny, before)
-    assert res.reason.startswith("grain too small")
+    v, w = np.array([0.3, -0.1, 0.2]), np.array([50.0, -20.0, 10.0])
+    res = tiny.brk([(2, 2, 4.5), (2, 2, -0.5)], [(0, 0, -1.0), (0, 0, 1.0)], vel=v, angvel=w)
+    assert res.broken and res.mechanism == "comminution" and res.fragments == ()
+    assert res.reason.startswith("comminuted")
+    assert res.minimum.limit == "voxels" and res.minimum.floor_binds and "voxel floor" in res.reason
+    assert res.minimum.voxels == 64
+    f = res.fines
+    assert f.n_voxels == tiny.p.n_voxels and f.mass == tiny.p.mass and f.volume == tiny.p.volume
+    np.testing.assert_allclose(f.momentum, tiny.p.mass * v, rtol=1e-12)
+    ke = _rigid_ke(tiny.p.mass, _world_inertia(tiny.p, tiny.rot), v, w)
+    assert f.kinetic_energy == pytest.approx(ke, rel=1e-12)
+    for name, arr in before.items():  # the particle itself is not changed
+        np.testing.assert_array_equal(getattr(tiny.p, name), arr)
+    ev = res.event(step=1, time=1e-9, parent=3)
+    assert ev["fragments"] == () and ev["fines_mass"] == tiny.p.mass and ev["min_fragment_limit"] == "voxels"
+
+
+def test_a_grain_below_twice_the_physical_minimum_is_comminuted(sphere30):
+    """The minimum as a length, or as a fraction of the original grain: the grain cannot be
+    cut into two pieces above it, so it is fines (no fracture is computed)."""
+    sp = sphere30
+    poles = [(14.5, 14.5, 29.5), (14.5, 14.5, -0.5)]
+    d = sp.p.equivalent_diameter
+    res = sp.brk(poles, [(0, 0, -1.0), (0, 0, 1.0)], min_fragment_size=0.8 * d)  # V_min = 0.512 V
+    assert res.mechanism == "comminution" and res.minimum.limit == "size" and res.sheets == ()
+    assert res.minimum.volume == pytest.approx(0.512 * sp.p.volume, rel=1e-12)
+    assert res.fines.mass == sp.p.mass
+    # as a fraction of its original grain (ten times its volume): 6 % of that is 0.6 V
+    res = bk.break_particle(sp.p, pos=sp.pos, rot=sp.rot, vel=np.zeros(3), angvel=np.zeros(3),
+                            patch_points=sp.world(poles), patch_forces=[(0, 0, -1.0), (0, 0, 1.0)], strength=1e-3,
+                            original_volume=10 * sp.p.volume, config=bk.BreakageConfig(min_fragment_fraction=0.06))
+    assert res.mechanism == "comminution" and res.minimum.limit == "fraction"
+    # 4 % of it (0.4 V): the halves are above the minimum, it splits
+    res = bk.break_particle(sp.p, pos=sp.pos, rot=sp.rot, vel=np.zeros(3), angvel=np.zeros(3),
+                            patch_points=sp.world(poles), patch_forces=[(0, 0, -1.0), (0, 0, 1.0)], strength=1e-3,
+                            original_volume=10 * sp.p.volume, config=bk.BreakageConfig(min_fragment_fraction=0.04))
+    assert res.mechanism == "splitting" and res.fines is None and len(res.fragments) == 2
 
 
 def test_a_sheet_that_leaves_one_side_empty_does_not_break():
@@ -239,20 +282,30 @@ def test_a_sheet_that_leaves_one_side_empty_does_not_break():
     assert len(res.sheets) == 1 and len(res.paths) == 1  # the attempt is reported
 
 
-def test_pieces_below_the_minimum_size_do_not_make_a_break(sphere30):
-    sp = sphere30
-    before = _snapshot(sp)
-    poles = [(14.5, 14.5, 29.5), (14.5, 14.5, -0.5)]
-    res = sp.brk(poles, [(0, 0, -1.0), (0, 0, 1.0)], min_fragment_voxels=sp.p.n_voxels // 2 + 100)
-    _unchanged(res, sp, before)
-    assert res.reason.startswith("grain too small")
-    # the edge chip of the angular block (< 5 % of it) is below a 10 % minimum: it rejoins
-    blk = Placed(_angular_block())
-    before = _snapshot(blk)
+def test_a_chip_below_the_minimum_leaves_as_fines_and_the_rest_stays_a_grain():
+    """The edge chip of the angular block (< 5 % of it) is below a 10 % minimum: the block
+    stays one grain, the chip is fines; voxels, mass, momentum and kinetic energy add up."""
+    blk = Placed(_angular_block(), grid_to_world=_rotation(np.random.default_rng(9)))
     pts = [(33, 20, 39.5), (39.5, 20, 33)]
-    res = blk.brk(pts, [(0, 0, -1.0), (-1.0, 0, 0)], min_fragment_voxels=blk.p.n_voxels // 10)
-    _unchanged(res, blk, before)
-    assert res.reason.startswith("fragments below minimum size")
+    v, w = np.array([0.2, 0.1, -0.3]), np.array([-40.0, 25.0, 60.0])
+    res = blk.brk(pts, [(0, 0, -1.0), (-1.0, 0, 0)], vel=v, angvel=w, min_fragment_fraction=0.1)
+    assert res.broken and res.mechanism == "chipping" and len(res.fragments) == 1
+    (f,) = res.fragments
+    fines = res.fines
+    assert res.minimum.limit == "fraction" and res.minimum.voxels == math.ceil(0.1 * blk.p.n_voxels)
+    assert 0 < fines.n_voxels < 0.05 * blk.p.n_voxels
+    assert f.n_voxels + fines.n_voxels == blk.p.n_voxels
+    assert abs(f.mass + fines.mass - blk.p.mass) <= 1e-12 * blk.p.mass
+    np.testing.assert_allclose(f.mass * f.vel + fines.momentum, blk.p.mass * v, rtol=1e-12)
+    ke_parent = _rigid_ke(blk.p.mass, _world_inertia(blk.p, blk.rot), v, w)
+    ke_frag = _rigid_ke(f.mass, _world_inertia(f.particle, f.rot), f.vel, f.angvel)
+    assert ke_frag + fines.kinetic_energy == pytest.approx(ke_parent, rel=1e-9)
+    # the fines' centroid is the chip's: near the loaded edge, away from the kept piece
+    edge = blk.world([(39, 20, 39)])[0]
+    assert np.linalg.norm(fines.centroid - edge) < np.linalg.norm(f.pos - edge)
+    # with the default minimum (1 %) the same chip is a grain
+    res = blk.brk(pts, [(0, 0, -1.0), (-1.0, 0, 0)])
+    assert res.mechanism == "chipping" and len(res.fragments) == 2 and res.fines is None
 
 
 def test_check_criterion_is_the_cheap_part_of_break_particle(sphere30):

@@ -172,7 +172,84 @@ def test_make_fragments_checks_labels():
     bad = g.mask.astype(np.int32)
     bad[tuple(g.index[0])] = 0  # a voxel without a label
     kw = dict(pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3), angvel=np.zeros(3), strength=1.0, weibull_m=3.0)
-    with pytest.raises(ValueError, match="exactly on the grain"):
+    with pytest.raises(ValueError, match="on every grain voxel"):
         fg.make_fragments(parent, g, bad, **kw)
+    outside = g.mask.astype(np.int32)
+    outside[0, 0, 0] = 1  # a label on the background
+    with pytest.raises(ValueError, match="0 outside the grain"):
+        fg.make_fragments(parent, g, outside, allow_partial=True, **kw)
     with pytest.raises(ValueError, match="box shape"):
         fg.make_fragments(parent, g, bad[1:], **kw)
+    # with allow_partial, the unlabelled voxel is left to the caller (it becomes fines)
+    (f,) = fg.make_fragments(parent, g, bad, allow_partial=True, **kw)
+    assert f.n_voxels == parent.n_voxels - 1
+
+
+def test_minimum_fragment_physical_size_and_voxel_floor():
+    """The larger of the physical minimum and the voxel floor applies, and says which."""
+    v0 = 4.0e-10  # m³, a 0.9 mm grain
+    h = 0.75e-3 / 48
+    m = fg.minimum_fragment(h, original_volume=v0, fraction=0.01, floor_voxels=64)
+    assert m.limit == "fraction" and not m.floor_binds
+    assert m.volume == m.physical_volume == pytest.approx(0.01 * v0, rel=1e-15)
+    assert m.voxels == int(np.ceil(0.01 * v0 / h**3))
+    assert m.diameter == pytest.approx((6 * 0.01 * v0 / np.pi) ** (1 / 3), rel=1e-12)
+    # the same grain on a coarse image: 64 voxels are more than 1 % of it
+    coarse = fg.minimum_fragment(4 * h, original_volume=v0, fraction=0.01, floor_voxels=64)
+    assert coarse.limit == "voxels" and coarse.floor_binds and coarse.voxels == 64
+    assert coarse.volume == pytest.approx(64 * (4 * h) ** 3, rel=1e-15)
+    assert "voxel floor" in coarse.describe()
+    # a length overrides the fraction; refining the image keeps the physical volume
+    a = fg.minimum_fragment(h, original_volume=v0, fraction=0.01, size=0.2e-3)
+    b = fg.minimum_fragment(h / 2, original_volume=v0, fraction=0.01, size=0.2e-3)
+    assert a.limit == b.limit == "size" and a.volume == b.volume == pytest.approx(np.pi / 6 * 0.2e-3**3)
+    assert b.voxels == pytest.approx(8 * a.voxels, abs=8)
+    # an exact multiple of the voxel volume is not rounded up
+    assert fg.minimum_fragment(1e-5, original_volume=1e-12, fraction=0.1, floor_voxels=1).voxels == 100
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(voxel_size=0.0), "voxel_size"),
+    (dict(original_volume=-1.0), "original_volume"),
+    (dict(fraction=0.5), "fraction"),
+    (dict(fraction=float("nan")), "fraction"),
+    (dict(size=0.0), "size"),
+    (dict(floor_voxels=0), "floor_voxels"),
+])
+def test_minimum_fragment_refuses_bad_input(kw, name):
+    args = dict(voxel_size=1e-5, original_volume=1e-12, fraction=0.01, size=None, floor_voxels=64)
+    args.update(kw)
+    h = args.pop("voxel_size")
+    with pytest.raises(ValueError, match=name):
+        fg.minimum_fragment(h, **args)
+
+
+def test_fines_of_pieces_carry_mass_momentum_and_rigid_kinetic_energy():
+    parent = ImageParticle.from_mask(grains.angular_grain(20, seed=3), H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    rng = np.random.default_rng(1)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    rot = q * np.sign(np.linalg.det(q))
+    pos, v, w = np.array([1e-3, 0, 2e-3]), np.array([0.1, 0.2, -0.3]), np.array([30.0, -10.0, 5.0])
+    allf = fg.fines_of_pieces(parent, g.points, pos=pos, rot=rot, vel=v, angvel=w)
+    assert allf.n_voxels == parent.n_voxels and allf.mass == parent.mass and allf.volume == parent.volume
+    np.testing.assert_allclose(allf.centroid, pos, atol=1e-9 * H)
+    np.testing.assert_allclose(allf.momentum, parent.mass * v, rtol=1e-12)
+    iw = rot @ np.diag(parent.inertia) @ rot.T
+    assert allf.kinetic_energy == pytest.approx(0.5 * parent.mass * v @ v + 0.5 * w @ iw @ w, rel=1e-12)
+    # two halves add up to the whole (mass, momentum, kinetic energy: a rigid partition)
+    half = g.points[:, 0] < np.median(g.points[:, 0])
+    a = fg.fines_of_pieces(parent, g.points[half], pos=pos, rot=rot, vel=v, angvel=w)
+    b = fg.fines_of_pieces(parent, g.points[~half], pos=pos, rot=rot, vel=v, angvel=w)
+    assert a.n_voxels + b.n_voxels == parent.n_voxels
+    np.testing.assert_allclose(a.momentum + b.momentum, allf.momentum, rtol=1e-12)
+    assert a.kinetic_energy + b.kinetic_energy == pytest.approx(allf.kinetic_energy, rel=1e-12)
+    none = fg.fines_of_pieces(parent, np.zeros((0, 3)), pos=pos, rot=rot, vel=v, angvel=w)
+    assert none.mass == 0.0 and none.kinetic_energy == 0.0 and np.all(none.momentum == 0.0)
+
+
+def test_mechanism_names_with_fines():
+    assert fg.mechanism([], 1.0, fines_mass=1.0) == "comminution"
+    assert fg.mechanism([0.9], 1.0, fines_mass=0.1) == "chipping"
+    assert fg.mechanism([0.9], 1.0) == "none"
+    assert fg.mechanism([0.5, 0.4], 1.0, fines_mass=0.1) == "splitting"

@@ -54,9 +54,18 @@ class BreakageConfig:
     coupling_fraction : float
         In [0, 1]: a contact is coupled with the strongest when its force is at least
         this fraction of the strongest's.
+    min_fragment_fraction : float
+        The minimum fragment as a fraction of the volume of the original grain a grain
+        descends from, in (0, 0.5) (:func:`idem_yade.breakage.fragment.minimum_fragment`).
+        Pieces below the minimum join a neighbour (Eq. 15); a failing grain that cannot
+        be cut into two pieces above it is comminuted: it leaves as fines.
+    min_fragment_size : float or None
+        The minimum fragment as a volume-equivalent diameter, m; when given it is used
+        instead of ``min_fragment_fraction``.
     min_fragment_voxels : int
-        Pieces smaller than this join a neighbour; grains with fewer than twice this
-        many voxels do not break.
+        The voxel floor: a piece of fewer voxels cannot be resolved, whatever the
+        physical minimum. When it is the larger of the two it binds, and the results
+        say so (``MinimumFragment.limit == "voxels"``).
     n_angles : int
         Orientations of the sheet's plane tried about the contact axis (in [0, π)).
     sheet_smoothing : float
@@ -77,6 +86,8 @@ class BreakageConfig:
     strength: float = 100e6
     weibull_m: float = 3.0
     coupling_fraction: float = 0.5
+    min_fragment_fraction: float = 0.01
+    min_fragment_size: float | None = None
     min_fragment_voxels: int = 64
     n_angles: int = 24
     sheet_smoothing: float = 1.0
@@ -100,8 +111,20 @@ class BreakageConfig:
             raise ValueError(f"coupling_fraction must be in [0, 1], got {self.coupling_fraction!r}")
         if not (isinstance(self.min_fragment_voxels, int) and self.min_fragment_voxels >= 1):
             raise ValueError(f"min_fragment_voxels must be an int >= 1, got {self.min_fragment_voxels!r}")
+        f = self.min_fragment_fraction
+        if not (isinstance(f, (int, float)) and math.isfinite(f) and 0.0 < f < 0.5):
+            raise ValueError(f"min_fragment_fraction must be in (0, 0.5), got {f!r}")
+        d = self.min_fragment_size
+        if d is not None and not (isinstance(d, (int, float)) and math.isfinite(d) and d > 0.0):
+            raise ValueError(f"min_fragment_size must be None or a finite positive length in m, got {d!r}")
         if not (isinstance(self.n_angles, int) and self.n_angles >= 1):
             raise ValueError(f"n_angles must be an int >= 1, got {self.n_angles!r}")
+
+    def minimum_fragment(self, voxel_size, original_volume):
+        """The :class:`~idem_yade.breakage.fragment.MinimumFragment` of a grain of this image
+        resolution (m) descended from an original grain of ``original_volume`` (m³)."""
+        return _fg.minimum_fragment(voxel_size, original_volume=original_volume, fraction=self.min_fragment_fraction,
+                                    size=self.min_fragment_size, floor_voxels=self.min_fragment_voxels)
 
     def initial_strengths(self, n):
         """(n,) σ_B of n new grains: ``strength`` each, or Weibull draws if ``random_strength``."""
@@ -142,9 +165,14 @@ class BreakResult:
     sheets : tuple of fracture.Sheet
         One per couple, in the parent's grid frame (see :meth:`to_world`).
     mechanism : str
-        "splitting", "chipping", "fragmentation", or "none".
+        "splitting", "chipping", "fragmentation", "comminution" or "none".
     fragments : tuple of fragment.Fragment
-        Empty unless broken.
+        Empty unless broken; empty too when the whole grain is comminuted.
+    fines : fragment.FinesPart or None
+        What leaves as fines (the whole grain when comminuted, chips below the minimum
+        fragment otherwise); None when nothing does.
+    minimum : fragment.MinimumFragment or None
+        The minimum fragment applied (None before the criterion is met).
     timings : dict
         Seconds per stage (``STAGES``).
     grid_rotation, grid_translation : (3, 3), (3,) float64
@@ -161,6 +189,8 @@ class BreakResult:
     sheets: tuple = ()
     mechanism: str = "none"
     fragments: tuple = ()
+    fines: _fg.FinesPart | None = None
+    minimum: _fg.MinimumFragment | None = None
     timings: dict = field(default_factory=dict)
     grid_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     grid_translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -173,8 +203,11 @@ class BreakResult:
         """The breakage event record of DESIGN.md §5 as a plain dict (for the output layer).
 
         Keys: step, time, parent, fragments (ids given by the engine), masses (kg),
-        sigma_v, sigma_T, strength (Pa), couples, mechanism, broken, reason.
+        sigma_v, sigma_T, strength (Pa), couples, mechanism, broken, reason, fines_mass
+        (kg), min_fragment_volume (m³, NaN if none applied), min_fragment_limit
+        ("fraction", "size", "voxels" or "").
         """
+        mf = self.minimum
         return {
             "step": int(step),
             "time": float(time),
@@ -188,6 +221,9 @@ class BreakResult:
             "mechanism": self.mechanism,
             "broken": bool(self.broken),
             "reason": self.reason,
+            "fines_mass": 0.0 if self.fines is None else float(self.fines.mass),
+            "min_fragment_volume": math.nan if mf is None else float(mf.volume),
+            "min_fragment_limit": "" if mf is None else mf.limit,
         }
 
 
@@ -276,6 +312,7 @@ def break_particle(
     node_points=None,
     node_forces=None,
     strength=None,
+    original_volume=None,
     config=None,
 ):
     """Break one grain if its stress exceeds its strength (Algorithm 1).
@@ -283,7 +320,19 @@ def break_particle(
     Stages: stress and criterion (Eqs. 10–12, from the node forces, or the patches when
     no nodes are given) → couples of patches → per couple the Boussinesq field (Eq. 13),
     inverted cost, Dijkstra path and fracture sheet (Eq. 14) → side codes, 26-connected
-    labelling and merging of tiny pieces (Eq. 15) → new particles (§2.2.3, Eq. 16).
+    labelling and merging of pieces below the minimum fragment (Eq. 15) → new particles
+    (§2.2.3, Eq. 16).
+
+    The minimum fragment (``config.minimum_fragment``) decides what a failing grain
+    becomes when it is small:
+
+    - smaller than twice the minimum, it cannot be cut into two pieces above it: it is
+      **comminuted** — no fragment, the whole grain leaves as fines
+      (mechanism "comminution");
+    - otherwise the sheets cut it and pieces below the minimum join their neighbours;
+      when that leaves one piece, the sheets cut off only chips below the minimum: the
+      largest raw piece stays a grain and the chips leave as fines (mechanism
+      "chipping"); when every raw piece is below the minimum, the grain is comminuted.
 
     Parameters
     ----------
@@ -301,6 +350,9 @@ def break_particle(
         Per-node points and forces for Eq. 10; None → the patches.
     strength : float or None
         σ_B of this grain, Pa; None → ``config.strength``.
+    original_volume : float or None
+        Volume of the original grain this one descends from, m³ (for the minimum
+        fragment as a fraction of it); None → this grain's own volume.
     config : BreakageConfig or None
 
     Returns
@@ -338,9 +390,21 @@ def break_particle(
     loaded = np.linalg.norm(pf, axis=1) > 0.0
     if int(loaded.sum()) < 2:
         return no_break(f"fewer than two contacts ({int(loaded.sum())} with a non-zero force)")
-    if particle.n_voxels < 2 * config.min_fragment_voxels:
-        return no_break(
-            f"grain too small: {particle.n_voxels} voxels < 2 × min_fragment_voxels ({config.min_fragment_voxels})"
+    v0 = particle.volume if original_volume is None else float(original_volume)
+    minimum = config.minimum_fragment(particle.voxel_size, v0)
+    common["minimum"] = minimum
+
+    def comminuted(why, **extra):
+        fines = _fg.fines_of_pieces(particle, particle.voxel_centres("grid"), pos=pos, rot=rot, vel=vel,
+                                    angvel=angvel)
+        timings["total"] = time.perf_counter() - t0
+        log.info("comminution: %s; minimum fragment %s", why, minimum.describe())
+        return BreakResult(broken=True, reason=f"comminuted: {why}", mechanism="comminution", fines=fines,
+                           **common, **extra)
+
+    if particle.n_voxels < 2 * minimum.voxels:
+        return comminuted(
+            f"{particle.n_voxels} voxels ({particle.volume:.4g} m³) < 2 × the minimum fragment, {minimum.describe()}"
         )
 
     # world → the particle's grid frame
@@ -404,32 +468,44 @@ def break_particle(
     codes = _fg.sheet_codes(grain.points, sheets)
     labels, _ = _fg.label_pieces(grain.mask, codes)
     n_raw = int(labels.max())
-    labels = _fg.merge_small(labels, config.min_fragment_voxels)
+    raw = labels
+    labels = _fg.merge_small(raw, minimum.voxels)
     n_pieces = int(labels.max())
+    fines = None
     timings["split"] = time.perf_counter() - t
     if n_pieces < 2:
         if n_raw < 2:
             return no_break("sheet does not separate the grain (one side is empty)", **extra)
-        return no_break(
-            f"fragments below minimum size ({n_raw} pieces, all but one < {config.min_fragment_voxels} voxels)",
-            **extra,
-        )
+        sizes = np.bincount(raw.ravel(), minlength=n_raw + 1)[1:]
+        if sizes.max() < minimum.voxels:
+            return comminuted(f"the sheets cut it into {n_raw} pieces, all below the minimum fragment, "
+                              f"{minimum.describe()}", **extra)
+        # chips below the minimum: the largest raw piece stays, the chips leave as fines
+        keep = int(np.argmax(sizes)) + 1
+        fines = _fg.fines_of_pieces(particle, grain.to_grid(np.argwhere((raw > 0) & (raw != keep))), pos=pos,
+                                    rot=rot, vel=vel, angvel=angvel)
+        labels = (raw == keep).astype(np.int32)
+        log.info("chipping into fines: %d of %d voxels are below the minimum fragment, %s", fines.n_voxels,
+                 particle.n_voxels, minimum.describe())
 
     t = time.perf_counter()
     frags = _fg.make_fragments(
-        particle, grain, labels, pos=pos, rot=rot, vel=vel, angvel=angvel, strength=s, weibull_m=config.weibull_m
+        particle, grain, labels, pos=pos, rot=rot, vel=vel, angvel=angvel, strength=s, weibull_m=config.weibull_m,
+        allow_partial=fines is not None,
     )
     timings["particles"] = time.perf_counter() - t
-    mech = _fg.mechanism([f.mass for f in frags], particle.mass)
+    mech = _fg.mechanism([f.mass for f in frags], particle.mass, fines_mass=0.0 if fines is None else fines.mass)
     timings["total"] = time.perf_counter() - t0
     log.info(
         "breakage: %s into %d fragments (σ_v=%.4g Pa, σ_T=%.4g Pa)", mech, len(frags), state.von_mises, state.tresca
     )
+    what = f"{len(frags)} fragments" + ("" if fines is None else f" and fines ({fines.n_voxels} voxels)")
     return BreakResult(
         broken=True,
-        reason=f"broken: {mech} into {len(frags)} fragments",
+        reason=f"broken: {mech} into {what}",
         mechanism=mech,
         fragments=frags,
+        fines=fines,
         **common,
         **extra,
     )

@@ -1,8 +1,15 @@
-"""Fragments of a broken grain: sheet sides, set intersections, 26-connected labelling, tiny-piece merging and new particles (paper §2.2.2–2.2.3, Eq. 15, Fig. 6).
+"""Fragments of a broken grain: sheet sides, set intersections, 26-connected labelling, tiny-piece merging, the minimum fragment and new particles (paper §2.2.2–2.2.3, Eq. 15, Fig. 6).
 
 Contract: a split never removes or duplicates a voxel — every voxel of the parent gets
 exactly one fragment label, so the fragments' voxel counts (and masses) add up to the
-parent's exactly. Labels live on the box of a :class:`~idem_yade.breakage.fracture.GrainVoxels`
+parent's exactly; the voxels that leave as fines (:class:`FinesPart`) are counted with
+them.
+
+The minimum fragment (:func:`minimum_fragment`) is a physical size — a fraction of the
+original grain's volume, or a volume-equivalent diameter in metres — with a voxel floor
+below which a piece is not resolved; the larger of the two applies and the result says
+which. A piece below it is not a grain: it joins a neighbour (Eq. 15's tiny pieces) or,
+when a failing grain cannot be cut into two pieces above it, leaves as fines. Labels live on the box of a :class:`~idem_yade.breakage.fracture.GrainVoxels`
 (0 = background, 1..n = fragments). New particles share the parent's grid frame, and
 are placed in the world by the parent's pose; what leaves this module is in SI units,
 world frame for poses and velocities.
@@ -11,6 +18,7 @@ world frame for poses and velocities.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +29,11 @@ from .stress import size_effect_strength
 
 __all__ = [
     "CHIP_FRACTION",
+    "MINIMUM_LIMITS",
+    "MinimumFragment",
+    "minimum_fragment",
+    "FinesPart",
+    "fines_of_pieces",
     "Fragment",
     "sheet_codes",
     "label_pieces",
@@ -35,6 +48,187 @@ log = logging.getLogger(__name__)
 CHIP_FRACTION = 0.2
 
 _STRUCT26 = np.ones((3, 3, 3), dtype=bool)
+
+#: What may set the minimum fragment: the fraction of the original grain's volume, the
+#: length given, or the voxel floor (the resolution).
+MINIMUM_LIMITS = ("fraction", "size", "voxels")
+
+
+@dataclass(frozen=True)
+class MinimumFragment:
+    """The smallest piece a breakage of one grain may leave (DESIGN.md §5, minimum size).
+
+    Attributes
+    ----------
+    volume : float
+        The minimum used, m³: the larger of ``physical_volume`` and ``floor_volume``.
+    physical_volume : float
+        The physical minimum, m³ (a fraction of the original grain's volume, or the
+        volume of a sphere of the given diameter).
+    floor_volume : float
+        The voxel floor, m³ (``floor_voxels`` voxels).
+    voxels : int
+        ``volume`` in voxels of the grain's image (rounded up): the size ``merge_small``
+        and the comminution rule compare pieces with.
+    limit : str
+        Which one sets ``volume``: "fraction", "size" or "voxels" (the floor binds).
+    """
+
+    volume: float
+    physical_volume: float
+    floor_volume: float
+    voxels: int
+    limit: str
+
+    @property
+    def diameter(self):
+        """Volume-equivalent diameter of ``volume``, m."""
+        return (6.0 * self.volume / math.pi) ** (1.0 / 3.0)
+
+    @property
+    def floor_binds(self):
+        """True when the voxel floor, not the physical size, sets the minimum."""
+        return self.limit == "voxels"
+
+    def describe(self):
+        """One line for logs and event reasons."""
+        text = f"{self.volume:.4g} m³ (d = {self.diameter * 1e6:.4g} µm, {self.voxels} voxels, set by {self.limit}"
+        if self.floor_binds:
+            text += f"; the physical minimum {self.physical_volume:.4g} m³ is below the voxel floor"
+        return text + ")"
+
+
+def minimum_fragment(voxel_size, *, original_volume, fraction, size=None, floor_voxels=64):
+    """The minimum fragment of a grain imaged at ``voxel_size`` (see :class:`MinimumFragment`).
+
+    Parameters
+    ----------
+    voxel_size : float
+        Voxel edge of the grain's image, m.
+    original_volume : float
+        Volume of the original grain it descends from (itself for an original), m³.
+    fraction : float
+        Minimum as a fraction of ``original_volume``, in (0, 0.5); used when ``size``
+        is None.
+    size : float or None
+        Minimum as a volume-equivalent diameter, m; overrides ``fraction``.
+    floor_voxels : int
+        The voxel floor: a piece of fewer voxels is not resolved, whatever its size.
+
+    Returns
+    -------
+    MinimumFragment
+    """
+    h = float(voxel_size)
+    if not (math.isfinite(h) and h > 0.0):
+        raise ValueError(f"voxel_size must be a finite positive length in m, got {voxel_size!r}")
+    v0 = float(original_volume)
+    if not (math.isfinite(v0) and v0 > 0.0):
+        raise ValueError(f"original_volume must be a finite positive volume in m³, got {original_volume!r}")
+    if not (isinstance(floor_voxels, (int, np.integer)) and floor_voxels >= 1):
+        raise ValueError(f"floor_voxels must be an int >= 1, got {floor_voxels!r}")
+    if size is None:
+        f = float(fraction)
+        if not (math.isfinite(f) and 0.0 < f < 0.5):
+            raise ValueError(f"fraction must be in (0, 0.5), got {fraction!r}")
+        physical, limit = f * v0, "fraction"
+    else:
+        d = float(size)
+        if not (math.isfinite(d) and d > 0.0):
+            raise ValueError(f"size must be a finite positive length in m, got {size!r}")
+        physical, limit = math.pi / 6.0 * d**3, "size"
+    floor = int(floor_voxels) * h**3
+    if floor > physical:
+        volume, limit = floor, "voxels"
+    else:
+        volume = physical
+    # Strategy: round up, forgiving the last bits so that an exact multiple stays itself
+    voxels = max(int(floor_voxels), int(math.ceil(volume / h**3 * (1.0 - 1e-12))))
+    return MinimumFragment(volume=volume, physical_volume=physical, floor_volume=floor, voxels=voxels, limit=limit)
+
+
+@dataclass(frozen=True)
+class FinesPart:
+    """Material of a broken grain that leaves the simulation as fines (below the minimum fragment).
+
+    Attributes
+    ----------
+    n_voxels : int
+    volume : float
+        m³.
+    mass : float
+        kg.
+    momentum : (3,) float64
+        World linear momentum it carries away, kg·m/s.
+    kinetic_energy : float
+        Kinetic energy of its rigid motion (translation of its centroid and rotation
+        about it), J.
+    centroid : (3,) float64
+        World position of its centroid, m (the parent's centroid when empty).
+    """
+
+    n_voxels: int
+    volume: float
+    mass: float
+    momentum: np.ndarray
+    kinetic_energy: float
+    centroid: np.ndarray
+
+    @classmethod
+    def empty(cls, pos):
+        """No fines (at the world point ``pos``)."""
+        z = np.zeros(3)
+        z.flags.writeable = False
+        c = np.array(pos, dtype=np.float64).reshape(3)
+        c.flags.writeable = False
+        return cls(0, 0.0, 0.0, z, 0.0, c)
+
+
+def fines_of_pieces(parent, points_grid, *, pos, rot, vel, angvel):
+    """The fines made of some voxels of ``parent``, moving with the parent's rigid motion.
+
+    Parameters
+    ----------
+    parent : ImageParticle
+    points_grid : (n, 3) float
+        Centres of the voxels that become fines, parent's grid frame, m.
+    pos : (3,) float
+        Parent's world centroid, m.
+    rot : (3, 3) float
+        Parent's body → world rotation.
+    vel, angvel : (3,) float
+        Parent's world velocity (m/s) and angular velocity (rad/s).
+
+    Returns
+    -------
+    FinesPart
+        Mass ``ρ n h³`` (as :class:`ImageParticle` counts it), momentum
+        ``m (v + ω × (c − pos))``, kinetic energy ``½ m |v_c|² + ½ ωᵀ I_c ω`` with the
+        voxels' inertia ``I_c`` about their centroid ``c`` (each voxel a cube).
+    """
+    pts = np.asarray(points_grid, dtype=np.float64).reshape(-1, 3)
+    pos = np.asarray(pos, dtype=np.float64).reshape(3)
+    if pts.shape[0] == 0:
+        return FinesPart.empty(pos)
+    rot = np.asarray(rot, dtype=np.float64).reshape(3, 3)
+    vel = np.asarray(vel, dtype=np.float64).reshape(3)
+    w = np.asarray(angvel, dtype=np.float64).reshape(3)
+    h = parent.voxel_size
+    n = pts.shape[0]
+    volume = n * h**3
+    mass = parent.density * volume
+    world = pos + parent.grid_to_body(pts) @ rot.T
+    c = world.mean(axis=0)
+    r = world - c
+    mv = parent.density * h**3
+    inertia = mv * (np.sum(r * r) * np.eye(3) - r.T @ r) + n * mv * h * h / 6.0 * np.eye(3)
+    vc = vel + np.cross(w, c - pos)
+    momentum = mass * vc
+    ke = 0.5 * mass * float(vc @ vc) + 0.5 * float(w @ inertia @ w)
+    for a in (momentum, c):
+        a.flags.writeable = False
+    return FinesPart(n_voxels=int(n), volume=float(volume), mass=float(mass), momentum=momentum,
+                     kinetic_energy=float(ke), centroid=c)
 
 
 @dataclass(frozen=True)
@@ -205,14 +399,19 @@ def merge_small(labels, min_voxels):
     return remap[lab]
 
 
-def mechanism(masses, parent_mass):
+def mechanism(masses, parent_mass, *, fines_mass=0.0):
     """Name the breakage mechanism (DESIGN.md §5).
 
     ``"fragmentation"``: three or more pieces; ``"chipping"``: two pieces, one lighter
-    than :data:`CHIP_FRACTION` of the parent; ``"splitting"``: two pieces of similar
-    size; ``"none"``: fewer than two.
+    than :data:`CHIP_FRACTION` of the parent, or one piece and fines (a chip below the
+    minimum fragment); ``"splitting"``: two pieces of similar size; ``"comminution"``:
+    no piece, all fines; ``"none"``: one piece and no fines.
     """
     m = np.asarray(masses, dtype=np.float64)
+    if m.size == 0 and fines_mass > 0.0:
+        return "comminution"
+    if m.size == 1 and fines_mass > 0.0:
+        return "chipping"
     if m.size >= 3:
         return "fragmentation"
     if m.size == 2:
@@ -220,7 +419,7 @@ def mechanism(masses, parent_mass):
     return "none"
 
 
-def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, weibull_m):
+def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, weibull_m, allow_partial=False):
     """One new particle per label, placed and moving as the parent's voxels were (§2.2.3).
 
     Each fragment is an :class:`ImageParticle` built from its voxels (the parent's
@@ -236,7 +435,8 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
     grain : GrainVoxels
         The parent's voxels; ``labels`` is on its box.
     labels : (bx, by, bz) int
-        0 outside, 1..n fragments; every grain voxel labelled.
+        0 outside, 1..n fragments; every grain voxel labelled (unless
+        ``allow_partial``).
     pos : (3,) float
         Parent's world centroid, m.
     rot : (3, 3) float
@@ -247,6 +447,9 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
         Parent's σ_B, Pa.
     weibull_m : float
         Weibull modulus of Eq. 16.
+    allow_partial : bool
+        Some grain voxels may be unlabelled (0): they leave as fines
+        (:func:`fines_of_pieces`), the caller accounts for them.
 
     Returns
     -------
@@ -256,8 +459,10 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
     labels = np.asarray(labels)
     if labels.shape != grain.mask.shape:
         raise ValueError(f"labels must have the box shape {grain.mask.shape}, got {labels.shape}")
-    if np.any((labels > 0) != grain.mask):
-        raise ValueError("labels must be > 0 exactly on the grain's voxels")
+    if np.any((labels > 0) & ~grain.mask):
+        raise ValueError("labels must be 0 outside the grain's voxels")
+    if not allow_partial and np.any((labels == 0) & grain.mask):
+        raise ValueError("labels must be > 0 on every grain voxel (or pass allow_partial=True)")
     pos = np.asarray(pos, dtype=np.float64).reshape(3)
     rot = np.asarray(rot, dtype=np.float64).reshape(3, 3)
     vel = np.asarray(vel, dtype=np.float64).reshape(3)
