@@ -7,25 +7,36 @@ snapshot, check every grain in contact against its strength and replace the brok
 by their fragments (carrying strength, parent and generation forward), and report
 progress. A host implements the small :class:`~idem_yade.hosts.base.Host` protocol; everything else here is
 shared, so the two engines break grains and write outputs identically.
+
+Past the first fracture (DESIGN.md §5, §7): a failing grain that cannot be cut into two
+pieces above the minimum fragment is comminuted — the host erases it and its mass,
+volume, momentum and energy go to the :class:`Fines` record; every output row holds the
+grains' and the fines' mass (together the initial mass), the grain sizes for the grading
+and B_r, and the :class:`~idem_yade.results.analysis.EnergyAccount`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import sys
 import time as _time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .breakage import breaker as _bk
 from .hosts.standalone import StandaloneHost
 from .particles.frames import matrix_to_quat, quat_to_matrix
+from .results.analysis import EnergyAccount, kinetic_energy
 
 __all__ = [
     "BreakEvent",
+    "Fines",
     "Simulation",
+    "node_elastic_energy",
+    "contact_elastic_energy",
     "breakage_config",
     "print_progress",
     "run",
@@ -39,7 +50,12 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class BreakEvent:
-    """One breakage: which grain, into which new ones, with what stresses."""
+    """One breakage: which grain, into which new ones (none when comminuted), with what stresses.
+
+    ``fines_mass`` (kg) is what left as fines; ``min_fragment_volume`` (m³) and
+    ``min_fragment_limit`` ("fraction", "size" or "voxels") the minimum fragment applied
+    and what set it.
+    """
 
     step: int
     time: float
@@ -51,11 +67,131 @@ class BreakEvent:
     mechanism: str
     n_couples: int
     result: object  # breakage.BreakResult
+    fines_mass: float = 0.0
+    min_fragment_volume: float = math.nan
+    min_fragment_limit: str = ""
+
+
+def _zero3():
+    z = np.zeros(3)
+    z.flags.writeable = False
+    return z
+
+
+@dataclass(frozen=True)
+class Fines:
+    """Material that left the simulation as fines: comminuted grains and chips below the minimum fragment.
+
+    Attributes
+    ----------
+    mass : float
+        kg.
+    volume : float
+        m³.
+    momentum : (3,) float64
+        World linear momentum it carried away, kg·m/s.
+    kinetic_energy : float
+        Kinetic energy of its rigid motion when it left, J.
+    elastic_energy : float
+        Elastic energy of the contact springs of the comminuted grains when they left, J.
+    n_events : int
+        Breakages that made fines.
+    """
+
+    mass: float = 0.0
+    volume: float = 0.0
+    momentum: np.ndarray = field(default_factory=_zero3)
+    kinetic_energy: float = 0.0
+    elastic_energy: float = 0.0
+    n_events: int = 0
+
+    @property
+    def energy(self):
+        """Energy carried away with the fines, J."""
+        return self.kinetic_energy + self.elastic_energy
+
+    def add(self, part, *, elastic_energy=0.0):
+        """This record plus a :class:`~idem_yade.breakage.fragment.FinesPart` (and its springs' energy, J)."""
+        mom = self.momentum + part.momentum
+        mom.flags.writeable = False
+        return Fines(mass=self.mass + part.mass, volume=self.volume + part.volume, momentum=mom,
+                     kinetic_energy=self.kinetic_energy + part.kinetic_energy,
+                     elastic_energy=self.elastic_energy + float(elastic_energy), n_events=self.n_events + 1)
+
+
+def node_elastic_energy(nodes, stiffness_ratio):
+    """Elastic energy of each node spring, J: ``½ F_n δ + ½ |F_t|² / K_t`` (DESIGN.md §4).
+
+    The node's normal stiffness is ``K = F_n / δ`` whatever rule set it (per node, or by
+    node area), and the tangential one ``K_t = (ks / kn) K``, so the energy follows from
+    the forces and overlaps alone.
+
+    Parameters
+    ----------
+    nodes : NodeForces
+        Of one body (:meth:`ContactResult.node_forces`).
+    stiffness_ratio : float
+        ``ks / kn``; 0: no tangential spring.
+
+    Returns
+    -------
+    (K,) float64
+    """
+    f = np.asarray(nodes.force, dtype=np.float64)
+    n = np.asarray(nodes.normal, dtype=np.float64)
+    d = np.asarray(nodes.overlap, dtype=np.float64)
+    fn = np.einsum("ij,ij->i", f, n)
+    ft = f - fn[:, None] * n
+    e = 0.5 * np.abs(fn) * d
+    ok = fn > 0.0
+    if stiffness_ratio > 0.0 and np.any(ok):
+        e[ok] += 0.5 * np.einsum("ij,ij->i", ft[ok], ft[ok]) * d[ok] / (stiffness_ratio * fn[ok])
+    return e
+
+
+def contact_elastic_energy(contacts, ids, stiffness_ratio, *, body=None):
+    """Elastic energy stored in the contact springs, J (from a ContactResult with details).
+
+    ``body=None``: all springs of the bodies ``ids`` (a grain–grain spring counted once,
+    a grain–wall spring once); ``body=i``: every spring that touches body ``i`` (what
+    leaves with it when it is erased). The kernel's own sum
+    (``contacts.elastic_energy``, when the contact model gives one) is used for the total.
+    """
+    if body is None:
+        total = getattr(contacts, "elastic_energy", None)
+        if isinstance(total, (float, int, np.floating)):
+            return float(total)
+    if body is not None:
+        try:
+            return float(node_elastic_energy(contacts.node_forces(body), stiffness_ratio).sum())
+        except KeyError:
+            return 0.0
+    total = 0.0
+    for i in ids:
+        try:
+            nodes = contacts.node_forces(i)
+        except KeyError:
+            continue
+        if nodes.n == 0:
+            continue
+        weight = np.where(nodes.is_wall, 1.0, 0.5)  # a grain-grain spring appears on both bodies
+        total += float(np.sum(weight * node_elastic_energy(nodes, stiffness_ratio)))
+    return total
+
+
+def _views_kinetic_energy(views):
+    if not views:
+        return 0.0
+    return kinetic_energy(np.array([v.particle.mass for v in views]), np.array([v.particle.inertia for v in views]),
+                          np.array([v.quat for v in views]), np.array([v.vel for v in views]),
+                          np.array([v.angvel for v in views])).total
 
 
 def breakage_config(setup, **overrides):
     """The :class:`~idem_yade.breakage.breaker.BreakageConfig` of an experiment setup."""
     kw = dict(strength=setup.strength, weibull_m=setup.weibull_modulus,
+              min_fragment_fraction=float(getattr(setup, "min_fragment_fraction", 0.01)),
+              min_fragment_size=getattr(setup, "min_fragment_size", None),
               min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)))
     kw.update(overrides)
     return _bk.BreakageConfig(**kw)
@@ -82,6 +218,20 @@ class Simulation:
     progress : callable(dict) or None
         Called about every ``progress_seconds`` with step, time, n_steps, top-wall
         displacement and force, grain count, steps/s.
+
+    Attributes
+    ----------
+    events : list of BreakEvent
+    fines : Fines
+        What has left as fines so far.
+    unresolved : set of int
+        Ids of the grains whose minimum fragment was set by the voxel floor rather than
+        by the physical size (the image's resolution limits how they break).
+    initial_mass : float
+        Mass of the grains at the start, kg; grains + fines equal it at every step.
+    min_size : float or None
+        Diameter of the smallest minimum fragment of the original grains, m: the finest
+        class of the grading (None without breakage).
     """
 
     def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
@@ -100,23 +250,40 @@ class Simulation:
         self.progress = progress
         self.progress_seconds = float(progress_seconds)
         self.events = []
-        #: ids of grains that met the criterion but were too small to split
         self.unresolved = set()
+        self.fines = Fines()
         self.timings = {"contact": 0.0, "breakage": 0.0, "output": 0.0}
         self._start_step = host.step
         self._top_start = None
+        self._breakage_energy = 0.0
+        self._pending = None  # energy bookkeeping of the last check's replacements, settled one step later
+        self._floor_warned = False
         if host.top_wall is not None:
             ids, pos, *_ = host.wall_state()
             self._top_start = pos[list(ids).index(host.top_wall)].copy()
+        views = host.bodies()
+        for v in views:  # the minimum fragment is a fraction of the original grain's volume
+            v.meta.setdefault("original_volume", float(v.particle.volume))
+        self.initial_mass = float(sum(v.particle.mass for v in views))
+        self.min_size = None
+        if config is not None and views:
+            self.min_size = min(config.minimum_fragment(v.particle.voxel_size, v.meta["original_volume"]).diameter
+                                for v in views)
+        params = getattr(getattr(host, "model", None), "params", None)
+        kn, ks = getattr(params, "kn", None), getattr(params, "ks", None)
+        self._ratio = float(ks) / float(kn) if kn and ks is not None else 1.0
 
     # ------------------------------------------------------------------ breakage
     def check_breakage(self):
-        """Check every grain in contact; replace the broken ones. Returns the new events."""
+        """Check every grain in contact; replace the broken ones (erase the comminuted ones). Returns the new events."""
         contacts = self.host.contacts()
         if contacts is None or not contacts.has_details:
             raise RuntimeError("breakage check needs the contact details of the last step")
         new_events = []
-        for view in self.host.bodies():
+        views = self.host.bodies()
+        ids = [v.id for v in views]
+        pending = None
+        for view in views:
             try:
                 nodes = contacts.node_forces(view.id)
             except KeyError:
@@ -132,40 +299,115 @@ class Simulation:
             res = _bk.break_particle(
                 view.particle, pos=view.pos, rot=quat_to_matrix(view.quat), vel=view.vel, angvel=view.angvel,
                 patch_points=patches.point, patch_forces=patches.force,
-                node_points=nodes.point, node_forces=nodes.force, strength=strength, config=self.config,
+                node_points=nodes.point, node_forces=nodes.force, strength=strength,
+                original_volume=view.meta.get("original_volume"), config=self.config,
             )
             if not res.broken:
-                if res.reason.startswith("grain too small") and view.id not in self.unresolved:
-                    # below the resolution of the method: it carries load it cannot break under
-                    self.unresolved.add(view.id)
-                    log.warning("step %d: grain %d exceeds its strength but is too small to split (%s); "
-                                "forces on it are bounded only by the contact springs", self.host.step,
-                                view.id, res.reason)
-                else:
-                    log.info("grain %d meets the criterion but does not break: %s", view.id, res.reason)
+                log.info("grain %d meets the criterion but does not break: %s", view.id, res.reason)
                 continue
+            if pending is None:  # the state before the first replacement, for the energy account
+                pending = dict(elastic=contact_elastic_energy(contacts, ids, self._ratio),
+                               kinetic=_views_kinetic_energy(views), fines_elastic=0.0, fines_kinetic=0.0)
+            self._report_minimum(view.id, res.minimum)
+            if res.fines is not None:
+                springs = 0.0
+                if not res.fragments:  # the whole grain leaves: its springs go with it
+                    springs = contact_elastic_energy(contacts, ids, self._ratio, body=view.id)
+                self.fines = self.fines.add(res.fines, elastic_energy=springs)
+                pending["fines_elastic"] += springs
+                pending["fines_kinetic"] += res.fines.kinetic_energy
             gen = int(view.meta.get("generation", 0)) + 1
             frags = [
                 dict(
                     particle=f.particle, pos=f.pos, quat=matrix_to_quat(f.rot), vel=f.vel, angvel=f.angvel,
                     meta={"parent": view.id, "generation": gen, "original": view.meta.get("original", view.id),
-                          "strength": float(f.strength)},
+                          "strength": float(f.strength), "original_volume": view.meta.get("original_volume")},
                 )
                 for f in res.fragments
             ]
             new_ids = self.host.replace(view.id, frags)
+            mf = res.minimum
             ev = BreakEvent(
                 step=self.host.step, time=self.host.time, parent=view.id, fragments=tuple(new_ids),
                 masses=tuple(float(f.mass) for f in res.fragments), sigma_v=float(res.stresses.von_mises),
                 sigma_T=float(res.stresses.tresca), mechanism=res.mechanism, n_couples=len(res.couples), result=res,
+                fines_mass=0.0 if res.fines is None else float(res.fines.mass),
+                min_fragment_volume=float(mf.volume), min_fragment_limit=mf.limit,
             )
-            log.info("step %d: grain %d broke (%s) into %s", ev.step, ev.parent, ev.mechanism, list(new_ids))
+            if ev.mechanism == "comminution":
+                log.info("step %d: grain %d comminuted (%.4g kg of fines): %s", ev.step, ev.parent, ev.fines_mass,
+                         res.reason)
+            else:
+                log.info("step %d: grain %d broke (%s) into %s", ev.step, ev.parent, ev.mechanism, list(new_ids))
             new_events.append(ev)
             if self.recorder is not None:
                 self.recorder.record_event(ev.step, ev.time, ev.parent, list(ev.fragments), list(ev.masses),
-                                           ev.sigma_v, ev.sigma_T, ev.mechanism, n_couples=ev.n_couples)
+                                           ev.sigma_v, ev.sigma_T, ev.mechanism, n_couples=ev.n_couples,
+                                           fines_mass=ev.fines_mass, min_fragment_volume=ev.min_fragment_volume,
+                                           min_fragment_limit=ev.min_fragment_limit)
+        if pending is not None:
+            pending["kinetic_after"] = _views_kinetic_energy(self.host.bodies())
+            pending["work_after"] = self.host.energy()
+            self._pending = pending
         self.events.extend(new_events)
         return new_events
+
+    def _report_minimum(self, gid, minimum):
+        """Log (once per run) what sets the minimum fragment; warn when the voxel floor binds."""
+        if minimum.floor_binds:
+            self.unresolved.add(gid)
+            if not self._floor_warned:
+                self._floor_warned = True
+                log.warning("step %d: the minimum fragment of grain %d is set by the voxel floor, not by its "
+                            "physical size: %s; refine the image to resolve it", self.host.step, gid,
+                            minimum.describe())
+
+    def _settle_energy(self):
+        """After a check that replaced grains and one more step: the elastic energy the replacement released.
+
+        Over that one step, the elastic energy changes by the work in minus the kinetic
+        energy gained and the dissipation (the account of an ordinary step); what is left
+        of the difference between before and after is the replacement's: the springs of
+        comminuted grains (counted with the fines) and the rest (lost tangential springs,
+        new contacts between fragments), counted as ``breakage``.
+        """
+        p, self._pending = self._pending, None
+        contacts = self.host.contacts()
+        views = self.host.bodies()
+        if contacts is None or not contacts.has_details:
+            log.debug("no contact details after a breakage: its elastic energy is not measured")
+            return
+        elastic = contact_elastic_energy(contacts, [v.id for v in views], self._ratio)
+        w0, w1 = p["work_after"], self.host.energy()
+        d = {k: w1[k] - w0[k] for k in w1}
+        friction = 0.0 if math.isnan(d["friction"]) else d["friction"]
+        motion = d["wall_work"] + d["gravity_work"] - (_views_kinetic_energy(views) - p["kinetic_after"]) \
+            - d["damping"] - friction
+        elastic_after_replacement = elastic - motion
+        released = p["elastic"] - elastic_after_replacement - p["fines_elastic"]
+        # the kinetic energy of the pieces is the parent's rigid motion: what else changed is the replacement's too
+        released += p["kinetic"] - p["kinetic_after"] - p["fines_kinetic"]
+        self._breakage_energy += released
+
+    def energy_account(self):
+        """The :class:`~idem_yade.results.analysis.EnergyAccount` now (needs the contact details of the last step)."""
+        w = self.host.energy()
+        contacts = self.host.contacts()
+        views = self.host.bodies()
+        if contacts is None:
+            elastic = 0.0  # no step yet: the grains start out of contact
+        elif contacts.has_details:
+            elastic = contact_elastic_energy(contacts, [v.id for v in views], self._ratio)
+        else:
+            elastic = math.nan
+        return EnergyAccount(wall_work=w["wall_work"], gravity_work=w["gravity_work"], elastic=elastic,
+                             kinetic=_views_kinetic_energy(views), damping=w["damping"], friction=w["friction"],
+                             fines=self.fines.energy, breakage=self._breakage_energy)
+
+    def mass_balance(self):
+        """``(grains + fines − initial) / initial`` mass, now (0 up to rounding)."""
+        m = sum(p.mass for p in self.host.particles().values())
+        return (m + self.fines.mass - self.initial_mass) / self.initial_mass if self.initial_mass else 0.0
 
     # ------------------------------------------------------------------ loop
     def _record(self, force=False):
@@ -173,7 +415,14 @@ class Simulation:
             return
         t = _time.perf_counter()
         if force or self.recorder.wants(self.host.step):
-            self.recorder.record(self.host.snapshot(), self.host.particles(), force=force)
+            particles = self.host.particles()
+            snap = self.host.snapshot()
+            snap = dataclasses.replace(
+                snap, size=np.array([particles[int(i)].equivalent_diameter for i in snap.ids]),
+                min_size=self.min_size, fines_mass=self.fines.mass, fines_volume=self.fines.volume,
+                fines_momentum=self.fines.momentum, energy=self.energy_account().as_dict(),
+            )
+            self.recorder.record(snap, particles, force=force)
         self.timings["output"] += _time.perf_counter() - t
 
     def run(self):
@@ -186,11 +435,16 @@ class Simulation:
         while host.step < end:
             s = host.step
             nxt = min(end, (s // self.check_every + 1) * self.check_every, (s // self.output_every + 1) * self.output_every)
+            settle = self._pending is not None
+            if settle:
+                nxt = s + 1  # one step with details: the energy the last replacements released
             at_check = self.config is not None and nxt % self.check_every == 0
             at_output = nxt % self.output_every == 0 or nxt == end
             t = _time.perf_counter()
-            host.advance(nxt - s, want_details=at_check or at_output)
+            host.advance(nxt - s, want_details=at_check or at_output or settle)
             self.timings["contact"] += _time.perf_counter() - t
+            if settle:
+                self._settle_energy()
             if at_output:
                 self._record(force=nxt == end)
             if at_check:

@@ -6,6 +6,7 @@ meshio, and the plots must be written. The full runs are benchmarks
 (benchmarks/bench_three_particle.py) and the README's main command.
 """
 
+import dataclasses
 import glob
 import os
 import shutil
@@ -51,17 +52,21 @@ def test_single_sphere_splits_along_the_loading_axis_then_breaks_again(sphere_ru
 
 
 def test_mass_is_conserved_at_every_recorded_step(sphere_run):
-    _, _, out = sphere_run
+    """Grains + fines = the initial mass, to 1e-12, at every row (the fines are what was comminuted)."""
+    _, sim, out = sphere_run
     ts = analysis.load_timeseries(out)
-    m = ts["mass_total"]
+    m = ts["mass_total"] + ts["fines_mass"]
     assert m.size > 10
     np.testing.assert_allclose(m, m[0], rtol=1e-12, atol=0)
+    assert np.abs(ts["mass_balance"]).max() <= 1e-12
+    assert ts["fines_mass"][-1] == pytest.approx(sim.fines.mass, rel=1e-15)
     with h5py.File(out / "timeseries.h5", "r") as f:
         ev = f["events"]
         assert ev["parent"].shape[0] >= 2
-        # each event's fragment masses add up to its parent's mass (the parent's row before it broke)
         masses = [np.sum(x) for x in ev["masses"][:]]
         assert all(np.isfinite(masses))
+        # the fines of the events are the fines record
+        assert np.sum(ev["fines_mass"][:]) == pytest.approx(sim.fines.mass, rel=1e-12)
 
 
 def test_outputs_open_in_h5py_meshio_and_plots_are_written(sphere_run):
@@ -86,10 +91,10 @@ def test_three_particle_short_run_breaks_and_conserves(tmp_path):
     setup = ThreeParticleSetup(grain_voxels=24, strength=45e6, output_every=1000, vtk_every=100000)
     sim = run_standalone(setup, tmp_path / "run", progress=False, n_steps=80000)
     ts = analysis.load_timeseries(tmp_path / "run")
-    np.testing.assert_allclose(ts["mass_total"], ts["mass_total"][0], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(ts["mass_total"] + ts["fines_mass"], ts["mass_total"][0], rtol=1e-12, atol=0)
     assert len(sim.events) >= 1
     counts = ts["grain_count"]
-    assert counts[0] == 3 and np.all(np.diff(counts) >= 0) and counts[-1] > 3
+    assert counts[0] == 3 and counts[-1] > 3
     assert np.all(np.isfinite(ts["kinetic_energy"]))
     # the top wall carried load before the first breakage
     first = sim.events[0].step
@@ -247,13 +252,42 @@ def test_cli_run_with_the_yade_engine(tmp_path):
     assert analysis.load_params(out)["engine"] == "yade"
 
 
-def test_a_grain_too_small_to_split_is_reported(caplog):
-    """Below the method's resolution a failing grain cannot break: the run says so (once)."""
+def test_a_trapped_grain_below_the_minimum_is_comminuted_not_left_to_carry_kilonewtons(tmp_path):
+    """A grain under twice the minimum fragment (here 0.7 mm as a length: 81 % of it),
+    squeezed between the plates above its strength, leaves as fines: the plate force falls
+    to zero. Without breakage the same grain carries 1.4 kN by 0.12 mm of plate travel."""
+    setup = SingleSphereSetup(grain_voxels=12, strength=20e6, min_fragment_size=0.7e-3, output_every=1000,
+                              vtk_every=10**6)
+    assert breakage_config(setup).min_fragment_size == 0.7e-3
+    sim = run_standalone(setup, tmp_path / "on", progress=False, n_steps=60000)
+    ts = analysis.load_timeseries(tmp_path / "on")
+    (ev,) = sim.events
+    assert ev.mechanism == "comminution" and ev.fragments == () and ev.min_fragment_limit == "size"
+    m0 = ts["mass_total"][0]
+    assert ev.fines_mass == pytest.approx(m0, rel=1e-15) and sim.fines.mass == pytest.approx(m0, rel=1e-15)
+    assert sim.host.particles() == {}
+    after = ts["step"] > ev.step
+    assert np.all(ts["grain_count"][after] == 0) and np.all(ts["top_force"][after] == 0.0)
+    np.testing.assert_allclose(ts["mass_total"] + ts["fines_mass"], m0, rtol=1e-12, atol=0)
+    assert ts["top_force"].max() < 20.0  # N: the force at which it failed, within one check interval
+    ev_table = analysis.load_events(tmp_path / "on")
+    assert list(ev_table["mechanism"]) == ["comminution"] and ev_table["n_fragments"][0] == 0
+    assert ev_table["fines_mass"][0] == pytest.approx(m0, rel=1e-15)
+    # the same grain without breakage: nothing bounds the force but the contact springs
+    off = run_standalone(dataclasses.replace(setup, breakage=False), tmp_path / "off", progress=False, n_steps=60000)
+    assert off.events == [] and analysis.load_timeseries(tmp_path / "off")["top_force"].max() > 1000.0
+
+
+def test_the_voxel_floor_is_reported_when_it_binds(caplog):
+    """A 10-voxel sphere: 1 % of it is 5 voxels, below the 400-voxel floor asked for; the
+    floor sets the minimum, the grain is comminuted, and the run says so (once)."""
     setup = SingleSphereSetup(grain_voxels=10, strength=1e6, min_fragment_voxels=400)
     assert breakage_config(setup).min_fragment_voxels == 400
     host = StandaloneHost(setup.build())
     sim = Simulation(host, 30000, config=breakage_config(setup), check_every=200, output_every=1000)
     with caplog.at_level("WARNING", logger="idem_yade.simulation"):
         sim.run()
-    assert sim.events == [] and sim.unresolved == {0}
-    assert sum("too small to split" in r.message for r in caplog.records) == 1
+    (ev,) = sim.events
+    assert ev.mechanism == "comminution" and ev.min_fragment_limit == "voxels" and sim.unresolved == {0}
+    assert ev.min_fragment_volume == pytest.approx(400 * (setup.diameter / 10) ** 3, rel=1e-12)
+    assert sum("set by the voxel floor" in r.message for r in caplog.records) == 1

@@ -13,7 +13,7 @@ from idem_yade.mechanics.contact import ContactParams
 from idem_yade.particles.frames import matrix_to_quat, quat_multiply, quat_to_matrix, random_quat
 from idem_yade.particles.particle import ImageParticle
 from idem_yade.mechanics.scene import Material, Scene
-from idem_yade.mechanics.integrator import Engine, _integrate_kernel, integrate, integrate_numpy
+from idem_yade.mechanics.integrator import Engine, integrate, integrate_numpy
 
 H = 1e-3 / 24  # m: a 1 mm sphere is 24 voxels across
 G = 9.81
@@ -131,7 +131,7 @@ def test_symmetric_top_turns_uniformly():
               inertia=np.array([[1.0, 2.0, 3.0]]), fixed=np.zeros(1, dtype=bool), force=np.zeros((1, 3)),
               torque=np.zeros((1, 3)))
     for _ in range(n):
-        _integrate_kernel(**st, gravity=np.zeros(3), damping=0.0, dt=dt)
+        integrate(**st, gravity=np.zeros(3), damping=0.0, dt=dt)
     angle = 2.0 * math.atan2(st["quat"][0, 3], st["quat"][0, 0])
     assert angle == pytest.approx(w * n * dt, rel=1e-6)
     np.testing.assert_allclose(st["angvel"][0], [0.0, 0.0, w], atol=1e-12)

@@ -55,7 +55,9 @@ class _Common:
     target_displacement: float = 0.4e-3  # m
     grain_voxels: int = 48  # voxels across a grain's volume-equivalent diameter
     breakage: bool = True
-    min_fragment_voxels: int = 64  # smaller pieces join a neighbour; grains below twice this never break
+    min_fragment_fraction: float = 0.01  # minimum fragment, fraction of the original grain's volume
+    min_fragment_size: float | None = None  # minimum fragment as a volume-equivalent diameter, m (overrides the fraction)
+    min_fragment_voxels: int = 64  # voxel floor: pieces of fewer voxels are not resolved, whatever the minimum
     random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength, m)
     strength_seed: int = 0  # seed of those draws
     check_every: int = 200  # steps between breakage checks
@@ -76,6 +78,11 @@ class _Common:
         for name in ("check_every", "output_every", "vtk_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive number of steps, got {getattr(self, name)!r}")
+        f = float(self.min_fragment_fraction)
+        if not (math.isfinite(f) and 0.0 < f < 0.5):
+            raise ValueError(f"min_fragment_fraction must be in (0, 0.5), got {self.min_fragment_fraction!r}")
+        if self.min_fragment_size is not None:
+            _check_positive("min_fragment_size", self.min_fragment_size)
 
     @property
     def n_steps(self):

@@ -10,6 +10,7 @@ both.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -60,6 +61,11 @@ class Host(Protocol):
 
     def particles(self) -> dict:
         """``{id: ImageParticle}`` of the current grains."""
+
+    def energy(self) -> dict:
+        """Work summed over the steps so far, J: ``damping``, ``gravity_work``, ``wall_work``
+        (:data:`idem_yade.mechanics.integrator.WORK_TERMS`) and ``friction`` (NaN when the
+        contact model does not sum it)."""
 
 
 # ---------------------------------------------------------------------------------------
@@ -137,8 +143,23 @@ def make_snapshot(*, step, time, views, wall_ids, wall_pos, wall_normal, wall_ve
 class HostBase:
     """What every host shares: the snapshot, from its ``bodies()``, ``wall_state()`` and ``contacts()``.
 
-    A subclass sets ``top_wall``, ``bottom_wall`` and ``_initial`` (:func:`initial_of`).
+    A subclass sets ``top_wall``, ``bottom_wall`` and ``_initial`` (:func:`initial_of`),
+    and gives its work accumulator as ``_work()`` (and the contact model's friction
+    dissipation as ``_friction()``, if it sums one).
     """
+
+    def energy(self):
+        from ..mechanics.integrator import WORK_TERMS
+
+        out = {name: float(v) for name, v in zip(WORK_TERMS, self._work())}
+        out["friction"] = float(self._friction())
+        return out
+
+    def _friction(self):
+        # the contact model's friction dissipation, J (issue 11's ContactResult hook)
+        model = getattr(self, "model", None)
+        total = getattr(model, "friction_dissipation", None)
+        return math.nan if total is None else float(total)
 
     def snapshot(self):
         ids, pos, normal, vel, force = self.wall_state()

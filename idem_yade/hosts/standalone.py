@@ -51,6 +51,14 @@ class StandaloneHost(HostBase):
     def particles(self):
         return {b.id: b.particle for b in self.scene.bodies.values()}
 
+    @property
+    def model(self):
+        """The engine's :class:`~idem_yade.mechanics.contact.ContactModel`."""
+        return self.engine.model
+
+    def _work(self):
+        return self.engine.work.copy()
+
     def replace(self, parent_id, fragments):
         self.engine.sync()
         new = self.scene.replace_body(parent_id, fragments)

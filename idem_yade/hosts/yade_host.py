@@ -48,6 +48,7 @@ from yade import Quaternion as _Quaternion, Vector3 as _Vector3, Vector3i as _Ve
 
 from ..particles import field as _field
 from ..mechanics.contact import ContactModel, ContactParams, ContactResult
+from ..mechanics.integrator import WORK_TERMS, step_work
 from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
 from ..mechanics.scene import _vec3
@@ -354,6 +355,10 @@ class YadeHost:
         self._fast_valid = False
         self._hooks = []  # [every, fn]
         self._detail_hooks = []  # every of the hooks that want node details
+        #: work of the steps so far (:data:`idem_yade.mechanics.integrator.WORK_TERMS`, J):
+        #: local-damping dissipation, gravity's and the walls' work, summed at every step
+        #: from the forces written and the velocities read (the standalone engine's sums)
+        self.work = np.zeros(len(WORK_TERMS))
         self._stop = False
         self._hooks_ran_at = -1
         self._engine = None
@@ -414,10 +419,11 @@ class YadeHost:
         ``O.bodies.erase(id)`` then one ``O.bodies.append``; the contact model, the
         cached states and :attr:`particles`/:attr:`meta` follow. YADE never reuses ids:
         the new grains get fresh ids and ``O.bodies[id]`` becomes None. ``pieces`` as in
-        :meth:`add_particles`. Returns the new ids.
+        :meth:`add_particles`; empty: the grain is only erased (comminution). Returns the
+        new ids.
         """
         self.remove(id)
-        return self.add_particles(pieces)
+        return self.add_particles(pieces) if pieces else []
 
     def add_wall(self, point, normal, velocity=_ZERO, **options):
         """Add a plane wall (:func:`wall_body`) to ``O.bodies`` and the model; returns its id."""
@@ -468,6 +474,7 @@ class YadeHost:
         self.refresh_walls()
         self._body_written = [True] * len(self._states)
         nb = len(self._states)
+        self._inv_mass = np.array([1.0 / self.particles[i].mass for i in self._id_list], dtype=np.float64)
         self._buf = np.zeros(13 * nb)  # positions, orientations, velocities, angular velocities, C-contiguous views
         b = self._buf
         self._views = (b[: 3 * nb].reshape(nb, 3), b[3 * nb: 7 * nb].reshape(nb, 4), b[7 * nb: 10 * nb].reshape(nb, 3),
@@ -635,6 +642,8 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
+            step_work(force, torque, vel, angvel, self._inv_mass, self.gravity, self.damping, O.dt, wall_force,
+                      wv if wv.shape[0] else m._F64_0x3, self.work)
             if timing:
                 t3 = time.perf_counter()
             set_f = O.forces.setPermF
@@ -801,7 +810,16 @@ class YadeSimHost(HostBase):
     def particles(self):
         return dict(self.host.particles)
 
+    @property
+    def model(self):
+        """The host's :class:`~idem_yade.mechanics.contact.ContactModel`."""
+        return self.host.model
+
+    def _work(self):
+        return self.host.work.copy()
+
     def replace(self, parent_id, fragments):
+        """Erase ``parent_id`` and add the fragments; with none (comminution) the grain is only erased."""
         pieces = [dict(f, shape=self.shape) for f in fragments]
         return self.host.replace(parent_id, pieces)
 

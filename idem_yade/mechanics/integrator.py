@@ -17,7 +17,12 @@ the two hosts give the same trajectories:
 4. walls move ``point += velocity dt``; ``time += dt``.
 
 The integrator is one numba kernel (:func:`integrate`) with a plain-numpy reference
-(:func:`integrate_numpy`).
+(:func:`integrate_numpy`). It also sums the work of the step (:data:`WORK_TERMS`, J):
+the energy dissipated by the local damping, ``λ Σ_i s_i m a_i v̄_i dt`` over the
+translational components (``s_i`` the sign of step 2, ``v̄`` the mean of the velocities
+before and after) and ``λ Σ_i |T_i ω_i| dt`` over the rotational ones (YADE's
+``λ Σ |F_k| |v_k|``); the work of gravity, ``Σ m g · v̄ dt``; and the work of the walls
+and of fixed bodies on the grains, ``-Σ F_received · v dt``.
 """
 
 from __future__ import annotations
@@ -34,7 +39,11 @@ from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
 
-__all__ = ["Engine", "integrate", "integrate_numpy"]
+__all__ = ["Engine", "integrate", "integrate_numpy", "WORK_TERMS", "step_work", "damping_work"]
+
+#: Slots of the work accumulator of :func:`integrate` (J): local-damping dissipation,
+#: work of gravity, work of walls and fixed bodies on the grains.
+WORK_TERMS = ("damping", "gravity_work", "wall_work")
 
 log = logging.getLogger(__name__)
 
@@ -51,10 +60,16 @@ def _sign(x):
 
 
 @numba.njit(cache=True)
-def _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
+def _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt,
+                      wall_force, wall_vel, work):
     nb = pos.shape[0]
+    for w in range(wall_force.shape[0]):
+        work[2] -= dt * (wall_force[w, 0] * wall_vel[w, 0] + wall_force[w, 1] * wall_vel[w, 1]
+                         + wall_force[w, 2] * wall_vel[w, 2])
     for b in range(nb):
         if fixed[b]:
+            # a kinematic body works on the grains as a wall does
+            work[2] -= dt * (force[b, 0] * vel[b, 0] + force[b, 1] * vel[b, 1] + force[b, 2] * vel[b, 2])
             # kinematic: moves with its velocity, turns with its angular velocity (spherical rotation)
             for k in range(3):
                 pos[b, k] += dt * vel[b, k]
@@ -78,15 +93,22 @@ def _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, 
                 quat[b, k] /= qn
             continue
         # translation: a = F/m + g (gravity damped, dampGravity=True), cundallDamp2nd, leapfrog
+        m = 1.0 / inv_mass[b]
         for k in range(3):
             a = force[b, k] * inv_mass[b] + gravity[k]
-            a *= 1.0 - damping * _sign(a * (vel[b, k] + 0.5 * dt * a))
-            vel[b, k] += dt * a
+            s = _sign(a * (vel[b, k] + 0.5 * dt * a))
+            ad = a * (1.0 - damping * s)
+            vbar = vel[b, k] + 0.5 * dt * ad
+            work[0] += damping * s * m * a * vbar * dt
+            work[1] += m * gravity[k] * vbar * dt
+            vel[b, k] += dt * ad
             pos[b, k] += dt * vel[b, k]
         # rotation: torque damped with cundallDamp1st, then leapfrogAsphericalRotate (Fincham 1992)
         mx = torque[b, 0] * (1.0 - damping * _sign(torque[b, 0] * angvel[b, 0]))
         my = torque[b, 1] * (1.0 - damping * _sign(torque[b, 1] * angvel[b, 1]))
         mz = torque[b, 2] * (1.0 - damping * _sign(torque[b, 2] * angvel[b, 2]))
+        work[0] += damping * dt * (abs(torque[b, 0] * angvel[b, 0]) + abs(torque[b, 1] * angvel[b, 1])
+                                   + abs(torque[b, 2] * angvel[b, 2]))
         qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
         # A = R(q)^T: world -> body
         r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
@@ -136,7 +158,8 @@ def _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, 
         quat[b, 3] = nz / qn
 
 
-def integrate(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
+def integrate(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt, *,
+              wall_force=None, wall_vel=None, work=None):
     """One integration step in place (numba kernel); see the module docstring.
 
     Parameters
@@ -157,9 +180,81 @@ def integrate(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, t
     damping : float
         YADE's local damping λ.
     dt : float
+    wall_force, wall_vel : (W, 3) float or None, keyword-only
+        Force each wall received at step n (N) and its velocity (m/s), for the walls' work.
+    work : (3,) float64 or None, keyword-only
+        Accumulator of :data:`WORK_TERMS` (J), added to in place.
     """
+    z = np.zeros((0, 3))
     _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque,
-                      np.asarray(gravity, dtype=np.float64), float(damping), float(dt))
+                      np.asarray(gravity, dtype=np.float64), float(damping), float(dt),
+                      z if wall_force is None else np.ascontiguousarray(wall_force, dtype=np.float64),
+                      z if wall_vel is None else np.ascontiguousarray(wall_vel, dtype=np.float64),
+                      np.zeros(3) if work is None else work)
+
+
+@numba.njit(cache=True)
+def _work_kernel(force, torque, vel, angvel, inv_mass, gravity, damping, dt, wall_force, wall_vel, work):
+    """The work sums of one step of ``_integrate_kernel`` for free bodies, without integrating."""
+    for w in range(wall_force.shape[0]):
+        work[2] -= dt * (wall_force[w, 0] * wall_vel[w, 0] + wall_force[w, 1] * wall_vel[w, 1]
+                         + wall_force[w, 2] * wall_vel[w, 2])
+    for b in range(force.shape[0]):
+        m = 1.0 / inv_mass[b]
+        for k in range(3):
+            a = force[b, k] * inv_mass[b] + gravity[k]
+            s = _sign(a * (vel[b, k] + 0.5 * dt * a))
+            vbar = vel[b, k] + 0.5 * dt * a * (1.0 - damping * s)
+            work[0] += damping * s * m * a * vbar * dt
+            work[1] += m * gravity[k] * vbar * dt
+            work[0] += damping * dt * abs(torque[b, k] * angvel[b, k])
+
+
+def step_work(force, torque, vel, angvel, inv_mass, gravity, damping, dt, wall_force, wall_vel, work):
+    """Add the work of one step to ``work`` (:data:`WORK_TERMS`, J), without integrating (numba).
+
+    For a host whose own integrator does the step with the same local damping (the YADE
+    host: ``NewtonIntegrator``); the same sums as :func:`integrate`, for free bodies.
+    Arrays are float64 and C-contiguous: ``force``, ``torque``, ``vel`` (before the
+    step), ``angvel`` (B, 3); ``inv_mass`` (B,); ``gravity`` (3,); ``wall_force``,
+    ``wall_vel`` (W, 3); ``work`` (3,), added to in place. :func:`damping_work` is its
+    plain-numpy reference.
+    """
+    _work_kernel(force, torque, vel, angvel, inv_mass, gravity, float(damping), float(dt), wall_force, wall_vel, work)
+
+
+def damping_work(force, torque, vel, angvel, inv_mass, fixed, gravity, damping, dt, *, wall_force=None,
+                 wall_vel=None, work=None):
+    """The work terms of one step of :func:`integrate`, without integrating (plain numpy).
+
+    The reference of the kernels' sums (:func:`integrate`, :func:`step_work`).
+    Arguments as :func:`integrate`, with the velocities before the step.
+
+    Returns
+    -------
+    (3,) float64
+        ``work`` (a new array if None) after adding the step's :data:`WORK_TERMS`, J.
+    """
+    work = np.zeros(3) if work is None else work
+    fixed = np.asarray(fixed, dtype=bool)
+    free = ~fixed
+    g = np.asarray(gravity, dtype=np.float64)
+    m = 1.0 / np.asarray(inv_mass, dtype=np.float64)[free]
+    v = np.asarray(vel)[free]
+    a = np.asarray(force)[free] * np.asarray(inv_mass)[free, None] + g
+    s = np.sign(a * (v + 0.5 * dt * a))
+    vbar = v + 0.5 * dt * a * (1.0 - damping * s)
+    t = np.asarray(torque)[free]
+    w = np.asarray(angvel)[free]
+    work[0] += damping * dt * (float(np.sum(s * m[:, None] * a * vbar)) + float(np.sum(np.abs(t * w))))
+    work[1] += dt * float(np.sum(m[:, None] * g * vbar))
+    wall = 0.0
+    if wall_force is not None and len(wall_force):
+        wall -= float(np.sum(np.asarray(wall_force) * np.asarray(wall_vel)))
+    if np.any(fixed):
+        wall -= float(np.sum(np.asarray(force)[fixed] * np.asarray(vel)[fixed]))
+    work[2] += dt * wall
+    return work
 
 
 def _dotq(w, q):
@@ -169,10 +264,14 @@ def _dotq(w, q):
     return 0.5 * quat_multiply(q, np.concatenate([np.zeros((w.shape[0], 1)), w], axis=1))
 
 
-def integrate_numpy(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
+def integrate_numpy(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt, *,
+                    wall_force=None, wall_vel=None, work=None):
     """Plain-numpy reference of :func:`integrate` (same arguments, same effect)."""
     from ..particles.frames import quat_from_axis_angle, quat_multiply
 
+    if work is not None:
+        damping_work(force, torque, vel, angvel, inv_mass, fixed, gravity, damping, dt, wall_force=wall_force,
+                     wall_vel=wall_vel, work=work)
     gravity = np.asarray(gravity, dtype=np.float64)
     free = ~np.asarray(fixed, dtype=bool)
     f = np.asarray(force)[free]
@@ -264,6 +363,8 @@ class Engine:
         self._version = None
         self._result = None
         self._fast_result_valid = False
+        #: work of the steps so far (:data:`WORK_TERMS`, J), summed by the integrator kernel
+        self.work = np.zeros(len(WORK_TERMS))
         self._pack()
         if not scene.bodies:
             log.warning("scene has no bodies")
@@ -424,18 +525,18 @@ class Engine:
             if details:
                 self._result = model.compute(self.ids, pos, quat, vel, angvel, wall_pos, wall_vel, dt,
                                              want_details=True)
-                force, torque = self._result.force, self._result.torque
+                force, torque, wall_force = self._result.force, self._result.torque, self._result.wall_force
             else:
                 # Strategy: the per-step path builds no ContactResult (a few µs);
                 # last_contacts builds one from the model's buffers when asked.
-                force, torque, _ = model.compute_forces(pos, quat, vel, angvel, wall_pos, wall_vel, dt)
+                force, torque, wall_force = model.compute_forces(pos, quat, vel, angvel, wall_pos, wall_vel, dt)
                 self._result = None
                 self._fast_result_valid = True
             if self._has_ext:
                 force = force + self.ext_force
                 torque = torque + self.ext_torque
             _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
-                              force, torque, gravity, damping, dt)
+                              force, torque, gravity, damping, dt, wall_force, wall_vel, self.work)
             if has_walls:
                 wall_pos += wall_vel * dt
             scene.step += 1

@@ -59,6 +59,14 @@ __all__ = [
     "EventForces",
     "BreakageSummary",
     "breakage_summary",
+    "FRACTAL_DIMENSION",
+    "sieve_sizes",
+    "grading_curve",
+    "fractal_grading",
+    "grading_area",
+    "relative_breakage",
+    "ENERGY_TERMS",
+    "EnergyAccount",
 ]
 
 #: File name of the HDF5 time series inside an output directory.
@@ -545,3 +553,208 @@ def breakage_summary(out_dir, *, window=3):
         first_peak=first_peak,
         events=tuple(events),
     )
+
+
+# ---------------------------------------------------------------------------
+# grading, relative breakage, energy account
+# ---------------------------------------------------------------------------
+
+#: Fractal dimension of the ultimate grading of relative breakage (Einav 2007).
+FRACTAL_DIMENSION = 2.5
+
+
+def _size_range(d_min, d_max):
+    lo, hi = float(d_min), float(d_max)
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo < hi):
+        raise ValueError(f"sizes must satisfy 0 < d_min < d_max (m), got d_min={d_min!r}, d_max={d_max!r}")
+    return lo, hi
+
+
+def sieve_sizes(d_min, d_max, n=17):
+    """``n`` sieve openings spaced evenly in log size from ``d_min`` to ``d_max`` (m), (n,)."""
+    lo, hi = _size_range(d_min, d_max)
+    if int(n) < 2:
+        raise ValueError(f"n must be >= 2 sieves, got {n!r}")
+    return np.geomspace(lo, hi, int(n))
+
+
+def _grading_input(sizes, masses, fines_mass):
+    d = _rows("sizes", sizes, None)
+    m = _rows("masses", masses, None)
+    _same_length(sizes=d, masses=m)
+    fines = float(fines_mass)
+    if not (math.isfinite(fines) and fines >= 0.0):
+        raise ValueError(f"fines_mass must be finite and >= 0 kg, got {fines_mass!r}")
+    if np.any(~np.isfinite(d)) or np.any(d <= 0.0) or np.any(~np.isfinite(m)) or np.any(m < 0.0):
+        raise ValueError("sizes must be finite and > 0 (m), masses finite and >= 0 (kg)")
+    total = float(m.sum()) + fines
+    if total <= 0.0:
+        raise ValueError("no mass: the grains' and the fines' masses add up to 0")
+    return d, m, fines, total
+
+
+def grading_curve(sizes, masses, sieves, *, fines_mass=0.0):
+    """Mass fraction passing each sieve (the grading curve), with the fines as the smallest class.
+
+    A grain passes a sieve of opening ``s`` when its size is at most ``s``; the fines
+    (material below the minimum fragment, which left the simulation) pass every sieve.
+
+    Parameters
+    ----------
+    sizes : (G,) float
+        Grain sizes, m (the volume-equivalent diameters).
+    masses : (G,) float
+        Grain masses, kg.
+    sieves : (K,) float
+        Sieve openings, m, increasing.
+    fines_mass : float
+        Mass of the fines, kg.
+
+    Returns
+    -------
+    (K,) float64
+        Fraction of the total mass (grains + fines) passing, in [0, 1].
+    """
+    d, m, fines, total = _grading_input(sizes, masses, fines_mass)
+    s = _rows("sieves", sieves, None)
+    if s.size and (np.any(np.diff(s) <= 0.0) or s[0] <= 0.0):
+        raise ValueError("sieves must be positive and increasing")
+    order = np.argsort(d)
+    cum = np.concatenate([[0.0], np.cumsum(m[order])])
+    k = np.searchsorted(d[order], s, side="right")
+    return (fines + cum[k]) / total
+
+
+def fractal_grading(sieves, d_min, d_max, *, dimension=FRACTAL_DIMENSION):
+    """The ultimate fractal grading ``F_u(d) = (d / d_max)^(3 − D)`` on ``[d_min, d_max]`` (Einav 2007).
+
+    Below ``d_min`` (the minimum fragment) the material is fines: ``F_u(d_min)`` is the
+    fines fraction of the ultimate grading. Values clipped to [0, 1] outside the range
+    (constant below ``d_min``).
+    """
+    lo, hi = _size_range(d_min, d_max)
+    a = 3.0 - float(dimension)
+    if not (math.isfinite(a) and a > 0.0):
+        raise ValueError(f"dimension must be < 3, got {dimension!r}")
+    s = np.clip(_rows("sieves", sieves, None), lo, hi)
+    return (s / hi) ** a
+
+
+def grading_area(sizes, masses, d_min, d_max, *, fines_mass=0.0):
+    """``∫ F(d) d(ln d)`` over ``[d_min, d_max]`` of the grading curve :func:`grading_curve`, exactly.
+
+    The area under the grading curve drawn against log size, as Einav's relative
+    breakage measures it. A grain of size ``d_g`` adds its mass fraction times
+    ``ln(d_max / max(d_g, d_min))`` (nothing if it is larger than ``d_max``); the fines
+    add theirs times ``ln(d_max / d_min)``.
+    """
+    lo, hi = _size_range(d_min, d_max)
+    d, m, fines, total = _grading_input(sizes, masses, fines_mass)
+    span = np.log(hi / np.clip(d, lo, hi))
+    return float((fines * math.log(hi / lo) + np.sum(m * span)) / total)
+
+
+def relative_breakage(sizes, masses, initial_sizes, initial_masses, d_min, d_max, *, fines_mass=0.0,
+                      dimension=FRACTAL_DIMENSION):
+    """Relative breakage ``B_r`` (Einav 2007) of a grading against the initial and the ultimate ones.
+
+    ``B_r = B_t / B_p``: the area between the current and the initial grading curves
+    over the area between the ultimate fractal grading (:func:`fractal_grading`, D = 2.5
+    from ``d_max``, the largest original grain, down to ``d_min``, the minimum fragment)
+    and the initial one; areas against log size over ``[d_min, d_max]``
+    (:func:`grading_area`). 0 for the initial grading, 1 for the ultimate one.
+
+    Parameters
+    ----------
+    sizes, masses : (G,) float
+        The grains now, m and kg.
+    initial_sizes, initial_masses : (G0,) float
+        The original grains.
+    d_min, d_max : float
+        m.
+    fines_mass : float
+        kg, now (the initial grading has none).
+    dimension : float
+        Fractal dimension D of the ultimate grading.
+
+    Returns
+    -------
+    float
+    """
+    lo, hi = _size_range(d_min, d_max)
+    a = 3.0 - float(dimension)
+    if not (math.isfinite(a) and a > 0.0):
+        raise ValueError(f"dimension must be < 3, got {dimension!r}")
+    area0 = grading_area(initial_sizes, initial_masses, lo, hi)
+    area_u = (1.0 - (lo / hi) ** a) / a  # ∫ (d/d_max)^a d(ln d), fines included in F_u
+    area = grading_area(sizes, masses, lo, hi, fines_mass=fines_mass)
+    if area_u <= area0:
+        raise ValueError("the initial grading is already as fine as the ultimate one: B_r is undefined")
+    return (area - area0) / (area_u - area0)
+
+
+#: Terms of the energy account, J, in the order of the ``energy_*`` columns of the time
+#: series: what went in (the work of the walls and of gravity) and where it is (elastic
+#: energy in the contacts, kinetic energy) or went (dissipated by local damping and by
+#: friction, carried away with the fines, released when grains were replaced by
+#: fragments).
+ENERGY_TERMS = ("wall_work", "gravity_work", "elastic", "kinetic", "damping", "friction", "fines", "breakage")
+
+
+@dataclass(frozen=True)
+class EnergyAccount:
+    """The energy account of a run at one step (DESIGN.md §7), J.
+
+    ``wall_work + gravity_work = elastic + kinetic + damping + friction + fines +
+    breakage + residual``: the residual is what the other terms miss.
+
+    Attributes
+    ----------
+    wall_work : float
+        Work of the walls on the grains since the start.
+    gravity_work : float
+        Work of gravity on the grains.
+    elastic : float
+        Elastic energy in the contact springs now (normal ``½ K δ²`` and tangential
+        ``½ |F_t|² / K_t`` per node).
+    kinetic : float
+        Kinetic energy of the grains now (translation and rotation).
+    damping : float
+        Dissipated by the local damping.
+    friction : float
+        Dissipated by Coulomb sliding (NaN when the contact model does not sum it).
+    fines : float
+        Carried away with the fines: their kinetic energy and the elastic energy of
+        their springs when they left.
+    breakage : float
+        Elastic energy released when grains were replaced by fragments (springs whose
+        history was lost; negative when new contacts between fragments store energy).
+    """
+
+    wall_work: float
+    gravity_work: float
+    elastic: float
+    kinetic: float
+    damping: float
+    friction: float
+    fines: float
+    breakage: float
+
+    @property
+    def work(self):
+        """Energy put in: the walls' and gravity's work, J."""
+        return self.wall_work + self.gravity_work
+
+    @property
+    def accounted(self):
+        """Sum of where the energy is and went (NaN friction counted as 0), J."""
+        f = 0.0 if math.isnan(self.friction) else self.friction
+        return self.elastic + self.kinetic + self.damping + f + self.fines + self.breakage
+
+    @property
+    def residual(self):
+        """``work − accounted``, J."""
+        return self.work - self.accounted
+
+    def as_dict(self):
+        return {name: float(getattr(self, name)) for name in ENERGY_TERMS}

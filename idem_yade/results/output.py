@@ -25,15 +25,28 @@ to a :class:`Recorder`; it records breakage events with
       ``largest_mass_fraction`` (O,), ``mean_contact_force``/``max_contact_force`` (N,
       grain-grain contacts, Fig. 18), ``n_contacts``, ``n_wall_contacts``,
       ``grain_offset``, ``contact_offset``, ``contact_count`` (row ranges in the long
-      tables).
+      tables); the fines and the mass balance: ``fines_mass`` (kg), ``fines_volume``
+      (m³), ``fines_momentum`` (3, kg·m/s), ``mass_balance`` ((grains + fines −
+      initial) / initial); the grading: ``grading_passing`` (K, mass fraction passing
+      each sieve of the root attribute ``grading_sieves``, fines included),
+      ``relative_breakage`` (B_r, Einav 2007, against the fractal grading D = 2.5 from
+      ``grading_d_max``, the largest original grain, to ``grading_d_min``, the minimum
+      fragment); the energy account (J, :class:`idem_yade.results.analysis.EnergyAccount`):
+      ``energy_wall_work``, ``energy_gravity_work``, ``energy_elastic``,
+      ``energy_kinetic``, ``energy_damping``, ``energy_friction``, ``energy_fines``,
+      ``energy_breakage``, ``energy_residual``. Columns a snapshot does not give are
+      NaN.
     - ``grains``: per-grain state, a long table: ``step``, ``id``, ``original_id``,
       ``parent_id``, ``generation``, ``mass``, ``pos`` (3), ``quat`` (4), ``vel`` (3),
       ``angvel`` (3), ``strength`` (Pa, NaN if not given).
     - ``contacts``: the contact network (Fig. 19), a long table: ``step``, ``pair``
       (2), ``wall`` (bool), ``force`` (3, N), ``point`` (3, m).
     - ``events``: one row per breakage event: ``step``, ``time``, ``parent``,
-      ``n_fragments``, ``fragments`` and ``masses`` (variable-length), ``sigma_v``,
-      ``sigma_T`` (Pa), ``n_couples``, ``mechanism`` (utf-8 string).
+      ``n_fragments``, ``fragments`` and ``masses`` (variable-length; empty for a
+      comminution), ``sigma_v``, ``sigma_T`` (Pa), ``n_couples``, ``mechanism`` (utf-8
+      string), ``fines_mass`` (kg), ``min_fragment_volume`` (m³) and
+      ``min_fragment_limit`` ("fraction", "size" or "voxels": what set the minimum
+      fragment; "voxels" when the voxel floor binds).
     - ``shapes``: one row per grain id, computed once when the grain first appears
       (Fig. 21): ``id``, ``step``, ``original_id``, ``parent_id``, ``generation``,
       ``mass``, the descriptors of :data:`idem_yade.results.analysis.SHAPE_FIELDS`,
@@ -150,6 +163,15 @@ class Snapshot:
     contact_wall : (C,) bool — True for grain-wall contacts
     contact_force : (C, 3) N — force on the first body (the second gets its opposite)
     contact_point : (C, 3) m
+
+    size : (G,) m or None — volume-equivalent diameter of each grain (for the grading)
+    min_size : float or None — m, the minimum fragment's diameter (the grading's finest
+        class; the fines are below it)
+    fines_mass : float — kg of fines so far (material that left as comminuted grains)
+    fines_volume : float — m³
+    fines_momentum : (3,) kg·m/s or None (zeros)
+    energy : mapping or None — the energy account terms
+        (:data:`idem_yade.results.analysis.ENERGY_TERMS`), J
     """
 
     step: int
@@ -180,6 +202,12 @@ class Snapshot:
     contact_wall: np.ndarray | None = None
     contact_force: np.ndarray | None = None
     contact_point: np.ndarray | None = None
+    size: np.ndarray | None = None
+    min_size: float | None = None
+    fines_mass: float = 0.0
+    fines_volume: float = 0.0
+    fines_momentum: np.ndarray | None = None
+    energy: dict | None = None
 
     def __post_init__(self):
         s = object.__setattr__
@@ -262,6 +290,34 @@ class Snapshot:
                     raise ValueError(f"Snapshot.{name} is required with contact_pairs")
                 v = np.zeros((0,) + shape, dtype=dtype)
             s(self, name, _arr(name, v, shape, dtype, c))
+
+        if self.size is not None:
+            size = _arr("size", self.size, (), np.float64, g)
+            if np.any(size <= 0.0):
+                raise ValueError("Snapshot.size must be > 0 for every grain")
+            s(self, "size", size)
+        if self.min_size is not None:
+            v = float(self.min_size)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"Snapshot.min_size must be a finite positive length (m), got {self.min_size!r}")
+            s(self, "min_size", v)
+        for name in ("fines_mass", "fines_volume"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"Snapshot.{name} must be finite and >= 0, got {getattr(self, name)!r}")
+            s(self, name, v)
+        mom = np.zeros(3) if self.fines_momentum is None else self.fines_momentum
+        mom = np.asarray(mom, dtype=np.float64)
+        if mom.shape != (3,) or not np.all(np.isfinite(mom)):
+            raise ValueError(f"Snapshot.fines_momentum must be a finite 3-vector, got {mom.tolist()!r}")
+        mom = mom.copy()
+        mom.flags.writeable = False
+        s(self, "fines_momentum", mom)
+        if self.energy is not None:
+            unknown = set(self.energy) - set(_an.ENERGY_TERMS)
+            if unknown:
+                raise ValueError(f"Snapshot.energy has unknown terms {sorted(unknown)}; known: {_an.ENERGY_TERMS}")
+            s(self, "energy", {k: float(v) for k, v in self.energy.items()})
 
     @property
     def n_grains(self):
@@ -350,8 +406,13 @@ _CONTACT_COLUMNS = {
 _EVENT_COLUMNS = {
     "step": ("i8", ()), "time": ("f8", ()), "parent": ("i8", ()), "n_fragments": ("i8", ()),
     "fragments": ("vlen_i8", ()), "masses": ("vlen_f8", ()), "sigma_v": ("f8", ()), "sigma_T": ("f8", ()),
-    "n_couples": ("i8", ()), "mechanism": ("str", ()),
+    "n_couples": ("i8", ()), "mechanism": ("str", ()), "fines_mass": ("f8", ()),
+    "min_fragment_volume": ("f8", ()), "min_fragment_limit": ("str", ()),
 }
+
+#: Number of sieves of the ``grading_passing`` column (log-spaced, minimum fragment to
+#: largest original grain).
+N_SIEVES = 17
 _SHAPE_COLUMNS = dict(
     {"id": ("i8", ()), "step": ("i8", ()), "original_id": ("i8", ()), "parent_id": ("i8", ()),
      "generation": ("i8", ()), "mass": ("f8", ())},
@@ -377,7 +438,11 @@ def _series_columns(n_orig, n_wall):
         "mean_contact_force": ("f8", ()), "max_contact_force": ("f8", ()),
         "n_contacts": ("i8", ()), "n_wall_contacts": ("i8", ()),
         "grain_offset": ("i8", ()), "contact_offset": ("i8", ()), "contact_count": ("i8", ()),
+        "fines_mass": ("f8", ()), "fines_volume": ("f8", ()), "fines_momentum": ("f8", (3,)),
+        "mass_balance": ("f8", ()), "grading_passing": ("f8", (N_SIEVES,)), "relative_breakage": ("f8", ()),
     }
+    cols.update({f"energy_{name}": ("f8", ()) for name in _an.ENERGY_TERMS})
+    cols["energy_residual"] = ("f8", ())
     return cols
 
 
@@ -502,6 +567,7 @@ class Recorder:
         f.flush()
 
         self._originals = None  # (ids, pos0, mass0)
+        self._grading = None  # (sieves, d_min, d_max, initial sizes, initial masses)
         self._wall_ids = None
         self._top0 = None
         self._last_h5 = None
@@ -610,7 +676,8 @@ class Recorder:
             self._last_vtk = s.step
         return bool(do_h5 or do_vtk)
 
-    def record_event(self, step, time, parent, fragments, masses, sigma_v, sigma_T, mechanism, *, n_couples=0):
+    def record_event(self, step, time, parent, fragments, masses, sigma_v, sigma_T, mechanism, *, n_couples=0,
+                     fines_mass=0.0, min_fragment_volume=math.nan, min_fragment_limit=""):
         """Append a breakage event (DESIGN.md §5) to the ``events`` table and flush.
 
         Parameters
@@ -621,22 +688,29 @@ class Recorder:
         fragments : sequence of int — ids of its fragments
         masses : sequence of float — their masses, kg (same length)
         sigma_v, sigma_T : float — von Mises and Tresca stresses at failure, Pa
-        mechanism : str — "splitting", "chipping" or "fragmentation" (any text is kept)
+        mechanism : str — "splitting", "chipping", "fragmentation" or "comminution" (any text is kept)
         n_couples : int — number of contact couples (fracture surfaces)
+        fines_mass : float — kg that left as fines (the whole grain for a comminution)
+        min_fragment_volume : float — m³, the minimum fragment applied (NaN: not given)
+        min_fragment_limit : str — what set it: "fraction", "size" or "voxels" (the floor)
         """
         self._check_open()
         frag = np.asarray(fragments, dtype=np.int64).reshape(-1)
         m = np.asarray(masses, dtype=np.float64).reshape(-1)
         if frag.size != m.size:
             raise ValueError(f"record_event: {frag.size} fragments but {m.size} masses")
-        if frag.size == 0:
-            raise ValueError("record_event: a breakage event needs at least one fragment")
+        fines_mass = float(fines_mass)
+        if not (math.isfinite(fines_mass) and fines_mass >= 0.0):
+            raise ValueError(f"record_event: fines_mass must be finite and >= 0 kg, got {fines_mass!r}")
+        if frag.size == 0 and fines_mass == 0.0:
+            raise ValueError("record_event: a breakage event needs at least one fragment or some fines")
         if not isinstance(mechanism, str):
             raise TypeError(f"record_event: mechanism must be a str, got {mechanism!r}")
         self._events.append({
             "step": [int(step)], "time": [float(time)], "parent": [int(parent)], "n_fragments": [frag.size],
             "fragments": [frag], "masses": [m], "sigma_v": [float(sigma_v)], "sigma_T": [float(sigma_T)],
-            "n_couples": [int(n_couples)], "mechanism": [mechanism],
+            "n_couples": [int(n_couples)], "mechanism": [mechanism], "fines_mass": [fines_mass],
+            "min_fragment_volume": [float(min_fragment_volume)], "min_fragment_limit": [str(min_fragment_limit)],
         })
         self._file.flush()
 
@@ -666,9 +740,43 @@ class Recorder:
         f.attrs["top_wall"] = -1 if s.top_wall is None else s.top_wall
         f.attrs["bottom_wall"] = -1 if s.bottom_wall is None else s.bottom_wall
         self._series = _Table(f.create_group("series"), _series_columns(ids0.size, s.wall_ids.size), 256)
+        self._init_grading(s)
         if s.top_wall is not None:
             k = int(np.flatnonzero(s.wall_ids == s.top_wall)[0])
             self._top0 = s.wall_pos[k].copy()
+
+    def _init_grading(self, s):
+        """Sieves of the grading, from the original grains' sizes (first snapshot) and the minimum fragment."""
+        f = self._file
+        self._grading = None
+        if s.size is None or s.min_size is None or s.n_grains == 0:
+            return
+        orig = s.parent_ids == -1
+        sizes0, masses0 = (s.size[orig], s.mass[orig]) if orig.any() else (s.size, s.mass)
+        d_max = float(sizes0.max())
+        d_min = float(s.min_size)
+        if not d_min < d_max:
+            log.warning("minimum fragment %.4g m is not below the largest grain %.4g m: no grading recorded",
+                        d_min, d_max)
+            return
+        sieves = _an.sieve_sizes(d_min, d_max, N_SIEVES)
+        self._grading = (sieves, d_min, d_max, sizes0.copy(), masses0.copy())
+        f.attrs["grading_sieves"] = sieves
+        f.attrs["grading_d_min"] = d_min
+        f.attrs["grading_d_max"] = d_max
+        f.attrs["grading_fractal_dimension"] = _an.FRACTAL_DIMENSION
+        f.attrs["grading_initial_sizes"] = sizes0
+        f.attrs["grading_initial_masses"] = masses0
+
+    def _grading_row(self, s):
+        if self._grading is None or s.size is None:
+            return np.full(N_SIEVES, np.nan), math.nan
+        sieves, d_min, d_max, sizes0, masses0 = self._grading
+        if s.n_grains == 0 and s.fines_mass == 0.0:
+            return np.full(N_SIEVES, np.nan), math.nan
+        passing = _an.grading_curve(s.size, s.mass, sieves, fines_mass=s.fines_mass)
+        br = _an.relative_breakage(s.size, s.mass, sizes0, masses0, d_min, d_max, fines_mass=s.fines_mass)
+        return passing, br
 
     def _track_material(self, s):
         """Update the material rotation of every grain (see the module docstring)."""
@@ -754,8 +862,24 @@ class Recorder:
             "max_contact_force": [float(mag.max()) if mag.size else 0.0],
             "n_contacts": [int(gg.sum())], "n_wall_contacts": [int(c - gg.sum())],
             "grain_offset": [grain_offset], "contact_offset": [contact_offset], "contact_count": [c],
-        })
+        } | self._fines_energy_columns(s, float(m0.sum())))
         self._file.flush()
+
+    def _fines_energy_columns(self, s, m0):
+        passing, br = self._grading_row(s)
+        row = {
+            "fines_mass": [s.fines_mass], "fines_volume": [s.fines_volume], "fines_momentum": [s.fines_momentum],
+            "mass_balance": [(float(s.mass.sum()) + s.fines_mass - m0) / m0],
+            "grading_passing": [passing], "relative_breakage": [br],
+        }
+        energy = {} if s.energy is None else s.energy
+        for name in _an.ENERGY_TERMS:
+            row[f"energy_{name}"] = [energy.get(name, math.nan)]
+        if s.energy is not None and all(k in energy for k in _an.ENERGY_TERMS):
+            row["energy_residual"] = [_an.EnergyAccount(**energy).residual]
+        else:
+            row["energy_residual"] = [math.nan]
+        return row
 
     def _write_shapes(self, s, particles, descriptors):
         new = [k for k, gid in enumerate(s.ids.tolist()) if gid not in self._shape_done]
