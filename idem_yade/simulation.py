@@ -276,11 +276,13 @@ class Simulation:
     # ------------------------------------------------------------------ breakage
     def check_breakage(self):
         """Check every grain in contact; replace the broken ones (erase the comminuted ones). Returns the new events."""
+        views = self.host.bodies()
+        if not views:
+            return []  # everything is fines
         contacts = self.host.contacts()
         if contacts is None or not contacts.has_details:
             raise RuntimeError("breakage check needs the contact details of the last step")
         new_events = []
-        views = self.host.bodies()
         ids = [v.id for v in views]
         pending = None
         for view in views:

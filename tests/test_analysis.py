@@ -174,3 +174,60 @@ def test_readers_round_trip(tmp_path):
     assert ev["mechanism"].tolist() == ["fragmentation"] and ev["n_couples"].tolist() == [2]
     assert an.load_shapes(tmp_path / "o")["id"].size == 0
     assert an.load_grains(tmp_path / "o")["step"].tolist() == [0, 0, 1, 1, 2, 2]
+
+
+# ---------------------------------------------------------------------------
+# grading and relative breakage (issue 12)
+# ---------------------------------------------------------------------------
+
+
+def test_grading_curve_counts_mass_passing_with_the_fines_as_the_smallest_class():
+    sizes = np.array([0.4e-3, 0.1e-3, 0.2e-3])
+    masses = np.array([4.0, 1.0, 2.0])
+    sieves = np.array([0.05e-3, 0.1e-3, 0.15e-3, 0.2e-3, 1e-3])
+    f = an.grading_curve(sizes, masses, sieves, fines_mass=3.0)
+    # total 10 kg: fines 3 pass everything; the 0.1 mm grain passes the 0.1 mm sieve (d <= s)
+    np.testing.assert_allclose(f, [0.3, 0.4, 0.4, 0.6, 1.0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(an.grading_curve(sizes, masses, sieves), [0.0, 1 / 7, 1 / 7, 3 / 7, 1.0])
+    s = an.sieve_sizes(0.1e-3, 0.8e-3, 4)
+    np.testing.assert_allclose(s, [0.1e-3, 0.2e-3, 0.4e-3, 0.8e-3], rtol=1e-12)
+    with pytest.raises(ValueError, match="d_min"):
+        an.sieve_sizes(1e-3, 1e-4)
+    with pytest.raises(ValueError, match="fines_mass"):
+        an.grading_curve(sizes, masses, sieves, fines_mass=-1.0)
+    with pytest.raises(ValueError, match="no mass"):
+        an.grading_curve(np.zeros(0), np.zeros(0), sieves)
+
+
+def test_grading_area_is_the_integral_of_the_curve_against_log_size():
+    rng = np.random.default_rng(2)
+    sizes = rng.uniform(0.05e-3, 0.9e-3, 30)
+    masses = rng.uniform(0.1, 1.0, 30)
+    d_min, d_max = 0.1e-3, 0.8e-3  # some grains below d_min (they count as at d_min), some above d_max
+    x = np.linspace(np.log(d_min), np.log(d_max), 200001)
+    f = an.grading_curve(sizes, masses, np.exp(x), fines_mass=0.7)
+    numeric = np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(x))
+    exact = an.grading_area(sizes, masses, d_min, d_max, fines_mass=0.7)
+    assert exact == pytest.approx(numeric, rel=1e-4)
+
+
+def test_relative_breakage_zero_initially_one_at_the_fractal_grading():
+    d_max, d_min = 0.75e-3, 0.15e-3
+    one = ([d_max], [1.0])
+    assert an.relative_breakage(*one, *one, d_min, d_max) == 0.0
+    # the ultimate grading, F_u = (d / d_max)^0.5, in many narrow classes and fines below d_min
+    edges = np.geomspace(d_min, d_max, 4001)
+    fu = (edges / d_max) ** 0.5
+    sizes, masses = edges[1:], np.diff(fu)
+    br = an.relative_breakage(sizes, masses, *one, d_min, d_max, fines_mass=fu[0])
+    assert br == pytest.approx(1.0, abs=1e-3)
+    # one grain split into two halves: B_r = ln(2)/3 over the ultimate area
+    half = d_max / 2 ** (1 / 3)
+    area_u = (1 - (d_min / d_max) ** 0.5) / 0.5
+    br = an.relative_breakage([half, half], [0.5, 0.5], *one, d_min, d_max)
+    assert br == pytest.approx(np.log(2) / 3 / area_u, rel=1e-12)
+    # everything fines: finer than the ultimate grading
+    assert an.relative_breakage(np.zeros(0), np.zeros(0), *one, d_min, d_max, fines_mass=1.0) > 1.0
+    # two originals of different sizes: B_r measured from their own grading
+    two = ([d_max, 0.5e-3], [1.0, 0.3])
+    assert an.relative_breakage(*two, *two, d_min, d_max) == 0.0

@@ -6,7 +6,6 @@ meshio, and the plots must be written. The full runs are benchmarks
 (benchmarks/bench_three_particle.py) and the README's main command.
 """
 
-import dataclasses
 import glob
 import os
 import shutil
@@ -250,32 +249,6 @@ def test_cli_run_with_the_yade_engine(tmp_path):
     ts = analysis.load_timeseries(out)
     assert ts["step"][-1] == 1000
     assert analysis.load_params(out)["engine"] == "yade"
-
-
-def test_a_trapped_grain_below_the_minimum_is_comminuted_not_left_to_carry_kilonewtons(tmp_path):
-    """A grain under twice the minimum fragment (here 0.7 mm as a length: 81 % of it),
-    squeezed between the plates above its strength, leaves as fines: the plate force falls
-    to zero. Without breakage the same grain carries 1.4 kN by 0.12 mm of plate travel."""
-    setup = SingleSphereSetup(grain_voxels=12, strength=20e6, min_fragment_size=0.7e-3, output_every=1000,
-                              vtk_every=10**6)
-    assert breakage_config(setup).min_fragment_size == 0.7e-3
-    sim = run_standalone(setup, tmp_path / "on", progress=False, n_steps=60000)
-    ts = analysis.load_timeseries(tmp_path / "on")
-    (ev,) = sim.events
-    assert ev.mechanism == "comminution" and ev.fragments == () and ev.min_fragment_limit == "size"
-    m0 = ts["mass_total"][0]
-    assert ev.fines_mass == pytest.approx(m0, rel=1e-15) and sim.fines.mass == pytest.approx(m0, rel=1e-15)
-    assert sim.host.particles() == {}
-    after = ts["step"] > ev.step
-    assert np.all(ts["grain_count"][after] == 0) and np.all(ts["top_force"][after] == 0.0)
-    np.testing.assert_allclose(ts["mass_total"] + ts["fines_mass"], m0, rtol=1e-12, atol=0)
-    assert ts["top_force"].max() < 20.0  # N: the force at which it failed, within one check interval
-    ev_table = analysis.load_events(tmp_path / "on")
-    assert list(ev_table["mechanism"]) == ["comminution"] and ev_table["n_fragments"][0] == 0
-    assert ev_table["fines_mass"][0] == pytest.approx(m0, rel=1e-15)
-    # the same grain without breakage: nothing bounds the force but the contact springs
-    off = run_standalone(dataclasses.replace(setup, breakage=False), tmp_path / "off", progress=False, n_steps=60000)
-    assert off.events == [] and analysis.load_timeseries(tmp_path / "off")["top_force"].max() > 1000.0
 
 
 def test_the_voxel_floor_is_reported_when_it_binds(caplog):

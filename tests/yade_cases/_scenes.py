@@ -23,3 +23,13 @@ def kicked_three_particle(grain_voxels=16, dt=5e-9, **overrides):
         body.vel = np.array(vel, dtype=float)
         body.angvel = np.array(angvel, dtype=float)
     return setup, scene
+
+
+def trapped_setup(**overrides):
+    """A 12-voxel sphere between the plates whose minimum fragment (0.7 mm as a length,
+    81 % of it) leaves no two pieces to cut: once it fails (σ_B = 20 MPa) it is comminuted."""
+    from idem_yade.experiments.setups import SingleSphereSetup
+
+    kw = dict(grain_voxels=12, strength=20e6, min_fragment_size=0.7e-3, output_every=1000, vtk_every=10**6)
+    kw.update(overrides)
+    return SingleSphereSetup(**kw)

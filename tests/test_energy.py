@@ -1,0 +1,94 @@
+"""The energy account (issue 12): the hosts' work sums and the account of a run with breakage.
+
+Work sums (idem_yade.mechanics.integrator): the numba kernels against their numpy
+reference, and the discrete identity they are built on — over a leapfrog step with
+YADE's local damping the kinetic energy changes by the work of the forces (walls,
+gravity) minus the damping's dissipation, exactly.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from idem_yade.mechanics.integrator import WORK_TERMS, damping_work, integrate, integrate_numpy, step_work
+from idem_yade.particles.frames import random_quat
+from idem_yade.results.analysis import ENERGY_TERMS, EnergyAccount
+
+
+def _state(rng, nb, fixed=None):
+    return dict(
+        pos=rng.normal(size=(nb, 3)),
+        quat=random_quat(rng, nb),
+        vel=rng.normal(size=(nb, 3)),
+        angvel=rng.normal(size=(nb, 3)) * 10.0,
+        angmom=rng.normal(size=(nb, 3)),
+        inv_mass=rng.uniform(0.5, 2.0, nb),
+        inertia=rng.uniform(0.5, 2.0, (nb, 3)),
+        fixed=np.zeros(nb, dtype=bool) if fixed is None else np.asarray(fixed),
+        force=rng.normal(size=(nb, 3)),
+        torque=rng.normal(size=(nb, 3)),
+    )
+
+
+def test_work_sums_of_the_integrator_kernel_match_the_numpy_reference():
+    rng = np.random.default_rng(3)
+    a = _state(rng, 6, fixed=[False, True, False, False, True, False])
+    b = {k: v.copy() for k, v in a.items()}
+    wf, wv = rng.normal(size=(2, 3)), rng.normal(size=(2, 3))
+    wa, wb = np.zeros(3), np.zeros(3)
+    for _ in range(20):
+        integrate(**a, gravity=(0.0, 0.0, -9.81), damping=0.3, dt=1e-3, wall_force=wf, wall_vel=wv, work=wa)
+        integrate_numpy(**b, gravity=(0.0, 0.0, -9.81), damping=0.3, dt=1e-3, wall_force=wf, wall_vel=wv, work=wb)
+    assert len(WORK_TERMS) == 3 and np.all(np.abs(wa) > 0)
+    np.testing.assert_allclose(wa, wb, rtol=1e-12, atol=0)
+
+
+def test_step_work_for_a_host_that_integrates_itself_is_the_kernels_sum():
+    """What the YADE host adds at each step (before NewtonIntegrator) is what the standalone kernel adds."""
+    rng = np.random.default_rng(5)
+    st = _state(rng, 5)
+    wf, wv = rng.normal(size=(2, 3)), rng.normal(size=(2, 3))
+    g = np.array([0.0, 0.0, -9.81])
+    w_host = np.zeros(3)
+    step_work(st["force"], st["torque"], st["vel"], st["angvel"], st["inv_mass"], g, 0.4, 1e-3, wf, wv, w_host)
+    w_ref = damping_work(st["force"], st["torque"], st["vel"], st["angvel"], st["inv_mass"], st["fixed"], g, 0.4,
+                         1e-3, wall_force=wf, wall_vel=wv)
+    w_kernel = np.zeros(3)
+    integrate(**st, gravity=g, damping=0.4, dt=1e-3, wall_force=wf, wall_vel=wv, work=w_kernel)
+    np.testing.assert_allclose(w_host, w_ref, rtol=1e-12)
+    np.testing.assert_allclose(w_host, w_kernel, rtol=1e-12)
+
+
+def test_kinetic_energy_changes_by_the_work_minus_the_damping_exactly():
+    """Leapfrog, YADE's damping: ΔKE (half-step velocities) = Σ F·v̄ dt + gravity's work − damping, to rounding."""
+    rng = np.random.default_rng(8)
+    nb, dt, lam = 4, 1e-3, 0.35
+    st = _state(rng, nb)
+    st["torque"][:] = 0.0
+    st["angvel"][:] = 0.0
+    st["angmom"][:] = 0.0
+    g = np.array([0.0, 0.0, -9.81])
+    m = 1.0 / st["inv_mass"]
+    work = np.zeros(3)
+    w_force = 0.0
+    ke0 = 0.5 * np.sum(m[:, None] * st["vel"] ** 2)
+    for k in range(400):
+        st["force"] = np.stack([np.sin(0.03 * k + np.arange(nb)), np.cos(0.02 * k) * np.ones(nb),
+                                0.5 * np.ones(nb) - 0.1 * k / 400], axis=1) * 3.0
+        v_old = st["vel"].copy()
+        integrate(**st, gravity=g, damping=lam, dt=dt, work=work)
+        w_force += float(np.sum(st["force"] * 0.5 * (v_old + st["vel"]))) * dt
+    ke1 = 0.5 * np.sum(m[:, None] * st["vel"] ** 2)
+    damping, gravity, _ = work
+    assert damping > 0.01 * abs(w_force)  # the damping really works
+    assert ke1 - ke0 == pytest.approx(w_force + gravity - damping, rel=1e-10, abs=1e-12)
+
+
+def test_energy_account_sums_and_residual():
+    acc = EnergyAccount(wall_work=10.0, gravity_work=0.5, elastic=3.0, kinetic=1.0, damping=4.0, friction=1.5,
+                        fines=0.25, breakage=0.5)
+    assert acc.work == 10.5 and acc.accounted == 10.25 and acc.residual == pytest.approx(0.25)
+    assert set(acc.as_dict()) == set(ENERGY_TERMS)
+    no_friction = EnergyAccount(**dict(acc.as_dict(), friction=math.nan))
+    assert no_friction.accounted == 8.75
