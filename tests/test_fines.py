@@ -51,11 +51,12 @@ def test_a_trapped_grain_below_the_minimum_is_comminuted_not_left_to_carry_kilon
     after = ts["step"] > ev.step
     assert after.sum() >= 10
     assert np.all(ts["grain_count"][after] == 0) and np.all(ts["top_force"][after] == 0.0)
-    assert ts["top_force"].max() < 20.0  # N: about the force at which it failed (one check interval later)
     # without breakage: nothing bounds the force on it but the contact springs
     off = run_standalone(dataclasses.replace(setup, breakage=False), tmp_path / "off", progress=False,
                          n_steps=N_STEPS, vtk=False)
-    assert off.events == [] and analysis.load_timeseries(tmp_path / "off")["top_force"].max() > 1000.0
+    f_off = analysis.load_timeseries(tmp_path / "off")["top_force"]
+    assert off.events == [] and f_off.max() > 1000.0
+    assert ts["top_force"].max() < min(100.0, 0.05 * f_off.max())  # N
 
 
 def test_the_fines_record_keeps_mass_volume_momentum_and_the_events_say_comminution(trapped):

@@ -203,7 +203,7 @@ def test_yade_runs_break_with_outputs(tmp_path, script, args):
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     ts = analysis.load_timeseries(tmp_path / "y")
-    np.testing.assert_allclose(ts["mass_total"], ts["mass_total"][0], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(ts["mass_total"] + ts["fines_mass"], ts["mass_total"][0], rtol=1e-12, atol=0)
     assert ts["grain_count"][-1] >= 2
     with h5py.File(tmp_path / "y" / "timeseries.h5", "r") as f:
         assert f["events"]["parent"].shape[0] >= 1

@@ -156,10 +156,8 @@ class HostBase:
         return out
 
     def _friction(self):
-        # the contact model's friction dissipation, J (issue 11's ContactResult hook)
-        model = getattr(self, "model", None)
-        total = getattr(model, "friction_dissipation", None)
-        return math.nan if total is None else float(total)
+        """Energy dissipated by Coulomb slip so far, J; NaN when the host does not sum it."""
+        return math.nan
 
     def snapshot(self):
         ids, pos, normal, vel, force = self.wall_state()

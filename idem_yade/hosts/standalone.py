@@ -59,6 +59,9 @@ class StandaloneHost(HostBase):
     def _work(self):
         return self.engine.work.copy()
 
+    def _friction(self):
+        return self.engine.friction
+
     def replace(self, parent_id, fragments):
         self.engine.sync()
         new = self.scene.replace_body(parent_id, fragments)

@@ -48,6 +48,7 @@ from yade import Quaternion as _Quaternion, Vector3 as _Vector3, Vector3i as _Ve
 
 from ..particles import field as _field
 from ..mechanics.contact import ContactModel, ContactParams, ContactResult
+from ..mechanics._contact_kernel import F_DISSIPATION
 from ..mechanics.integrator import WORK_TERMS, step_work
 from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
@@ -359,6 +360,8 @@ class YadeHost:
         #: local-damping dissipation, gravity's and the walls' work, summed at every step
         #: from the forces written and the velocities read (the standalone engine's sums)
         self.work = np.zeros(len(WORK_TERMS))
+        #: energy dissipated by Coulomb slip so far, J (the contact kernel's slip work, every step)
+        self.friction = 0.0
         self._stop = False
         self._hooks_ran_at = -1
         self._engine = None
@@ -644,6 +647,7 @@ class YadeHost:
                 force, torque, wall_force = m._force, m._torque, m._wall_force
             step_work(force, torque, vel, angvel, self._inv_mass, self.gravity, self.damping, O.dt, wall_force,
                       wv if wv.shape[0] else m._F64_0x3, self.work)
+            self.friction += m._fpar.item(F_DISSIPATION)
             if timing:
                 t3 = time.perf_counter()
             set_f = O.forces.setPermF
@@ -817,6 +821,9 @@ class YadeSimHost(HostBase):
 
     def _work(self):
         return self.host.work.copy()
+
+    def _friction(self):
+        return self.host.friction
 
     def replace(self, parent_id, fragments):
         """Erase ``parent_id`` and add the fragments; with none (comminution) the grain is only erased."""

@@ -42,7 +42,7 @@ import time as _time
 import numba
 import numpy as np
 
-from ._contact_kernel import F_DT_CRIT
+from ._contact_kernel import F_DISSIPATION, F_DT_CRIT
 from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
@@ -377,6 +377,8 @@ class Engine:
         self._fast_result_valid = False
         #: work of the steps so far (:data:`WORK_TERMS`, J), summed by the integrator kernel
         self.work = np.zeros(len(WORK_TERMS))
+        #: energy dissipated by Coulomb slip so far, J (the contact kernel's slip work, summed every step)
+        self.friction = 0.0
         self._pack()
         if not scene.bodies:
             log.warning("scene has no bodies")
@@ -569,6 +571,7 @@ class Engine:
                 force = force + self.ext_force
                 torque = torque + self.ext_torque
             dt = step_dt(model._fpar.item(F_DT_CRIT))
+            self.friction += model._fpar.item(F_DISSIPATION)
             _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
                               force, torque, gravity, damping, dt, wall_force, wall_vel, self.work)
             if has_walls:

@@ -211,7 +211,9 @@ class ImageParticle:
             Grid-frame position of the mask's index (0, 0, 0), m; fragments pass the
             position of their crop inside the parent's grid so they share its frame.
         parent : ImageParticle or None
-            The grain this one is a fragment of, sharing its grid frame. The parent's
+            The grain this one is a fragment of, sharing its grid frame. Its field is
+            bounded by the parent's (``min(D, D_parent)``: a fragment never reaches beyond
+            its parent's surface, though it may be smoothed less). The parent's
             surface nodes that lie on this grain's surface (within 0.05 voxel of D = 0)
             are kept as they are; new nodes are added only on the fracture faces
             (inside the parent) and where the kept nodes leave a hole (none within two
@@ -264,6 +266,8 @@ class ImageParticle:
         if sigma_used < sigma:
             log.debug("smoothing reduced from %.3g to %.3g voxels for a grain %.2f voxels deep", sigma, sigma_used, depth)
         self.smoothing = sigma_used
+        if parent is not None:
+            self.field = self._within(parent)
 
         # mass properties from the voxels (DESIGN.md §3 step 4)
         idx = np.argwhere(self.mask).astype(np.float64)
@@ -302,6 +306,23 @@ class ImageParticle:
         h = self.voxel_size
         verts, _, _, _ = measure.marching_cubes(self.field, level=0.0, spacing=(h, h, h))
         return verts + self.field_origin
+
+    def _within(self, parent):
+        """This fragment's field bounded by its parent's: ``min(D, D_parent)`` on the common grid.
+
+        A small fragment is smoothed less than its parent (its smoothing is capped by its
+        thickness), so its own zero level bulges up to a fraction of a voxel beyond the
+        parent's surface. Bounded by the parent's field, a fragment never reaches where
+        its parent did not: breaking a grain puts no node into, and no node of, a
+        neighbour the parent was not touching, so it adds no energy to the contacts.
+        """
+        if not isinstance(parent, ImageParticle) or parent.voxel_size != self.voxel_size:
+            raise ValueError("parent must be an ImageParticle with the same voxel size")
+        h = self.voxel_size
+        idx = np.indices(self.field.shape).reshape(3, -1).T
+        dp, _ = _field.trilinear(parent.field, parent.field_origin, h, self.field_origin + h * idx)
+        dp = dp.reshape(self.field.shape)
+        return np.where(dp == _field.OUTSIDE, self.field, np.minimum(self.field, dp))
 
     def _with_inherited(self, new_nodes, parent, spacing):
         """The parent's nodes on this surface, plus new nodes on the fracture faces (grid frame)."""
