@@ -218,6 +218,10 @@ class Simulation:
     progress : callable(dict) or None
         Called about every ``progress_seconds`` with step, time, n_steps, top-wall
         displacement and force, grain count, steps/s.
+    until_displacement : float or None
+        Stop as soon as the top wall has travelled this far into the domain, m (checked
+        at every check and output step; ``n_steps`` is then an upper bound). With an
+        adaptive time step the steps a travel takes are not known in advance.
 
     Attributes
     ----------
@@ -235,9 +239,16 @@ class Simulation:
     """
 
     def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
-                 recorder=None, progress=None, progress_seconds=5.0):
+                 recorder=None, progress=None, progress_seconds=5.0, until_displacement=None):
         if int(n_steps) < 0:
             raise ValueError(f"n_steps must be >= 0, got {n_steps!r}")
+        if until_displacement is not None:
+            u = float(until_displacement)
+            if not (math.isfinite(u) and u > 0.0):
+                raise ValueError(f"until_displacement must be a finite positive travel in m, got {until_displacement!r}")
+            if host.top_wall is None:
+                raise ValueError("until_displacement needs a top wall")
+        self.until_displacement = None if until_displacement is None else float(until_displacement)
         for name, v in (("check_every", check_every), ("output_every", output_every)):
             if int(v) < 1:
                 raise ValueError(f"{name} must be >= 1 step, got {v!r}")
@@ -454,11 +465,24 @@ class Simulation:
                 # the new grains appear in the next output row, with their own contacts
                 self.check_breakage()
                 self.timings["breakage"] += _time.perf_counter() - t
+            done = self.until_displacement is not None and self.top_displacement() >= self.until_displacement
+            if done:
+                self._record(force=True)
             now = _time.perf_counter()
-            if self.progress is not None and (now - t_last >= self.progress_seconds or host.step >= end):
+            if self.progress is not None and (now - t_last >= self.progress_seconds or host.step >= end or done):
                 t_last = now
                 self.progress(self._progress_info(end, now - t_start))
+            if done:
+                break
         return self.events
+
+    def top_displacement(self):
+        """Travel of the top wall into the domain since the start, m (NaN without a top wall)."""
+        if self._top_start is None:
+            return math.nan
+        ids, pos, normal, *_ = self.host.wall_state()
+        k = list(ids).index(self.host.top_wall)
+        return float(np.dot(pos[k] - self._top_start, normal[k]))
 
     def _progress_info(self, end, elapsed):
         disp = force = float("nan")

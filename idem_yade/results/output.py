@@ -412,7 +412,7 @@ _EVENT_COLUMNS = {
 
 #: Number of sieves of the ``grading_passing`` column (log-spaced, minimum fragment to
 #: largest original grain).
-N_SIEVES = 17
+N_SIEVES = 33
 _SHAPE_COLUMNS = dict(
     {"id": ("i8", ()), "step": ("i8", ()), "original_id": ("i8", ()), "parent_id": ("i8", ()),
      "generation": ("i8", ()), "mass": ("f8", ())},

@@ -22,7 +22,7 @@ from matplotlib.patches import Circle
 from . import analysis as _an
 from .analysis import SHAPE_FIELDS
 
-__all__ = ["plot_all", "plot_orientation_study", "PLOT_NAMES", "caption"]
+__all__ = ["plot_all", "plot_figure", "plot_orientation_study", "PLOT_NAMES", "caption"]
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +36,9 @@ PLOT_NAMES = {
     "force_chains.png": "Fig. 19",
     "shape_descriptors.png": "Fig. 21",
     "shape_distributions.png": "Fig. 21",
+    "grading_curves.png": "grading curves (fines as the smallest class)",
+    "breakage_fines.png": "relative breakage B_r and fines",
+    "energy_account.png": "energy account",
 }
 
 _DPI = 130
@@ -481,6 +484,125 @@ def _plot_shape_distributions(run, path):
     return _save(fig, path)
 
 
+# ---------------------------------------------------------------------------
+# crushing past the first fracture: grading, B_r, fines, energy (issue 12)
+# ---------------------------------------------------------------------------
+
+def _grading_rows(s, n):
+    """Up to ``n`` row indices spread evenly in plate travel (first and last included)."""
+    x, _ = _xaxis(s)
+    if x.size <= n:
+        return list(range(x.size))
+    targets = np.linspace(x[0], x[-1], n)
+    return sorted(set(int(np.argmin(np.abs(x - t))) for t in targets))
+
+
+def _plot_grading(run, path):
+    s = run.series
+    fig, ax = _figure("Grading curves: mass passing against size, the fines as the smallest class", run.params)
+    a = ax[0, 0]
+    sieves = run.attrs.get("grading_sieves")
+    if sieves is None or "grading_passing" not in s or not np.isfinite(s["grading_passing"]).any():
+        _empty(a, "no grading recorded (no breakage, or no grain sizes)")
+        return _save(fig, path)
+    sieves = np.asarray(sieves, dtype=float)
+    d_min, d_max = float(run.attrs["grading_d_min"]), float(run.attrs["grading_d_max"])
+    f, u = _prefix(sieves, "m", allowed=("m", "µ"))
+    x, xl = _xaxis(s)
+    xu = xl[xl.rfind("(") + 1 : -1] if xl.endswith(")") else ""
+    rows = _grading_rows(s, 6)
+    cmap = __import__("matplotlib").colormaps["viridis"]
+    for k, r in enumerate(rows):
+        passing = s["grading_passing"][r]
+        if not np.isfinite(passing).any():
+            continue
+        a.step(sieves * f, 100.0 * passing, where="post", color=cmap(k / max(1, len(rows) - 1)), lw=1.6,
+               label=f"{x[r]:.3g} {xu}: B_r = {s['relative_breakage'][r]:.2f}, fines {100 * passing[0]:.1f} %")
+    dim = float(run.attrs.get("grading_fractal_dimension", _an.FRACTAL_DIMENSION))
+    fine = np.geomspace(d_min, d_max, 200)
+    a.plot(fine * f, 100.0 * _an.fractal_grading(fine, d_min, d_max, dimension=dim), "k--", lw=1.0,
+           label=f"ultimate: fractal, D = {dim:g}")
+    a.axvline(d_min * f, color="tab:red", lw=0.8, ls=":", label=f"minimum fragment {d_min * f:.3g} {u}")
+    a.set_xscale("log")
+    from matplotlib.ticker import LogLocator, ScalarFormatter
+
+    a.xaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    a.xaxis.set_major_formatter(ScalarFormatter())
+    a.xaxis.set_minor_formatter(ScalarFormatter() if np.log10(sieves[-1] / sieves[0]) < 0.5 else "")
+    a.set_xlabel(f"size: volume-equivalent diameter ({u})")
+    a.set_ylabel("mass passing (%)")
+    a.set_ylim(0.0, 102.0)
+    a.grid(alpha=0.3, which="both")
+    a.legend(loc="upper left", fontsize=7)
+    return _save(fig, path)
+
+
+def _plot_breakage_fines(run, path):
+    s = run.series
+    x, xl = _xaxis(s)
+    fig, ax = _figure("Relative breakage B_r (Einav 2007) and fines", run.params, nrows=2, sharex=True,
+                      size=(7.0, 6.0))
+    ex = _event_x(run, x)
+    a = ax[0, 0]
+    br = s.get("relative_breakage")
+    if br is None or not np.isfinite(br).any():
+        _empty(a, "no grading recorded")
+    else:
+        a.plot(x, br, color="k", lw=1.5)
+        a.set_ylim(bottom=0.0)
+    _mark_events(a, ex)
+    a.set_ylabel("B_r")
+    a.grid(alpha=0.3)
+    if ex.size:
+        a.legend(loc="upper left", fontsize=8)
+    a = ax[1, 0]
+    m0 = float(np.sum(run.attrs.get("original_initial_mass", [np.nan])))
+    fines = s.get("fines_mass", np.zeros(x.size))
+    a.plot(x, 100.0 * fines / m0, color="tab:brown", lw=1.5, label="fines")
+    a.plot(x, 100.0 * s["mass_fraction_max"], color="tab:red", lw=1.0, ls="--", label="largest grain")
+    _mark_events(a, ex, label=False)
+    a.set_ylabel("% of the initial mass")
+    a.set_ylim(0.0, 105.0)
+    a.set_xlabel(xl)
+    a.grid(alpha=0.3)
+    a.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+_ENERGY_STACK = (("damping", "damping", "tab:blue"), ("friction", "friction", "tab:cyan"),
+                 ("breakage", "released at breakage", "tab:purple"), ("fines", "carried away with fines", "tab:brown"),
+                 ("kinetic", "kinetic", "tab:orange"), ("elastic", "elastic (contacts)", "tab:green"))
+
+
+def _plot_energy(run, path):
+    s = run.series
+    x, xl = _xaxis(s)
+    fig, ax = _figure("Energy account: where the work of the walls went", run.params)
+    a = ax[0, 0]
+    if "energy_wall_work" not in s or not np.isfinite(s["energy_wall_work"]).any():
+        _empty(a, "no energy account recorded")
+        return _save(fig, path)
+    work = s["energy_wall_work"] + np.nan_to_num(s["energy_gravity_work"])
+    fj, uj = _prefix(work, "J", allowed=("", "m", "µ", "n"))
+    base = np.zeros(x.size)
+    for key, label, color in _ENERGY_STACK:
+        v = np.nan_to_num(s[f"energy_{key}"]) * fj
+        a.fill_between(x, base, base + v, color=color, alpha=0.75, lw=0, label=label)
+        base = base + v
+    a.plot(x, work * fj, color="k", lw=1.5, label="work of the walls and gravity")
+    _mark_events(a, _event_x(run, x), label=False)
+    res = np.abs(s["energy_residual"])
+    ok = np.isfinite(res) & (work > 0)
+    if ok.any():
+        worst = float(np.max(res[ok] / np.maximum(work[ok], np.max(work[ok]) * 1e-3)))
+        a.set_title(f"residual (work − the terms) at most {100 * worst:.2g} % of the work", fontsize=8, loc="left")
+    a.set_xlabel(xl)
+    a.set_ylabel(f"energy ({uj})")
+    a.grid(alpha=0.3)
+    a.legend(loc="upper left", fontsize=7)
+    return _save(fig, path)
+
+
 _FIGURES = (
     ("force_displacement.png", _plot_force),
     ("grain_count_mass_fraction.png", _plot_count_mass),
@@ -490,6 +612,9 @@ _FIGURES = (
     ("force_chains.png", _plot_force_chains),
     ("shape_descriptors.png", _plot_shape_evolution),
     ("shape_distributions.png", _plot_shape_distributions),
+    ("grading_curves.png", _plot_grading),
+    ("breakage_fines.png", _plot_breakage_fines),
+    ("energy_account.png", _plot_energy),
 )
 
 
@@ -522,6 +647,20 @@ def plot_all(out_dir):
         written.append(fn(run, plots / name))
         log.info("wrote %s", plots / name)
     return written
+
+
+def plot_figure(out_dir, name, path=None):
+    """Write one figure of :data:`PLOT_NAMES` of a run to ``path`` (default ``<out_dir>/plots/<name>``).
+
+    Returns the Path written; ValueError for an unknown name or a run without rows.
+    """
+    fns = dict(_FIGURES)
+    if name not in fns:
+        raise ValueError(f"unknown figure {name!r}; known: {', '.join(fns)}")
+    run = _an.load_run(out_dir)
+    if run.n_rows == 0:
+        raise ValueError(f"{run.path / _an.TIMESERIES_NAME} has no output step yet: nothing to plot")
+    return fns[name](run, Path(out_dir) / "plots" / name if path is None else Path(path))
 
 
 # ---------------------------------------------------------------------------

@@ -1,0 +1,209 @@
+"""Crushing past the first fracture (issue 12): the single sphere to 0.4 mm, and the convergence of one angular grain.
+
+Run with Debian's interpreter from the repository root::
+
+    /usr/bin/python3 benchmarks/bench_crushing.py                  # both parts
+    /usr/bin/python3 benchmarks/bench_crushing.py single-sphere    # or: convergence
+    /usr/bin/python3 benchmarks/bench_crushing.py --quick          # short versions (about a minute)
+    /usr/bin/python3 benchmarks/bench_crushing.py --figures docs/figures
+
+Parts (one function each, so that ``bench_convergence.py`` can call them):
+
+1. :func:`single_sphere` — the paper's Figs. 8–9: a 0.75 mm sphere at 48 voxels across,
+   σ_B = 45 MPa, crushed between plates (2 m/s) until the top plate has travelled
+   0.4 mm, standalone engine, breakage on with the default minimum fragment (1 % of the
+   grain's volume, 64-voxel floor). Targets: the plate force never above 3 × the force at
+   the first fracture; the first breakage a split along the loading axis, then
+   splitting, chipping and fragmentation; grains + fines = the initial mass to 1e-12 at
+   every output row; the energy account closed to 5 % of the work; under 5 minutes.
+2. :func:`crushing_convergence` — one angular grain (the first grain of the
+   three-particle set-up, the same shape at every resolution) crushed to 0.2 mm at 32,
+   48 and 64 voxels. Targets: the grain count (fines excluded), B_r and the largest
+   fragment's mass fraction within 25 % between 48 and 64 voxels; force curves alike
+   (the figure of :func:`plot_force_curves`).
+
+``--quick``: the sphere at 32 voxels to 0.15 mm; the convergence at 24 and 32 voxels to
+0.1 mm. Timings are of this machine, one core; nothing here is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from idem_yade import simulation as sim  # noqa: E402
+from idem_yade.experiments.setups import SingleSphereSetup  # noqa: E402
+from idem_yade.hosts.standalone import StandaloneHost  # noqa: E402
+from idem_yade.particles import grains  # noqa: E402
+from idem_yade.particles.particle import ImageParticle  # noqa: E402
+from idem_yade.results import analysis  # noqa: E402
+from idem_yade.results.output import Recorder  # noqa: E402
+
+DIAMETER = 0.75e-3  # m, volume-equivalent
+STRENGTH = 45e6  # Pa, the validation strength (Figs. 8-9)
+ANGULAR = dict(angularity=0.6, elongation=1.25, seed=1000)  # the first grain of ThreeParticleSetup
+
+
+def angular_particle(voxels):
+    """The convergence benchmark's angular grain at ``voxels`` across (the same shape at every resolution)."""
+    h = DIAMETER / voxels
+    return ImageParticle.from_mask(grains.angular_grain(voxels, **ANGULAR), h, density=2650.0)
+
+
+def crush(voxels, travel, out_dir, *, grain="sphere", every=200, **setup_kw):
+    """Crush one grain between plates until the top plate has travelled ``travel`` (m); write ``out_dir``.
+
+    Returns a dict of what the run amounts to: ``voxels``, ``steps``, ``seconds``,
+    ``first_force`` (N, top plate at the first breakage), ``max_force`` (N),
+    ``force_ratio``, ``mechanisms`` (counts), ``first`` (the first event's mechanism and
+    whether its fragments sit side by side across the loading axis), ``grains`` (at the
+    end, fines excluded), ``largest_fraction`` (largest grain / initial mass), ``fines``
+    (fraction of the mass), ``relative_breakage`` (B_r), ``mass_balance`` (largest
+    |grains + fines − initial| / initial over the rows), ``energy_residual`` (largest
+    |residual| / work over the rows with work), ``floor_binds`` (the voxel floor set a
+    minimum fragment), ``out``.
+    """
+    t0 = time.perf_counter()
+    setup = SingleSphereSetup(grain_voxels=voxels, strength=STRENGTH, check_every=every, output_every=every,
+                              vtk_every=10**9, **setup_kw)
+    particles = [angular_particle(voxels)] if grain == "angular" else None
+    host = StandaloneHost(setup.build(particles=particles))
+    with Recorder(out_dir, params=sim.run_params(setup, "standalone") | {"grain": grain}, overwrite=True,
+                  h5_every=every, vtk_every=None, shapes=False) as rec:
+        run = sim.Simulation(host, 50 * setup.n_steps, config=sim.breakage_config(setup), check_every=every,
+                             output_every=every, recorder=rec, until_displacement=travel)
+        run.run()
+    seconds = time.perf_counter() - t0
+    ts = analysis.load_timeseries(out_dir)
+    force = ts["top_force"]
+    first_force = math.nan
+    first = {}
+    if run.events:
+        e0 = run.events[0]
+        first_force = float(force[ts["step"] == e0.step][0]) if np.any(ts["step"] == e0.step) else math.nan
+        side_by_side = False
+        if len(e0.result.fragments) >= 2:
+            a, b = sorted(e0.result.fragments, key=lambda f: -f.mass)[:2]
+            d = a.pos - b.pos
+            side_by_side = bool(abs(d[2]) < 0.1 * np.linalg.norm(d[:2]))
+        first = dict(mechanism=e0.mechanism, pieces=len(e0.fragments), across_loading_axis=side_by_side)
+    mechanisms = {}
+    for e in run.events:
+        mechanisms[e.mechanism] = mechanisms.get(e.mechanism, 0) + 1
+    work = ts["energy_wall_work"] + ts["energy_gravity_work"]
+    worked = work > 1e-3 * np.nanmax(work) if np.nanmax(work) > 0 else np.zeros(work.size, bool)
+    m0 = run.initial_mass
+    final = run.host.particles()
+    return dict(
+        voxels=voxels, grain=grain, travel=float(ts["top_displacement"][-1]), steps=int(ts["step"][-1]),
+        seconds=seconds, first_force=first_force, max_force=float(np.nanmax(force)),
+        force_ratio=float(np.nanmax(force)) / first_force if first_force > 0 else math.nan,
+        mechanisms=mechanisms, first=first, grains=len(final),
+        largest_fraction=max((p.mass for p in final.values()), default=0.0) / m0,
+        fines=run.fines.mass / m0, relative_breakage=float(ts["relative_breakage"][-1]),
+        mass_balance=float(np.abs(ts["mass_balance"]).max()),
+        energy_residual=float(np.abs(ts["energy_residual"][worked] / work[worked]).max()) if worked.any() else 0.0,
+        floor_binds=bool(run.unresolved), min_fragment=run.min_size, out=str(out_dir),
+    )
+
+
+def single_sphere(voxels=48, travel=0.4e-3, out_dir=None):
+    """Part 1: the single sphere of Figs. 8–9 (see the module docstring); returns :func:`crush`'s dict."""
+    out_dir = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="single_sphere_"))
+    return crush(voxels, travel, out_dir, grain="sphere")
+
+
+def print_single_sphere(r):
+    print(f"1. single sphere (Figs. 8-9), d = {DIAMETER * 1e3:g} mm at {r['voxels']} voxels, σ_B = "
+          f"{STRENGTH / 1e6:g} MPa, to {r['travel'] * 1e3:.3f} mm of plate travel")
+    print(f"   first fracture {r['first_force']:.2f} N ({r['first'].get('mechanism')}, {r['first'].get('pieces')} pieces,"
+          f" side by side across the loading axis: {r['first'].get('across_loading_axis')})")
+    print(f"   largest plate force {r['max_force']:.2f} N = {r['force_ratio']:.2f} × the first fracture (target <= 3)")
+    print(f"   events: {r['mechanisms']}; {r['grains']} grains at the end, largest {r['largest_fraction']:.3f} of the "
+          f"mass, fines {r['fines']:.3f}, B_r = {r['relative_breakage']:.3f}")
+    print(f"   mass balance {r['mass_balance']:.1e} (target <= 1e-12); energy residual {r['energy_residual']:.2%} of "
+          f"the work (target <= 5 %); minimum fragment d = {r['min_fragment'] * 1e6:.1f} µm"
+          f"{' (voxel floor binds)' if r['floor_binds'] else ''}")
+    print(f"   {r['steps']:,} steps in {r['seconds']:.0f} s (target < 300 s)")
+
+
+def crushing_convergence(voxel_list=(32, 48, 64), travel=0.2e-3, out_root=None):
+    """Part 2: one angular grain crushed to ``travel`` at each resolution; rows of :func:`crush`,
+    each with ``*_vs_finest`` ratios of grains, B_r and the largest fraction to the finest run."""
+    root = Path(out_root) if out_root is not None else Path(tempfile.mkdtemp(prefix="crushing_"))
+    rows = [crush(n, travel, root / f"angular_{n}", grain="angular") for n in voxel_list]
+    ref = rows[-1]
+    for r in rows:
+        for key in ("grains", "relative_breakage", "largest_fraction"):
+            r[f"{key}_vs_finest"] = r[key] / ref[key] if ref[key] else math.nan
+    return rows
+
+
+def print_convergence(rows):
+    print(f"2. one angular grain (d = {DIAMETER * 1e3:g} mm) crushed to {rows[0]['travel'] * 1e3:.2f} mm, "
+          f"σ_B = {STRENGTH / 1e6:g} MPa, at {', '.join(str(r['voxels']) for r in rows)} voxels")
+    print(f"{'voxels':>7}{'first F (N)':>12}{'max F (N)':>11}{'grains':>8}{'/finest':>9}{'B_r':>7}{'/finest':>9}"
+          f"{'largest':>9}{'/finest':>9}{'fines':>7}{'events':>8}{'steps':>9}{'time (s)':>10}")
+    for r in rows:
+        print(f"{r['voxels']:>7d}{r['first_force']:>12.2f}{r['max_force']:>11.2f}{r['grains']:>8d}"
+              f"{r['grains_vs_finest']:>9.2f}{r['relative_breakage']:>7.3f}{r['relative_breakage_vs_finest']:>9.2f}"
+              f"{r['largest_fraction']:>9.3f}{r['largest_fraction_vs_finest']:>9.2f}{r['fines']:>7.3f}"
+              f"{sum(r['mechanisms'].values()):>8d}{r['steps']:>9,d}{r['seconds']:>10.0f}")
+    print("target: grains, B_r and largest fraction within 25 % between the two finest")
+
+
+def plot_force_curves(rows, path):
+    """The top-plate force against travel of each run of :func:`crushing_convergence`, one PNG."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.0, 4.5), layout="constrained")
+    ax = fig.subplots()
+    for r in rows:
+        ts = analysis.load_timeseries(r["out"])
+        ax.plot(ts["top_displacement"] * 1e3, ts["top_force"], lw=1.2, label=f"{r['voxels']} voxels")
+    ax.set_xlabel("top-plate travel (mm)")
+    ax.set_ylabel("top-plate force (N)")
+    ax.set_title(f"One angular grain crushed between plates, σ_B = {STRENGTH / 1e6:g} MPa: the image refined", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    return Path(path)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("part", nargs="?", default="all", choices=("all", "single-sphere", "convergence"))
+    ap.add_argument("--quick", action="store_true", help="short versions (about a minute)")
+    ap.add_argument("--figures", default=None, help="write the figures here (e.g. docs/figures)")
+    ap.add_argument("--out", default=None, help="keep the runs' outputs here (default: a temporary folder)")
+    a = ap.parse_args(argv)
+    out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="bench_crushing_"))
+    if a.part in ("all", "single-sphere"):
+        r = single_sphere(32, 0.15e-3, out / "single_sphere") if a.quick else single_sphere(out_dir=out / "single_sphere")
+        print_single_sphere(r)
+        if a.figures:
+            from idem_yade.results import plots
+
+            for name, fig in (("single_sphere_force.png", "force_displacement.png"),
+                              ("single_sphere_grading.png", "grading_curves.png"),
+                              ("single_sphere_energy.png", "energy_account.png")):
+                print("wrote", plots.plot_figure(r["out"], fig, Path(a.figures) / name))
+    if a.part in ("all", "convergence"):
+        rows = crushing_convergence((24, 32), 0.1e-3, out) if a.quick else crushing_convergence(out_root=out)
+        print_convergence(rows)
+        path = Path(a.figures or out) / "crushing_convergence_force.png"
+        print("wrote", plot_force_curves(rows, path))
+
+
+if __name__ == "__main__":
+    main()
