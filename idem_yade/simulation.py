@@ -329,6 +329,8 @@ class Simulation:
                 self.fines = self.fines.add(res.fines, elastic_energy=springs)
                 pending["fines_elastic"] += springs
                 pending["fines_kinetic"] += res.fines.kinetic_energy
+            if res.fragments:
+                self._keep_out(res, view, patches, views)
             gen = int(view.meta.get("generation", 0)) + 1
             frags = [
                 dict(
@@ -364,6 +366,26 @@ class Simulation:
             self._pending = pending
         self.events.extend(new_events)
         return new_events
+
+    def _keep_out(self, res, parent, patches, views):
+        """New fracture-face nodes of the fragments out of the walls and grains the parent touched
+        (:func:`idem_yade.breakage.fragment.keep_out`): breaking puts no new spring into a contact."""
+        from .breakage.fragment import keep_out
+
+        ids, wpos, wnormal, *_ = self.host.wall_state()
+        wall_of = {int(i): k for k, i in enumerate(ids)}
+        by_id = {v.id: v for v in views}
+        walls, bodies = [], []
+        for other, is_wall in zip(patches.other.tolist(), patches.is_wall.tolist()):
+            if is_wall or other in wall_of:
+                k = wall_of[int(other)]
+                walls.append((wpos[k], wnormal[k]))
+            elif other in by_id:
+                v = by_id[other]
+                bodies.append((v.particle, v.pos, quat_to_matrix(v.quat)))
+        moved = keep_out(res.fragments, parent.particle, walls=walls, bodies=bodies)
+        if moved:
+            log.debug("grain %d: %d new fracture-face nodes moved out of its neighbours", parent.id, moved)
 
     def _report_minimum(self, gid, minimum):
         """Log (once per run) what sets the minimum fragment; warn when the voxel floor binds."""

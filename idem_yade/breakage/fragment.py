@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from ..particles import field as _field
 from ..particles.particle import ImageParticle
 from .stress import size_effect_strength
 
@@ -34,6 +35,8 @@ __all__ = [
     "minimum_fragment",
     "FinesPart",
     "fines_of_pieces",
+    "separate_siblings",
+    "keep_out",
     "Fragment",
     "sheet_codes",
     "label_pieces",
@@ -419,6 +422,146 @@ def mechanism(masses, parent_mass, *, fines_mass=0.0):
     return "none"
 
 
+def separate_siblings(particles, *, tolerance=1e-3, iterations=4):
+    """Move the surface nodes of sibling fragments out of each other's fields, in place.
+
+    Fragments share their parent's grid frame and their voxels do not overlap, but a
+    small fragment is smoothed less than a large one (its smoothing is capped by its
+    thickness), so at their common fracture face its zero level can bulge a fraction of
+    a voxel into its sibling. A node of one inside the other would be a spring that
+    breaking made — energy from nothing. Each such node is moved along the sibling's
+    outward normal to just outside it (``tolerance`` voxels), a Newton step on the
+    sibling's field repeated up to ``iterations`` times, at most a voxel each; nodes
+    elsewhere do not move.
+
+    Parameters
+    ----------
+    particles : sequence of ImageParticle
+        The fragments of one parent (same voxel size and grid frame); their ``nodes``
+        (and nothing else) are replaced.
+
+    Returns
+    -------
+    int
+        Number of nodes moved.
+    """
+    parts = list(particles)
+    if len(parts) < 2:
+        return 0
+    h = parts[0].voxel_size
+    boxes = [(p.field_origin, p.field_origin + h * (np.array(p.field.shape) - 1)) for p in parts]
+    moved = 0
+    for a, pa in enumerate(parts):
+        pts = pa.body_to_grid(pa.nodes)
+        hit = np.zeros(pts.shape[0], dtype=bool)
+        for b, pb in enumerate(parts):
+            if b == a or np.any(boxes[a][1] < boxes[b][0]) or np.any(boxes[b][1] < boxes[a][0]):
+                continue
+            for _ in range(iterations):
+                d, g = _field_trilinear(pb, pts)
+                inside = d > -tolerance * h
+                inside &= d != _field.OUTSIDE
+                if not inside.any():
+                    break
+                gi = g[inside]
+                gn = np.einsum("ij,ij->i", gi, gi)
+                ok = gn > 0.0
+                step = np.zeros_like(gi)
+                step[ok] = ((d[inside][ok] + tolerance * h) / gn[ok])[:, None] * gi[ok]
+                length = np.linalg.norm(step, axis=1, keepdims=True)
+                step *= np.minimum(1.0, h / np.maximum(length, 1e-300))
+                pts[inside] -= step
+                hit |= inside
+        if hit.any():
+            new = pa.grid_to_body(pts)
+            new.flags.writeable = False
+            pa.nodes = new
+            moved += int(hit.sum())
+    return moved
+
+
+def keep_out(fragments, parent, *, walls=(), bodies=(), tolerance=1e-3, iterations=4):
+    """Move the fragments' new surface nodes out of the walls and bodies around them, in place.
+
+    A fragment keeps its parent's surface nodes (and their springs) as they are; its new
+    nodes, on the fracture faces, sample surface the parent's nodes did not. Where the
+    parent pressed into a neighbour between its nodes (a corner between two nodes), a new
+    node can start deep inside it: a spring that breaking made, energy from nothing. Each
+    new node inside a wall or a given body is moved along that obstacle's outward normal
+    to just outside it (``tolerance`` voxels); inherited nodes do not move.
+
+    Parameters
+    ----------
+    fragments : sequence of Fragment
+        Their particles' ``nodes`` are replaced.
+    parent : ImageParticle
+        Whose nodes the fragments inherited (a node is new when no parent node lies
+        within a thousandth of a voxel of it, in the common grid frame).
+    walls : sequence of (point (3,), normal (3,))
+        World planes, normals unit and pointing into the domain.
+    bodies : sequence of (ImageParticle, pos (3,), rot (3, 3))
+        Neighbours in the world (position m, body → world rotation).
+    tolerance : float
+        Clearance left, voxels.
+    iterations : int
+        Newton steps on a body's field, at most a voxel each.
+
+    Returns
+    -------
+    int
+        Number of nodes moved.
+    """
+    from scipy.spatial import cKDTree
+
+    if not fragments:
+        return 0
+    h = parent.voxel_size
+    tree = cKDTree(parent.body_to_grid(parent.nodes))
+    moved = 0
+    for f in fragments:
+        p = f.particle
+        world = f.pos + p.nodes @ f.rot.T
+        dist, _ = tree.query(p.body_to_grid(p.nodes))
+        new = dist > 1e-3 * h
+        if not new.any():
+            continue
+        hit = np.zeros(world.shape[0], dtype=bool)
+        for point, normal in walls:
+            n = np.asarray(normal, dtype=np.float64)
+            depth = -(world - np.asarray(point, dtype=np.float64)) @ n
+            inside = new & (depth > -tolerance * h)
+            if inside.any():
+                world[inside] += (depth[inside] + tolerance * h)[:, None] * n
+                hit |= inside
+        for other, opos, orot in bodies:
+            opos = np.asarray(opos, dtype=np.float64)
+            orot = np.asarray(orot, dtype=np.float64)
+            for _ in range(iterations):
+                d, g = other.distance((world - opos) @ orot)
+                inside = new & (d > -tolerance * h) & (d != _field.OUTSIDE)
+                if not inside.any():
+                    break
+                gw = g[inside] @ orot.T  # body → world, points into the other body
+                gn = np.einsum("ij,ij->i", gw, gw)
+                step = np.zeros_like(gw)
+                ok = gn > 0.0
+                step[ok] = ((d[inside][ok] + tolerance * h) / gn[ok])[:, None] * gw[ok]
+                length = np.linalg.norm(step, axis=1, keepdims=True)
+                step *= np.minimum(1.0, h / np.maximum(length, 1e-300))
+                world[inside] -= step
+                hit |= inside
+        if hit.any():
+            nodes = (world - f.pos) @ f.rot
+            nodes.flags.writeable = False
+            p.nodes = nodes
+            moved += int(hit.sum())
+    return moved
+
+
+def _field_trilinear(particle, points_grid):
+    return _field.trilinear(particle.field, particle.field_origin, particle.voxel_size, points_grid)
+
+
 def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, weibull_m, allow_partial=False):
     """One new particle per label, placed and moving as the parent's voxels were (§2.2.3).
 
@@ -468,13 +611,13 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
     vel = np.asarray(vel, dtype=np.float64).reshape(3)
     angvel = np.asarray(angvel, dtype=np.float64).reshape(3)
     h = parent.voxel_size
-    out = []
+    built = []
     for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
         if sl is None:
             continue
         piece = labels[sl] == lab
         start = np.array([s.start for s in sl])
-        frag = ImageParticle.from_mask(
+        built.append(ImageParticle.from_mask(
             piece,
             h,
             density=parent.density,
@@ -484,7 +627,12 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
             node_spacing=parent.node_spacing,
             origin=grain.origin + h * start,
             parent=parent,  # keeps the parent's nodes on the fragment's outer surface
-        )
+        ))
+    n_moved = separate_siblings(built)
+    if n_moved:
+        log.debug("moved %d fragment nodes out of their siblings", n_moved)
+    out = []
+    for frag in built:
         r_world = rot @ parent.grid_to_body(frag.centroid[None, :])[0]
         f_pos = pos + r_world
         f_rot = rot @ parent.axes.T @ frag.axes
