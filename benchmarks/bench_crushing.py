@@ -2,8 +2,8 @@
 
 Run with Debian's interpreter from the repository root::
 
-    /usr/bin/python3 benchmarks/bench_crushing.py                  # both parts
-    /usr/bin/python3 benchmarks/bench_crushing.py single-sphere    # or: convergence
+    /usr/bin/python3 benchmarks/bench_crushing.py                  # all three parts
+    /usr/bin/python3 benchmarks/bench_crushing.py single-sphere    # or: convergence, three-particle
     /usr/bin/python3 benchmarks/bench_crushing.py --quick          # short versions (about a minute)
     /usr/bin/python3 benchmarks/bench_crushing.py --figures docs/figures
 
@@ -21,9 +21,13 @@ Parts (one function each, so that ``bench_convergence.py`` can call them):
    48 and 64 voxels. Targets: the grain count (fines excluded), B_r and the largest
    fragment's mass fraction within 25 % between 48 and 64 voxels; force curves alike
    (the figure of :func:`plot_force_curves`).
+3. :func:`three_particle` — the default three-particle run (Figs. 10–21): its grain
+   count, smallest mass fraction and B_r at the end, beside the paper's 10 grains and
+   1/10 (nothing is tuned to match them).
 
 ``--quick``: the sphere at 32 voxels to 0.15 mm; the convergence at 24 and 32 voxels to
-0.1 mm. Timings are of this machine, one core; nothing here is asserted.
+0.1 mm; the three particles at 24 voxels to 0.15 mm. Timings are of this machine, one
+core; nothing here is asserted.
 """
 
 from __future__ import annotations
@@ -180,9 +184,47 @@ def plot_force_curves(rows, path):
     return Path(path)
 
 
+def three_particle(out_dir=None, engine="standalone", **params):
+    """Part 3: the default three-particle run (paper Figs. 10–21), beside the paper's 10 grains and 1/10.
+
+    Runs :class:`~idem_yade.experiments.setups.ThreeParticleSetup` (defaults, changed by
+    ``params``) with the standalone engine, or reads the run already in ``out_dir`` when
+    ``engine`` is None. Returns a dict: ``grains`` (at the end, fines excluded),
+    ``smallest_fraction`` (the smallest grain over the mass of the original grain it
+    came from: the paper's mass fraction, Fig. 15), ``relative_breakage``, ``fines``
+    (fraction of the mass), ``events``, ``seconds``, ``out``.
+    """
+    from idem_yade.experiments.setups import ThreeParticleSetup
+
+    out_dir = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="three_particle_"))
+    t0 = time.perf_counter()
+    if engine == "standalone":
+        sim.run_standalone(ThreeParticleSetup(**params), out_dir, overwrite=True, progress=False, vtk=False)
+    seconds = time.perf_counter() - t0
+    run = analysis.load_run(out_dir)
+    ts, g = run.series, run.grains
+    last = g["step"] == ts["step"][-1]
+    m0 = dict(zip(run.attrs["original_ids"], run.attrs["original_initial_mass"]))
+    frac = [m / m0[int(o)] for m, o in zip(g["mass"][last], g["original_id"][last])]
+    return dict(grains=int(last.sum()), smallest_fraction=min(frac) if frac else math.nan,
+                relative_breakage=float(ts["relative_breakage"][-1]),
+                fines=float(ts["fines_mass"][-1] / np.sum(run.attrs["original_initial_mass"])),
+                events=int(run.events["step"].size) if run.events else 0, seconds=seconds, out=str(out_dir))
+
+
+def print_three_particle(r):
+    print("3. the three-particle run (defaults: σ_B = 100 MPa, 48 voxels, to 0.4 mm), at the end")
+    print(f"{'':>24}{'this run':>12}{'paper':>10}")
+    print(f"{'grains (fines excluded)':>24}{r['grains']:>12d}{10:>10d}")
+    print(f"{'smallest mass fraction':>24}{r['smallest_fraction']:>12.3f}{0.1:>10.3f}")
+    print(f"{'B_r':>24}{r['relative_breakage']:>12.3f}{'—':>10}")
+    print(f"{'fines (of the mass)':>24}{r['fines']:>12.3f}{'—':>10}")
+    print(f"   {r['events']} breakage events; {r['seconds']:.0f} s")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("part", nargs="?", default="all", choices=("all", "single-sphere", "convergence"))
+    ap.add_argument("part", nargs="?", default="all", choices=("all", "single-sphere", "convergence", "three-particle"))
     ap.add_argument("--quick", action="store_true", help="short versions (about a minute)")
     ap.add_argument("--figures", default=None, help="write the figures here (e.g. docs/figures)")
     ap.add_argument("--out", default=None, help="keep the runs' outputs here (default: a temporary folder)")
@@ -203,6 +245,9 @@ def main(argv=None):
         print_convergence(rows)
         path = Path(a.figures or out) / "crushing_convergence_force.png"
         print("wrote", plot_force_curves(rows, path))
+    if a.part in ("all", "three-particle"):
+        kw = dict(grain_voxels=24, target_displacement=0.15e-3) if a.quick else {}
+        print_three_particle(three_particle(out / "three_particle", **kw))
 
 
 if __name__ == "__main__":

@@ -514,6 +514,9 @@ class Simulation:
             disp = float(np.dot(pos[k] - self._top_start, normal[k]))  # along its normal, into the box
             force = float(np.dot(-wf[k], normal[k]))
         done = self.host.step - self._start_step
+        if self.until_displacement is not None and disp > 0.0:
+            # the steps the travel takes, at the rate so far (an adaptive step may change it)
+            end = min(end, self._start_step + int(math.ceil(done * self.until_displacement / disp)))
         return {
             "step": self.host.step,
             "n_steps": end,
@@ -523,7 +526,7 @@ class Simulation:
             "grains": len(self.host.particles()),
             "breakages": len(self.events),
             "steps_per_second": done / elapsed if elapsed > 0 else float("nan"),
-            "eta": (end - self.host.step) * elapsed / done if done > 0 else float("nan"),
+            "eta": max(0, end - self.host.step) * elapsed / done if done > 0 else float("nan"),
         }
 
 
@@ -554,20 +557,23 @@ def run_params(setup, engine):
 def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=None, vtk=True, **engine_kwargs):
     """Run an experiment setup with the standalone engine; write ``out_dir``; return the Simulation.
 
-    ``n_steps`` overrides the setup's (a short run).
+    ``n_steps`` overrides the setup's (a short run of exactly that many steps); without
+    it the run goes until the top wall has travelled ``setup.target_displacement``
+    (the adaptive time step may need more steps than ``setup.n_steps``).
     """
     from .results.output import Recorder
 
     scene = setup.build()
     host = StandaloneHost(scene, **engine_kwargs)
     params = run_params(setup, "standalone")
-    n = setup.n_steps if n_steps is None else int(n_steps)
+    n = 100 * setup.n_steps if n_steps is None else int(n_steps)
+    until = setup.target_displacement if n_steps is None and host.top_wall is not None else None
     with Recorder(out_dir, params=params, overwrite=overwrite, h5_every=setup.output_every,
                   vtk_every=setup.vtk_every if vtk else None) as rec:
         sim = Simulation(
             host, n, config=breakage_config(setup) if setup.breakage else None,
             check_every=setup.check_every, output_every=setup.output_every, recorder=rec,
-            progress=print_progress if progress else None,
+            progress=print_progress if progress else None, until_displacement=until,
         )
         sim.run()
     return sim

@@ -92,3 +92,63 @@ def test_energy_account_sums_and_residual():
     assert set(acc.as_dict()) == set(ENERGY_TERMS)
     no_friction = EnergyAccount(**dict(acc.as_dict(), friction=math.nan))
     assert no_friction.accounted == 8.75
+
+
+# ---------------------------------------------------------------------------------------
+# the account of a run with breakage
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def crushed(tmp_path_factory):
+    """The single sphere at 24 voxels, 60,000 steps (0.12 mm): splits, chips and comminutions."""
+    from idem_yade.experiments.setups import SingleSphereSetup
+    from idem_yade.simulation import run_standalone
+
+    out = tmp_path_factory.mktemp("crushed") / "run"
+    setup = SingleSphereSetup(grain_voxels=24, output_every=500, vtk_every=10**9)
+    sim = run_standalone(setup, out, progress=False, n_steps=60000, vtk=False)
+    return sim, out
+
+
+def test_the_energy_account_closes_at_every_output_step_of_a_run_with_breakage(crushed):
+    """Work of the walls and gravity = elastic + kinetic + damping + friction + fines +
+    released at breakage, within 5 % of the work at every output row."""
+    from idem_yade.results import analysis
+
+    sim, out = crushed
+    ts = analysis.load_timeseries(out)
+    mech = {e.mechanism for e in sim.events}
+    assert {"splitting", "chipping", "comminution"} <= mech  # the test covers every kind of replacement
+    work = ts["energy_wall_work"] + ts["energy_gravity_work"]
+    assert work[-1] > 1e-4  # J
+    for name in ENERGY_TERMS:
+        assert np.all(np.isfinite(ts[f"energy_{name}"])), name
+    for name in ("damping", "friction", "fines", "breakage"):
+        assert ts[f"energy_{name}"][-1] > 0.0, name
+    assert np.all(np.diff(ts["energy_damping"]) >= 0) and np.all(np.diff(ts["energy_friction"]) >= -1e-18)
+    res = np.abs(ts["energy_residual"])
+    assert res[work == 0.0].max(initial=0.0) <= 1e-15
+    assert np.max(res[work > 0] / work[work > 0]) <= 0.05
+    # the columns are the simulation's own account at the last step
+    acc = sim.energy_account()
+    assert acc.wall_work == pytest.approx(ts["energy_wall_work"][-1], rel=1e-12)
+    assert acc.fines == pytest.approx(sim.fines.energy, rel=1e-12)
+
+
+def test_the_grading_evolves_from_the_original_grain_towards_fines(crushed):
+    from idem_yade.results import analysis
+
+    sim, out = crushed
+    run = analysis.load_run(out)
+    ts, attrs = run.series, run.attrs
+    sieves = np.asarray(attrs["grading_sieves"])
+    assert attrs["grading_d_min"] == pytest.approx(sim.min_size, rel=1e-12)
+    assert attrs["grading_d_max"] == pytest.approx(0.75e-3, rel=0.01)  # the sphere's volume-equivalent diameter
+    p = ts["grading_passing"]
+    assert p.shape == (ts["step"].size, sieves.size)
+    assert np.all(np.diff(p, axis=1) >= -1e-15) and np.all(p[:, -1] == pytest.approx(1.0))
+    np.testing.assert_allclose(p[0, :-1], 0.0)  # one grain at d_max: nothing passes below it
+    np.testing.assert_allclose(p[:, 0], ts["fines_mass"] / (ts["mass_total"] + ts["fines_mass"]), atol=1e-12)
+    br = ts["relative_breakage"]
+    assert br[0] == 0.0 and br[-1] > 0.2 and np.all(np.isfinite(br))
