@@ -264,3 +264,31 @@ def test_the_voxel_floor_is_reported_when_it_binds(caplog):
     assert ev.mechanism == "comminution" and ev.min_fragment_limit == "voxels" and sim.unresolved == {0}
     assert ev.min_fragment_volume == pytest.approx(400 * (setup.diameter / 10) ** 3, rel=1e-12)
     assert sum("set by the voxel floor" in r.message for r in caplog.records) == 1
+
+
+def test_two_grains_replaced_in_one_check_keep_the_engine_consistent():
+    """Two breakages at one check (the three-particle runs do this): the contact model hands
+    both parents' spring histories to their fragments without tripping over the other."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(ROOT / "tests" / "yade_cases"))
+    from _scenes import kicked_three_particle
+    from idem_yade.mechanics.integrator import Engine
+
+    _, scene = kicked_three_particle()
+    engine = Engine(scene)
+    for _ in range(30):  # until both grains touch something (the kicks bring them together)
+        engine.step(50, want_details=True)
+        touching = engine.last_contacts.pairs()
+        first, second = sorted(scene.bodies)[:2]
+        if {first, second} <= set(touching[:, 0].tolist()) | set(touching[:, 1].tolist()):
+            break
+    else:
+        raise AssertionError("the kicked grains never touched")
+    engine.sync()
+    for gid in (first, second):  # a "fragment" that is the whole grain, moving as it did
+        b = scene.bodies[gid]
+        scene.replace_body(gid, [dict(particle=b.particle, pos=b.pos, quat=b.quat, vel=b.vel, angvel=b.angvel,
+                                      meta={"parent": gid, "generation": 1})])
+    engine.step(10, want_details=True)
+    assert len(engine.ids) == 3 and np.all(np.isfinite(engine.pos))

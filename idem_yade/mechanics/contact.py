@@ -752,6 +752,9 @@ class ContactModel:
                 self._hist[key] = (self._histbuf[off : off + size].copy(), st.copy())
             else:
                 self._hist.pop(key, None)
+        # the dict is the truth now: a second save (a body removed in between) must not
+        # bring the removed body's slabs back
+        self._pairs_valid = False
 
     def _slab_size(self, p):
         a, b, kind = self._pairs[p, :3]
