@@ -11,7 +11,7 @@ Parts (one function each, so that ``bench_convergence.py`` can call them):
 
 1. :func:`single_sphere` — the paper's Figs. 8–9: a 0.75 mm sphere at 48 voxels across,
    σ_B = 45 MPa, crushed between plates (2 m/s) until the top plate has travelled
-   0.4 mm, standalone engine, breakage on with the default minimum fragment (1 % of the
+   0.4 mm, standalone engine, breakage on with the default minimum fragment (0.5 % of the
    grain's volume, 64-voxel floor). Targets: the plate force never above 3 × the force at
    the first fracture; the first breakage a split along the loading axis, then
    splitting, chipping and fragmentation; grains + fines = the initial mass to 1e-12 at

@@ -190,7 +190,7 @@ def _views_kinetic_energy(views):
 def breakage_config(setup, **overrides):
     """The :class:`~idem_yade.breakage.breaker.BreakageConfig` of an experiment setup."""
     kw = dict(strength=setup.strength, weibull_m=setup.weibull_modulus,
-              min_fragment_fraction=float(getattr(setup, "min_fragment_fraction", 0.01)),
+              min_fragment_fraction=float(getattr(setup, "min_fragment_fraction", 0.005)),
               min_fragment_size=getattr(setup, "min_fragment_size", None),
               min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)))
     kw.update(overrides)

@@ -228,7 +228,7 @@ def _world_inertia(placed_or_frag_particle, rot):
 
 
 def test_a_grain_of_a_few_voxels_is_comminuted_and_the_voxel_floor_is_reported():
-    """65 voxels < 2 × the 64-voxel floor (1 % of the grain is less than a voxel): all fines."""
+    """65 voxels < 2 × the 64-voxel floor (0.5 % of the grain is less than a voxel): all fines."""
     tiny = Placed(grains.sphere(5))
     before = _snapshot(tiny)
     v, w = np.array([0.3, -0.1, 0.2]), np.array([50.0, -20.0, 10.0])
@@ -303,7 +303,7 @@ def test_a_chip_below_the_minimum_leaves_as_fines_and_the_rest_stays_a_grain():
     # the fines' centroid is the chip's: near the loaded edge, away from the kept piece
     edge = blk.world([(39, 20, 39)])[0]
     assert np.linalg.norm(fines.centroid - edge) < np.linalg.norm(f.pos - edge)
-    # with the default minimum (1 %) the same chip is a grain
+    # with the default minimum (0.5 %) the same chip is a grain
     res = blk.brk(pts, [(0, 0, -1.0), (-1.0, 0, 0)])
     assert res.mechanism == "chipping" and len(res.fragments) == 2 and res.fines is None
 

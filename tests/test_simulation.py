@@ -252,7 +252,7 @@ def test_cli_run_with_the_yade_engine(tmp_path):
 
 
 def test_the_voxel_floor_is_reported_when_it_binds(caplog):
-    """A 10-voxel sphere: 1 % of it is 5 voxels, below the 400-voxel floor asked for; the
+    """A 10-voxel sphere: 0.5 % of it is 3 voxels, below the 400-voxel floor asked for; the
     floor sets the minimum, the grain is comminuted, and the run says so (once)."""
     setup = SingleSphereSetup(grain_voxels=10, strength=1e6, min_fragment_voxels=400)
     assert breakage_config(setup).min_fragment_voxels == 400

@@ -86,7 +86,7 @@ class BreakageConfig:
     strength: float = 100e6
     weibull_m: float = 3.0
     coupling_fraction: float = 0.5
-    min_fragment_fraction: float = 0.01
+    min_fragment_fraction: float = 0.005
     min_fragment_size: float | None = None
     min_fragment_voxels: int = 64
     n_angles: int = 24

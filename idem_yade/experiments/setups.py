@@ -55,7 +55,7 @@ class _Common:
     target_displacement: float = 0.4e-3  # m
     grain_voxels: int = 48  # voxels across a grain's volume-equivalent diameter
     breakage: bool = True
-    min_fragment_fraction: float = 0.01  # minimum fragment, fraction of the original grain's volume
+    min_fragment_fraction: float = 0.005  # minimum fragment, fraction of the original grain's volume (0.5 %)
     min_fragment_size: float | None = None  # minimum fragment as a volume-equivalent diameter, m (overrides the fraction)
     min_fragment_voxels: int = 64  # voxel floor: pieces of fewer voxels are not resolved, whatever the minimum
     random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength, m)
