@@ -96,6 +96,8 @@ class Fines:
         Elastic energy of the contact springs of the comminuted grains when they left, J.
     n_events : int
         Breakages that made fines.
+    by_original : dict
+        ``{original grain id: kg}``: the fines of each original grain.
     """
 
     mass: float = 0.0
@@ -104,19 +106,25 @@ class Fines:
     kinetic_energy: float = 0.0
     elastic_energy: float = 0.0
     n_events: int = 0
+    by_original: dict = field(default_factory=dict)
 
     @property
     def energy(self):
         """Energy carried away with the fines, J."""
         return self.kinetic_energy + self.elastic_energy
 
-    def add(self, part, *, elastic_energy=0.0):
-        """This record plus a :class:`~idem_yade.breakage.fragment.FinesPart` (and its springs' energy, J)."""
+    def add(self, part, *, original=None, elastic_energy=0.0):
+        """This record plus a :class:`~idem_yade.breakage.fragment.FinesPart` of original grain
+        ``original`` (and its springs' energy, J)."""
         mom = self.momentum + part.momentum
         mom.flags.writeable = False
+        by = dict(self.by_original)
+        if original is not None:
+            by[int(original)] = by.get(int(original), 0.0) + part.mass
         return Fines(mass=self.mass + part.mass, volume=self.volume + part.volume, momentum=mom,
                      kinetic_energy=self.kinetic_energy + part.kinetic_energy,
-                     elastic_energy=self.elastic_energy + float(elastic_energy), n_events=self.n_events + 1)
+                     elastic_energy=self.elastic_energy + float(elastic_energy), n_events=self.n_events + 1,
+                     by_original=by)
 
 
 def node_elastic_energy(nodes, stiffness_ratio):
@@ -326,7 +334,8 @@ class Simulation:
                 springs = 0.0
                 if not res.fragments:  # the whole grain leaves: its springs go with it
                     springs = contact_elastic_energy(contacts, ids, self._ratio, body=view.id)
-                self.fines = self.fines.add(res.fines, elastic_energy=springs)
+                self.fines = self.fines.add(res.fines, original=view.meta.get("original", view.id),
+                                            elastic_energy=springs)
                 pending["fines_elastic"] += springs
                 pending["fines_kinetic"] += res.fines.kinetic_energy
             if res.fragments:
@@ -455,7 +464,8 @@ class Simulation:
             snap = dataclasses.replace(
                 snap, size=np.array([particles[int(i)].equivalent_diameter for i in snap.ids]),
                 min_size=self.min_size, fines_mass=self.fines.mass, fines_volume=self.fines.volume,
-                fines_momentum=self.fines.momentum, energy=self.energy_account().as_dict(),
+                fines_momentum=self.fines.momentum, fines_by_original=self.fines.by_original,
+                energy=self.energy_account().as_dict(),
             )
             self.recorder.record(snap, particles, force=force)
         self.timings["output"] += _time.perf_counter() - t

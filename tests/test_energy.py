@@ -152,3 +152,14 @@ def test_the_grading_evolves_from_the_original_grain_towards_fines(crushed):
     np.testing.assert_allclose(p[:, 0], ts["fines_mass"] / (ts["mass_total"] + ts["fines_mass"]), atol=1e-12)
     br = ts["relative_breakage"]
     assert br[0] == 0.0 and br[-1] > 0.2 and np.all(np.isfinite(br))
+
+
+def test_figures_of_the_grading_breakage_and_energy_account(crushed, tmp_path):
+    from idem_yade.results import plots
+
+    _, out = crushed
+    for name in ("grading_curves.png", "breakage_fines.png", "energy_account.png"):
+        path = plots.plot_figure(out, name, tmp_path / name)
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 30_000, name
+    with pytest.raises(ValueError, match="unknown figure"):
+        plots.plot_figure(out, "nothing.png")

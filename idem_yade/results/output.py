@@ -18,7 +18,8 @@ to a :class:`Recorder`; it records breakage events with
       ``top_force``/``bottom_force`` (N, compressive force the grains put on the wall,
       ``-F·n``), ``top_force_vec``/``bottom_force_vec`` (3, N), ``wall_pos``/``wall_force``
       (W, 3), ``grain_count``, ``mass_total`` (kg), ``mass_fraction_min/mean/max``
-      (grain mass / initial total mass, Fig. 15), ``mean_displacement`` (m) and
+      (the paper's mass fraction, grain mass / mass of its original grain, Fig. 15),
+      ``mass_share_min/mean/max`` (grain mass / initial total mass), ``mean_displacement`` (m) and
       ``original_displacement`` (O, 3) (Fig. 16), ``kinetic_energy``,
       ``kinetic_energy_translational``, ``kinetic_energy_rotational`` (J, Fig. 16),
       ``euler`` (O, 3, rad, Fig. 17), ``largest_id`` (O,), ``largest_quat`` (O, 4),
@@ -26,7 +27,8 @@ to a :class:`Recorder`; it records breakage events with
       grain-grain contacts, Fig. 18), ``n_contacts``, ``n_wall_contacts``,
       ``grain_offset``, ``contact_offset``, ``contact_count`` (row ranges in the long
       tables); the fines and the mass balance: ``fines_mass`` (kg), ``fines_volume``
-      (m³), ``fines_momentum`` (3, kg·m/s), ``mass_balance`` ((grains + fines −
+      (m³), ``fines_momentum`` (3, kg·m/s), ``fines_mass_original`` (O, kg: the fines of
+      each original grain, in ``original_ids`` order), ``mass_balance`` ((grains + fines −
       initial) / initial); the grading: ``grading_passing`` (K, mass fraction passing
       each sieve of the root attribute ``grading_sieves``, fines included),
       ``relative_breakage`` (B_r, Einav 2007, against the fractal grading D = 2.5 from
@@ -37,8 +39,9 @@ to a :class:`Recorder`; it records breakage events with
       ``energy_breakage``, ``energy_residual``. Columns a snapshot does not give are
       NaN.
     - ``grains``: per-grain state, a long table: ``step``, ``id``, ``original_id``,
-      ``parent_id``, ``generation``, ``mass``, ``pos`` (3), ``quat`` (4), ``vel`` (3),
-      ``angvel`` (3), ``strength`` (Pa, NaN if not given).
+      ``parent_id``, ``generation``, ``mass``, ``mass_fraction`` (mass / mass of its
+      original grain), ``pos`` (3), ``quat`` (4), ``vel`` (3), ``angvel`` (3),
+      ``strength`` (Pa, NaN if not given).
     - ``contacts``: the contact network (Fig. 19), a long table: ``step``, ``pair``
       (2), ``wall`` (bool), ``force`` (3, N), ``point`` (3, m).
     - ``events``: one row per breakage event: ``step``, ``time``, ``parent``,
@@ -49,8 +52,11 @@ to a :class:`Recorder`; it records breakage events with
       fragment; "voxels" when the voxel floor binds).
     - ``shapes``: one row per grain id, computed once when the grain first appears
       (Fig. 21): ``id``, ``step``, ``original_id``, ``parent_id``, ``generation``,
-      ``mass``, the descriptors of :data:`idem_yade.results.analysis.SHAPE_FIELDS`,
-      ``principal_axes`` (3, m), ``equivalent_diameter`` (m).
+      ``mass``, the descriptors of :data:`idem_yade.results.analysis.SHAPE_FIELDS` (the
+      paper's Eqs. 17-20 under its names: ``elongation`` L/S, ``roughness`` A/V in 1/m,
+      ``aspect_ratio`` >= 1, ``sphericity``; and ``elongation_li``, ``flatness``,
+      ``convexity``, ``hull_area_ratio``), ``principal_axes`` (3, m), ``box_sides`` (3,
+      m), ``equivalent_diameter`` (m).
 
     Euler angles (``euler``) are those of the **material rotation since the start** of
     the heaviest grain descended from each original grain, in the extrinsic x-y-z
@@ -63,10 +69,14 @@ to a :class:`Recorder`; it records breakage events with
     One XML unstructured grid (binary, zlib) per VTK frame: the marching-cubes surface
     of every grain (triangles, cached per grain id, placed by pos/quat) and each wall
     as a quad spanning the domain box. Cell data: ``body_id``, ``parent_id``,
-    ``generation``, ``original_id``, ``kind`` (0 grain, 1 wall), ``velocity``,
+    ``generation``, ``original_id``, ``kind`` (0 grain, 1 wall), ``fracture`` (1 for a
+    fragment's triangles on fracture faces: more than a voxel inside its original
+    grain, whose grid frame every fragment shares), ``velocity``,
     ``angular_velocity``; point data: ``velocity`` (rigid-body velocity of the
     vertex). ``grains.pvd`` (rewritten atomically after each frame) lists the frames
-    with ``timestep`` = time in s.
+    with ``timestep`` = time in s. Besides every ``vtk_every`` steps, a frame is
+    written at the first record after the first breakage event, so that the first
+    fracture is in the series (the renderings of :mod:`idem_yade.results.render` show it).
 """
 
 from __future__ import annotations
@@ -88,8 +98,12 @@ __all__ = ["Snapshot", "Recorder", "FORMAT_VERSION", "EULER_CONVENTION", "PARAM_
 
 log = logging.getLogger(__name__)
 
-#: Version of the layout of ``timeseries.h5``.
-FORMAT_VERSION = 1
+#: Version of the layout of ``timeseries.h5``. 2: the shape descriptors by the paper's
+#: definitions (``elongation`` L/S, ``roughness`` A/V in 1/m, ``aspect_ratio`` >= 1; the
+#: former L/I, area/hull area and min/max box side are ``elongation_li``,
+#: ``hull_area_ratio`` and 1 / ``aspect_ratio``), ``mass_fraction_*`` per original grain
+#: with ``mass_share_*`` beside them, and ``grains/mass_fraction``.
+FORMAT_VERSION = 2
 
 #: Euler convention of the ``series/euler`` column.
 EULER_CONVENTION = "xyz-extrinsic: R = Rz(gamma) Ry(beta) Rx(alpha); material rotation since t = 0, rad"
@@ -170,6 +184,7 @@ class Snapshot:
     fines_mass : float — kg of fines so far (material that left as comminuted grains)
     fines_volume : float — m³
     fines_momentum : (3,) kg·m/s or None (zeros)
+    fines_by_original : mapping or None — ``{original grain id: kg}`` of fines
     energy : mapping or None — the energy account terms
         (:data:`idem_yade.results.analysis.ENERGY_TERMS`), J
     """
@@ -207,6 +222,7 @@ class Snapshot:
     fines_mass: float = 0.0
     fines_volume: float = 0.0
     fines_momentum: np.ndarray | None = None
+    fines_by_original: dict | None = None
     energy: dict | None = None
 
     def __post_init__(self):
@@ -313,6 +329,11 @@ class Snapshot:
         mom = mom.copy()
         mom.flags.writeable = False
         s(self, "fines_momentum", mom)
+        by = {} if self.fines_by_original is None else self.fines_by_original
+        by = {int(k): float(v) for k, v in by.items()}
+        if any(not (math.isfinite(v) and v >= 0.0) for v in by.values()):
+            raise ValueError(f"Snapshot.fines_by_original must map ids to masses >= 0 kg, got {by!r}")
+        s(self, "fines_by_original", by)
         if self.energy is not None:
             unknown = set(self.energy) - set(_an.ENERGY_TERMS)
             if unknown:
@@ -397,7 +418,8 @@ class _Table:
 
 _GRAIN_COLUMNS = {
     "step": ("i8", ()), "id": ("i8", ()), "original_id": ("i8", ()), "parent_id": ("i8", ()),
-    "generation": ("i8", ()), "mass": ("f8", ()), "pos": ("f8", (3,)), "quat": ("f8", (4,)),
+    "generation": ("i8", ()), "mass": ("f8", ()), "mass_fraction": ("f8", ()), "pos": ("f8", (3,)),
+    "quat": ("f8", (4,)),
     "vel": ("f8", (3,)), "angvel": ("f8", (3,)), "strength": ("f8", ()),
 }
 _CONTACT_COLUMNS = {
@@ -417,7 +439,7 @@ _SHAPE_COLUMNS = dict(
     {"id": ("i8", ()), "step": ("i8", ()), "original_id": ("i8", ()), "parent_id": ("i8", ()),
      "generation": ("i8", ()), "mass": ("f8", ())},
     **{k: ("f8", ()) for k in SHAPE_FIELDS},
-    principal_axes=("f8", (3,)), equivalent_diameter=("f8", ()),
+    principal_axes=("f8", (3,)), box_sides=("f8", (3,)), equivalent_diameter=("f8", ()),
 )
 
 
@@ -430,6 +452,7 @@ def _series_columns(n_orig, n_wall):
         "wall_pos": ("f8", w + (3,)), "wall_force": ("f8", w + (3,)),
         "grain_count": ("i8", ()), "mass_total": ("f8", ()),
         "mass_fraction_min": ("f8", ()), "mass_fraction_mean": ("f8", ()), "mass_fraction_max": ("f8", ()),
+        "mass_share_min": ("f8", ()), "mass_share_mean": ("f8", ()), "mass_share_max": ("f8", ()),
         "mean_displacement": ("f8", ()), "original_displacement": ("f8", o + (3,)),
         "kinetic_energy": ("f8", ()), "kinetic_energy_translational": ("f8", ()),
         "kinetic_energy_rotational": ("f8", ()),
@@ -439,6 +462,7 @@ def _series_columns(n_orig, n_wall):
         "n_contacts": ("i8", ()), "n_wall_contacts": ("i8", ()),
         "grain_offset": ("i8", ()), "contact_offset": ("i8", ()), "contact_count": ("i8", ()),
         "fines_mass": ("f8", ()), "fines_volume": ("f8", ()), "fines_momentum": ("f8", (3,)),
+        "fines_mass_original": ("f8", o),
         "mass_balance": ("f8", ()), "grading_passing": ("f8", (N_SIEVES,)), "relative_breakage": ("f8", ()),
     }
     cols.update({f"energy_{name}": ("f8", ()) for name in _an.ENERGY_TERMS})
@@ -575,7 +599,9 @@ class Recorder:
         self._material = {}     # id -> B with material rotation M(t) = q(t) ⊗ B
         self._material_now = {}  # id -> M at its last sight
         self._shape_done = set()
-        self._meshes = {}       # id -> (particle, verts_body, faces)
+        self._meshes = {}       # id -> (particle, verts_body, faces, fracture flags)
+        self._deep = {}         # original id -> (its field as float32, field origin, voxel size)
+        self._vtk_after_break = False  # a VTK frame is due after the first breakage event
         self._frames = []
         self._closed = False
 
@@ -631,7 +657,8 @@ class Recorder:
 
     def wants(self, step):
         """Whether :meth:`record` at ``step`` would write anything (so the engine can skip building a snapshot)."""
-        return self._due(self._last_h5, self.h5_every, step) or self._due(self._last_vtk, self.vtk_every, step)
+        return (self._due(self._last_h5, self.h5_every, step) or self._due(self._last_vtk, self.vtk_every, step)
+                or (self._vtk_after_break and step != self._last_vtk))
 
     # ------------------------------------------------------------------ recording
     def record(self, snapshot, particles=None, *, descriptors=None, force=False):
@@ -665,7 +692,8 @@ class Recorder:
         # force=True never writes the same step twice (e.g. a final call at a step just written)
         do_h5 = (force and s.step != self._last_h5) or self._due(self._last_h5, self.h5_every, s.step)
         do_vtk = self.vtk_every is not None and (
-            (force and s.step != self._last_vtk) or self._due(self._last_vtk, self.vtk_every, s.step))
+            ((force or self._vtk_after_break) and s.step != self._last_vtk)
+            or self._due(self._last_vtk, self.vtk_every, s.step))
         if do_h5 or do_vtk:
             self._prune(s)
         if do_h5:
@@ -674,6 +702,7 @@ class Recorder:
         if do_vtk:
             self._write_vtk(s, particles)
             self._last_vtk = s.step
+            self._vtk_after_break = False
         return bool(do_h5 or do_vtk)
 
     def record_event(self, step, time, parent, fragments, masses, sigma_v, sigma_T, mechanism, *, n_couples=0,
@@ -706,6 +735,8 @@ class Recorder:
             raise ValueError("record_event: a breakage event needs at least one fragment or some fines")
         if not isinstance(mechanism, str):
             raise TypeError(f"record_event: mechanism must be a str, got {mechanism!r}")
+        if self.vtk_every is not None and self._events.n == 0:
+            self._vtk_after_break = True  # the first fracture gets a VTK frame at the next record
         self._events.append({
             "step": [int(step)], "time": [float(time)], "parent": [int(parent)], "n_fragments": [frag.size],
             "fragments": [frag], "masses": [m], "sigma_v": [float(sigma_v)], "sigma_T": [float(sigma_T)],
@@ -811,9 +842,11 @@ class Recorder:
             self._write_shapes(s, particles, descriptors)
         grain_offset, contact_offset = self._grains.n, self._contacts.n
         step_col = np.full(g, s.step, dtype=np.int64)
+        fractions = _an.grain_mass_fractions(s.mass, s.original_ids, ids0, m0)
         self._grains.append({
             "step": step_col, "id": s.ids, "original_id": s.original_ids, "parent_id": s.parent_ids,
-            "generation": s.generation, "mass": s.mass, "pos": s.pos, "quat": s.quat, "vel": s.vel,
+            "generation": s.generation, "mass": s.mass, "mass_fraction": fractions, "pos": s.pos, "quat": s.quat,
+            "vel": s.vel,
             "angvel": s.angvel, "strength": s.strength,
         })
         self._contacts.append({
@@ -829,7 +862,8 @@ class Recorder:
             top_disp = float(np.dot(s.wall_pos[k] - self._top0, s.wall_normal[k]))
         else:
             top_disp = math.nan
-        mf = _an.mass_fractions(s.mass, float(m0.sum()))
+        mf = _an.MassFractions.of(fractions)
+        share = _an.mass_shares(s.mass, float(m0.sum()))
         disp = _an.original_displacements(s.mass, s.pos, s.original_ids, ids0, pos0)
         dn = np.linalg.norm(disp, axis=1)
         ke = _an.kinetic_energy(s.mass, s.inertia, s.quat, s.vel, s.angvel)
@@ -853,6 +887,7 @@ class Recorder:
             "wall_pos": [s.wall_pos], "wall_force": [s.wall_force],
             "grain_count": [g], "mass_total": [float(s.mass.sum())],
             "mass_fraction_min": [mf.min], "mass_fraction_mean": [mf.mean], "mass_fraction_max": [mf.max],
+            "mass_share_min": [share.min], "mass_share_mean": [share.mean], "mass_share_max": [share.max],
             "mean_displacement": [float(np.nanmean(dn)) if np.isfinite(dn).any() else math.nan],
             "original_displacement": [disp],
             "kinetic_energy": [ke.total], "kinetic_energy_translational": [ke.translational],
@@ -867,8 +902,10 @@ class Recorder:
 
     def _fines_energy_columns(self, s, m0):
         passing, br = self._grading_row(s)
+        ids0 = self._originals[0]
         row = {
             "fines_mass": [s.fines_mass], "fines_volume": [s.fines_volume], "fines_momentum": [s.fines_momentum],
+            "fines_mass_original": [np.array([s.fines_by_original.get(int(o), 0.0) for o in ids0])],
             "mass_balance": [(float(s.mass.sum()) + s.fines_mass - m0) / m0],
             "grading_passing": [passing], "relative_breakage": [br],
         }
@@ -897,8 +934,8 @@ class Recorder:
             rows["mass"].append(s.mass[k])
             for name in SHAPE_FIELDS:
                 rows[name].append(float(d.get(name, math.nan)))
-            axes = d.get("principal_axes", (math.nan,) * 3)
-            rows["principal_axes"].append(np.asarray(axes, dtype=np.float64).reshape(3))
+            for name in ("principal_axes", "box_sides"):
+                rows[name].append(np.asarray(d.get(name, (math.nan,) * 3), dtype=np.float64).reshape(3))
             vol = d.get("volume", math.nan)
             rows["equivalent_diameter"].append((6.0 * vol / math.pi) ** (1.0 / 3.0) if vol > 0 else math.nan)
             self._shape_done.add(gid)
@@ -923,16 +960,43 @@ class Recorder:
             log.warning("shape descriptors of grain %d failed (%s); stored as NaN", gid, exc)
             return {"volume": float(p.volume)}
 
-    def _mesh(self, gid, particles):
+    def _mesh(self, gid, original_id, particles):
+        """Body-frame surface of grain ``gid`` and its per-triangle fracture flags (cached per id)."""
         p = None if particles is None else particles.get(gid)
         if p is None:
             raise ValueError(f"no particle for grain id {gid}: VTK frames need particles={{id: ImageParticle}}")
         cached = self._meshes.get(gid)
         if cached is None or cached[0] is not p:
             verts, faces = p.surface_mesh(frame="body")
-            cached = (p, np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64))
+            verts = np.asarray(verts, dtype=np.float64)
+            faces = np.asarray(faces, dtype=np.int64)
+            cached = (p, verts, faces, self._fracture_flags(p, gid, original_id, verts, faces))
             self._meshes[gid] = cached
-        return cached[1], cached[2]
+        return cached[1], cached[2], cached[3]
+
+    def _fracture_flags(self, p, gid, original_id, verts, faces):
+        """1 for the triangles of a fragment whose centre lies more than a voxel inside its original grain.
+
+        Strategy: every fragment is built on its original grain's grid frame (the
+        parent's, recursively), so a face centre in the fragment's grid frame is a point
+        of the original's field; that field is kept (float32) from the original's first
+        frame and read by trilinear interpolation.
+        """
+        from scipy import ndimage
+
+        flags = np.zeros(faces.shape[0], dtype=np.int64)
+        if gid == original_id:
+            if gid not in self._deep:
+                self._deep[gid] = (np.asarray(p.field, dtype=np.float32), np.asarray(p.field_origin), p.voxel_size)
+            return flags
+        deep = self._deep.get(int(original_id))
+        if deep is None or deep[2] != p.voxel_size or faces.shape[0] == 0:
+            return flags  # the original was never seen (e.g. the first frame already had fragments)
+        field, origin, h = deep
+        coords = ((p.body_to_grid(verts[faces].mean(axis=1)) - origin) / h).T
+        depth = ndimage.map_coordinates(field, coords, order=1, mode="constant", cval=-1.0)
+        flags[depth > h] = 1
+        return flags
 
     def _domain_box(self, s, particles):
         if self._box is None:
@@ -951,11 +1015,11 @@ class Recorder:
         vtk_dir.mkdir(exist_ok=True)
         rot = _an.quat_to_matrix(s.quat) if s.n_grains else np.zeros((0, 3, 3))
         points, tris, pvel = [], [], []
-        cd = {k: [] for k in ("body_id", "parent_id", "generation", "original_id", "kind")}
+        cd = {k: [] for k in ("body_id", "parent_id", "generation", "original_id", "kind", "fracture")}
         cvel, cang = [], []
         n_pts = 0
         for k, gid in enumerate(s.ids.tolist()):
-            verts, faces = self._mesh(gid, particles)
+            verts, faces, fracture = self._mesh(gid, int(s.original_ids[k]), particles)
             world = s.pos[k] + verts @ rot[k].T
             points.append(world)
             tris.append(faces + n_pts)
@@ -965,6 +1029,7 @@ class Recorder:
             for name, v in (("body_id", gid), ("parent_id", s.parent_ids[k]), ("generation", s.generation[k]),
                             ("original_id", s.original_ids[k]), ("kind", 0)):
                 cd[name].append(np.full(nf, v, dtype=np.int64))
+            cd["fracture"].append(fracture)
             cvel.append(np.broadcast_to(s.vel[k], (nf, 3)))
             cang.append(np.broadcast_to(s.angvel[k], (nf, 3)))
         cells = []
@@ -987,7 +1052,8 @@ class Recorder:
             blocks.append({
                 "body_id": s.wall_ids.astype(np.int64), "parent_id": np.full(nw, -1, dtype=np.int64),
                 "generation": np.zeros(nw, dtype=np.int64), "original_id": np.full(nw, -1, dtype=np.int64),
-                "kind": np.ones(nw, dtype=np.int64), "velocity": s.wall_vel.copy(),
+                "kind": np.ones(nw, dtype=np.int64), "fracture": np.zeros(nw, dtype=np.int64),
+                "velocity": s.wall_vel.copy(),
                 "angular_velocity": np.zeros((nw, 3)),
             })
         if not cells:
