@@ -83,8 +83,9 @@ def crush(voxels, travel, out_dir, *, grain="sphere", every=200, **setup_kw):
     host = StandaloneHost(setup.build(particles=particles))
     with Recorder(out_dir, params=sim.run_params(setup, "standalone") | {"grain": grain}, overwrite=True,
                   h5_every=every, vtk_every=None, shapes=False) as rec:
-        run = sim.Simulation(host, 50 * setup.n_steps, config=sim.breakage_config(setup), check_every=every,
-                             output_every=every, recorder=rec, until_displacement=travel)
+        n = int(math.ceil(travel / (setup.top_velocity * setup.dt)))
+        run = sim.Simulation(host, n, config=sim.breakage_config(setup), check_every=every, output_every=every,
+                             recorder=rec, end_time=travel / setup.top_velocity)
         run.run()
     seconds = time.perf_counter() - t0
     ts = analysis.load_timeseries(out_dir)

@@ -226,10 +226,11 @@ class Simulation:
     progress : callable(dict) or None
         Called about every ``progress_seconds`` with step, time, n_steps, top-wall
         displacement and force, grain count, steps/s.
-    until_displacement : float or None
-        Stop as soon as the top wall has travelled this far into the domain, m (checked
-        at every check and output step; ``n_steps`` is then an upper bound). With an
-        adaptive time step the steps a travel takes are not known in advance.
+    end_time : float or None, keyword-only
+        Also run until the host's time reaches this, s: when the adaptive time step
+        (:mod:`idem_yade.mechanics.timestep`) goes below ``dt``, ``n_steps`` steps cover
+        less time, and the run goes on past them (the experiments pass the top wall's
+        travel time, so that it travels ``target_displacement``).
 
     Attributes
     ----------
@@ -247,21 +248,15 @@ class Simulation:
     """
 
     def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
-                 recorder=None, progress=None, progress_seconds=5.0, until_displacement=None):
+                 recorder=None, progress=None, progress_seconds=5.0, end_time=None):
         if int(n_steps) < 0:
             raise ValueError(f"n_steps must be >= 0, got {n_steps!r}")
-        if until_displacement is not None:
-            u = float(until_displacement)
-            if not (math.isfinite(u) and u > 0.0):
-                raise ValueError(f"until_displacement must be a finite positive travel in m, got {until_displacement!r}")
-            if host.top_wall is None:
-                raise ValueError("until_displacement needs a top wall")
-        self.until_displacement = None if until_displacement is None else float(until_displacement)
         for name, v in (("check_every", check_every), ("output_every", output_every)):
             if int(v) < 1:
                 raise ValueError(f"{name} must be >= 1 step, got {v!r}")
         self.host = host
         self.n_steps = int(n_steps)
+        self.end_time = None if end_time is None else float(end_time)
         self.config = config
         self.check_every = int(check_every)
         self.output_every = int(output_every)
@@ -471,13 +466,18 @@ class Simulation:
         self.timings["output"] += _time.perf_counter() - t
 
     def run(self):
-        """Run to ``n_steps``; returns the list of :class:`BreakEvent`. Outputs are flushed as it goes."""
+        """Run to ``n_steps`` (and ``end_time``); returns the list of :class:`BreakEvent`. Outputs are flushed as it goes."""
         host = self.host
         end = self._start_step + self.n_steps
         t_start = _time.perf_counter()
         t_last = t_start
         self._record(force=True)
-        while host.step < end:
+        while True:
+            if host.step >= end:
+                # adaptive time step: the steps so far may fall short of the time asked for
+                if self.end_time is None or host.time >= self.end_time * (1.0 - 1e-9):
+                    break
+                end = host.step + max(1, int(math.ceil((self.end_time - host.time) / float(host.dt))))
             s = host.step
             nxt = min(end, (s // self.check_every + 1) * self.check_every, (s // self.output_every + 1) * self.output_every)
             settle = self._pending is not None
@@ -497,15 +497,10 @@ class Simulation:
                 # the new grains appear in the next output row, with their own contacts
                 self.check_breakage()
                 self.timings["breakage"] += _time.perf_counter() - t
-            done = self.until_displacement is not None and self.top_displacement() >= self.until_displacement
-            if done:
-                self._record(force=True)
             now = _time.perf_counter()
-            if self.progress is not None and (now - t_last >= self.progress_seconds or host.step >= end or done):
+            if self.progress is not None and (now - t_last >= self.progress_seconds or host.step >= end):
                 t_last = now
                 self.progress(self._progress_info(end, now - t_start))
-            if done:
-                break
         return self.events
 
     def top_displacement(self):
@@ -524,9 +519,6 @@ class Simulation:
             disp = float(np.dot(pos[k] - self._top_start, normal[k]))  # along its normal, into the box
             force = float(np.dot(-wf[k], normal[k]))
         done = self.host.step - self._start_step
-        if self.until_displacement is not None and disp > 0.0:
-            # the steps the travel takes, at the rate so far (an adaptive step may change it)
-            end = min(end, self._start_step + int(math.ceil(done * self.until_displacement / disp)))
         return {
             "step": self.host.step,
             "n_steps": end,
@@ -536,7 +528,7 @@ class Simulation:
             "grains": len(self.host.particles()),
             "breakages": len(self.events),
             "steps_per_second": done / elapsed if elapsed > 0 else float("nan"),
-            "eta": max(0, end - self.host.step) * elapsed / done if done > 0 else float("nan"),
+            "eta": (end - self.host.step) * elapsed / done if done > 0 else float("nan"),
         }
 
 
@@ -569,21 +561,22 @@ def run_standalone(setup, out_dir, *, overwrite=False, progress=True, n_steps=No
 
     ``n_steps`` overrides the setup's (a short run of exactly that many steps); without
     it the run goes until the top wall has travelled ``setup.target_displacement``
-    (the adaptive time step may need more steps than ``setup.n_steps``).
+    (``end_time``: the adaptive time step may need more steps than ``setup.n_steps``).
     """
     from .results.output import Recorder
 
     scene = setup.build()
     host = StandaloneHost(scene, **engine_kwargs)
     params = run_params(setup, "standalone")
-    n = 100 * setup.n_steps if n_steps is None else int(n_steps)
-    until = setup.target_displacement if n_steps is None and host.top_wall is not None else None
+    n = setup.n_steps if n_steps is None else int(n_steps)
+    # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
+    end_time = setup.target_displacement / setup.top_velocity if n_steps is None else None
     with Recorder(out_dir, params=params, overwrite=overwrite, h5_every=setup.output_every,
                   vtk_every=setup.vtk_every if vtk else None) as rec:
         sim = Simulation(
             host, n, config=breakage_config(setup) if setup.breakage else None,
             check_every=setup.check_every, output_every=setup.output_every, recorder=rec,
-            progress=print_progress if progress else None, until_displacement=until,
+            progress=print_progress if progress else None, end_time=end_time,
         )
         sim.run()
     return sim

@@ -429,10 +429,11 @@ def separate_siblings(particles, *, tolerance=1e-3, iterations=4):
     small fragment is smoothed less than a large one (its smoothing is capped by its
     thickness), so at their common fracture face its zero level can bulge a fraction of
     a voxel into its sibling. A node of one inside the other would be a spring that
-    breaking made — energy from nothing. Each such node is moved along the sibling's
-    outward normal to just outside it (``tolerance`` voxels), a Newton step on the
-    sibling's field repeated up to ``iterations`` times, at most a voxel each; nodes
-    elsewhere do not move.
+    breaking made — energy from nothing. Each node deeper than ``tolerance`` voxels in
+    a sibling is moved along the sibling's outward normal onto its surface, a Newton
+    step on the sibling's field repeated up to ``iterations`` times, at most a voxel
+    each; nodes elsewhere (and faces that match, as between equally smoothed pieces) do
+    not move.
 
     Parameters
     ----------
@@ -459,15 +460,14 @@ def separate_siblings(particles, *, tolerance=1e-3, iterations=4):
                 continue
             for _ in range(iterations):
                 d, g = _field_trilinear(pb, pts)
-                inside = d > -tolerance * h
-                inside &= d != _field.OUTSIDE
+                inside = d > tolerance * h
                 if not inside.any():
                     break
                 gi = g[inside]
                 gn = np.einsum("ij,ij->i", gi, gi)
                 ok = gn > 0.0
                 step = np.zeros_like(gi)
-                step[ok] = ((d[inside][ok] + tolerance * h) / gn[ok])[:, None] * gi[ok]
+                step[ok] = (d[inside][ok] / gn[ok])[:, None] * gi[ok]
                 length = np.linalg.norm(step, axis=1, keepdims=True)
                 step *= np.minimum(1.0, h / np.maximum(length, 1e-300))
                 pts[inside] -= step
@@ -487,8 +487,8 @@ def keep_out(fragments, parent, *, walls=(), bodies=(), tolerance=1e-3, iteratio
     nodes, on the fracture faces, sample surface the parent's nodes did not. Where the
     parent pressed into a neighbour between its nodes (a corner between two nodes), a new
     node can start deep inside it: a spring that breaking made, energy from nothing. Each
-    new node inside a wall or a given body is moved along that obstacle's outward normal
-    to just outside it (``tolerance`` voxels); inherited nodes do not move.
+    new node deeper than ``tolerance`` voxels in a wall or a given body is moved along
+    that obstacle's outward normal onto its surface; inherited nodes do not move.
 
     Parameters
     ----------
@@ -502,7 +502,7 @@ def keep_out(fragments, parent, *, walls=(), bodies=(), tolerance=1e-3, iteratio
     bodies : sequence of (ImageParticle, pos (3,), rot (3, 3))
         Neighbours in the world (position m, body → world rotation).
     tolerance : float
-        Clearance left, voxels.
+        Overlap left alone, voxels (its spring's energy is negligible).
     iterations : int
         Newton steps on a body's field, at most a voxel each.
 
@@ -529,23 +529,23 @@ def keep_out(fragments, parent, *, walls=(), bodies=(), tolerance=1e-3, iteratio
         for point, normal in walls:
             n = np.asarray(normal, dtype=np.float64)
             depth = -(world - np.asarray(point, dtype=np.float64)) @ n
-            inside = new & (depth > -tolerance * h)
+            inside = new & (depth > tolerance * h)
             if inside.any():
-                world[inside] += (depth[inside] + tolerance * h)[:, None] * n
+                world[inside] += depth[inside][:, None] * n
                 hit |= inside
         for other, opos, orot in bodies:
             opos = np.asarray(opos, dtype=np.float64)
             orot = np.asarray(orot, dtype=np.float64)
             for _ in range(iterations):
                 d, g = other.distance((world - opos) @ orot)
-                inside = new & (d > -tolerance * h) & (d != _field.OUTSIDE)
+                inside = new & (d > tolerance * h)
                 if not inside.any():
                     break
                 gw = g[inside] @ orot.T  # body → world, points into the other body
                 gn = np.einsum("ij,ij->i", gw, gw)
                 step = np.zeros_like(gw)
                 ok = gn > 0.0
-                step[ok] = ((d[inside][ok] + tolerance * h) / gn[ok])[:, None] * gw[ok]
+                step[ok] = (d[inside][ok] / gn[ok])[:, None] * gw[ok]
                 length = np.linalg.norm(step, axis=1, keepdims=True)
                 step *= np.minimum(1.0, h / np.maximum(length, 1e-300))
                 world[inside] -= step

@@ -18,6 +18,7 @@ once instead of after the top wall has crossed empty space.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 
@@ -29,6 +30,8 @@ from ..particles.particle import ImageParticle
 from ..mechanics.scene import Material, Scene
 
 __all__ = ["ThreeParticleSetup", "SingleSphereSetup", "place_on_top", "setup_from_dict", "convert_param"]
+
+log = logging.getLogger(__name__)
 
 
 def _check_positive(name, value):
@@ -44,16 +47,21 @@ class _Common:
 
     strength: float = 100.0e6  # σ_B, Pa (45 MPa for the validation against Cil & Alshibli)
     density: float = 2650.0  # kg/m³
-    kn: float = 7.0e6  # N/m per penetrating node
-    ks: float = 7.0e6  # N/m per penetrating node
+    kn: float = 7.0e6  # N/m: K of a node of the reference area (stiffness="per_area") or of every node ("per_node")
+    ks: float = 7.0e6  # N/m, the same way
     mu: float = 0.4
+    walls_mu: float | None = None  # friction on walls (None: same as grains), both engines
+    stiffness: str = "per_area"  # "per_area": the law does not depend on the node spacing; "per_node": the paper's
     weibull_modulus: float = 3.0
-    dt: float = 1.0e-9  # s
+    dt: float = 1.0e-9  # s: the upper bound of the step (dt_mode="adaptive") or the step ("fixed")
+    dt_mode: str = "adaptive"  # "adaptive": lowered when the contacts need it; "fixed": refused if above stable
+    dt_safety: float = 0.7  # the fraction of the critical step of the bodies in contact never exceeded
     damping: float = 0.5  # local damping (YADE formula); 0.5: quasi-static practice, see README
     gravity: float = 9.81  # m/s², acting along -z
     top_velocity: float = 2.0  # m/s, top wall moving down
     target_displacement: float = 0.4e-3  # m
     grain_voxels: int = 48  # voxels across a grain's volume-equivalent diameter
+    node_spacing: float = 31.25e-6  # m, surface-node spacing (the reference sampling); at least one voxel
     breakage: bool = True
     min_fragment_fraction: float = 0.005  # minimum fragment, fraction of the original grain's volume (0.5 %)
     min_fragment_size: float | None = None  # minimum fragment as a volume-equivalent diameter, m (overrides the fraction)
@@ -65,7 +73,8 @@ class _Common:
     vtk_every: int = 10000  # steps between VTK snapshots
 
     def __post_init__(self):
-        for name in ("strength", "density", "kn", "ks", "weibull_modulus", "dt", "top_velocity", "target_displacement"):
+        for name in ("strength", "density", "kn", "ks", "weibull_modulus", "dt", "top_velocity", "target_displacement",
+                     "node_spacing"):
             _check_positive(name, getattr(self, name))
         for name in ("mu", "damping", "gravity"):
             v = float(getattr(self, name))
@@ -73,6 +82,17 @@ class _Common:
                 raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.damping < 1.0:
             raise ValueError(f"damping must be in [0, 1), got {self.damping!r}")
+        if self.walls_mu is not None:
+            v = float(self.walls_mu)
+            if not math.isfinite(v) or v < 0.0:
+                raise ValueError(f"walls_mu must be finite and >= 0 (or None: the grains' mu), got {self.walls_mu!r}")
+        if self.stiffness not in ("per_area", "per_node"):
+            raise ValueError(f"stiffness must be 'per_area' or 'per_node', got {self.stiffness!r}")
+        if self.dt_mode not in ("adaptive", "fixed"):
+            raise ValueError(f"dt_mode must be 'adaptive' or 'fixed', got {self.dt_mode!r}")
+        v = float(self.dt_safety)
+        if not (math.isfinite(v) and 0.0 < v <= 1.0):
+            raise ValueError(f"dt_safety must be in (0, 1], got {self.dt_safety!r}")
         if int(self.grain_voxels) < 8:
             raise ValueError(f"grain_voxels must be at least 8, got {self.grain_voxels!r}")
         for name in ("check_every", "output_every", "vtk_every"):
@@ -86,7 +106,7 @@ class _Common:
 
     @property
     def n_steps(self):
-        """Steps for the top wall to travel ``target_displacement``."""
+        """Steps for the top wall to travel ``target_displacement`` at the step ``dt``."""
         return int(math.ceil(self.target_displacement / (self.top_velocity * self.dt)))
 
     def initial_strengths(self, n):
@@ -98,6 +118,19 @@ class _Common:
             return sample_weibull_strength(self.strength, self.weibull_modulus, int(n), seed=self.strength_seed)
         return np.full(int(n), float(self.strength))
 
+    def particle(self, mask, voxel_size):
+        """An :class:`ImageParticle` of ``mask`` at ``voxel_size`` (m) with this set-up's density and node spacing.
+
+        The node spacing is a length (``node_spacing``, m), so that refining the image does
+        not change how finely the nodes sample a contact (DESIGN.md §2); it is never finer
+        than one voxel (the marching-cubes vertices are about a voxel apart), and that floor
+        is logged when it binds.
+        """
+        spacing = max(float(self.node_spacing), float(voxel_size))
+        if spacing > self.node_spacing:
+            log.info("node spacing %.3g m is below one voxel (%.3g m): using one voxel", self.node_spacing, voxel_size)
+        return ImageParticle.from_mask(mask, voxel_size, density=self.density, node_spacing=spacing)
+
     def material(self, reference_diameter):
         return Material(
             density=self.density,
@@ -107,6 +140,19 @@ class _Common:
             strength=self.strength,
             weibull_modulus=self.weibull_modulus,
             reference_diameter=reference_diameter,
+            mu_wall=None if self.walls_mu is None else float(self.walls_mu),
+            stiffness=self.stiffness,
+        )
+
+    def scene(self, reference_diameter):
+        """An empty :class:`~idem_yade.mechanics.scene.Scene` with this set-up's material, gravity, time step and damping."""
+        return Scene(
+            material=self.material(reference_diameter),
+            gravity=(0.0, 0.0, -self.gravity),
+            dt=self.dt,
+            damping=self.damping,
+            dt_mode=self.dt_mode,
+            dt_safety=self.dt_safety,
         )
 
     def to_dict(self):
@@ -170,7 +216,6 @@ class ThreeParticleSetup(_Common):
     grain_seed: int = 1  # shapes
     orientation: str = "resting"  # "resting", "random" or "aligned" (see orientations())
     orientation_seed: int = 0
-    walls_mu: float | None = None  # friction on walls (None: same as grains)
 
     def __post_init__(self):
         super().__post_init__()
@@ -232,14 +277,9 @@ class ThreeParticleSetup(_Common):
         """
         if particles is None:
             masks, h = self.grain_masks()
-            particles = [ImageParticle.from_mask(m, h, density=self.density) for m in masks]
+            particles = [self.particle(m, h) for m in masks]
         h = particles[0].voxel_size
-        scene = Scene(
-            material=self.material(self.diameter),
-            gravity=(0.0, 0.0, -self.gravity),
-            dt=self.dt,
-            damping=self.damping,
-        )
+        scene = self.scene(self.diameter)
         lx, ly, lz = self.box
         centre = np.array([0.5 * lx, 0.5 * ly])
         gap = 0.25 * h
@@ -298,16 +338,11 @@ class SingleSphereSetup(_Common):
         """The scene: the sphere resting on the bottom plate, the top plate on it, moving down."""
         h = self.diameter / self.grain_voxels
         if particles is None:
-            particles = [ImageParticle.from_mask(grains.sphere(self.grain_voxels), h, density=self.density)]
+            particles = [self.particle(grains.sphere(self.grain_voxels), h)]
         (p,) = particles
         h = p.voxel_size
         gap = 0.25 * h
-        scene = Scene(
-            material=self.material(self.diameter),
-            gravity=(0.0, 0.0, -self.gravity),
-            dt=self.dt,
-            damping=self.damping,
-        )
+        scene = self.scene(self.diameter)
         lo, hi = p.nodes.min(axis=0), p.nodes.max(axis=0)
         pos = np.array([0.0, 0.0, gap - lo[2]])
         scene.add_body(p, pos, meta={"parent": -1, "generation": 0, "original": 0,

@@ -26,7 +26,9 @@ to a :class:`Recorder`; it records breakage events with
       ``largest_mass_fraction`` (O,), ``mean_contact_force``/``max_contact_force`` (N,
       grain-grain contacts, Fig. 18), ``n_contacts``, ``n_wall_contacts``,
       ``grain_offset``, ``contact_offset``, ``contact_count`` (row ranges in the long
-      tables); the fines and the mass balance: ``fines_mass`` (kg), ``fines_volume``
+      tables), ``dt`` (s, the time step in force), ``dt_min``/``dt_max`` (s, the smallest
+      and largest step since the previous row; NaN when the engine did not say); the fines
+      and the mass balance: ``fines_mass`` (kg), ``fines_volume``
       (m³), ``fines_momentum`` (3, kg·m/s), ``fines_mass_original`` (O, kg: the fines of
       each original grain, in ``original_ids`` order), ``mass_balance`` ((grains + fines −
       initial) / initial); the grading: ``grading_passing`` (K, mass fraction passing
@@ -178,6 +180,9 @@ class Snapshot:
     contact_force : (C, 3) N — force on the first body (the second gets its opposite)
     contact_point : (C, 3) m
 
+    dt : float or None — s, the time step in force (None → NaN)
+    dt_min, dt_max : float or None — s, the smallest and largest step since the previous
+        snapshot (None → NaN)
     size : (G,) m or None — volume-equivalent diameter of each grain (for the grading)
     min_size : float or None — m, the minimum fragment's diameter (the grading's finest
         class; the fines are below it)
@@ -224,6 +229,9 @@ class Snapshot:
     fines_momentum: np.ndarray | None = None
     fines_by_original: dict | None = None
     energy: dict | None = None
+    dt: float | None = None
+    dt_min: float | None = None
+    dt_max: float | None = None
 
     def __post_init__(self):
         s = object.__setattr__
@@ -288,6 +296,12 @@ class Snapshot:
                 s(self, name, v)
         if self.top_displacement is not None:
             s(self, "top_displacement", float(self.top_displacement))
+        for name in ("dt", "dt_min", "dt_max"):
+            v = getattr(self, name)
+            v = math.nan if v is None else float(v)
+            if not (math.isnan(v) or (math.isfinite(v) and v > 0.0)):
+                raise ValueError(f"Snapshot.{name} must be a positive time in s (or None), got {getattr(self, name)!r}")
+            s(self, name, v)
 
         if self.contact_pairs is None:
             if any(getattr(self, k) is not None for k in ("contact_wall", "contact_force", "contact_point")):
@@ -464,6 +478,7 @@ def _series_columns(n_orig, n_wall):
         "fines_mass": ("f8", ()), "fines_volume": ("f8", ()), "fines_momentum": ("f8", (3,)),
         "fines_mass_original": ("f8", o),
         "mass_balance": ("f8", ()), "grading_passing": ("f8", (N_SIEVES,)), "relative_breakage": ("f8", ()),
+        "dt": ("f8", ()), "dt_min": ("f8", ()), "dt_max": ("f8", ()),
     }
     cols.update({f"energy_{name}": ("f8", ()) for name in _an.ENERGY_TERMS})
     cols["energy_residual"] = ("f8", ())
@@ -897,6 +912,7 @@ class Recorder:
             "max_contact_force": [float(mag.max()) if mag.size else 0.0],
             "n_contacts": [int(gg.sum())], "n_wall_contacts": [int(c - gg.sum())],
             "grain_offset": [grain_offset], "contact_offset": [contact_offset], "contact_count": [c],
+            "dt": [s.dt], "dt_min": [s.dt_min], "dt_max": [s.dt_max],
         } | self._fines_energy_columns(s, float(m0.sum())))
         self._file.flush()
 
