@@ -6,7 +6,10 @@ patches that load it (points m and forces N, world frame). It checks the stress
 criterion and, if the grain fails, returns a :class:`BreakResult`: the fracture sheets
 and the fragments as new particles on the parent's voxel size, each with its world
 placement, velocity, Weibull-scaled strength (Pa) and mass (kg). The fragments' voxels
-add up to the parent's exactly. Nothing here moves a body or touches a host.
+add up to the parent's exactly, with the fines: a failing grain that cannot be cut into
+two pieces above the minimum fragment (a fraction of its original grain's volume, or a
+length, with a voxel floor) is comminuted — no fragment, all of it fines — and chips
+below the minimum leave as fines. Nothing here moves a body or touches a host.
 
 Modules, in the order of the method:
 
@@ -15,7 +18,7 @@ Modules, in the order of the method:
 - :mod:`~idem_yade.breakage.fracture` — coupling, the Boussinesq field (Eq. 13), the
   inverted cost, Dijkstra, the fracture sheet (Eq. 14).
 - :mod:`~idem_yade.breakage.fragment` — side codes, set operations (Eq. 15),
-  26-connected labelling, new particles.
+  26-connected labelling, the minimum fragment and the fines, new particles.
 - :mod:`~idem_yade.breakage.breaker` — :func:`break_particle`, the front door.
 
 ``python3 -m idem_yade.breakage --demo out.png`` draws the method on one grain
