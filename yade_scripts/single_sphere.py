@@ -14,7 +14,8 @@ Parameters (``name=value`` arguments, or columns of a yade-batch table; see
 ``idem_yade.experiments.setups.SingleSphereSetup`` and ``idem_yade.yade_run.SCRIPT_OPTIONS``):
 strength (45 MPa), density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt,
 dt_mode, dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
-node_spacing, breakage, check_every, output_every, vtk_every, diameter; out, overwrite,
+node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_voxels,
+check_every, output_every, vtk_every, diameter; out, overwrite,
 max_steps, shape, progress_seconds, summary, summary_every.
 """
 

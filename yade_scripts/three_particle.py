@@ -15,7 +15,8 @@ Parameters (``name=value`` arguments, or columns of a yade-batch table; see
 ``idem_yade.experiments.setups.ThreeParticleSetup`` and ``idem_yade.yade_run.SCRIPT_OPTIONS``):
 strength, density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt, dt_mode,
 dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
-node_spacing, breakage, check_every, output_every, vtk_every, box, n_grains, diameter,
+node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_voxels,
+check_every, output_every, vtk_every, box, n_grains, diameter,
 diameter_spread, angularity, elongation, grain_seed, orientation_seed; out, overwrite,
 max_steps, shape, progress_seconds, summary, summary_every.
 
