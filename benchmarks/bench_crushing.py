@@ -207,14 +207,17 @@ def three_particle(out_dir=None, engine="standalone", **params):
     last = g["step"] == ts["step"][-1]
     m0 = dict(zip(run.attrs["original_ids"], run.attrs["original_initial_mass"]))
     frac = [m / m0[int(o)] for m, o in zip(g["mass"][last], g["original_id"][last])]
-    return dict(grains=int(last.sum()), smallest_fraction=min(frac) if frac else math.nan,
+    return dict(voxels=int(run.params.get("grain_voxels", 0)), strength=float(run.params.get("strength", math.nan)),
+                travel=float(ts["top_displacement"][-1]), grains=int(last.sum()),
+                smallest_fraction=min(frac) if frac else math.nan,
                 relative_breakage=float(ts["relative_breakage"][-1]),
                 fines=float(ts["fines_mass"][-1] / np.sum(run.attrs["original_initial_mass"])),
                 events=int(run.events["step"].size) if run.events else 0, seconds=seconds, out=str(out_dir))
 
 
 def print_three_particle(r):
-    print("3. the three-particle run (defaults: σ_B = 100 MPa, 48 voxels, to 0.4 mm), at the end")
+    print(f"3. the three-particle run (σ_B = {r['strength'] / 1e6:g} MPa, {r['voxels']} voxels, to "
+          f"{r['travel'] * 1e3:.2f} mm), at the end")
     print(f"{'':>24}{'this run':>12}{'paper':>10}")
     print(f"{'grains (fines excluded)':>24}{r['grains']:>12d}{10:>10d}")
     print(f"{'smallest mass fraction':>24}{r['smallest_fraction']:>12.3f}{0.1:>10.3f}")
