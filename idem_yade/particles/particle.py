@@ -135,6 +135,8 @@ class ImageParticle:
     ``field_origin``          (3,) grid-frame position of field index (0, 0, 0), m
     ``origin``                (3,) grid-frame position of the input mask's index (0, 0, 0)
     ``n_voxels``              number of voxels of the grain
+    ``bounded``               True for a fragment: ``field`` is bounded by its parent's
+                              (it does not rebuild from ``mask`` alone)
     ========================  ===================================================
     """
 
@@ -160,6 +162,7 @@ class ImageParticle:
         "field_origin",
         "origin",
         "pad",
+        "bounded",
     )
 
     # ------------------------------------------------------------------ construction
@@ -266,7 +269,8 @@ class ImageParticle:
         if sigma_used < sigma:
             log.debug("smoothing reduced from %.3g to %.3g voxels for a grain %.2f voxels deep", sigma, sigma_used, depth)
         self.smoothing = sigma_used
-        if parent is not None:
+        self.bounded = parent is not None
+        if self.bounded:
             self.field = self._within(parent)
 
         # mass properties from the voxels (DESIGN.md §3 step 4)
