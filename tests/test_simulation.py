@@ -51,22 +51,27 @@ def test_single_sphere_splits_along_the_loading_axis_then_breaks_again(sphere_ru
 
 
 def test_mass_is_conserved_at_every_recorded_step(sphere_run):
-    _, _, out = sphere_run
+    """Grains + fines = the initial mass, to 1e-12, at every row (the fines are what was comminuted)."""
+    _, sim, out = sphere_run
     ts = analysis.load_timeseries(out)
-    m = ts["mass_total"]
+    m = ts["mass_total"] + ts["fines_mass"]
     assert m.size > 10
     np.testing.assert_allclose(m, m[0], rtol=1e-12, atol=0)
+    assert np.abs(ts["mass_balance"]).max() <= 1e-12
+    assert ts["fines_mass"][-1] == pytest.approx(sim.fines.mass, rel=1e-15)
     events = analysis.load_events(out)
     grains = analysis.load_grains(out)
     assert events["parent"].size >= 2
-    # each event's fragment masses add up to its parent's mass: the parent's recorded mass, or (a
-    # fragment that broke again before the next output row) the mass its own breakage event gave it
+    # the fines of the events are the fines record
+    assert np.sum(events["fines_mass"]) == pytest.approx(sim.fines.mass, rel=1e-12)
+    # each event's fragment masses and fines add up to its parent's mass: the parent's recorded mass, or
+    # (a fragment that broke again before the next output row) the mass its own breakage event gave it
     mass_of = dict(zip(grains["id"].tolist(), grains["mass"].tolist()))
     for frags, masses in zip(events["fragments"], events["masses"]):
         mass_of.update(zip(frags.tolist(), masses.tolist()))
-    for parent, masses in zip(events["parent"], events["masses"]):
+    for parent, masses, fines in zip(events["parent"], events["masses"], events["fines_mass"]):
         parent_mass = mass_of[int(parent)]
-        assert abs(np.sum(masses) - parent_mass) <= 1e-12 * parent_mass
+        assert abs(np.sum(masses) + fines - parent_mass) <= 1e-12 * parent_mass
     assert sum(int(p) in set(grains["id"].tolist()) for p in events["parent"]) >= 1
 
 
@@ -92,10 +97,10 @@ def test_three_particle_short_run_breaks_and_conserves(tmp_path):
     setup = ThreeParticleSetup(grain_voxels=24, strength=45e6, output_every=1000, vtk_every=100000)
     sim = run_standalone(setup, tmp_path / "run", progress=False, n_steps=80000)
     ts = analysis.load_timeseries(tmp_path / "run")
-    np.testing.assert_allclose(ts["mass_total"], ts["mass_total"][0], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(ts["mass_total"] + ts["fines_mass"], ts["mass_total"][0], rtol=1e-12, atol=0)
     assert len(sim.events) >= 1
     counts = ts["grain_count"]
-    assert counts[0] == 3 and np.all(np.diff(counts) >= 0) and counts[-1] > 3
+    assert counts[0] == 3 and counts[-1] > 3
     assert np.all(np.isfinite(ts["kinetic_energy"]))
     # the top wall carried load before the first breakage
     first = sim.events[0].step
@@ -234,7 +239,7 @@ def test_yade_runs_break_with_outputs(tmp_path, script, args):
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     ts = analysis.load_timeseries(tmp_path / "y")
-    np.testing.assert_allclose(ts["mass_total"], ts["mass_total"][0], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(ts["mass_total"] + ts["fines_mass"], ts["mass_total"][0], rtol=1e-12, atol=0)
     assert ts["grain_count"][-1] >= 2
     # the time step in force (issue 11): O.dt, at most the scripts' dt of 1 ns
     assert np.all((ts["dt"] > 0.0) & (ts["dt"] <= 1e-9)) and np.all(ts["dt_min"][1:] <= ts["dt"][1:])
@@ -287,13 +292,44 @@ def test_cli_run_with_the_yade_engine(tmp_path):
     assert analysis.load_params(out)["engine"] == "yade"
 
 
-def test_a_grain_too_small_to_split_is_reported(caplog):
-    """Below the method's resolution a failing grain cannot break: the run says so (once)."""
+def test_the_voxel_floor_is_reported_when_it_binds(caplog):
+    """A 10-voxel sphere: 0.5 % of it is 3 voxels, below the 400-voxel floor asked for; the
+    floor sets the minimum, the grain is comminuted, and the run says so (once)."""
     setup = SingleSphereSetup(grain_voxels=10, strength=1e6, min_fragment_voxels=400)
     assert breakage_config(setup).min_fragment_voxels == 400
     host = StandaloneHost(setup.build())
     sim = Simulation(host, 30000, config=breakage_config(setup), check_every=200, output_every=1000)
     with caplog.at_level("WARNING", logger="idem_yade.simulation"):
         sim.run()
-    assert sim.events == [] and sim.unresolved == {0}
-    assert sum("too small to split" in r.message for r in caplog.records) == 1
+    (ev,) = sim.events
+    assert ev.mechanism == "comminution" and ev.min_fragment_limit == "voxels" and sim.unresolved == {0}
+    assert ev.min_fragment_volume == pytest.approx(400 * (setup.diameter / 10) ** 3, rel=1e-12)
+    assert sum("set by the voxel floor" in r.message for r in caplog.records) == 1
+
+
+def test_two_grains_replaced_in_one_check_keep_the_engine_consistent():
+    """Two breakages at one check (the three-particle runs do this): the contact model hands
+    both parents' spring histories to their fragments without tripping over the other."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(ROOT / "tests" / "yade_cases"))
+    from _scenes import kicked_three_particle
+    from idem_yade.mechanics.integrator import Engine
+
+    _, scene = kicked_three_particle()
+    engine = Engine(scene)
+    for _ in range(30):  # until both grains touch something (the kicks bring them together)
+        engine.step(50, want_details=True)
+        touching = engine.last_contacts.pairs()
+        first, second = sorted(scene.bodies)[:2]
+        if {first, second} <= set(touching[:, 0].tolist()) | set(touching[:, 1].tolist()):
+            break
+    else:
+        raise AssertionError("the kicked grains never touched")
+    engine.sync()
+    for gid in (first, second):  # a "fragment" that is the whole grain, moving as it did
+        b = scene.bodies[gid]
+        scene.replace_body(gid, [dict(particle=b.particle, pos=b.pos, quat=b.quat, vel=b.vel, angvel=b.angvel,
+                                      meta={"parent": gid, "generation": 1})])
+    engine.step(10, want_details=True)
+    assert len(engine.ids) == 3 and np.all(np.isfinite(engine.pos))

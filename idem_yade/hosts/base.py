@@ -10,6 +10,7 @@ both.
 
 from __future__ import annotations
 
+import math
 import logging
 from dataclasses import dataclass
 from typing import Protocol
@@ -65,6 +66,10 @@ class Host(Protocol):
     def particles(self) -> dict:
         """``{id: ImageParticle}`` of the current grains."""
 
+    def energy(self) -> dict:
+        """Work summed over the steps so far, J: ``damping``, ``gravity_work``, ``wall_work``
+        (:data:`idem_yade.mechanics.integrator.WORK_TERMS`) and ``friction`` (NaN when the
+        contact model does not sum it)."""
     def dt_range(self) -> tuple:
         """``(smallest, largest)`` time step since the last call, s."""
 
@@ -148,10 +153,23 @@ def make_snapshot(*, step, time, views, wall_ids, wall_pos, wall_normal, wall_ve
 class HostBase:
     """What every host shares: the snapshot, from its ``bodies()``, ``wall_state()`` and ``contacts()``.
 
-    A subclass sets ``top_wall``, ``bottom_wall`` and ``_initial`` (:func:`initial_of`).
+    A subclass sets ``top_wall``, ``bottom_wall`` and ``_initial`` (:func:`initial_of`),
+    and gives its work accumulator as ``_work()`` (and the contact model's friction
+    dissipation as ``_friction()``, if it sums one).
     The snapshot records the step in force (``dt``) and the range of steps since the
     previous snapshot (``dt_range()``, which starts a new range).
     """
+
+    def energy(self):
+        from ..mechanics.integrator import WORK_TERMS
+
+        out = {name: float(v) for name, v in zip(WORK_TERMS, self._work())}
+        out["friction"] = float(self._friction())
+        return out
+
+    def _friction(self):
+        """Energy dissipated by Coulomb slip so far, J; NaN when the host does not sum it."""
+        return math.nan
 
     def snapshot(self):
         ids, pos, normal, vel, force = self.wall_state()

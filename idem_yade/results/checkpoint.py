@@ -321,7 +321,7 @@ def particle_state(particle, *, fields=False):
         v = getattr(particle, name)
         out[name] = np.array(v) if isinstance(v, np.ndarray) else v
     out["field_sha256"] = _field_hash(particle.field)
-    if fields:
+    if fields or getattr(particle, "bounded", False):  # a fragment's field is bounded by its parent's: kept
         out["field"] = np.array(particle.field)
     return out
 
@@ -338,6 +338,7 @@ def particle_from_state(state, *, where="particle"):
     want = state.pop("field_sha256")
     stored = state.pop("field", None)
     p = object.__new__(ImageParticle)
+    state.setdefault("bounded", False)  # (checkpoints from before fragments' fields were bounded)
     for name in ImageParticle.__slots__:
         if name == "field":
             continue
