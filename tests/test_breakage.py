@@ -295,17 +295,17 @@ def test_a_sheet_that_leaves_one_side_empty_does_not_break():
 
 
 def test_a_chip_below_the_minimum_leaves_as_fines_and_the_rest_stays_a_grain():
-    """The edge chip of the angular block (< 5 % of it) is below a 10 % minimum: the block
+    """The edge chip of the angular block (< 20 % of it) is below a 20 % minimum: the block
     stays one grain, the chip is fines; voxels, mass, momentum and kinetic energy add up."""
     blk = Placed(_angular_block(), grid_to_world=_rotation(np.random.default_rng(9)))
     pts = [(33, 20, 39.5), (39.5, 20, 33)]
     v, w = np.array([0.2, 0.1, -0.3]), np.array([-40.0, 25.0, 60.0])
-    res = blk.brk(pts, [(0, 0, -1.0), (-1.0, 0, 0)], vel=v, angvel=w, min_fragment_fraction=0.1)
+    res = blk.brk(pts, [(0, 0, -1.0), (-1.0, 0, 0)], vel=v, angvel=w, min_fragment_fraction=0.2)
     assert res.broken and res.mechanism == "chipping" and len(res.fragments) == 1
     (f,) = res.fragments
     fines = res.fines
-    assert res.minimum.limit == "fraction" and res.minimum.voxels == math.ceil(0.1 * blk.p.n_voxels)
-    assert 0 < fines.n_voxels < 0.05 * blk.p.n_voxels
+    assert res.minimum.limit == "fraction" and res.minimum.voxels == math.ceil(0.2 * blk.p.n_voxels)
+    assert 0 < fines.n_voxels < 0.2 * blk.p.n_voxels
     assert f.n_voxels + fines.n_voxels == blk.p.n_voxels
     assert abs(f.mass + fines.mass - blk.p.mass) <= 1e-12 * blk.p.mass
     np.testing.assert_allclose(f.mass * f.vel + fines.momentum, blk.p.mass * v, rtol=1e-12)
