@@ -121,7 +121,7 @@ def _cmd_plot(args):
 # run and sweep
 # ---------------------------------------------------------------------------
 
-_SCRIPTS = {"three-particle": "three_particle.py", "single-sphere": "single_sphere.py"}
+_SCRIPTS = {"three-particle": "three_particle.py", "single-sphere": "single_sphere.py", "oedometer": "oedometer.py"}
 
 
 def _params(pairs):
@@ -148,6 +148,16 @@ def _cmd_run(args):
         if args.allow_overlap:
             return _usage_error("run", "--allow-overlap is for the standalone engine")
         return run_yade(setup, out, n_steps=args.steps, **opts)
+    if setup.name == "oedometer":
+        print(f"idem-yade run oedometer (standalone engine): {setup.n_grains} grains ({setup.source}), porosity "
+              f"{setup.porosity:g}, {setup.loading} control, σ_B = {setup.strength / 1e6:g} MPa → {out}", flush=True)
+        if args.allow_overlap:
+            opts["allow_overlap"] = True
+        opts = {k: v for k, v in opts.items() if not k.startswith("checkpoint")}  # an oedometer run is not resumed
+        run = run_standalone(setup, out, n_steps=args.steps, **opts)
+        if run.packing is not None:
+            print(f"packing: {run.packing.summary()}")
+        return _finished(run.sim, out)
     n = setup.n_steps if args.steps is None else args.steps
     print(f"idem-yade run {args.scene} (standalone engine): {n:,} steps of {setup.dt:g} s, "
           f"top wall to {n * setup.dt * setup.top_velocity * 1e3:g} mm, σ_B = {setup.strength / 1e6:g} MPa → {out}",
@@ -228,9 +238,10 @@ def build_parser():
                    help="also plot the shape distributions over all given runs (Figs. 22-23) to PNG")
     p.set_defaults(func=_cmd_plot)
 
-    r = sub.add_parser("run", help="run one of the paper's experiments and plot it",
-                       description="Run the three-particle compression or the single-sphere crushing "
-                                   "(standalone engine, or YADE with --engine yade), then write the figures.")
+    r = sub.add_parser("run", help="run an experiment (the paper's, or an oedometer) and plot it",
+                       description="Run the three-particle compression, the single-sphere crushing or the "
+                                   "oedometric compression of a crushable pack (standalone engine, or YADE with "
+                                   "--engine yade), then write the figures.")
     r.add_argument("scene", choices=tuple(_SCRIPTS))
     r.add_argument("--out", type=Path, default=None, metavar="DIR", help="output directory (default out/<scene>)")
     r.add_argument("--engine", choices=("standalone", "yade"), default="standalone")

@@ -55,6 +55,7 @@ __all__ = [
     "run_params",
     "run_standalone",
     "run_yade",
+    "run_oedometer",
     "read_resume_state",
 ]
 
@@ -339,6 +340,38 @@ class Simulation:
         self._ratio = float(ks) / float(kn) if kn and ks is not None else 1.0
 
     # ------------------------------------------------------------------ breakage
+    def _may_fail(self, contacts, views):
+        """Ids of the grains whose stress may meet the criterion: a superset of those that do.
+
+        Strategy: every grain's stress (Eq. 10) at once from the contact records
+        (:meth:`~idem_yade.mechanics.contact.ContactResult.stress_tensors`), and its von
+        Mises and Tresca stresses; a grain with both below 0.99 of its strength cannot fail
+        (whatever the criterion), and only the others get the exact check. This keeps a
+        check where nothing breaks cheaper than a step.
+        """
+        if not views:
+            return set()
+        rows = {int(i): k for k, i in enumerate(contacts.ids)}
+        order = [rows.get(int(v.id)) for v in views]
+        if any(k is None for k in order):  # a body the contacts do not know: check them all
+            return {v.id for v in views}
+        n = len(contacts.ids)
+        centroids = np.zeros((n, 3))
+        volumes = np.ones(n)
+        for k, v in zip(order, views):
+            centroids[k] = v.pos
+            volumes[k] = v.particle.volume
+        sig = contacts.stress_tensors(centroids, volumes)
+        p = np.linalg.eigvalsh(sig)  # ascending
+        tresca = 0.5 * (p[:, 2] - p[:, 0])
+        mises = np.sqrt(0.5 * ((p[:, 0] - p[:, 1]) ** 2 + (p[:, 1] - p[:, 2]) ** 2 + (p[:, 2] - p[:, 0]) ** 2))
+        out = set()
+        for k, v in zip(order, views):
+            strength = float(v.meta.get("strength", self.config.strength))
+            if max(tresca[k], mises[k]) >= 0.99 * strength:
+                out.add(v.id)
+        return out
+
     def check_breakage(self):
         """Check every grain in contact; replace the broken ones (erase the comminuted ones). Returns the new events."""
         views = self.host.bodies()
@@ -350,7 +383,10 @@ class Simulation:
         new_events = []
         ids = [v.id for v in views]
         pending = None
+        candidates = self._may_fail(contacts, views)
         for view in views:
+            if view.id not in candidates:
+                continue
             try:
                 nodes = contacts.node_forces(view.id)
             except KeyError:
@@ -527,6 +563,12 @@ class Simulation:
         ck = self.checkpointer
         with ck.signals() if ck is not None else contextlib.nullcontext():
             return self._run()
+
+    def run_for(self, n):
+        """Run ``n`` more steps from the current one (one interval of a loading programme,
+        :class:`idem_yade.loading.OedometerRun`); returns the events so far."""
+        self._end = self.host.step + check_steps(n, "n")
+        return self.run()
 
     def _run(self):
         host = self.host
@@ -773,6 +815,9 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
     """
     from .results.output import CHECKPOINT_NAME, Recorder, check_output_dir
 
+    if getattr(setup, "name", None) == "oedometer":
+        return run_oedometer(setup, out_dir, overwrite=overwrite, keep_partial=keep_partial, progress=progress,
+                             progress_seconds=progress_seconds, n_steps=n_steps, vtk=vtk, **engine_kwargs)
     # 1. every check that needs no grain
     n = setup.n_steps if n_steps is None else check_steps(n_steps, "n_steps")
     config = breakage_config(setup) if setup.breakage else None
@@ -847,8 +892,42 @@ def resume_standalone(out_dir, *, progress=True, progress_seconds=5.0, keep_part
     return sim
 
 
+def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
+                  n_steps=None, vtk=True, scene=None, **engine_kwargs):
+    """Pack (or load) an oedometer sample and run its loading programme in the standalone engine; write ``out_dir``.
+
+    ``setup`` is an :class:`~idem_yade.experiments.oedometer.OedometerSetup`; ``scene`` (a
+    packed scene, e.g. from ``setup.build()``) skips the packing; ``n_steps`` stops the
+    loading early. As :func:`run_standalone`, every check comes before ``out_dir`` is
+    touched. The time series gets the ``oedometer`` table
+    (:data:`idem_yade.loading.OEDOMETER_COLUMNS`). No checkpoints are written: an
+    interrupted oedometer run is run again (``pack_file`` keeps its packing). Returns the
+    :class:`~idem_yade.loading.OedometerRun` (``.rows``, ``.sim.events``, ``.packing``).
+    """
+    from .loading import OedometerRun, oedometer_params
+    from .results.output import Recorder, check_output_dir
+
+    n = None if n_steps is None else check_steps(n_steps, "n_steps")
+    config = breakage_config(setup) if setup.breakage else None
+    progress_fn = _progress_fn(progress)
+    setup.check_memory()
+    check_output_dir(out_dir, overwrite)
+    scene = setup.build() if scene is None else scene
+    host = StandaloneHost(scene, **engine_kwargs)
+    sim = Simulation(host, 0, config=config, check_every=setup.check_every, output_every=setup.output_every,
+                     progress=progress_fn, progress_seconds=progress_seconds)
+    run = OedometerRun(sim, setup, max_steps=n)
+    run.packing = scene.info.get("packing")
+    params = oedometer_params(setup, scene, run_params(setup, "standalone"))
+    rec = Recorder(out_dir, params=params, overwrite=overwrite, keep_partial=keep_partial,
+                   h5_every=setup.output_every, vtk_every=setup.vtk_every if vtk else None)
+    run.attach(rec)
+    with rec:
+        run.run()
+    return run
+
 #: The YADE script of each experiment, in ``yade_scripts/``.
-YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py"}
+YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py", "oedometer": "oedometer.py"}
 
 
 def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_partial=False, allow_large_dt=False,

@@ -353,7 +353,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     config = _sim.breakage_config(setup) if setup.breakage else None
     setup.check_memory()
     ck = None
-    if out:
+    oedometer = setup.name == "oedometer"  # its stages are not checkpointed: it is run again instead
+    if out and not oedometer:
         check_output_dir(out, opt["overwrite"])
         ck = Checkpointer(CHECKPOINT_NAME, every_steps=opt["checkpoint_every"],
                           every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint)
@@ -373,21 +374,39 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
                     vtk=True, checkpoint_every=opt["checkpoint_every"], checkpoint_seconds=opt["checkpoint_seconds"],
                     keep_partial=opt["keep_partial"], engine_options=dict(shape=opt["shape"]))
     # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
-    end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] is None else None
-    sim = _sim.Simulation(sim_host, n_steps, config=config, check_every=setup.check_every,
+    end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] is None and not oedometer else None
+    sim = _sim.Simulation(sim_host, 0 if oedometer else n_steps, config=config, check_every=setup.check_every,
                           output_every=setup.output_every, progress=_progress(sim_host),
                           progress_seconds=opt["progress_seconds"], checkpointer=ck, run_info=run_info,
                           end_time=end_time)
     if summary is not None:
         sim.parts["summary"] = summary
     # 3. only now the outputs
+    programme = None
+    if oedometer:
+        # the oedometer's stages over the same Algorithm-1 loop (idem_yade.loading)
+        from .loading import OedometerRun
+
+        rep = scene.info.get("packing")
+        if rep is not None:
+            print(f"[idem_yade] packing: {rep.summary()}", flush=True)
+        programme = OedometerRun(sim, setup, max_steps=opt["max_steps"])
     recorder = None
     if out:
-        recorder = Recorder(out, params=_sim.run_params(setup, "yade"), overwrite=opt["overwrite"],
+        params = _sim.run_params(setup, "yade")
+        if oedometer:
+            from .loading import oedometer_params
+
+            params = oedometer_params(setup, scene, params)
+        recorder = Recorder(out, params=params, overwrite=opt["overwrite"],
                             keep_partial=opt["keep_partial"], h5_every=setup.output_every, vtk_every=setup.vtk_every)
-        sim.recorder = recorder
-        ck.path = recorder.out_dir / CHECKPOINT_NAME
-    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, _scene_box(scene, setup))
+        if programme is not None:
+            programme.attach(recorder)
+        else:
+            sim.recorder = recorder
+            ck.path = recorder.out_dir / CHECKPOINT_NAME
+    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, _scene_box(scene, setup),
+               programme=programme)
 
 
 def _resume_script(experiment, setup, opt, on_checkpoint):
@@ -453,8 +472,12 @@ def _progress(sim_host):
     return progress
 
 
-def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box):
-    """Run the simulation (in a thread with the GUI, with the 3D view of ``box``), close the outputs, plot, summarise."""
+def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, *, programme=None):
+    """Run the simulation (in a thread with the GUI, with the 3D view of ``box``), close the outputs, plot, summarise.
+
+    ``programme`` (an :class:`idem_yade.loading.OedometerRun`) runs the loading stages
+    over ``sim`` instead of ``sim.run()``.
+    """
     from .results.checkpoint import RunInterrupted
 
     def finish():
@@ -462,7 +485,10 @@ def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box):
         step0 = sim_host.step
         status = "failed"
         try:
-            sim.run()
+            if programme is not None:
+                programme.run()
+            else:
+                sim.run()
             status = "complete"
         except KeyboardInterrupt:
             status = "interrupted"

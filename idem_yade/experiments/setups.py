@@ -493,8 +493,8 @@ class ThreeParticleSetup(_Common):
                 meta={"parent": -1, "generation": 0, "original": k, "strength": float(strengths[k])},
             )
         # walls: normals point into the box; the top wall starts on the stack (≤ box height)
-        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
-        scene.add_wall((0.0, 0.0, top), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity))
+        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
+        scene.add_wall((0.0, 0.0, top), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity), role="top")
         scene.add_wall((0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
         scene.add_wall((lx, 0.0, 0.0), (-1.0, 0.0, 0.0))
         scene.add_wall((0.0, 0.0, 0.0), (0.0, 1.0, 0.0))
@@ -531,8 +531,9 @@ class SingleSphereSetup(_Common):
         pos = np.array([0.0, 0.0, gap - lo[2]])
         scene.add_body(p, pos, meta={"parent": -1, "generation": 0, "original": 0,
                                      "strength": float(self.initial_strengths(1)[0])})
-        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
-        scene.add_wall((0.0, 0.0, pos[2] + hi[2] + gap), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity))
+        scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
+        scene.add_wall((0.0, 0.0, pos[2] + hi[2] + gap), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity),
+                       role="top")
         return scene
 
 
@@ -558,7 +559,8 @@ def setup_from_dict(name, params=None):
     try:
         cls = _SETUPS[name]
     except KeyError:
-        raise ValueError(f"unknown experiment {name!r}; known: three-particle, single-sphere") from None
+        known = ", ".join(sorted({k.replace("_", "-") for k in _SETUPS}))
+        raise ValueError(f"unknown experiment {name!r}; known: {known}") from None
     fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, value in (params or {}).items():

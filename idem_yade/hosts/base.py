@@ -44,6 +44,7 @@ class Host(Protocol):
     time: float
     dt: float  # the step in force, s
     top_wall: int | None
+    bottom_wall: int | None
 
     def wall_state(self):
         """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force received (W, 3))`` in id order."""
@@ -70,6 +71,16 @@ class Host(Protocol):
         """Work summed over the steps so far, J: ``damping``, ``gravity_work``, ``wall_work``
         (:data:`idem_yade.mechanics.integrator.WORK_TERMS`) and ``friction`` (NaN when the
         contact model does not sum it)."""
+
+    def set_wall_velocity(self, id: int, velocity) -> None:
+        """Move wall ``id`` at ``velocity`` (3-vector, m/s) from the next step on (ends a servo)."""
+
+    def set_wall_target(self, id: int, force: float, *, max_speed: float, gain: float = 0.1):
+        """Drive wall ``id`` by a servo towards a compressive ``force`` (N), at most ``max_speed`` (m/s)."""
+
+    def wall_work(self) -> dict:
+        """``{wall id: work the wall has done on the grains since the start, J}``."""
+
     def dt_range(self) -> tuple:
         """``(smallest, largest)`` time step since the last call, s."""
 

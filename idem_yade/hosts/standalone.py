@@ -25,9 +25,9 @@ class StandaloneHost(HostBase):
     def __init__(self, scene, *, top_wall=None, bottom_wall=None, **engine_kwargs):
         self.scene = scene
         self.engine = Engine(scene, **engine_kwargs)
-        walls = sorted(scene.walls)
-        self.top_wall = walls[1] if top_wall is None and len(walls) > 1 else top_wall
-        self.bottom_wall = walls[0] if bottom_wall is None and walls else bottom_wall
+        top, bottom = scene.loading_walls()  # the scene's named walls, else the legacy order
+        self.top_wall = top if top_wall is None else int(top_wall)
+        self.bottom_wall = bottom if bottom_wall is None else int(bottom_wall)
         self._initial = initial_of(self.bodies())
 
     # ------------------------------------------------------------------ checkpoints
@@ -140,6 +140,18 @@ class StandaloneHost(HostBase):
         new = self.scene.replace_body(parent_id, fragments)
         return [b.id for b in new]
 
+    def set_wall_velocity(self, id, velocity):
+        """Move wall ``id`` at ``velocity`` (3-vector, m/s) from the next step on."""
+        self.engine.set_wall_velocity(id, velocity)
+
+    def set_wall_target(self, id, force, *, max_speed, gain=0.1):
+        """Servo wall ``id`` towards a compressive ``force`` (N); see :meth:`Engine.set_wall_target`."""
+        return self.engine.set_wall_target(id, force, max_speed=max_speed, gain=gain)
+
+    def wall_work(self):
+        """``{wall id: work done on the grains since the start, J}``."""
+        return {int(i): float(w) for i, w in zip(self.engine.wall_ids, self.engine.wall_work)}
+
     def wall_state(self):
         eng = self.engine
         if self.scene.version == eng._version:
@@ -154,10 +166,13 @@ class StandaloneHost(HostBase):
             for k, w in enumerate(walls):
                 if w.id in index:
                     force[k] = res.wall_force[index[w.id]]
-        return (
-            [w.id for w in walls],
-            np.array([w.point for w in walls]).reshape(-1, 3),
-            np.array([w.normal for w in walls]).reshape(-1, 3),
-            np.array([w.velocity for w in walls]).reshape(-1, 3),
-            force,
-        )
+        point = np.array([w.point for w in walls]).reshape(-1, 3)
+        velocity = np.array([w.velocity for w in walls]).reshape(-1, 3)
+        e = self.engine
+        if e._version == self.scene.version:  # the engine's live walls (the scene's are synced now and then)
+            rows = {int(w): k for k, w in enumerate(e.wall_ids)}
+            for k, w in enumerate(walls):
+                if w.id in rows:
+                    point[k] = e.wall_pos[rows[w.id]]
+                    velocity[k] = e.wall_vel[rows[w.id]]
+        return [w.id for w in walls], point, np.array([w.normal for w in walls]).reshape(-1, 3), velocity, force

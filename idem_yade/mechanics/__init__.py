@@ -15,11 +15,13 @@ Modules:
   unit area of surface by default), the critical time step of the contacts.
 - :mod:`~idem_yade.mechanics.timestep` — the time-step rule both hosts follow.
 - :mod:`~idem_yade.mechanics.integrator` — the standalone Newton–Euler engine.
+- :mod:`~idem_yade.mechanics.servo` — a wall servo-controlled to a target force.
 """
 
-from .contact import ContactModel, ContactParams, ContactPatches, ContactResult, critical_timestep
+from .contact import ContactModel, ContactParams, ContactPatches, ContactResult, coordination_number, critical_timestep
 from .integrator import Engine
 from .scene import Body, Material, Scene, Wall
+from .servo import WallServo
 from .timestep import TimeStep
 
 __all__ = [
@@ -32,6 +34,8 @@ __all__ = [
     "ContactResult",
     "ContactPatches",
     "critical_timestep",
+    "coordination_number",
     "TimeStep",
     "Engine",
+    "WallServo",
 ]

@@ -76,12 +76,13 @@ import logging
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..particles.particle import ImageParticle
 from ._contact_kernel import (_BAD_BODY, _BAD_WALL, _NO_STAMP, _REBUILD, F_DISSIPATION, F_DT_CRIT, F_ELASTIC,
-                              F_MAX_OVERLAP, N_FPAR, _contact_kernel)
+                              F_MAX_OVERLAP, N_FPAR, POUT, _contact_kernel, _contact_kernel_parallel)
 
 __all__ = [
     "REFERENCE_NODE_AREA",
@@ -93,12 +94,16 @@ __all__ = [
     "NodeForces",
     "Overlap",
     "critical_timestep",
+    "coordination_number",
     "effective_mass",
     "node_areas",
     "spot_link_distance",
 ]
 
 log = logging.getLogger(__name__)
+
+#: Default :attr:`ContactModel.parallel_pairs`.
+PARALLEL_PAIRS = 512
 
 
 # =======================================================================================
@@ -487,6 +492,52 @@ class ContactResult:
         hi = np.where(body, np.maximum(a, b), b)
         return np.unique(np.stack([lo, hi], axis=1).astype(np.int64), axis=0)
 
+    def stress_tensors(self, centroids, volumes):
+        """Average stress (Eq. 10) of every body at once, from the node forces on it.
+
+        ``σ_b = (1/V_b) Σ_n sym(f_n ⊗ (p_n − c_b))`` over the node forces on body ``b`` as
+        :meth:`node_forces` gives them (the springs of its own nodes and, with the
+        opposite force, those of the other body's nodes inside it): the same tensor as
+        :func:`idem_yade.breakage.stress.stress_tensor` of ``node_forces(id)``, summed in
+        another order.
+
+        Parameters
+        ----------
+        centroids : (B, 3) float
+            World centroids of the bodies, rows in :attr:`ids` order, m.
+        volumes : (B,) float
+            m³.
+
+        Returns
+        -------
+        (B, 3, 3) float
+            Pa; zero for a body without contact. Needs ``want_details=True``.
+        """
+        if not self.has_details:
+            raise ValueError("contact details were not kept: call compute(..., want_details=True)")
+        rec_int, rec_flt, slot_ids, _ = self._records
+        nb = slot_ids.size
+        c = np.asarray(centroids, dtype=np.float64).reshape(nb, 3)
+        v = np.asarray(volumes, dtype=np.float64).reshape(nb)
+        # Strategy: each record acts on its owner (+f) and, between bodies, on the other (-f)
+        own = rec_int[:, 0]
+        body = rec_int[:, 2] == 0
+        slots = np.concatenate([own, rec_int[body, 1]])
+        f = np.concatenate([rec_flt[:, 0:3], -rec_flt[body, 0:3]])
+        r = np.concatenate([rec_flt[:, 3:6], rec_flt[body, 3:6]]) - c[slots]
+        out = np.zeros((nb, 3, 3))
+        for a in range(3):
+            for b in range(3):
+                out[:, a, b] = np.bincount(slots, weights=f[:, a] * r[:, b], minlength=nb)
+        out = 0.5 * (out + np.transpose(out, (0, 2, 1)))
+        return out / v[:, None, None]
+
+    def coordination_number(self, *, mechanical=False):
+        """Grain–grain contacts per grain (walls left out); see :func:`coordination_number`."""
+        pairs = self.pairs()
+        walls = np.isin(pairs[:, 1], self.wall_ids)
+        return coordination_number(pairs, walls, self.ids.size, mechanical=mechanical)
+
 
 # =======================================================================================
 # per-body geometry prepared once
@@ -638,6 +689,10 @@ class ContactModel:
         #: skip nodes that cannot have reached the other body since they were last found
         #: outside it (exact: a bound on their motion from the states); off only to test it
         self.temporal_culling = bool(temporal_culling)
+        #: from this many candidate pairs on, a step runs on all of numba's threads
+        #: (``numba.set_num_threads``); below, one thread (the threads' start-up costs more
+        #: than a few hundred pairs). The results are the same either way.
+        self.parallel_pairs = PARALLEL_PAIRS
         self.leaf_size = int(leaf_size)
         if self.leaf_size < 1:
             raise ValueError(f"leaf_size must be >= 1, got {leaf_size!r}")
@@ -856,7 +911,7 @@ class ContactModel:
         p = self.params
         # kn, ks, mu, mu_wall, dt (per call), half skin; out: max overlap, elastic energy,
         # slip work, critical step (_contact_kernel.F_*)
-        self._fpar = np.zeros(N_FPAR)
+        self._fpar = np.zeros(N_FPAR + nw)  # then each wall's contact stiffness, out
         self._fpar[:6] = (p.kn, p.ks, p.mu, p.wall_friction, 0.0, 0.5 * self._skin)
         self._fpar[F_DT_CRIT] = math.inf
         self._pairs = np.zeros((0, 4), dtype=np.int64)
@@ -865,6 +920,7 @@ class ContactModel:
         self._stamp = np.zeros(0, dtype=np.int64)
         self._travel = np.zeros(0)
         self._recheck = np.zeros(0)
+        self._pout = np.zeros((0, POUT))
         self._rec_int = np.zeros((0, 3), dtype=np.int64)
         self._rec_flt = np.zeros((0, 10))
         self._dirty = False
@@ -953,6 +1009,7 @@ class ContactModel:
         # temporal culling state: every node is queried on the first step of a new list
         self._travel = np.zeros(len(rows))
         self._recheck = np.full(off, -1.0)
+        self._pout = np.zeros((len(rows), POUT))  # the kernel's per-pair outputs
         if self._rec_int.shape[0] < off:
             self._rec_int = np.zeros((off, 3), dtype=np.int64)
             self._rec_flt = np.zeros((off, 10))
@@ -999,13 +1056,16 @@ class ContactModel:
                 else:
                     self._pairs_valid = False
             ipar[3] = self._pairs_valid
-            _contact_kernel(self._bint, self._bflt, self._axes, self._nodes, self._cl, self._cl_node,
-                            self._pool, self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel,
-                            angvel, wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
-                            self._ref_quat if self._pairs_valid else quat,
-                            self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
-                            self._rot, self._force, self._torque, self._wall_force, self._bout,
-                            self._rec_int, self._rec_flt, self._info, self._travel, self._recheck)
+            # both kernels give identical results; threads only pay off with many pairs
+            kernel = (_contact_kernel_parallel if self._pairs.shape[0] >= self.parallel_pairs
+                      and numba.get_num_threads() > 1 else _contact_kernel)
+            kernel(self._bint, self._bflt, self._axes, self._nodes, self._cl, self._cl_node,
+                   self._pool, self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel,
+                   angvel, wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
+                   self._ref_quat if self._pairs_valid else quat,
+                   self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
+                   self._rot, self._force, self._torque, self._wall_force, self._bout,
+                   self._rec_int, self._rec_flt, self._info, self._travel, self._recheck, self._pout)
             status = self._info[0]
             if status == _REBUILD:
                 self._save_history()
@@ -1137,6 +1197,17 @@ class ContactModel:
             raise ValueError(f"dt must be finite and > 0, got {dt!r}")
         self._run_kernel(pos, quat, vel, angvel, wall_pos, wall_vel, float(dt), True, False)
         return self._force, self._torque, self._wall_force
+
+    def wall_stiffness(self):
+        """(W,) float: each wall's contact stiffness at the last step, N/m (rows follow :attr:`wall_ids`).
+
+        The sum of ``max(kn, ks)`` of the node springs on the wall, as the per-body sums of
+        the time-step rule; a servo-controlled wall needs it
+        (:mod:`idem_yade.mechanics.servo`). Zero before the first step.
+        """
+        if self._dirty:
+            return np.zeros(self._wall_ids.size)
+        return self._fpar[N_FPAR:N_FPAR + self._wall_ids.size].copy()
 
     def last_result(self):
         """:class:`ContactResult` (without details) of the last :meth:`compute` or :meth:`compute_forces`.
@@ -1427,3 +1498,48 @@ def critical_timestep(particles, kn, ks=None, *, stiffness="per_area", reference
         w = node_areas(p).sum() / reference_area if stiffness == "per_area" else float(p.n_nodes)
         dt = min(dt, math.sqrt(effective_mass(p) / (k * w)))
     return dt
+
+
+
+def coordination_number(pairs, is_wall, n_grains, *, mechanical=False):
+    """Mean number of grain–grain contacts per grain; contacts with walls are left out.
+
+    Parameters
+    ----------
+    pairs : (C, 2) int
+        Touching pairs (each pair once), as :meth:`ContactResult.pairs` or a snapshot's
+        ``contact_pairs``; for a grain–wall contact the second id is the wall.
+    is_wall : (C,) bool
+        True where the pair is a grain and a wall.
+    n_grains : int
+        Number of grains (those without any contact count too).
+    mechanical : bool
+        Thornton's (2000) mechanical coordination number ``(2 C − N1) / (N − N0 − N1)``:
+        grains with fewer than two grain contacts (rattlers, N0 with none and N1 with
+        one) are left out, with their contacts.
+
+    Returns
+    -------
+    float
+        ``2 C / N`` (or the mechanical one); 0 for no grains or no contacts.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    is_wall = np.asarray(is_wall, dtype=bool).reshape(-1)
+    if is_wall.shape[0] != pairs.shape[0]:
+        raise ValueError(f"is_wall has {is_wall.shape[0]} entries for {pairs.shape[0]} pairs")
+    n = int(n_grains)
+    if n < 0:
+        raise ValueError(f"n_grains must be >= 0, got {n_grains!r}")
+    gg = pairs[~is_wall]
+    if gg.size:
+        gg = np.unique(np.sort(gg, axis=1), axis=0)
+    c = gg.shape[0]
+    if n == 0 or c == 0:
+        return 0.0
+    if not mechanical:
+        return 2.0 * c / n
+    _, counts = np.unique(gg.ravel(), return_counts=True)
+    n1 = int(np.count_nonzero(counts == 1))
+    n0 = n - counts.size
+    rest = n - n0 - n1
+    return (2.0 * c - n1) / rest if rest > 0 else 0.0

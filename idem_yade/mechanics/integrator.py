@@ -14,7 +14,9 @@ the two hosts give the same trajectories:
    ``T_i ← T_i (1 − λ sign(T_i ω_i))``, ``L_{n+½} = L_{n−½} + T dt``, the quaternion
    advanced with the body-frame angular velocity ``I⁻¹ Rᵀ L`` at n and at n + ½,
    ``ω = R_{n+1} I⁻¹ R_nᵀ L_{n+½}``; a free body keeps ``L`` exactly;
-4. walls move ``point += velocity dt``; ``time += dt``.
+4. walls move ``point += velocity dt`` (a servo-controlled wall first gets its velocity
+   for this step from the force it received, :mod:`idem_yade.mechanics.servo`); the work
+   each wall did on the grains is summed (:attr:`Engine.wall_work`); ``time += dt``.
 
 The step ``dt`` follows :mod:`idem_yade.mechanics.timestep`: with the scene's
 ``dt_mode="adaptive"`` each step integrates with ``min(scene.dt, safety × dt_c)``,
@@ -42,10 +44,11 @@ import time as _time
 import numba
 import numpy as np
 
-from ._contact_kernel import F_DISSIPATION, F_DT_CRIT
+from ._contact_kernel import F_DISSIPATION, F_DT_CRIT, N_FPAR
 from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
+from .servo import WallServo, servo_speed
 from .timestep import TimeStep
 
 __all__ = ["Engine", "integrate", "integrate_numpy", "WORK_TERMS", "step_work", "damping_work"]
@@ -66,6 +69,91 @@ log = logging.getLogger(__name__)
 def _sign(x):
     # YADE's math::sign: -1, 0 or +1
     return (x > 0.0) - (x < 0.0)
+
+
+@numba.njit(cache=True, inline="always")
+def _integrate_body(b, pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
+    """One body's step (the loop bodies of the kernels below)."""
+    if fixed[b]:
+        # kinematic: moves with its velocity, turns with its angular velocity (spherical rotation)
+        for k in range(3):
+            pos[b, k] += dt * vel[b, k]
+        wx = angvel[b, 0]
+        wy = angvel[b, 1]
+        wz = angvel[b, 2]
+        ang = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if ang > 0.0:
+            s = math.sin(0.5 * ang * dt) / ang
+            rw = math.cos(0.5 * ang * dt)
+            rx = s * wx
+            ry = s * wy
+            rz = s * wz
+            qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
+            quat[b, 0] = rw * qw - rx * qx - ry * qy - rz * qz
+            quat[b, 1] = rw * qx + rx * qw + ry * qz - rz * qy
+            quat[b, 2] = rw * qy - rx * qz + ry * qw + rz * qx
+            quat[b, 3] = rw * qz + rx * qy - ry * qx + rz * qw
+        qn = math.sqrt(quat[b, 0] ** 2 + quat[b, 1] ** 2 + quat[b, 2] ** 2 + quat[b, 3] ** 2)
+        for k in range(4):
+            quat[b, k] /= qn
+        return
+    # translation: a = F/m + g (gravity damped, dampGravity=True), cundallDamp2nd, leapfrog
+    for k in range(3):
+        a = force[b, k] * inv_mass[b] + gravity[k]
+        a *= 1.0 - damping * _sign(a * (vel[b, k] + 0.5 * dt * a))
+        vel[b, k] += dt * a
+        pos[b, k] += dt * vel[b, k]
+    # rotation: torque damped with cundallDamp1st, then leapfrogAsphericalRotate (Fincham 1992)
+    mx = torque[b, 0] * (1.0 - damping * _sign(torque[b, 0] * angvel[b, 0]))
+    my = torque[b, 1] * (1.0 - damping * _sign(torque[b, 1] * angvel[b, 1]))
+    mz = torque[b, 2] * (1.0 - damping * _sign(torque[b, 2] * angvel[b, 2]))
+    qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
+    # A = R(q)^T: world -> body
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    lx = angmom[b, 0] + 0.5 * dt * mx
+    ly = angmom[b, 1] + 0.5 * dt * my
+    lz = angmom[b, 2] + 0.5 * dt * mz
+    w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
+    w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
+    w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
+    # DotQ(w, q) = q ⊗ (0, w) / 2 ; Q_half = q + dt/2 DotQ
+    hw = qw + 0.25 * dt * (-qx * w0 - qy * w1 - qz * w2)
+    hx = qx + 0.25 * dt * (qw * w0 - qz * w1 + qy * w2)
+    hy = qy + 0.25 * dt * (qz * w0 + qw * w1 - qx * w2)
+    hz = qz + 0.25 * dt * (-qy * w0 + qx * w1 + qw * w2)
+    angmom[b, 0] += dt * mx
+    angmom[b, 1] += dt * my
+    angmom[b, 2] += dt * mz
+    lx = angmom[b, 0]
+    ly = angmom[b, 1]
+    lz = angmom[b, 2]
+    w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
+    w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
+    w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
+    nw = qw + 0.5 * dt * (-hx * w0 - hy * w1 - hz * w2)
+    nx = qx + 0.5 * dt * (hw * w0 - hz * w1 + hy * w2)
+    ny = qy + 0.5 * dt * (hz * w0 + hw * w1 - hx * w2)
+    nz = qz + 0.5 * dt * (-hy * w0 + hx * w1 + hw * w2)
+    # angVel = ori * angVel_b_half, with Eigen's formula on the not yet normalised ori
+    ux = 2.0 * (ny * w2 - nz * w1)
+    uy = 2.0 * (nz * w0 - nx * w2)
+    uz = 2.0 * (nx * w1 - ny * w0)
+    angvel[b, 0] = w0 + nw * ux + (ny * uz - nz * uy)
+    angvel[b, 1] = w1 + nw * uy + (nz * ux - nx * uz)
+    angvel[b, 2] = w2 + nw * uz + (nx * uy - ny * ux)
+    qn = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    quat[b, 0] = nw / qn
+    quat[b, 1] = nx / qn
+    quat[b, 2] = ny / qn
+    quat[b, 3] = nz / qn
 
 
 @numba.njit(cache=True)
@@ -354,8 +442,15 @@ class Engine:
     wall_pos, wall_vel : (W, 3) float
     wall_force : (W, 3) float
         Force each wall received at the last step, N.
+    wall_work : (W,) float
+        Work each wall has done on the grains since the engine was made, J
+        (``Σ -f_wall · v_wall dt`` over the steps; rows follow ``wall_ids``).
     initial_overlaps : list of Overlap
         What the start-up check found (above the tolerance).
+
+    Walls are driven with :meth:`set_wall_velocity` (a constant velocity) or
+    :meth:`set_wall_target` (a servo towards a target force); either may be called
+    between steps, during a run.
     timestep : TimeStep
         The time-step rule; ``timestep.dt`` is the step in force (also :attr:`dt`).
     dt_critical : float
@@ -379,6 +474,8 @@ class Engine:
         self.work = np.zeros(len(WORK_TERMS))
         #: energy dissipated by Coulomb slip so far, J (the contact kernel's slip work, summed every step)
         self.friction = 0.0
+        self._servos = {}  # wall id -> WallServo
+        self._work = {}  # wall id -> J, kept across repacks
         self._pack()
         if not scene.bodies:
             log.warning("scene has no bodies")
@@ -407,6 +504,8 @@ class Engine:
         """Read the scene into the packed arrays; sync the contact model's bodies and walls."""
         scene = self.scene
         model = self.model
+        if hasattr(self, "wall_work"):  # the live work account survives a repack
+            self._work.update(zip(self.wall_ids.tolist(), self.wall_work.tolist()))
         ts = self.timestep
         if ts.dt_max != scene.dt or ts.mode != scene.dt_mode or ts.safety != scene.dt_safety:
             # the scene's time step was changed from outside (sync_from_scene): a new rule
@@ -482,6 +581,10 @@ class Engine:
         self.wall_pos = np.array([w.point for w in walls], dtype=np.float64).reshape(len(walls), 3)
         self.wall_vel = np.array([w.velocity for w in walls], dtype=np.float64).reshape(len(walls), 3)
         self.wall_force = np.zeros((len(walls), 3))
+        self.wall_work = np.array([self._work.get(int(i), 0.0) for i in self.wall_ids], dtype=np.float64)
+        self._servos = {i: s for i, s in self._servos.items() if i in scene.walls}
+        self._servo_rows = [(int(np.flatnonzero(self.wall_ids == i)[0]), s, scene.walls[i].normal.copy())
+                            for i, s in self._servos.items()]
         self._force = np.zeros((nb, 3))
         self._torque = np.zeros((nb, 3))
         self._gravity = np.asarray(scene.gravity, dtype=np.float64).copy()
@@ -587,7 +690,58 @@ class Engine:
             b._angvel = self.angvel[s].copy()
             b.angmom = self.angmom[s].copy()
         for s, i in enumerate(self.wall_ids.tolist()):
-            scene.walls[i].point = self.wall_pos[s].copy()
+            w = scene.walls.get(i)
+            if w is None:
+                continue
+            w.point = self.wall_pos[s].copy()
+            w.velocity = self.wall_vel[s].copy()
+            self._work[i] = float(self.wall_work[s])
+
+    # ------------------------------------------------------------------ walls
+    def _wall_row(self, id):
+        hit = np.flatnonzero(self.wall_ids == int(id))
+        if hit.size == 0:
+            raise KeyError(f"no wall with id {id} (walls: {self.wall_ids.tolist()})")
+        return int(hit[0])
+
+    def set_wall_velocity(self, id, velocity):
+        """Move wall ``id`` at a constant ``velocity`` (3-vector, m/s) from the next step on.
+
+        Ends a servo control of that wall (:meth:`set_wall_target`).
+        """
+        if self.scene.version != self._version:
+            self._pack()
+        r = self._wall_row(id)
+        v = np.array(velocity, dtype=np.float64).reshape(-1)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"wall velocity must be a finite 3-vector in m/s, got {velocity!r}")
+        self._servos.pop(int(id), None)
+        self._servo_rows = [t for t in self._servo_rows if t[0] != r]
+        self.wall_vel[r] = v
+        self.scene.walls[int(id)].velocity = v.copy()
+
+    def set_wall_target(self, id, force, *, max_speed, gain=0.1):
+        """Drive wall ``id`` by a servo towards a compressive ``force`` (N) from the next step on.
+
+        Each step the wall moves along its normal at
+        :func:`~idem_yade.mechanics.servo.servo_speed` of the force it received in that
+        step and of its contact stiffness (node stiffness × penetrating nodes): at most
+        ``max_speed`` (m/s), closing the fraction ``gain`` of the force error per step. A
+        stress σ on a wall of area A is the force σ A. Returns the
+        :class:`~idem_yade.mechanics.servo.WallServo`.
+        """
+        if self.scene.version != self._version:
+            self._pack()
+        r = self._wall_row(id)
+        servo = force if isinstance(force, WallServo) else WallServo(float(force), float(max_speed), float(gain))
+        self._servos[int(id)] = servo
+        self._servo_rows = [t for t in self._servo_rows if t[0] != r]
+        self._servo_rows.append((r, servo, self.scene.walls[int(id)].normal.copy()))
+        return servo
+
+    def wall_target(self, id):
+        """The :class:`~idem_yade.mechanics.servo.WallServo` driving wall ``id``, or None."""
+        return self._servos.get(int(id))
 
     # ------------------------------------------------------------------ stepping
     @property
@@ -608,6 +762,8 @@ class Engine:
         pos, quat, vel, angvel, angmom = self.pos, self.quat, self.vel, self.angvel, self.angmom
         wall_pos, wall_vel = self.wall_pos, self.wall_vel
         has_walls = wall_pos.shape[0] > 0
+        work = self.wall_work
+        servo_rows = self._servo_rows
         for k in range(n):
             details = want_details_last and k == n - 1
             if details:
@@ -628,6 +784,15 @@ class Engine:
             _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
                               force, torque, gravity, damping, dt, wall_force, wall_vel, self.work)
             if has_walls:
+                wf = model._wall_force
+                if servo_rows:
+                    fpar = model._fpar  # each wall's contact stiffness in fpar[N_FPAR:]
+                    for r, servo, nrm in servo_rows:
+                        v = servo_speed(-float(wf[r] @ nrm), servo.force, float(fpar[N_FPAR + r]), dt,
+                                        servo.max_speed, servo.gain)
+                        wall_vel[r] = v * nrm
+                # work of the walls on the grains: force at x_n times the move to x_n+1
+                work -= dt * np.einsum("ij,ij->i", wf, wall_vel)
                 wall_pos += wall_vel * dt
             scene.step += 1
             scene.time += dt
