@@ -389,11 +389,11 @@ def test_stages_of_each_loading():
 def test_the_series_are_the_same_on_one_and_two_threads(graded_pack, tmp_path, monkeypatch):
     import numba
 
-    from idem_yade.mechanics import contact, integrator
+    from idem_yade.mechanics import contact
 
-    # the threaded kernels even for 27 grains (their thresholds are for speed, not results)
+    # the threaded contact kernel even for 27 grains (its threshold is for speed, not
+    # results); the integrator is serial (it sums the energy terms in body order)
     monkeypatch.setattr(contact, "PARALLEL_PAIRS", 0)
-    monkeypatch.setattr(integrator, "PARALLEL_BODIES", 0)
     setup, _, path = graded_pack
     s = OedometerSetup(**dict(GRADED, target_strain=0.0012, top_velocity=4.0, strength=10e6))
     before = numba.get_num_threads()
