@@ -200,6 +200,30 @@ def contact_elastic_energy(contacts, ids, stiffness_ratio, *, body=None):
     return total
 
 
+def _spot_points_on_grain(view, patches, nodes):
+    """The patches' points, each moved onto the grain where it lies outside it by more than a voxel.
+
+    A spot's point is the force-weighted mean of its nodes; on a concave spot (two
+    fragments touching along a curved fracture face) the mean lies outside the grain,
+    where no load acts. Such a point is replaced by the spot's node nearest to it (nodes
+    of the same neighbour), which lies on the grain's surface within a node overlap.
+    """
+    pts = np.array(patches.point, dtype=np.float64)
+    if pts.shape[0] == 0:
+        return pts
+    rot = quat_to_matrix(view.quat)
+    d, _ = view.particle.distance((pts - view.pos) @ rot)
+    out = np.flatnonzero(d < -view.particle.voxel_size)
+    for k in out:
+        same = np.flatnonzero(nodes.other == patches.other[k])
+        if same.size:
+            near = same[np.argmin(np.linalg.norm(nodes.point[same] - pts[k], axis=1))]
+            log.debug("grain %d: the point of its spot with %d lies %.3g m outside it; the spot's nearest node "
+                      "is used", view.id, int(patches.other[k]), -float(d[k]))
+            pts[k] = nodes.point[near]
+    return pts
+
+
 def _views_kinetic_energy(views):
     if not views:
         return 0.0
@@ -366,7 +390,8 @@ class Simulation:
             patches = contacts.patches(view.id, link_distance=spot_link_distance(view.particle.node_spacing))
             res = _bk.break_particle(
                 view.particle, pos=view.pos, rot=quat_to_matrix(view.quat), vel=view.vel, angvel=view.angvel,
-                patch_points=patches.point, patch_forces=patches.force, patch_radii=patches.radius,
+                patch_points=_spot_points_on_grain(view, patches, nodes), patch_forces=patches.force,
+                patch_radii=patches.radius,
                 node_points=nodes.point, node_forces=nodes.force, strength=strength,
                 original_volume=view.meta.get("original_volume"), config=self.config,
             )

@@ -333,3 +333,29 @@ def test_two_grains_replaced_in_one_check_keep_the_engine_consistent():
                                       meta={"parent": gid, "generation": 1})])
     engine.step(10, want_details=True)
     assert len(engine.ids) == 3 and np.all(np.isfinite(engine.pos))
+
+
+def test_a_concave_spot_s_point_is_moved_onto_the_grain():
+    """Two fragments touching along a curved fracture face: the force-weighted mean of the
+    spot's nodes lies outside the grain; the load goes to the spot's node nearest to it."""
+    from types import SimpleNamespace
+
+    from idem_yade.particles import grains
+    from idem_yade.particles.particle import ImageParticle
+    from idem_yade.simulation import _spot_points_on_grain
+
+    h = 1e-5
+    p = ImageParticle.from_mask(grains.sphere(20), h, density=2650.0)
+    r = 10 * h
+    view = SimpleNamespace(id=5, particle=p, pos=np.array([1e-3, 0.0, 0.0]), quat=np.array([1.0, 0.0, 0.0, 0.0]))
+    # a ring of contact nodes around the x axis (a cap of the sphere, seen from outside: concave for the other)
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    ring = view.pos + np.stack([np.full(12, 0.6 * r), 0.8 * r * np.cos(ang), 0.8 * r * np.sin(ang)], axis=1)
+    nodes = SimpleNamespace(point=ring, other=np.full(12, 9))
+    far = view.pos + np.array([1.4 * r, 0.0, 0.0])  # 4 voxels outside
+    on = view.pos + np.array([0.0, 0.0, 0.99 * r])
+    patches = SimpleNamespace(point=np.array([far, on]), other=np.array([9, 3]))
+    got = _spot_points_on_grain(view, patches, nodes)
+    assert any(np.allclose(got[0], q) for q in ring)  # the nearest node of that spot
+    np.testing.assert_array_equal(got[1], on)  # a point on the grain stays
+    np.testing.assert_array_equal(patches.point[0], far)  # the patches are not changed
