@@ -21,6 +21,7 @@ import time as _time
 
 import numpy as np
 
+from .results import analysis as _an
 from .results import pack as _pack
 
 __all__ = ["OedometerRun", "OEDOMETER_COLUMNS", "GRADING_SIZES", "oedometer_params"]
@@ -50,9 +51,9 @@ OEDOMETER_COLUMNS = {
     "grain_count": "grains now",
     "broken": "original grains broken so far",
     "mass_grains": "kg",
-    "mass_fines": "kg, mass carried by fines (below the smallest resolvable fragment)",
+    "mass_fines": "kg, mass carried away by fines (below the minimum fragment; the run's fines account)",
     "mass_initial": "kg",
-    "relative_breakage": "Einav's B_r (results.pack.relative_breakage)",
+    "relative_breakage": "Einav's B_r (results.analysis.relative_breakage, from the minimum fragment up)",
     "d10": "m, by mass", "d50": "m, by mass", "d60": "m, by mass",
     "grading": "cumulative mass fraction finer than each of the GRADING_SIZES (attribute), (S,)",
 }
@@ -135,15 +136,20 @@ class OedometerRun:
         self.mass_initial = float(sum(v.particle.mass for v in views))
         self.density = float(setup.density)
         self.solid_volume = self.mass_initial / self.density
-        d = _pack.equivalent_diameters([v.particle.mass for v in views], self.density)
+        d = np.array([v.particle.equivalent_diameter for v in views])
         m = np.array([v.particle.mass for v in views])
         self.d50 = _pack.percentile_size(d, m, 0.5)
-        h = min(float(v.particle.voxel_size) for v in views)
-        vox = int(getattr(setup, "min_fragment_voxels", 64))
-        self.d_min = (6.0 * vox / math.pi) ** (1.0 / 3.0) * h
+        # the grading's range: the minimum fragment (the finest class; fines below it) to the
+        # largest original grain, as the run's own B_r (results.analysis.relative_breakage)
+        if sim.min_size is not None:
+            self.d_min = float(sim.min_size)
+        else:
+            h = min(float(v.particle.voxel_size) for v in views)
+            self.d_min = (6.0 * int(getattr(setup, "min_fragment_voxels", 64)) / math.pi) ** (1.0 / 3.0) * h
         self.d_max = float(d.max())
-        self.sizes = np.exp(np.linspace(math.log(self.d_min), math.log(self.d_max * 1.05), GRADING_SIZES))
-        self.grading0 = _pack.grading_curve(d, m, self.sizes)
+        self.d0, self.m0 = d, m
+        self.sizes = np.geomspace(self.d_min, self.d_max * 1.05, GRADING_SIZES)
+        self.grading0 = _an.grading_curve(d, m, self.sizes)
         self._work0 = sum(host.wall_work().values())
         self.rows = []
         self.stage_ends = []
@@ -201,14 +207,12 @@ class OedometerRun:
 
         z = coordination_number(s.contact_pairs, s.contact_wall, s.n_grains)
         zm = coordination_number(s.contact_pairs, s.contact_wall, s.n_grains, mechanical=True)
-        from .results.analysis import kinetic_energy
-
-        ke = kinetic_energy(s.mass, s.inertia, s.quat, s.vel, s.angvel).total
+        ke = _an.kinetic_energy(s.mass, s.inertia, s.quat, s.vel, s.angvel).total
         work = sum(self.host.wall_work().values()) - self._work0
-        fines = self.fines_mass()
-        d = _pack.equivalent_diameters(s.mass, self.density)
-        grading = _pack.grading_curve(d, s.mass, self.sizes, fines_mass=fines)
-        br = _pack.relative_breakage(grading, self.grading0, self.sizes, d_max=self.d_max, d_min=self.d_min)
+        fines = float(getattr(s, "fines_mass", 0.0) or 0.0)
+        d = s.size if getattr(s, "size", None) is not None else _pack.equivalent_diameters(s.mass, self.density)
+        grading = _an.grading_curve(d, s.mass, self.sizes, fines_mass=fines)
+        br = _an.relative_breakage(d, s.mass, self.d0, self.m0, self.d_min, self.d_max, fines_mass=fines)
         row = {
             "step": int(s.step), "time": float(s.time), "stage": int(self.stage), "height": height,
             "axial_strain": (self.height0 - height) / self.height0, "sigma_v": sigma_v, "sigma_bottom": sigma_b,
@@ -234,11 +238,6 @@ class OedometerRun:
     def _wall_ids_side(self):
         ids = sorted(self._walls, key=self._walls.get)
         return [ids[k] for k in self._side]
-
-    def fines_mass(self):
-        """Mass carried away as fines so far, kg (0 while fragments keep every voxel of their parent)."""
-        fines = getattr(self.host, "fines_mass", None)
-        return float(fines()) if callable(fines) else 0.0
 
     # ------------------------------------------------------------------ the programme
     def _apply(self, stage):

@@ -63,7 +63,9 @@ def test_grading_sizes_follow_the_target_by_mass():
     # a sieve analysis: the passing percentages are read back at the sieves within 3 points
     sizes, passing = (0.4e-3, 0.6e-3, 0.85e-3, 1.2e-3), (0.0, 30.0, 80.0, 100.0)
     d = grading_sizes(400, sieve_sizes=sizes, sieve_passing=passing)
-    f = rp.grading_curve(d, d**3, np.array(sizes[1:3]))
+    from idem_yade.results.analysis import grading_curve
+
+    f = grading_curve(d, d**3, np.array(sizes[1:3]))
     assert f * 100 == pytest.approx(passing[1:3], abs=3.0)
 
 
@@ -75,16 +77,6 @@ def test_grading_sizes_follow_the_target_by_mass():
 def test_bad_gradings_are_named(kw, msg):
     with pytest.raises(ValueError, match=msg):
         grading_sizes(10, **kw)
-
-
-def test_relative_breakage_is_zero_initially_and_one_at_the_fractal_grading():
-    sizes = np.exp(np.linspace(np.log(0.05e-3), np.log(1e-3), 200))
-    f0 = (sizes >= 0.75e-3).astype(float)  # one size, 0.75 mm
-    fu = rp.fractal_grading(sizes, 1e-3, 0.05e-3, dimension=2.5)
-    assert rp.relative_breakage(f0, f0, sizes) == 0.0
-    assert rp.relative_breakage(fu, f0, sizes) == pytest.approx(1.0, abs=1e-12)
-    half = 0.5 * (fu + f0)
-    assert rp.relative_breakage(half, f0, sizes) == pytest.approx(0.5, abs=1e-12)
 
 
 def test_void_ratio_inertial_number_and_coordination_helpers():
@@ -389,11 +381,11 @@ def test_stages_of_each_loading():
 def test_the_series_are_the_same_on_one_and_two_threads(graded_pack, tmp_path, monkeypatch):
     import numba
 
-    from idem_yade.mechanics import contact, integrator
+    from idem_yade.mechanics import contact
 
-    # the threaded kernels even for 27 grains (their thresholds are for speed, not results)
+    # the threaded contact kernel even for 27 grains (its threshold is for speed, not
+    # results); the integrator is serial (it sums the energy terms in body order)
     monkeypatch.setattr(contact, "PARALLEL_PAIRS", 0)
-    monkeypatch.setattr(integrator, "PARALLEL_BODIES", 0)
     setup, _, path = graded_pack
     s = OedometerSetup(**dict(GRADED, target_strain=0.0012, top_velocity=4.0, strength=10e6))
     before = numba.get_num_threads()

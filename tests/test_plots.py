@@ -79,7 +79,7 @@ def test_pdf_with_standard_error_of_a_uniform_sample():
 
 def test_cli_plot(run_dir, capsys):
     assert cli.main(["plot", str(run_dir)]) == 0
-    assert "wrote 8 figures" in capsys.readouterr().out
+    assert f"wrote {len(plots.PLOT_NAMES)} figures" in capsys.readouterr().out
     assert cli.main(["plot", str(run_dir / "missing")]) == 1
     assert "timeseries.h5" in capsys.readouterr().err
 

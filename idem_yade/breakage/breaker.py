@@ -27,6 +27,8 @@ from . import stress as _st
 __all__ = [
     "LOAD_TOLERANCE",
     "STAGES",
+    "COSTS",
+    "FIELD_LOADS",
     "BreakageConfig",
     "CriterionCheck",
     "BreakResult",
@@ -43,6 +45,10 @@ LOAD_TOLERANCE = 0.05
 
 #: Stage names of :attr:`BreakResult.timings`, in pipeline order.
 STAGES = ("stress", "field", "dijkstra", "sheet", "split", "particles")
+#: Values of :attr:`BreakageConfig.cost`.
+COSTS = ("stress", "uniform")
+#: Values of :attr:`BreakageConfig.field_loads`.
+FIELD_LOADS = ("couple", "all")
 
 
 @dataclass(frozen=True)
@@ -60,18 +66,40 @@ class BreakageConfig:
     coupling_fraction : float
         In [0, 1]: a contact is coupled with the strongest when its force is at least
         this fraction of the strongest's.
+    min_fragment_fraction : float
+        The minimum fragment as a fraction of the volume of the original grain a grain
+        descends from, in (0, 0.5) (:func:`idem_yade.breakage.fragment.minimum_fragment`).
+        Pieces below the minimum join a neighbour (Eq. 15); a failing grain that cannot
+        be cut into two pieces above it is comminuted: it leaves as fines.
+    min_fragment_size : float or None
+        The minimum fragment as a volume-equivalent diameter, m; when given it is used
+        instead of ``min_fragment_fraction``.
     min_fragment_voxels : int
-        Pieces smaller than this join a neighbour; grains with fewer than twice this
-        many voxels do not break.
+        The voxel floor: a piece of fewer voxels cannot be resolved, whatever the
+        physical minimum. When it is the larger of the two it binds, and the results
+        say so (``MinimumFragment.limit == "voxels"``).
     n_angles : int
         Orientations of the sheet's plane tried about the contact axis (in [0, π)).
     sheet_smoothing : float
-        Gaussian sigma of the sheet's height field, voxels.
+        Gaussian sigma of the sheet's height field as a fraction of the grain's
+        volume-equivalent diameter, in [0, 0.25] (0.02: one voxel at 48 voxels across).
     flatness_penalty : float
-        Cost per voxel of change of the sheet's height (cost scale 1), so that equal
-        costs resolve to the flattest sheet.
+        Cost per voxel of change of the sheet's height (cost scale 1: a slope of 1
+        costs this fraction of a unit cost per length), so that equal costs resolve to
+        the flattest sheet; the same at any resolution.
     epsilon : float
         Least cost of a voxel (the most stressed), > 0.
+    cost : {"stress", "uniform"}
+        "stress": the inverted Boussinesq stress on a log scale
+        (:func:`~idem_yade.breakage.fracture.stress_cost`); "uniform": the same cost
+        everywhere, so the path is the shortest one and the sheet the flattest — the
+        geodesic reference, to see what the stress adds.
+    field_loads : {"couple", "all"}
+        The loads whose Boussinesq fields add up in a couple's field: "couple" — the
+        couple's two and every load that is in no couple (they stress the grain and
+        bend its fractures, but start none); "all" — every load.
+    cost_percentiles : (float, float)
+        Percentiles of S over the grain (0–100) that map to C = 1 + ε and C = ε.
     random_strength : bool
         If True, :meth:`initial_strengths` draws σ_B per grain from a Weibull
         distribution of scale ``strength`` and modulus ``weibull_m``; off by default.
@@ -83,11 +111,16 @@ class BreakageConfig:
     strength: float = 100e6
     weibull_m: float = 3.0
     coupling_fraction: float = 0.5
+    min_fragment_fraction: float = 0.005
+    min_fragment_size: float | None = None
     min_fragment_voxels: int = 64
     n_angles: int = 24
-    sheet_smoothing: float = 1.0
+    sheet_smoothing: float = 0.02
     flatness_penalty: float = 2e-3
     epsilon: float = 1e-3
+    cost: str = "stress"
+    field_loads: str = "couple"
+    cost_percentiles: tuple = (1.0, 99.0)
     random_strength: bool = False
     seed: int | None = None
 
@@ -106,8 +139,31 @@ class BreakageConfig:
             raise ValueError(f"coupling_fraction must be in [0, 1], got {self.coupling_fraction!r}")
         if not (isinstance(self.min_fragment_voxels, int) and self.min_fragment_voxels >= 1):
             raise ValueError(f"min_fragment_voxels must be an int >= 1, got {self.min_fragment_voxels!r}")
+        f = self.min_fragment_fraction
+        if not (isinstance(f, (int, float)) and math.isfinite(f) and 0.0 < f < 0.5):
+            raise ValueError(f"min_fragment_fraction must be in (0, 0.5), got {f!r}")
+        d = self.min_fragment_size
+        if d is not None and not (isinstance(d, (int, float)) and math.isfinite(d) and d > 0.0):
+            raise ValueError(f"min_fragment_size must be None or a finite positive length in m, got {d!r}")
         if not (isinstance(self.n_angles, int) and self.n_angles >= 1):
             raise ValueError(f"n_angles must be an int >= 1, got {self.n_angles!r}")
+        if self.sheet_smoothing > 0.25:
+            raise ValueError(
+                f"sheet_smoothing is a fraction of the grain's diameter, at most 0.25, got {self.sheet_smoothing!r}"
+            )
+        if self.cost not in COSTS:
+            raise ValueError(f"cost must be one of {COSTS}, got {self.cost!r}")
+        if self.field_loads not in FIELD_LOADS:
+            raise ValueError(f"field_loads must be one of {FIELD_LOADS}, got {self.field_loads!r}")
+        pc = tuple(self.cost_percentiles)
+        if len(pc) != 2 or not all(isinstance(x, (int, float)) for x in pc) or not (0.0 <= pc[0] < pc[1] <= 100.0):
+            raise ValueError(f"cost_percentiles must be (lo, hi) with 0 <= lo < hi <= 100, got {self.cost_percentiles!r}")
+
+    def minimum_fragment(self, voxel_size, original_volume):
+        """The :class:`~idem_yade.breakage.fragment.MinimumFragment` of a grain of this image
+        resolution (m) descended from an original grain of ``original_volume`` (m³)."""
+        return _fg.minimum_fragment(voxel_size, original_volume=original_volume, fraction=self.min_fragment_fraction,
+                                    size=self.min_fragment_size, floor_voxels=self.min_fragment_voxels)
 
     def initial_strengths(self, n):
         """(n,) σ_B of n new grains: ``strength`` each, or Weibull draws if ``random_strength``."""
@@ -148,13 +204,25 @@ class BreakResult:
     sheets : tuple of fracture.Sheet
         One per couple, in the parent's grid frame (see :meth:`to_world`).
     mechanism : str
-        "splitting", "chipping", "fragmentation", or "none".
+        "splitting", "chipping", "fragmentation", "comminution" or "none".
     fragments : tuple of fragment.Fragment
-        Empty unless broken.
+        Empty unless broken; empty too when the whole grain is comminuted.
+    fines : fragment.FinesPart or None
+        What leaves as fines (the whole grain when comminuted, chips below the minimum
+        fragment otherwise); None when nothing does.
+    minimum : fragment.MinimumFragment or None
+        The minimum fragment applied (None before the criterion is met).
     timings : dict
         Seconds per stage (``STAGES``).
     grid_rotation, grid_translation : (3, 3), (3,) float64
         ``world = grid_rotation @ x_grid + grid_translation`` for the parent.
+    loads : fracture.Loads or None
+        The point loads the fields were built from, one per patch (zero forces
+        included), in the parent's grid frame, each inside the grain; None when the
+        grain stopped before the fracture stage.
+    field_members : tuple of tuple of int
+        Per sheet, the loads (indices into ``loads``) whose Boussinesq fields make its
+        cost.
     """
 
     broken: bool
@@ -167,9 +235,13 @@ class BreakResult:
     sheets: tuple = ()
     mechanism: str = "none"
     fragments: tuple = ()
+    fines: _fg.FinesPart | None = None
+    minimum: _fg.MinimumFragment | None = None
     timings: dict = field(default_factory=dict)
     grid_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     grid_translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    loads: _fr.Loads | None = None
+    field_members: tuple = ()
 
     def to_world(self, points_grid):
         """(..., 3) points in the parent's grid frame → world frame, m."""
@@ -179,8 +251,11 @@ class BreakResult:
         """The breakage event record of DESIGN.md §5 as a plain dict (for the output layer).
 
         Keys: step, time, parent, fragments (ids given by the engine), masses (kg),
-        sigma_v, sigma_T, strength (Pa), couples, mechanism, broken, reason.
+        sigma_v, sigma_T, strength (Pa), couples, mechanism, broken, reason, fines_mass
+        (kg), min_fragment_volume (m³, NaN if none applied), min_fragment_limit
+        ("fraction", "size", "voxels" or "").
         """
+        mf = self.minimum
         return {
             "step": int(step),
             "time": float(time),
@@ -194,6 +269,9 @@ class BreakResult:
             "mechanism": self.mechanism,
             "broken": bool(self.broken),
             "reason": self.reason,
+            "fines_mass": 0.0 if self.fines is None else float(self.fines.mass),
+            "min_fragment_volume": math.nan if mf is None else float(mf.volume),
+            "min_fragment_limit": "" if mf is None else mf.limit,
         }
 
 
@@ -229,6 +307,15 @@ def _pairs(name_p, points, name_f, forces):
             k = int(np.argmax(bad))
             raise ValueError(f"{name} must be finite; {name}[{k}] = {a[k].tolist()}")
     return p, f
+
+
+def _radii(radii, n):
+    r = np.asarray(radii, dtype=np.float64)
+    if r.ndim == 0:
+        r = np.full(n, float(r))
+    if r.shape != (n,) or not np.all(np.isfinite(r)) or np.any(r < 0.0):
+        raise ValueError(f"patch_radii must be {n} finite lengths >= 0 (m) or one, got {np.asarray(radii).tolist()!r}")
+    return r
 
 
 def _check_loads(particle, pos, rot, loads):
@@ -322,7 +409,9 @@ def break_particle(
     patch_forces,
     node_points=None,
     node_forces=None,
+    patch_radii=None,
     strength=None,
+    original_volume=None,
     config=None,
 ):
     """Break one grain if its stress exceeds its strength (Algorithm 1).
@@ -330,7 +419,19 @@ def break_particle(
     Stages: stress and criterion (Eqs. 10–12, from the node forces, or the patches when
     no nodes are given) → couples of patches → per couple the Boussinesq field (Eq. 13),
     inverted cost, Dijkstra path and fracture sheet (Eq. 14) → side codes, 26-connected
-    labelling and merging of tiny pieces (Eq. 15) → new particles (§2.2.3, Eq. 16).
+    labelling and merging of pieces below the minimum fragment (Eq. 15) → new particles
+    (§2.2.3, Eq. 16).
+
+    The minimum fragment (``config.minimum_fragment``) decides what a failing grain
+    becomes when it is small:
+
+    - smaller than twice the minimum, it cannot be cut into two pieces above it: it is
+      **comminuted** — no fragment, the whole grain leaves as fines
+      (mechanism "comminution");
+    - otherwise the sheets cut it and pieces below the minimum join their neighbours;
+      when that leaves one piece, the sheets cut off only chips below the minimum: the
+      largest raw piece stays a grain and the chips leave as fines (mechanism
+      "chipping"); when every raw piece is below the minimum, the grain is comminuted.
 
     Parameters
     ----------
@@ -342,15 +443,24 @@ def break_particle(
     vel, angvel : (3,) float
         World velocity (m/s) and angular velocity (rad/s).
     patch_points, patch_forces : (P, 3) float
-        One row per touching neighbour or wall: the contact location (force-weighted
-        mean of its nodes) in the world, m, and the total force **on this particle**, N.
-        Finite, each point within :data:`LOAD_TOLERANCE` of the grain's diameter (at
-        least two voxels) outside its surface, placed at ``pos``/``rot``.
+        One row per contact spot (a connected patch of contact nodes:
+        :meth:`~idem_yade.mechanics.contact.ContactResult.patches`): its location
+        (force-weighted mean of its nodes) in the world, m, and its total force **on
+        this particle**, N. Finite, each point within :data:`LOAD_TOLERANCE` of the
+        grain's diameter (at least two voxels) outside its surface, placed at
+        ``pos``/``rot``. Each becomes one point load, moved inside the grain if it lies
+        outside.
     node_points, node_forces : (K, 3) float or None
         Per-node points and forces for Eq. 10 (checked as the patches); None → the
         patches.
+    patch_radii : (P,) float, float or None
+        Radius of each patch (the spread of its nodes), m: Eq. 13's r is clipped
+        below at it. None → one voxel; smaller values are raised to one voxel.
     strength : float or None
         σ_B of this grain, Pa; None → ``config.strength``.
+    original_volume : float or None
+        Volume of the original grain this one descends from, m³ (for the minimum
+        fragment as a fraction of it); None → this grain's own volume.
     config : BreakageConfig or None
 
     Returns
@@ -394,9 +504,21 @@ def break_particle(
     loaded = np.linalg.norm(pf, axis=1) > 0.0
     if int(loaded.sum()) < 2:
         return no_break(f"fewer than two contacts ({int(loaded.sum())} with a non-zero force)")
-    if particle.n_voxels < 2 * config.min_fragment_voxels:
-        return no_break(
-            f"grain too small: {particle.n_voxels} voxels < 2 × min_fragment_voxels ({config.min_fragment_voxels})"
+    v0 = particle.volume if original_volume is None else float(original_volume)
+    minimum = config.minimum_fragment(particle.voxel_size, v0)
+    common["minimum"] = minimum
+
+    def comminuted(why, **extra):
+        fines = _fg.fines_of_pieces(particle, particle.voxel_centres("grid"), pos=pos, rot=rot, vel=vel,
+                                    angvel=angvel)
+        timings["total"] = time.perf_counter() - t0
+        log.info("comminution: %s; minimum fragment %s", why, minimum.describe())
+        return BreakResult(broken=True, reason=f"comminuted: {why}", mechanism="comminution", fines=fines,
+                           **common, **extra)
+
+    if particle.n_voxels < 2 * minimum.voxels:
+        return comminuted(
+            f"{particle.n_voxels} voxels ({particle.volume:.4g} m³) < 2 × the minimum fragment, {minimum.describe()}"
         )
 
     # world → the particle's grid frame
@@ -410,48 +532,60 @@ def break_particle(
         return no_break(f"no contact within the coupling fraction {config.coupling_fraction} of the strongest")
     t = time.perf_counter()
     grain = _fr.GrainVoxels.from_particle(particle)
-    snapped = _fr.snap_to_grain(grain, cp)
+    radii = None if patch_radii is None else _radii(patch_radii, pp.shape[0])
+    loads = _fr.Loads.inside(grain, cp, cf, radii)
+    snapped = _fr.snap_to_grain(grain, loads.points)
     couples = []
     for i, j in candidates:
-        if np.all(snapped[i] == snapped[j]) or np.linalg.norm(cp[i] - cp[j]) < h:
+        if np.all(snapped[i] == snapped[j]) or np.linalg.norm(loads.points[i] - loads.points[j]) < h:
             continue
         couples.append((i, j))
     timings["field"] += time.perf_counter() - t
+    common["loads"] = loads
     if not couples:
         return no_break("contact points coincide (no couple of distinct contact voxels)")
+    in_couple = {k for c in couples for k in c}
+    free = [k for k in np.flatnonzero(loaded) if k not in in_couple]
+    smoothing = config.sheet_smoothing * particle.equivalent_diameter
 
-    paths, sheets, used = [], [], []
+    paths, sheets, used, members_used = [], [], [], []
     for i, j in couples:
         t = time.perf_counter()
-        field_s = _fr.boussinesq_field(grain.points, cp[[i, j]], cf[[i, j]], min_distance=h)
-        cost = np.full(grain.mask.shape, np.inf)
-        cost[grain.mask] = _fr.stress_cost(field_s, epsilon=config.epsilon)
+        if config.field_loads == "all":
+            members = tuple(int(k) for k in np.flatnonzero(loaded))
+        else:
+            members = (i, j, *(int(k) for k in free))
+        if config.cost == "uniform":
+            cost = _fr.Cost.uniform(grain, epsilon=config.epsilon)
+        else:
+            cost = _fr.Cost.stress(grain, loads.subset(members), epsilon=config.epsilon,
+                                   percentiles=config.cost_percentiles)
         t1 = time.perf_counter()
         timings["field"] += t1 - t
-        vox, total = _fr.shortest_path(cost, snapped[i], snapped[j])
+        path = _fr.fracture_path(grain, cost, loads.points[[i, j]])
         t2 = time.perf_counter()
         timings["dijkstra"] += t2 - t1
-        if vox.shape[0] < 2:
+        if path is None:
             continue
         sheet = _fr.fracture_sheet(
             grain,
-            vox,
-            field_s,
+            path.points,
             cost,
-            ends=cp[[i, j]],
             n_angles=config.n_angles,
             penalty=config.flatness_penalty,
-            smoothing=config.sheet_smoothing,
+            smoothing=smoothing,
         )
         timings["sheet"] += time.perf_counter() - t2
-        paths.append(_fr.Path(voxels=vox + grain.lo, points=grain.to_grid(vox), cost=total))
+        paths.append(path)
         sheets.append(sheet)
         used.append((i, j))
+        members_used.append(members)
     extra = dict(
         couples=tuple(used),
         paths=tuple(paths),
         path_points=tuple(p.points @ g_rot.T + g_trans for p in paths),
         sheets=tuple(sheets),
+        field_members=tuple(members_used),
     )
     if not sheets:
         return no_break("no fracture path between the contacts", **extra)
@@ -460,32 +594,44 @@ def break_particle(
     codes = _fg.sheet_codes(grain.points, sheets)
     labels, _ = _fg.label_pieces(grain.mask, codes)
     n_raw = int(labels.max())
-    labels = _fg.merge_small(labels, config.min_fragment_voxels)
+    raw = labels
+    labels = _fg.merge_small(raw, minimum.voxels)
     n_pieces = int(labels.max())
+    fines = None
     timings["split"] = time.perf_counter() - t
     if n_pieces < 2:
         if n_raw < 2:
             return no_break("sheet does not separate the grain (one side is empty)", **extra)
-        return no_break(
-            f"fragments below minimum size ({n_raw} pieces, all but one < {config.min_fragment_voxels} voxels)",
-            **extra,
-        )
+        sizes = np.bincount(raw.ravel(), minlength=n_raw + 1)[1:]
+        if sizes.max() < minimum.voxels:
+            return comminuted(f"the sheets cut it into {n_raw} pieces, all below the minimum fragment, "
+                              f"{minimum.describe()}", **extra)
+        # chips below the minimum: the largest raw piece stays, the chips leave as fines
+        keep = int(np.argmax(sizes)) + 1
+        fines = _fg.fines_of_pieces(particle, grain.to_grid(np.argwhere((raw > 0) & (raw != keep))), pos=pos,
+                                    rot=rot, vel=vel, angvel=angvel)
+        labels = (raw == keep).astype(np.int32)
+        log.info("chipping into fines: %d of %d voxels are below the minimum fragment, %s", fines.n_voxels,
+                 particle.n_voxels, minimum.describe())
 
     t = time.perf_counter()
     frags = _fg.make_fragments(
-        particle, grain, labels, pos=pos, rot=rot, vel=vel, angvel=angvel, strength=s, weibull_m=config.weibull_m
+        particle, grain, labels, pos=pos, rot=rot, vel=vel, angvel=angvel, strength=s, weibull_m=config.weibull_m,
+        allow_partial=fines is not None,
     )
     timings["particles"] = time.perf_counter() - t
-    mech = _fg.mechanism([f.mass for f in frags], particle.mass)
+    mech = _fg.mechanism([f.mass for f in frags], particle.mass, fines_mass=0.0 if fines is None else fines.mass)
     timings["total"] = time.perf_counter() - t0
     log.info(
         "breakage: %s into %d fragments (σ_v=%.4g Pa, σ_T=%.4g Pa)", mech, len(frags), state.von_mises, state.tresca
     )
+    what = f"{len(frags)} fragments" + ("" if fines is None else f" and fines ({fines.n_voxels} voxels)")
     return BreakResult(
         broken=True,
-        reason=f"broken: {mech} into {len(frags)} fragments",
+        reason=f"broken: {mech} into {what}",
         mechanism=mech,
         fragments=frags,
+        fines=fines,
         **common,
         **extra,
     )

@@ -165,7 +165,9 @@ class _Common:
     grain_voxels: int = 48  # voxels across a grain's volume-equivalent diameter
     node_spacing: float = 31.25e-6  # m, surface-node spacing (the reference sampling); at least one voxel
     breakage: bool = True
-    min_fragment_voxels: int = 64  # smaller pieces join a neighbour; grains below twice this never break
+    min_fragment_fraction: float = 0.005  # minimum fragment, fraction of the original grain's volume (0.5 %)
+    min_fragment_size: float | None = None  # minimum fragment as a volume-equivalent diameter, m (overrides the fraction)
+    min_fragment_voxels: int = 64  # voxel floor: pieces of fewer voxels are not resolved, whatever the minimum
     random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength, m)
     strength_seed: int = 0  # seed of those draws
     check_every: int = 200  # steps between breakage checks
@@ -206,6 +208,12 @@ class _Common:
             self._set(name, _check_int(name, getattr(self, name), 1))
         for name in ("breakage", "random_strength"):
             self._set(name, _check_bool(name, getattr(self, name)))
+        f = _number("min_fragment_fraction", self.min_fragment_fraction)
+        if not (math.isfinite(f) and 0.0 < f < 0.5):
+            raise ValueError(f"min_fragment_fraction must be in (0, 0.5), got {self.min_fragment_fraction!r}")
+        self._set("min_fragment_fraction", f)
+        if self.min_fragment_size is not None:
+            self._set("min_fragment_size", _check_positive("min_fragment_size", self.min_fragment_size))
         steps = self.target_displacement / (self.top_velocity * self.dt)
         if not steps < 2**62:
             raise ValueError(f"target_displacement / (top_velocity dt) = {steps:.3g} steps is too many to run")

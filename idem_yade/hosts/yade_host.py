@@ -55,6 +55,7 @@ from yade import Quaternion as _Quaternion, Vector3 as _Vector3, Vector3i as _Ve
 from ..particles import field as _field
 from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP, N_FPAR
 from ..mechanics.contact import ContactModel, ContactParams, ContactResult
+from ..mechanics.integrator import WORK_TERMS, step_work
 from ..mechanics.timestep import DEFAULT_SAFETY, TimeStep
 from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
@@ -491,6 +492,12 @@ class YadeHost:
         self._fast_valid = False
         self._hooks = []  # [every, fn]
         self._detail_hooks = []  # every of the hooks that want node details
+        #: work of the steps so far (:data:`idem_yade.mechanics.integrator.WORK_TERMS`, J):
+        #: local-damping dissipation, gravity's and the walls' work, summed at every step
+        #: from the forces written and the velocities read (the standalone engine's sums)
+        self.work = np.zeros(len(WORK_TERMS))
+        #: energy dissipated by Coulomb slip so far, J (the contact kernel's slip work, every step)
+        self.friction = 0.0
         self._stop = False
         self._hooks_ran_at = -1
         #: added to ``O.iter`` for the step count of a resumed run (``O.iter`` cannot be set)
@@ -565,11 +572,14 @@ class YadeHost:
         :meth:`add_particles`, placed where they were in the grain (breakage fragments):
         they inherit the tangential histories of its nodes they keep
         (:meth:`ContactModel.replace_body <idem_yade.mechanics.contact.ContactModel.replace_body>`).
-        Returns the new ids.
+        Empty ``pieces``: the grain is only erased (comminution). Returns the new ids.
         """
         id = int(id)
         if id not in self.particles:
             raise KeyError(f"no grain with YADE id {id} in this host (grains: {sorted(self.particles)})")
+        if not pieces:
+            self.remove(id)
+            return []
         O.forces.setPermF(id, _ZERO)
         O.forces.setPermT(id, _ZERO)
         O.bodies.erase(id)
@@ -645,6 +655,7 @@ class YadeHost:
         self.refresh_walls()
         self._body_written = [True] * len(self._states)
         nb = len(self._states)
+        self._inv_mass = np.array([1.0 / self.particles[i].mass for i in self._id_list], dtype=np.float64)
         self._buf = np.zeros(13 * nb)  # positions, orientations, velocities, angular velocities, C-contiguous views
         b = self._buf
         self._views = (b[: 3 * nb].reshape(nb, 3), b[3 * nb: 7 * nb].reshape(nb, 4), b[7 * nb: 10 * nb].reshape(nb, 3),
@@ -850,6 +861,10 @@ class YadeHost:
             if dt != self._dt_set:
                 O.dt = dt
                 self._dt_set = dt
+            # the work of that step (damping, gravity, walls) and this contact step's slip work
+            step_work(force, torque, vel, angvel, self._inv_mass, self.gravity, self.damping, dt, wall_force,
+                      wv if wv.shape[0] else m._F64_0x3, self.work)
+            self.friction += m._fpar.item(F_DISSIPATION)
             if timing:
                 t3 = time.perf_counter()
             set_f = O.forces.setPermF
@@ -1054,6 +1069,7 @@ class YadeSimHost(HostBase):
             "damping": h.damping, "gravity": np.array(h.gravity), "hooks_ran_at": int(h._hooks_ran_at),
             "dt_max": float(h.dt), "timestep": h.timestep, "dt_set": h._dt_set, "allow_large_dt": h.allow_large_dt,
             "dt_warned": getattr(h, "_dt_warned", None),
+            "work": h.work.copy(), "friction": float(h.friction),
             "model": h.model.get_state(),
         }
 
@@ -1107,6 +1123,9 @@ class YadeSimHost(HostBase):
         h._dt_set = state["dt_set"]
         h.iter_offset = int(state["iter_offset"])
         h._hooks_ran_at = int(state["hooks_ran_at"])
+        if "work" in state:  # the energy account's sums (issue 12)
+            h.work = np.array(state["work"], dtype=np.float64)
+            h.friction = float(state["friction"])
         h.model.set_state(state["model"])
         self.host = h
         self.ids = {i: i for i in bodies}
@@ -1156,8 +1175,20 @@ class YadeSimHost(HostBase):
     def particles(self):
         return dict(self.host.particles)
 
+    @property
+    def model(self):
+        """The host's :class:`~idem_yade.mechanics.contact.ContactModel`."""
+        return self.host.model
+
+    def _work(self):
+        return self.host.work.copy()
+
+    def _friction(self):
+        return self.host.friction
+
     def replace(self, parent_id, fragments):
-        """Replace a grain by its fragments, each in its original grain's colour (as the parent)."""
+        """Replace a grain by its fragments, each in its original grain's colour (as the parent);
+        with none (comminution) the grain is only erased."""
         original = int(self.host.meta[parent_id].get("original", parent_id))
         pieces = [dict(f, shape=self.shape, color=grain_colour(int((f.get("meta") or {}).get("original", original))))
                   for f in fragments]

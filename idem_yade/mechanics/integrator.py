@@ -26,7 +26,12 @@ reported; the contact step itself uses the step that brought the bodies where th
 ``O.dt``.
 
 The integrator is one numba kernel (:func:`integrate`) with a plain-numpy reference
-(:func:`integrate_numpy`).
+(:func:`integrate_numpy`). It also sums the work of the step (:data:`WORK_TERMS`, J):
+the energy dissipated by the local damping, ``λ Σ_i s_i m a_i v̄_i dt`` over the
+translational components (``s_i`` the sign of step 2, ``v̄`` the mean of the velocities
+before and after) and ``λ Σ_i |T_i ω_i| dt`` over the rotational ones (YADE's
+``λ Σ |F_k| |v_k|``); the work of gravity, ``Σ m g · v̄ dt``; and the work of the walls
+and of fixed bodies on the grains, ``-Σ F_received · v dt``.
 """
 
 from __future__ import annotations
@@ -39,14 +44,18 @@ import time as _time
 import numba
 import numpy as np
 
-from ._contact_kernel import F_DT_CRIT, N_FPAR
+from ._contact_kernel import F_DISSIPATION, F_DT_CRIT, N_FPAR
 from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
 from .servo import WallServo, servo_speed
 from .timestep import TimeStep
 
-__all__ = ["Engine", "integrate", "integrate_numpy"]
+__all__ = ["Engine", "integrate", "integrate_numpy", "WORK_TERMS", "step_work", "damping_work"]
+
+#: Slots of the work accumulator of :func:`integrate` (J): local-damping dissipation,
+#: work of gravity, work of walls and fixed bodies on the grains.
+WORK_TERMS = ("damping", "gravity_work", "wall_work")
 
 log = logging.getLogger(__name__)
 
@@ -62,112 +71,107 @@ def _sign(x):
     return (x > 0.0) - (x < 0.0)
 
 
-@numba.njit(cache=True, inline="always")
-def _integrate_body(b, pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
-    """One body's step (the loop bodies of the kernels below)."""
-    if fixed[b]:
-        # kinematic: moves with its velocity, turns with its angular velocity (spherical rotation)
-        for k in range(3):
-            pos[b, k] += dt * vel[b, k]
-        wx = angvel[b, 0]
-        wy = angvel[b, 1]
-        wz = angvel[b, 2]
-        ang = math.sqrt(wx * wx + wy * wy + wz * wz)
-        if ang > 0.0:
-            s = math.sin(0.5 * ang * dt) / ang
-            rw = math.cos(0.5 * ang * dt)
-            rx = s * wx
-            ry = s * wy
-            rz = s * wz
-            qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
-            quat[b, 0] = rw * qw - rx * qx - ry * qy - rz * qz
-            quat[b, 1] = rw * qx + rx * qw + ry * qz - rz * qy
-            quat[b, 2] = rw * qy - rx * qz + ry * qw + rz * qx
-            quat[b, 3] = rw * qz + rx * qy - ry * qx + rz * qw
-        qn = math.sqrt(quat[b, 0] ** 2 + quat[b, 1] ** 2 + quat[b, 2] ** 2 + quat[b, 3] ** 2)
-        for k in range(4):
-            quat[b, k] /= qn
-        return
-    # translation: a = F/m + g (gravity damped, dampGravity=True), cundallDamp2nd, leapfrog
-    for k in range(3):
-        a = force[b, k] * inv_mass[b] + gravity[k]
-        a *= 1.0 - damping * _sign(a * (vel[b, k] + 0.5 * dt * a))
-        vel[b, k] += dt * a
-        pos[b, k] += dt * vel[b, k]
-    # rotation: torque damped with cundallDamp1st, then leapfrogAsphericalRotate (Fincham 1992)
-    mx = torque[b, 0] * (1.0 - damping * _sign(torque[b, 0] * angvel[b, 0]))
-    my = torque[b, 1] * (1.0 - damping * _sign(torque[b, 1] * angvel[b, 1]))
-    mz = torque[b, 2] * (1.0 - damping * _sign(torque[b, 2] * angvel[b, 2]))
-    qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
-    # A = R(q)^T: world -> body
-    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-    r01 = 2.0 * (qx * qy - qw * qz)
-    r02 = 2.0 * (qx * qz + qw * qy)
-    r10 = 2.0 * (qx * qy + qw * qz)
-    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-    r12 = 2.0 * (qy * qz - qw * qx)
-    r20 = 2.0 * (qx * qz - qw * qy)
-    r21 = 2.0 * (qy * qz + qw * qx)
-    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-    lx = angmom[b, 0] + 0.5 * dt * mx
-    ly = angmom[b, 1] + 0.5 * dt * my
-    lz = angmom[b, 2] + 0.5 * dt * mz
-    w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
-    w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
-    w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
-    # DotQ(w, q) = q ⊗ (0, w) / 2 ; Q_half = q + dt/2 DotQ
-    hw = qw + 0.25 * dt * (-qx * w0 - qy * w1 - qz * w2)
-    hx = qx + 0.25 * dt * (qw * w0 - qz * w1 + qy * w2)
-    hy = qy + 0.25 * dt * (qz * w0 + qw * w1 - qx * w2)
-    hz = qz + 0.25 * dt * (-qy * w0 + qx * w1 + qw * w2)
-    angmom[b, 0] += dt * mx
-    angmom[b, 1] += dt * my
-    angmom[b, 2] += dt * mz
-    lx = angmom[b, 0]
-    ly = angmom[b, 1]
-    lz = angmom[b, 2]
-    w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
-    w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
-    w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
-    nw = qw + 0.5 * dt * (-hx * w0 - hy * w1 - hz * w2)
-    nx = qx + 0.5 * dt * (hw * w0 - hz * w1 + hy * w2)
-    ny = qy + 0.5 * dt * (hz * w0 + hw * w1 - hx * w2)
-    nz = qz + 0.5 * dt * (-hy * w0 + hx * w1 + hw * w2)
-    # angVel = ori * angVel_b_half, with Eigen's formula on the not yet normalised ori
-    ux = 2.0 * (ny * w2 - nz * w1)
-    uy = 2.0 * (nz * w0 - nx * w2)
-    uz = 2.0 * (nx * w1 - ny * w0)
-    angvel[b, 0] = w0 + nw * ux + (ny * uz - nz * uy)
-    angvel[b, 1] = w1 + nw * uy + (nz * ux - nx * uz)
-    angvel[b, 2] = w2 + nw * uz + (nx * uy - ny * ux)
-    qn = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-    quat[b, 0] = nw / qn
-    quat[b, 1] = nx / qn
-    quat[b, 2] = ny / qn
-    quat[b, 3] = nz / qn
-
-
 @numba.njit(cache=True)
-def _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
-    for b in range(pos.shape[0]):
-        _integrate_body(b, pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity,
-                        damping, dt)
+def _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt,
+                      wall_force, wall_vel, work):
+    nb = pos.shape[0]
+    for w in range(wall_force.shape[0]):
+        work[2] -= dt * (wall_force[w, 0] * wall_vel[w, 0] + wall_force[w, 1] * wall_vel[w, 1]
+                         + wall_force[w, 2] * wall_vel[w, 2])
+    for b in range(nb):
+        if fixed[b]:
+            # a kinematic body works on the grains as a wall does
+            work[2] -= dt * (force[b, 0] * vel[b, 0] + force[b, 1] * vel[b, 1] + force[b, 2] * vel[b, 2])
+            # kinematic: moves with its velocity, turns with its angular velocity (spherical rotation)
+            for k in range(3):
+                pos[b, k] += dt * vel[b, k]
+            wx = angvel[b, 0]
+            wy = angvel[b, 1]
+            wz = angvel[b, 2]
+            ang = math.sqrt(wx * wx + wy * wy + wz * wz)
+            if ang > 0.0:
+                s = math.sin(0.5 * ang * dt) / ang
+                rw = math.cos(0.5 * ang * dt)
+                rx = s * wx
+                ry = s * wy
+                rz = s * wz
+                qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
+                quat[b, 0] = rw * qw - rx * qx - ry * qy - rz * qz
+                quat[b, 1] = rw * qx + rx * qw + ry * qz - rz * qy
+                quat[b, 2] = rw * qy - rx * qz + ry * qw + rz * qx
+                quat[b, 3] = rw * qz + rx * qy - ry * qx + rz * qw
+            qn = math.sqrt(quat[b, 0] ** 2 + quat[b, 1] ** 2 + quat[b, 2] ** 2 + quat[b, 3] ** 2)
+            for k in range(4):
+                quat[b, k] /= qn
+            continue
+        # translation: a = F/m + g (gravity damped, dampGravity=True), cundallDamp2nd, leapfrog
+        m = 1.0 / inv_mass[b]
+        for k in range(3):
+            a = force[b, k] * inv_mass[b] + gravity[k]
+            s = _sign(a * (vel[b, k] + 0.5 * dt * a))
+            ad = a * (1.0 - damping * s)
+            vbar = vel[b, k] + 0.5 * dt * ad
+            work[0] += damping * s * m * a * vbar * dt
+            work[1] += m * gravity[k] * vbar * dt
+            vel[b, k] += dt * ad
+            pos[b, k] += dt * vel[b, k]
+        # rotation: torque damped with cundallDamp1st, then leapfrogAsphericalRotate (Fincham 1992)
+        mx = torque[b, 0] * (1.0 - damping * _sign(torque[b, 0] * angvel[b, 0]))
+        my = torque[b, 1] * (1.0 - damping * _sign(torque[b, 1] * angvel[b, 1]))
+        mz = torque[b, 2] * (1.0 - damping * _sign(torque[b, 2] * angvel[b, 2]))
+        work[0] += damping * dt * (abs(torque[b, 0] * angvel[b, 0]) + abs(torque[b, 1] * angvel[b, 1])
+                                   + abs(torque[b, 2] * angvel[b, 2]))
+        qw, qx, qy, qz = quat[b, 0], quat[b, 1], quat[b, 2], quat[b, 3]
+        # A = R(q)^T: world -> body
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qw * qz)
+        r02 = 2.0 * (qx * qz + qw * qy)
+        r10 = 2.0 * (qx * qy + qw * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - qw * qx)
+        r20 = 2.0 * (qx * qz - qw * qy)
+        r21 = 2.0 * (qy * qz + qw * qx)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        lx = angmom[b, 0] + 0.5 * dt * mx
+        ly = angmom[b, 1] + 0.5 * dt * my
+        lz = angmom[b, 2] + 0.5 * dt * mz
+        w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
+        w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
+        w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
+        # DotQ(w, q) = q ⊗ (0, w) / 2 ; Q_half = q + dt/2 DotQ
+        hw = qw + 0.25 * dt * (-qx * w0 - qy * w1 - qz * w2)
+        hx = qx + 0.25 * dt * (qw * w0 - qz * w1 + qy * w2)
+        hy = qy + 0.25 * dt * (qz * w0 + qw * w1 - qx * w2)
+        hz = qz + 0.25 * dt * (-qy * w0 + qx * w1 + qw * w2)
+        angmom[b, 0] += dt * mx
+        angmom[b, 1] += dt * my
+        angmom[b, 2] += dt * mz
+        lx = angmom[b, 0]
+        ly = angmom[b, 1]
+        lz = angmom[b, 2]
+        w0 = (r00 * lx + r10 * ly + r20 * lz) / inertia[b, 0]
+        w1 = (r01 * lx + r11 * ly + r21 * lz) / inertia[b, 1]
+        w2 = (r02 * lx + r12 * ly + r22 * lz) / inertia[b, 2]
+        nw = qw + 0.5 * dt * (-hx * w0 - hy * w1 - hz * w2)
+        nx = qx + 0.5 * dt * (hw * w0 - hz * w1 + hy * w2)
+        ny = qy + 0.5 * dt * (hz * w0 + hw * w1 - hx * w2)
+        nz = qz + 0.5 * dt * (-hy * w0 + hx * w1 + hw * w2)
+        # angVel = ori * angVel_b_half, with Eigen's formula on the not yet normalised ori
+        ux = 2.0 * (ny * w2 - nz * w1)
+        uy = 2.0 * (nz * w0 - nx * w2)
+        uz = 2.0 * (nx * w1 - ny * w0)
+        angvel[b, 0] = w0 + nw * ux + (ny * uz - nz * uy)
+        angvel[b, 1] = w1 + nw * uy + (nz * ux - nx * uz)
+        angvel[b, 2] = w2 + nw * uz + (nx * uy - ny * ux)
+        qn = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        quat[b, 0] = nw / qn
+        quat[b, 1] = nx / qn
+        quat[b, 2] = ny / qn
+        quat[b, 3] = nz / qn
 
 
-@numba.njit(cache=True, parallel=True)
-def _integrate_kernel_parallel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity,
-                               damping, dt):
-    # Strategy: the bodies are independent, so any thread count gives the same result
-    for b in numba.prange(pos.shape[0]):
-        _integrate_body(b, pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity,
-                        damping, dt)
-
-
-#: from this many bodies on, the standalone engine integrates them on all of numba's threads
-PARALLEL_BODIES = 256
-
-
-def integrate(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
+def integrate(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt, *,
+              wall_force=None, wall_vel=None, work=None):
     """One integration step in place (numba kernel); see the module docstring.
 
     Parameters
@@ -188,9 +192,81 @@ def integrate(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, t
     damping : float
         YADE's local damping λ.
     dt : float
+    wall_force, wall_vel : (W, 3) float or None, keyword-only
+        Force each wall received at step n (N) and its velocity (m/s), for the walls' work.
+    work : (3,) float64 or None, keyword-only
+        Accumulator of :data:`WORK_TERMS` (J), added to in place.
     """
+    z = np.zeros((0, 3))
     _integrate_kernel(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque,
-                      np.asarray(gravity, dtype=np.float64), float(damping), float(dt))
+                      np.asarray(gravity, dtype=np.float64), float(damping), float(dt),
+                      z if wall_force is None else np.ascontiguousarray(wall_force, dtype=np.float64),
+                      z if wall_vel is None else np.ascontiguousarray(wall_vel, dtype=np.float64),
+                      np.zeros(3) if work is None else work)
+
+
+@numba.njit(cache=True)
+def _work_kernel(force, torque, vel, angvel, inv_mass, gravity, damping, dt, wall_force, wall_vel, work):
+    """The work sums of one step of ``_integrate_kernel`` for free bodies, without integrating."""
+    for w in range(wall_force.shape[0]):
+        work[2] -= dt * (wall_force[w, 0] * wall_vel[w, 0] + wall_force[w, 1] * wall_vel[w, 1]
+                         + wall_force[w, 2] * wall_vel[w, 2])
+    for b in range(force.shape[0]):
+        m = 1.0 / inv_mass[b]
+        for k in range(3):
+            a = force[b, k] * inv_mass[b] + gravity[k]
+            s = _sign(a * (vel[b, k] + 0.5 * dt * a))
+            vbar = vel[b, k] + 0.5 * dt * a * (1.0 - damping * s)
+            work[0] += damping * s * m * a * vbar * dt
+            work[1] += m * gravity[k] * vbar * dt
+            work[0] += damping * dt * abs(torque[b, k] * angvel[b, k])
+
+
+def step_work(force, torque, vel, angvel, inv_mass, gravity, damping, dt, wall_force, wall_vel, work):
+    """Add the work of one step to ``work`` (:data:`WORK_TERMS`, J), without integrating (numba).
+
+    For a host whose own integrator does the step with the same local damping (the YADE
+    host: ``NewtonIntegrator``); the same sums as :func:`integrate`, for free bodies.
+    Arrays are float64 and C-contiguous: ``force``, ``torque``, ``vel`` (before the
+    step), ``angvel`` (B, 3); ``inv_mass`` (B,); ``gravity`` (3,); ``wall_force``,
+    ``wall_vel`` (W, 3); ``work`` (3,), added to in place. :func:`damping_work` is its
+    plain-numpy reference.
+    """
+    _work_kernel(force, torque, vel, angvel, inv_mass, gravity, float(damping), float(dt), wall_force, wall_vel, work)
+
+
+def damping_work(force, torque, vel, angvel, inv_mass, fixed, gravity, damping, dt, *, wall_force=None,
+                 wall_vel=None, work=None):
+    """The work terms of one step of :func:`integrate`, without integrating (plain numpy).
+
+    The reference of the kernels' sums (:func:`integrate`, :func:`step_work`).
+    Arguments as :func:`integrate`, with the velocities before the step.
+
+    Returns
+    -------
+    (3,) float64
+        ``work`` (a new array if None) after adding the step's :data:`WORK_TERMS`, J.
+    """
+    work = np.zeros(3) if work is None else work
+    fixed = np.asarray(fixed, dtype=bool)
+    free = ~fixed
+    g = np.asarray(gravity, dtype=np.float64)
+    m = 1.0 / np.asarray(inv_mass, dtype=np.float64)[free]
+    v = np.asarray(vel)[free]
+    a = np.asarray(force)[free] * np.asarray(inv_mass)[free, None] + g
+    s = np.sign(a * (v + 0.5 * dt * a))
+    vbar = v + 0.5 * dt * a * (1.0 - damping * s)
+    t = np.asarray(torque)[free]
+    w = np.asarray(angvel)[free]
+    work[0] += damping * dt * (float(np.sum(s * m[:, None] * a * vbar)) + float(np.sum(np.abs(t * w))))
+    work[1] += dt * float(np.sum(m[:, None] * g * vbar))
+    wall = 0.0
+    if wall_force is not None and len(wall_force):
+        wall -= float(np.sum(np.asarray(wall_force) * np.asarray(wall_vel)))
+    if np.any(fixed):
+        wall -= float(np.sum(np.asarray(force)[fixed] * np.asarray(vel)[fixed]))
+    work[2] += dt * wall
+    return work
 
 
 def _dotq(w, q):
@@ -200,10 +276,14 @@ def _dotq(w, q):
     return 0.5 * quat_multiply(q, np.concatenate([np.zeros((w.shape[0], 1)), w], axis=1))
 
 
-def integrate_numpy(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt):
+def integrate_numpy(pos, quat, vel, angvel, angmom, inv_mass, inertia, fixed, force, torque, gravity, damping, dt, *,
+                    wall_force=None, wall_vel=None, work=None):
     """Plain-numpy reference of :func:`integrate` (same arguments, same effect)."""
     from ..particles.frames import quat_from_axis_angle, quat_multiply
 
+    if work is not None:
+        damping_work(force, torque, vel, angvel, inv_mass, fixed, gravity, damping, dt, wall_force=wall_force,
+                     wall_vel=wall_vel, work=work)
     gravity = np.asarray(gravity, dtype=np.float64)
     free = ~np.asarray(fixed, dtype=bool)
     f = np.asarray(force)[free]
@@ -305,6 +385,10 @@ class Engine:
         self._version = None
         self._result = None
         self._fast_result_valid = False
+        #: work of the steps so far (:data:`WORK_TERMS`, J), summed by the integrator kernel
+        self.work = np.zeros(len(WORK_TERMS))
+        #: energy dissipated by Coulomb slip so far, J (the contact kernel's slip work, summed every step)
+        self.friction = 0.0
         self._servos = {}  # wall id -> WallServo
         self._work = {}  # wall id -> J, kept across repacks
         self._pack()
@@ -596,25 +680,25 @@ class Engine:
         has_walls = wall_pos.shape[0] > 0
         work = self.wall_work
         servo_rows = self._servo_rows
-        integrate_ = _integrate_kernel_parallel if pos.shape[0] >= PARALLEL_BODIES else _integrate_kernel
         for k in range(n):
             details = want_details_last and k == n - 1
             if details:
                 self._result = model.compute(self.ids, pos, quat, vel, angvel, wall_pos, wall_vel, dt,
                                              want_details=True)
-                force, torque = self._result.force, self._result.torque
+                force, torque, wall_force = self._result.force, self._result.torque, self._result.wall_force
             else:
                 # Strategy: the per-step path builds no ContactResult (a few µs);
                 # last_contacts builds one from the model's buffers when asked.
-                force, torque, _ = model.compute_forces(pos, quat, vel, angvel, wall_pos, wall_vel, dt)
+                force, torque, wall_force = model.compute_forces(pos, quat, vel, angvel, wall_pos, wall_vel, dt)
                 self._result = None
                 self._fast_result_valid = True
             if self._has_ext:
                 force = force + self.ext_force
                 torque = torque + self.ext_torque
             dt = step_dt(model._fpar.item(F_DT_CRIT))
-            integrate_(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
-                       force, torque, gravity, damping, dt)
+            self.friction += model._fpar.item(F_DISSIPATION)
+            _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
+                              force, torque, gravity, damping, dt, wall_force, wall_vel, self.work)
             if has_walls:
                 wf = model._wall_force
                 if servo_rows:

@@ -149,9 +149,9 @@ def _grading(t, attrs, params, path):
     for j, k in enumerate(picks):
         a.semilogx(sizes * 1e3, g[k] * 100, "-", color=f"C{j}",
                    label=f"ε_a {strain[k] * 100:.2f} %, σ_v {t['sigma_v'][k] / 1e6:.3g} MPa, B_r {t['relative_breakage'][k]:.3f}")
-    fu = _pack.fractal_grading(sizes, sizes[-1] / 1.05, sizes[0], dimension=2.5)
+    fu = _an.fractal_grading(sizes, sizes[0], sizes[-1] / 1.05, dimension=2.5)
     a.semilogx(sizes * 1e3, fu * 100, "k--", lw=1.0, label="ultimate: fractal, D = 2.5 (Einav 2007)")
-    a.axvline(sizes[0] * 1e3, color="0.5", lw=0.8, ls=":", label="smallest resolvable fragment")
+    a.axvline(sizes[0] * 1e3, color="0.5", lw=0.8, ls=":", label="minimum fragment (finer: fines)")
     a.set_xlabel("size (volume-equivalent diameter), mm")
     a.set_ylabel("percent finer by mass")
     a.set_ylim(0, 102)
