@@ -100,7 +100,7 @@ def percentile_size(diameters, masses, fraction, *, fines_mass=0.0):
     """
     from .analysis import grading_curve
 
-    d = np.sort(np.asarray(diameters, dtype=np.float64).reshape(-1))
+    d = np.unique(np.asarray(diameters, dtype=np.float64).reshape(-1))  # sorted, each size once
     if d.size == 0:
         return math.nan
     f = grading_curve(diameters, masses, d, fines_mass=fines_mass)
