@@ -6,7 +6,7 @@ The package follows the data's way (DESIGN.md §2), one subpackage per stage:
 - :mod:`idem_yade.mechanics` — scene, node-to-surface contacts, Newton–Euler motion;
 - :mod:`idem_yade.breakage` — stress, criterion, Boussinesq field, Dijkstra, fracture
   sheets, fragments (:func:`break_particle`);
-- :mod:`idem_yade.experiments` — the paper's set-ups;
+- :mod:`idem_yade.experiments` — the paper's set-ups and the oedometer (a crushable pack);
 - :mod:`idem_yade.hosts` — the standalone engine and YADE, as hosts of Algorithm 1;
 - :mod:`idem_yade.results` — HDF5 time series, VTK, analysis, plots;
 - :mod:`idem_yade.simulation` (Algorithm 1, :func:`run` and :func:`resume`), :mod:`idem_yade.ensemble`
@@ -18,7 +18,7 @@ Units are SI throughout; quaternions are (w, x, y, z), body → world.
 __version__ = "0.1.0"
 
 from .breakage import BreakageConfig, BreakResult, break_particle
-from .experiments import SingleSphereSetup, ThreeParticleSetup, setup_from_dict
+from .experiments import OedometerSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict
 from .particles import ImageParticle, angular_grain, ellipsoid, load_mask, save_mask, sphere
 from .simulation import Simulation, resume, run
 
@@ -34,6 +34,7 @@ __all__ = [
     "BreakResult",
     "ThreeParticleSetup",
     "SingleSphereSetup",
+    "OedometerSetup",
     "setup_from_dict",
     "run",
     "resume",

@@ -732,7 +732,9 @@ def render_run(out_dir, *, size=640, which=RENDER_STEPS):
                     info.append(f"top wall {d[k] * 1e3:.4g} mm down")
             fig.suptitle(f"Grains at the {head} ({', '.join(info)}); coloured by original grain\n"
                          f"{caption(run.params)}", fontsize=10)
-            fig.legend(handles=_legend_handles(scene), loc="lower center", ncol=8, fontsize=9, frameon=False)
+            handles = _legend_handles(scene)
+            if handles:
+                fig.legend(handles=handles, loc="lower center", ncol=8, fontsize=9, frameon=False)
             png = Path(out_dir) / "plots" / f"render_{name}.png"
             png.parent.mkdir(parents=True, exist_ok=True)
             fig.savefig(png)
