@@ -7,20 +7,24 @@ Run with Debian's interpreter from the repository root::
 Tables (one function each; later sections add their own function and a line in ``main``):
 
 1. :func:`crushing_table` — one angular grain of 0.75 mm (volume-equivalent), lying on
-   its flat side between two plates (nodes as the set-ups place them), the top plate moving down at 2 m/s (the paper's
-   loading), σ_B = 45 MPa, with breakage: the top-plate force at the first fracture, and
-   the plate travel at the first fracture, at 24, 32, 48 and 64 voxels across (``--voxels``
-   for others), checked every :data:`CHECK_EVERY` steps. The travel
-   is given from the start and *beyond contact* (minus the two quarter-voxel gaps the
-   set-up leaves between the grain and the plates, which shrink with the voxel).
-   Target (issue 11): both within 10 % of the 64-voxel value from 32 voxels up.
+   its flat side between two plates (nodes as the set-ups place them), σ_B = 45 MPa, with
+   breakage, at 24, 32, 48 and 64 voxels across (``--voxels`` for others), checked every
+   :data:`CHECK_EVERY` steps; once with the top plate at 2 m/s (the paper's loading) and
+   once at 0.5 m/s (``--speeds``). Printed: the load through the grain at the first
+   fracture (the mean of the two plates' forces), each plate's force, and the plate
+   travel at the first fracture, from the start and *beyond contact* (minus the two
+   quarter-voxel gaps the set-up leaves between the grain and the plates, which shrink
+   with the voxel). At 2 m/s the grain rings between the plates and each plate's force
+   alone swings by about ±20 % (see :func:`first_fracture`); at 0.5 m/s by a quarter of
+   that. Target (issue 11): the force and the travel within 10 % of the 64-voxel value
+   from 32 voxels up.
 2. :func:`stiffness_table` — the secant stiffness ``50 N / δ`` of the grain pressed on a
    plane wall, and against a copy of itself, at node spacings of 1, 2 and 4 voxels (48
    voxels across), δ the approach from the first touch of the full-resolution surfaces.
    Target: the same at every spacing.
 
-``--quick`` runs a short version (24 and 32 voxels; the spacings at 32 voxels): about a
-minute alone. The full run takes a few minutes. The script uses only what every version
+``--quick`` runs a short version (24, 32 and 48 voxels; the spacings at 32 voxels). The
+full run takes under a minute here (one grain: a few seconds a resolution). The script uses only what every version
 of the package since the layout has (setups, the standalone host, the contact model), so
 that it can be run on an older checkout to give the "before" table.
 """
@@ -76,16 +80,24 @@ def angular_particle(voxels, node_spacing_vox=None):
 CHECK_EVERY = 20
 
 
-def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY):
+def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY, speed=2.0):
     """Crush the grain between plates until it first breaks (a breakage check every ``check_every`` steps).
 
-    Returns a dict: ``voxels``, ``force`` (N, top plate at the check that broke it),
-    ``travel`` (m, top plate since the start), ``beyond`` (m, travel minus the two
-    initial gaps), ``fragments``, ``steps``, ``seconds``; ``force`` is NaN if it did not
-    break within ``max_travel``.
+    Returns a dict: ``voxels``; ``force`` (N), the load through the grain at the check
+    that broke it, the mean of the two plates' forces; ``top`` and ``bottom`` (N), each
+    plate's force there; ``travel`` (m, top plate since the start); ``beyond`` (m, travel
+    minus the two initial gaps); ``fragments``, ``steps``, ``seconds``; the forces are NaN
+    if it did not break within ``max_travel``.
+
+    Why the mean: at 2 m/s the grain rings between the plates (the top plate strikes it;
+    a period of about 1.5 µs against the 5–8 µs to the first fracture), so each plate's
+    force alone swings by ±25 % about their mean, in antiphase, and at which phase the
+    criterion is met varies with everything (the resolution included). The criterion
+    reads the stress from both plates' forces (Eq. 10), and their mean is the load it
+    sees; in a quasi-static test the two are equal.
     """
     t0 = time.perf_counter()
-    setup = SingleSphereSetup(grain_voxels=voxels, strength=STRENGTH)
+    setup = SingleSphereSetup(grain_voxels=voxels, strength=STRENGTH, top_velocity=speed)
     particle = angular_particle(voxels)
     scene = setup.build(particles=[particle])
     host = StandaloneHost(scene)
@@ -95,15 +107,19 @@ def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY):
     ids, pos, *_ = host.wall_state()
     top = list(ids).index(host.top_wall)
     z0 = pos[top, 2]
-    out = dict(voxels=voxels, force=math.nan, travel=math.nan, beyond=math.nan, fragments=0)
+    bottom = 1 - top
+    out = dict(voxels=voxels, force=math.nan, top=math.nan, bottom=math.nan, travel=math.nan, beyond=math.nan,
+               fragments=0)
     while True:
         host.advance(check_every, want_details=True)
         ids, pos, normal, vel, force = host.wall_state()
         travel = z0 - pos[top, 2]
         f_top = float(-force[top] @ normal[top])
+        f_bottom = float(-force[bottom] @ normal[bottom])
         events = run.check_breakage()
         if events:
-            out.update(force=f_top, travel=travel, beyond=travel - gaps, fragments=len(events[0].fragments))
+            out.update(force=0.5 * (f_top + f_bottom), top=f_top, bottom=f_bottom, travel=travel,
+                       beyond=travel - gaps, fragments=len(events[0].fragments))
             break
         if travel > max_travel:
             break
@@ -111,26 +127,53 @@ def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY):
     return out
 
 
-def crushing_table(voxel_list=(24, 32, 48, 64)):
-    """Rows of :func:`first_fracture` at each resolution, plus the ratios to the finest."""
-    rows = [first_fracture(n) for n in voxel_list]
-    ref = rows[-1]
+#: The resolution the others are compared with (issue 11: "within 10 % of the 64-voxel value").
+REFERENCE_VOXELS = 64
+
+#: The plate speeds of table 1, m/s: the paper's loading, and a quarter of it, where the
+#: grain's ringing between the plates (amplitude v √(m k)) is a quarter as large.
+SPEEDS = (2.0, 0.5)
+
+
+def crushing_table(voxel_list=(24, 32, 48, 64), *, speed=2.0, reference=REFERENCE_VOXELS):
+    """Rows of :func:`first_fracture` at each resolution (top plate at ``speed`` m/s).
+
+    Each row also gets its ratios to the row at ``reference`` voxels (the finest row if
+    there is none): ``force_ratio`` (the load), ``top_ratio`` and ``beyond_ratio``.
+    """
+    rows = [first_fracture(n, speed=speed) for n in voxel_list]
+    ref = next((r for r in rows if r["voxels"] == reference), rows[-1])
     for r in rows:
+        r["speed"] = speed
+        r["reference"] = ref["voxels"]
         r["force_ratio"] = r["force"] / ref["force"]
+        r["top_ratio"] = r["top"] / ref["top"]
         r["beyond_ratio"] = r["beyond"] / ref["beyond"]
     return rows
 
 
+def crushing_verdict(rows, *, tol=0.10, lowest=32):
+    """Which of the load, the top plate's force and the travel beyond contact stay within ``tol`` of the reference from ``lowest`` voxels up."""
+    kept = [r for r in rows if r["voxels"] >= lowest]
+    return {key: all(abs(r[key] - 1.0) <= tol for r in kept) for key in ("force_ratio", "top_ratio", "beyond_ratio")}
+
+
 def print_crushing(rows):
+    r0 = rows[0]
     print(f"1. one angular grain (d = {DIAMETER * 1e3:g} mm, angularity 0.6, elongation 1.25) crushed between plates, "
-          f"2 m/s, σ_B = {STRENGTH / 1e6:g} MPa: first fracture")
-    print(f"{'voxels':>7}{'force (N)':>11}{'/finest':>9}{'travel (µm)':>13}{'beyond contact (µm)':>21}{'/finest':>9}"
-          f"{'pieces':>8}{'steps':>8}{'time (s)':>10}")
+          f"{r0['speed']:g} m/s, σ_B = {STRENGTH / 1e6:g} MPa: first fracture (ratios to {r0['reference']} voxels)")
+    print(f"{'voxels':>7}{'load (N)':>10}{'ratio':>7}{'top (N)':>9}{'ratio':>7}{'bottom (N)':>12}"
+          f"{'travel (µm)':>13}{'beyond contact (µm)':>21}{'ratio':>7}{'pieces':>8}{'steps':>8}{'time (s)':>10}")
     for r in rows:
-        print(f"{r['voxels']:>7d}{r['force']:>11.2f}{r['force_ratio']:>9.3f}{r['travel'] * 1e6:>13.2f}"
-              f"{r['beyond'] * 1e6:>21.2f}{r['beyond_ratio']:>9.3f}{r['fragments']:>8d}{r['steps']:>8d}"
-              f"{r['seconds']:>10.1f}")
-    print("target: force and travel beyond contact within 10 % of the finest from 32 voxels up")
+        print(f"{r['voxels']:>7d}{r['force']:>10.2f}{r['force_ratio']:>7.3f}{r['top']:>9.2f}{r['top_ratio']:>7.3f}"
+              f"{r['bottom']:>12.2f}{r['travel'] * 1e6:>13.2f}{r['beyond'] * 1e6:>21.2f}{r['beyond_ratio']:>7.3f}"
+              f"{r['fragments']:>8d}{r['steps']:>8d}{r['seconds']:>10.1f}")
+    v = crushing_verdict(rows)
+    yes = {True: "yes", False: "NO"}
+    print(f"within 10 % from 32 voxels up (target): load {yes[v['force_ratio']]}, top plate {yes[v['top_ratio']]}, "
+          f"travel beyond contact {yes[v['beyond_ratio']]}")
+    print("(load = the mean of the two plates' forces at the check that broke the grain, the load the criterion")
+    print(" sees; each plate's force swings about it as the grain rings between them: first_fracture's docstring)")
 
 
 # ---------------------------------------------------------------------------------------
@@ -227,18 +270,18 @@ def print_stiffness(rows):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="short version: 24 and 32 voxels")
-    ap.add_argument("--voxels", type=int, nargs="+", help="resolutions of table 1 (the last is the reference)")
+    ap.add_argument("--quick", action="store_true", help="short version: 24, 32 and 48 voxels; spacings at 32")
+    ap.add_argument("--voxels", type=int, nargs="+", help="resolutions of table 1 (default 24 32 48 64)")
+    ap.add_argument("--speeds", type=float, nargs="+", default=list(SPEEDS), help="plate speeds of table 1, m/s")
     args = ap.parse_args(argv)
+    if any(not (math.isfinite(v) and v > 0.0) for v in args.speeds):
+        ap.error(f"--speeds must be positive speeds in m/s, got {args.speeds}")
     t0 = time.perf_counter()
-    if args.quick:
-        print_crushing(crushing_table(tuple(args.voxels or (24, 32))))
+    voxels = tuple(args.voxels or ((24, 32, 48) if args.quick else (24, 32, 48, 64)))
+    for speed in args.speeds:
+        print_crushing(crushing_table(voxels, speed=speed))
         print()
-        print_stiffness(stiffness_table(voxels=32))
-    else:
-        print_crushing(crushing_table(tuple(args.voxels or (24, 32, 48, 64))))
-        print()
-        print_stiffness(stiffness_table())
+    print_stiffness(stiffness_table(voxels=32) if args.quick else stiffness_table())
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")
 
 
