@@ -214,6 +214,8 @@ def secant_stiffness(particle, *, force=50.0):
 
     r = particle.bounding_radius
     d_wall = _bisect(f_wall, 0.0, 0.2 * r, force)
+    pos = np.array([[0.0, 0.0, -z_low - d_wall]])
+    n_wall = wall.compute(wall.ids, pos, q, zero3, zero3, zero3, zero3, 1e-9, want_details=True).node_forces(0).n
 
     flip = np.diag([1.0, -1.0, -1.0])  # 180° about x: the copy shows the same face downwards
     up_verts = verts @ flip.T
@@ -242,7 +244,10 @@ def secant_stiffness(particle, *, force=50.0):
         return float(pair.compute(pair.ids, pos, quats, zero, zero, None, None, 1e-9).force[1, 2])
 
     d_pair = _bisect(f_pair, 0.0, 0.2 * r, force)
-    return dict(wall=force / d_wall, wall_delta=d_wall, pair=force / d_pair, pair_delta=d_pair)
+    pos = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, z_touch - d_pair]])
+    n_pair = pair.compute(pair.ids, pos, quats, zero, zero, None, None, 1e-9, want_details=True).node_forces(1).n
+    return dict(wall=force / d_wall, wall_delta=d_wall, wall_nodes=n_wall, pair=force / d_pair, pair_delta=d_pair,
+                pair_nodes=n_pair)
 
 
 def stiffness_table(voxels=48, spacings=(1, 2, 4), force=50.0):
@@ -259,10 +264,12 @@ def print_stiffness(rows):
     r0 = rows[0]
     print(f"2. secant stiffness at {r0['force']:g} N of the same grain ({r0['voxels']} voxels across) "
           f"against the node spacing")
-    print(f"{'spacing (vox)':>14}{'nodes':>8}{'wall k (N/m)':>15}{'δ (µm)':>9}{'pair k (N/m)':>15}{'δ (µm)':>9}")
+    print(f"{'spacing (vox)':>14}{'nodes':>8}{'wall k (N/m)':>15}{'δ (µm)':>9}{'in contact':>12}"
+          f"{'pair k (N/m)':>15}{'δ (µm)':>9}{'in contact':>12}")
     for r in rows:
-        print(f"{r['spacing']:>14g}{r['nodes']:>8d}{r['wall']:>15.3e}{r['wall_delta'] * 1e6:>9.3f}"
-              f"{r['pair']:>15.3e}{r['pair_delta'] * 1e6:>9.3f}")
+        print(f"{r['spacing']:>14g}{r['nodes']:>8d}{r['wall']:>15.3e}{r['wall_delta'] * 1e6:>9.3f}{r['wall_nodes']:>12d}"
+              f"{r['pair']:>15.3e}{r['pair_delta'] * 1e6:>9.3f}{r['pair_nodes']:>12d}")
+    print("(in contact: the penetrating nodes that carry the force, both bodies' for the pair)")
     ks = [r["wall"] for r in rows]
     kp = [r["pair"] for r in rows]
     print(f"spread (max/min): wall {max(ks) / min(ks):.3f}, pair {max(kp) / min(kp):.3f}; target: 1")
