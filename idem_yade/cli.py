@@ -153,7 +153,6 @@ def _cmd_run(args):
               f"{setup.porosity:g}, {setup.loading} control, σ_B = {setup.strength / 1e6:g} MPa → {out}", flush=True)
         if args.allow_overlap:
             opts["allow_overlap"] = True
-        opts = {k: v for k, v in opts.items() if not k.startswith("checkpoint")}  # an oedometer run is not resumed
         run = run_standalone(setup, out, n_steps=args.steps, **opts)
         if run.packing is not None:
             print(f"packing: {run.packing.summary()}")
@@ -185,7 +184,7 @@ def _cmd_resume(args):
     result = resume(args.out_dir, keep_partial=True if args.keep_partial else None)
     if isinstance(result, int):  # YADE's exit code
         return result
-    return _finished(result, args.out_dir)
+    return _finished(getattr(result, "sim", result), args.out_dir)  # an oedometer's programme holds its sim
 
 
 def _usage_error(command, text):

@@ -15,6 +15,7 @@ of crushable sand (:mod:`idem_yade.results.pack`). Units are SI.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time as _time
@@ -161,8 +162,61 @@ class OedometerRun:
         self.progress_seconds = float(sim.progress_seconds)
         sim.progress = None
         self.recorder = None
+        self.checkpointer = None
+        self._position = None  # (stage, steps done in it, calm rows) where a resumed run goes on
+        self._done = self._calm = 0
+        sim.parts["oedometer"] = self
         if sim.recorder is not None:
             self.attach(sim.recorder)
+
+    # ------------------------------------------------------------------ checkpoints
+    #: What ``__init__`` measured on the packed sample (a resumed run holds fragments, so
+    #: these are restored, not measured again), and the rows and stage ends so far.
+    _MEASURED = ("_walls", "area", "_side", "_side_area", "height0", "mass_initial", "density", "solid_volume",
+                 "d50", "d_min", "d_max", "d0", "m0", "sizes", "grading0", "_work0", "_start", "stage_ends")
+
+    def get_state(self):
+        """The programme's state for a checkpoint: where it is (stage, steps done in the stage,
+        calm rows of a stress stage), what it measured on the packed sample, and its rows
+        (by column)."""
+        rows = {k: np.array([r[k] for r in self.rows]) for k in self.rows[0]} if self.rows else {}
+        return {"position": {"stage": int(self.stage), "done": int(self._done), "calm": int(self._calm)},
+                "measured": {k: getattr(self, k) for k in self._MEASURED}, "rows": rows}
+
+    @classmethod
+    def from_state(cls, sim, setup, state, *, max_steps=None):
+        """The programme of a checkpoint's ``state`` (:meth:`get_state`) over ``sim`` (restored
+        from the same checkpoint); :meth:`run` goes on where it stopped."""
+        self = object.__new__(cls)
+        self.host = sim.host
+        self.setup = setup
+        self.stages = setup.stages()
+        self.max_steps = None if max_steps is None else int(max_steps)
+        for k, v in state["measured"].items():
+            setattr(self, k, v)
+        self._walls = {int(i): int(k) for i, k in self._walls.items()}
+        self.stage_ends = [int(i) for i in self.stage_ends]
+        cols = state["rows"]
+        n = len(next(iter(cols.values()))) if cols else 0
+        self.rows = [{k: (v[j].item() if v.ndim == 1 else v[j].copy()) for k, v in cols.items()} for j in range(n)]
+        pos = state["position"]
+        self._position = (int(pos["stage"]), int(pos["done"]), int(pos["calm"]))
+        self.stage, self._done, self._calm = self._position
+        self.sim = sim
+        self.progress = sim.progress
+        self.progress_seconds = float(sim.progress_seconds)
+        sim.progress = None
+        self.recorder = None
+        self.checkpointer = None
+        sim.parts["oedometer"] = self
+        if sim.recorder is not None:
+            self.attach(sim.recorder)
+        return self
+
+    def _write_checkpoint(self, complete=False):
+        sim = self.sim
+        sim._complete = bool(complete)  # an interval's end is not the run's
+        return self.checkpointer.write(sim.get_state(), self.host.step)
 
     def attach(self, recorder):
         """Write the run's outputs with ``recorder`` (a :class:`~idem_yade.results.output.Recorder`):
@@ -294,19 +348,47 @@ class OedometerRun:
         return calm >= 3
 
     def run(self):
-        """Run every stage; returns the breakage events (``sim.events``)."""
+        """Run every stage (from where a resumed run stopped); returns the breakage events (``sim.events``).
+
+        With a :attr:`checkpointer` (:class:`~idem_yade.results.checkpoint.Checkpointer`),
+        a checkpoint is written between output intervals when one is due, and at the end;
+        SIGINT and SIGTERM write one at the end of the interval and stop the run with
+        :class:`~idem_yade.results.checkpoint.RunInterrupted`.
+        """
+        ck = self.checkpointer
+        with ck.signals() if ck is not None else contextlib.nullcontext():
+            return self._run()
+
+    def _run(self):
         t0 = _time.perf_counter()
         t_last = t0
         sim = self.sim
-        # one step at rest with contact details, so the first row has the pack's contacts
-        self.host.advance(1, want_details=True)
-        for k, stage in enumerate(self.stages):
+        ck = self.checkpointer
+        resumed = self._position is not None
+        first, done0, calm0 = self._position if resumed else (0, 0, 0)
+        if not resumed:
+            # one step at rest with contact details, so the first row has the pack's contacts
+            self.host.advance(1, want_details=True)
+            sim.record_now()
+        if ck is not None:
+            ck.start(self.host.step)
+        for k in range(first, len(self.stages)):
+            stage = self.stages[k]
             self.stage = k
-            self._apply(stage)
-            done = 0
-            calm = 0
-            log.info("oedometer stage %d: %s", k, stage.label)
+            if resumed and k == first:
+                done, calm = done0, calm0  # the wall's control is in the restored host
+            else:
+                self._apply(stage)
+                done = calm = 0
+                log.info("oedometer stage %d: %s", k, stage.label)
             while True:
+                self._done, self._calm = done, calm
+                if ck is not None and ck.due(self.host.step):
+                    self._write_checkpoint()
+                    if ck.requested is not None:
+                        from .results.checkpoint import RunInterrupted
+
+                        raise RunInterrupted(ck.requested, self.host.step, ck.path)
                 n = self._chunk(stage, done)
                 if n <= 0:
                     break
@@ -324,11 +406,16 @@ class OedometerRun:
                 if self._finished(stage, done, calm):
                     break
             self.stage_ends.append(len(self.rows) - 1)
+            self._done = self._calm = 0
             if self.max_steps is not None and self.host.step - self._start >= self.max_steps:
                 break
+        self._position = None
+        sim.record_now()  # the last state has a VTK frame too
         if self.recorder is not None:
             self.recorder._file.attrs["oedometer_stage_ends"] = np.array(self.stage_ends, dtype=np.int64)
             self.recorder._file.attrs["oedometer_stage_labels"] = [s.label for s in self.stages]
+        if ck is not None:
+            self._write_checkpoint(complete=True)  # resume says there is nothing left to do
         log.info("oedometer: %d steps in %.1f s, %d breakages", self.host.step - self._start,
                  _time.perf_counter() - t0, len(sim.events))
         return sim.events

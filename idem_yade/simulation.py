@@ -337,6 +337,7 @@ class Simulation:
         self.rngs = {}
         self.parts = {}
         self._resumed = False
+        self._interval = False  # in run_for: the end of the steps is not the end of the run
         self._complete = False
         self._n_events_before = 0  # breakages before the resume
         self.events = []
@@ -562,7 +563,7 @@ class Simulation:
         return (m + self.fines.mass - self.initial_mass) / self.initial_mass if self.initial_mass else 0.0
 
     # ------------------------------------------------------------------ loop
-    def _record(self, force=False):
+    def _record(self, force=False, force_frame=None):
         if self.recorder is None:
             return
         t = _time.perf_counter()
@@ -575,7 +576,7 @@ class Simulation:
                 fines_momentum=self.fines.momentum, fines_by_original=self.fines.by_original,
                 energy=self.energy_account().as_dict(),
             )
-            self.recorder.record(snap, particles, force=force)
+            self.recorder.record(snap, particles, force=force, force_frame=force_frame)
         self.timings["output"] += _time.perf_counter() - t
 
     def run(self):
@@ -591,9 +592,22 @@ class Simulation:
 
     def run_for(self, n):
         """Run ``n`` more steps from the current one (one interval of a loading programme,
-        :class:`idem_yade.loading.OedometerRun`); returns the events so far."""
+        :class:`idem_yade.loading.OedometerRun`); returns the events so far.
+
+        Its last step is a time-series row, but a VTK frame only where one is due (the
+        programme calls :meth:`record_now` for its first and last states): an interval's
+        end is not the run's.
+        """
         self._end = self.host.step + check_steps(n, "n")
-        return self.run()
+        self._interval = True
+        try:
+            return self.run()
+        finally:
+            self._interval = False
+
+    def record_now(self):
+        """Record the state now: a time-series row and a VTK frame, unless this step has them already."""
+        self._record(force=True)
 
     def _run(self):
         host = self.host
@@ -606,7 +620,7 @@ class Simulation:
         self._step_at_run = host.step
         if ck is not None:
             ck.start(host.step)
-        if not self._resumed:
+        if not self._resumed and not self._interval:
             self._record(force=True)
         while True:
             end = self._end
@@ -628,7 +642,8 @@ class Simulation:
             if settle:
                 self._settle_energy()
             if at_output:
-                self._record(force=nxt == end)
+                # an interval's end is a row, but a frame only when one is due (run_for)
+                self._record(force=nxt == end, force_frame=False if self._interval else None)
             if at_check:
                 t = _time.perf_counter()
                 # the new grains appear in the next output row, with their own contacts
@@ -842,7 +857,9 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
 
     if getattr(setup, "name", None) == "oedometer":
         return run_oedometer(setup, out_dir, overwrite=overwrite, keep_partial=keep_partial, progress=progress,
-                             progress_seconds=progress_seconds, n_steps=n_steps, vtk=vtk, **engine_kwargs)
+                             progress_seconds=progress_seconds, n_steps=n_steps, vtk=vtk,
+                             checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
+                             on_checkpoint=on_checkpoint, **engine_kwargs)
     # 1. every check that needs no grain
     n = setup.n_steps if n_steps is None else check_steps(n_steps, "n_steps")
     config = breakage_config(setup) if setup.breakage else None
@@ -909,6 +926,8 @@ def resume_standalone(out_dir, *, progress=True, progress_seconds=5.0, keep_part
     ck = Checkpointer(Path(folder) / CHECKPOINT_NAME, every_steps=run_info.get("checkpoint_every"),
                       every_seconds=run_info.get("checkpoint_seconds"), on_write=on_checkpoint)
     rec = Recorder.resume(folder, state["recorder"], target=out_dir, keep_partial=keep)
+    if run_info.get("experiment") == "oedometer":
+        return _resume_oedometer(host, state, rec, ck, progress_fn, progress_seconds, out_dir)
     sim = Simulation.from_state(host, state, recorder=rec, progress=progress_fn, progress_seconds=progress_seconds,
                                 checkpointer=ck)
     log.info("resuming %s at step %d of %d", out_dir, host.step, sim._end)
@@ -917,30 +936,59 @@ def resume_standalone(out_dir, *, progress=True, progress_seconds=5.0, keep_part
     return sim
 
 
+def _resume_oedometer(host, state, rec, ck, progress_fn, progress_seconds, out_dir):
+    """:func:`resume_standalone` of an oedometer: its loading programme goes on where it stopped."""
+    from .experiments.oedometer import OedometerSetup
+    from .loading import OedometerRun
+
+    run_info = state["run"]
+    setup = OedometerSetup(**run_info["setup"])
+    # the programme writes the checkpoints, between its output intervals
+    sim = Simulation.from_state(host, state, progress=progress_fn, progress_seconds=progress_seconds)
+    run = OedometerRun.from_state(sim, setup, state["parts"]["oedometer"], max_steps=run_info.get("n_steps"))
+    run.packing = None
+    run.checkpointer = ck
+    run.attach(rec)
+    log.info("resuming the oedometer %s at step %d (stage %d of %d)", out_dir, host.step, run.stage + 1,
+             len(run.stages))
+    with rec:
+        run.run()
+    return run
+
+
 def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
-                  n_steps=None, vtk=True, scene=None, **engine_kwargs):
+                  n_steps=None, vtk=True, scene=None, checkpoint_every=None, checkpoint_seconds=600.0,
+                  on_checkpoint=None, **engine_kwargs):
     """Pack (or load) an oedometer sample and run its loading programme in the standalone engine; write ``out_dir``.
 
     ``setup`` is an :class:`~idem_yade.experiments.oedometer.OedometerSetup`; ``scene`` (a
     packed scene, e.g. from ``setup.build()``) skips the packing; ``n_steps`` stops the
     loading early. As :func:`run_standalone`, every check comes before ``out_dir`` is
     touched. The time series gets the ``oedometer`` table
-    (:data:`idem_yade.loading.OEDOMETER_COLUMNS`). No checkpoints are written: an
-    interrupted oedometer run is run again (``pack_file`` keeps its packing). Returns the
-    :class:`~idem_yade.loading.OedometerRun` (``.rows``, ``.sim.events``, ``.packing``).
+    (:data:`idem_yade.loading.OEDOMETER_COLUMNS`). Checkpoints (``checkpoint_every`` steps,
+    ``checkpoint_seconds`` of wall time, SIGINT/SIGTERM, the end) are written between
+    output intervals of the loading, as :func:`run_standalone` writes them, and
+    :func:`resume` goes on from the last one (the packing is not checkpointed:
+    ``pack_file`` keeps it). Returns the :class:`~idem_yade.loading.OedometerRun`
+    (``.rows``, ``.sim.events``, ``.packing``).
     """
     from .loading import OedometerRun, oedometer_params
-    from .results.output import Recorder, check_output_dir
+    from .results.output import CHECKPOINT_NAME, Recorder, check_output_dir
 
     n = None if n_steps is None else check_steps(n_steps, "n_steps")
     config = breakage_config(setup) if setup.breakage else None
     progress_fn = _progress_fn(progress)
+    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint)
     setup.check_memory()
     check_output_dir(out_dir, overwrite)
     scene = setup.build() if scene is None else scene
     host = StandaloneHost(scene, **engine_kwargs)
+    run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
+                    n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
+                    checkpoint_seconds=checkpoint_seconds, keep_partial=bool(keep_partial),
+                    engine_options=dict(engine_kwargs))
     sim = Simulation(host, 0, config=config, check_every=setup.check_every, output_every=setup.output_every,
-                     progress=progress_fn, progress_seconds=progress_seconds)
+                     progress=progress_fn, progress_seconds=progress_seconds, run_info=run_info)
     run = OedometerRun(sim, setup, max_steps=n)
     run.packing = scene.info.get("packing")
     params = oedometer_params(setup, scene, run_params(setup, "standalone"))
@@ -948,6 +996,8 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
                    h5_every=setup.output_every, vtk_every=setup.vtk_every if vtk else None,
                    shapes=bool(getattr(setup, "record_shapes", True)))
     run.attach(rec)
+    ck.path = rec.out_dir / CHECKPOINT_NAME
+    run.checkpointer = ck
     with rec:
         run.run()
     return run

@@ -535,3 +535,48 @@ def test_readme_ct_image_example_runs(tmp_path, monkeypatch):
     run = env["run"]
     assert run.packing.method == "settling" and run.packing.n_grains == 8
     assert run.rows[-1]["axial_strain"] == pytest.approx(0.002, abs=1e-5)
+
+
+# ---------------------------------------------------------------------------------------
+# checkpoints: an interrupted loading programme resumes where it stopped
+# ---------------------------------------------------------------------------------------
+
+
+def test_an_oedometer_killed_after_a_checkpoint_resumes_bit_for_bit(graded_pack, tmp_path):
+    """Compression with breakage, then unloading (two stages): the run fails right after its
+    checkpoint in the middle of the compression; resumed, its time series (every table,
+    the ``oedometer`` one included) equals the uninterrupted run's, dataset by dataset."""
+    import sys
+    from pathlib import Path
+
+    from idem_yade.simulation import resume
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import compare_runs
+
+    _, _, path = graded_pack
+    s = OedometerSetup(**dict(GRADED, target_strain=0.003, top_velocity=4.0, strength=10e6, unload=True,
+                              unload_stress=0.5e6))
+    whole = run_oedometer(s, tmp_path / "whole", scene=load_pack(path, s), progress=False)
+    assert whole.sim.events and len(whole.stage_ends) == 2  # breakage, and both stages ran
+    kill_at = whole.sim.events[0].step + 250  # past the first breakage, inside the compression
+    assert kill_at + 500 < whole.rows[whole.stage_ends[0]]["step"]
+
+    class Killed(RuntimeError):
+        pass
+
+    def on_checkpoint(step, p):
+        if step >= kill_at:
+            raise Killed(f"a crash after the checkpoint at step {step}")
+
+    with pytest.raises(Killed):
+        run_oedometer(s, tmp_path / "killed", scene=load_pack(path, s), progress=False, checkpoint_every=250,
+                      checkpoint_seconds=None, on_checkpoint=on_checkpoint)
+    with h5py.File(tmp_path / "killed" / "checkpoint.h5", "r") as f:
+        assert kill_at <= f.attrs["step"] < kill_at + 500
+    run = resume(tmp_path / "killed", progress=False)
+    assert len(run.rows) == len(whole.rows) and run.stage_ends == whole.stage_ends
+    diffs, n = compare_runs.compare(tmp_path / "whole", tmp_path / "killed")
+    assert n > 60 and diffs == []
+    with pytest.raises(ValueError, match="complete"):
+        resume(tmp_path / "killed", progress=False)

@@ -806,7 +806,8 @@ class Recorder:
         Generic over its attributes (all but :attr:`_NOT_STATE`): the cadence, the
         originals and walls of the run, the last written steps, the material rotations
         behind ``euler``, the grains whose shapes are done, the VTK frames; each table
-        of ``timeseries.h5`` as its group name and row count (``tables``).
+        of ``timeseries.h5`` as its group name and row count (``tables``; the
+        experiments' own tables of :meth:`record_extra` in ``extra``).
         """
         import copy
 
@@ -820,7 +821,9 @@ class Recorder:
                 tables[k] = (v.group.name.strip("/"), int(v.n))
             else:
                 attrs[k] = copy.deepcopy(v)
-        return {"tables": tables, "attrs": attrs}
+        # the experiments' own tables (record_extra), by name
+        extra = {g: (t.group.name.strip("/"), int(t.n)) for g, t in getattr(self, "_extra", {}).items()}
+        return {"tables": tables, "attrs": attrs, "extra": extra}
 
     @classmethod
     def resume(cls, out_dir, state, *, target=None, keep_partial=False):
@@ -855,6 +858,12 @@ class Recorder:
                 if group not in f:
                     raise ValueError(f"{self.h5_path} has no table {group!r}: it does not belong to the checkpoint")
                 setattr(self, k, _Table.attach(f[group], n))
+            extra = state.get("extra") or {}
+            for g, (group, n) in extra.items():
+                if group not in f:
+                    raise ValueError(f"{self.h5_path} has no table {group!r}: it does not belong to the checkpoint")
+            if extra:
+                self._extra = {g: _Table.attach(f[group], n) for g, (group, n) in extra.items()}
         except (ValueError, KeyError, OSError) as exc:
             f.close()
             if isinstance(exc, ValueError):
@@ -886,7 +895,7 @@ class Recorder:
                 or (self._vtk_after_break and step != self._last_vtk))
 
     # ------------------------------------------------------------------ recording
-    def record(self, snapshot, particles=None, *, descriptors=None, force=False):
+    def record(self, snapshot, particles=None, *, descriptors=None, force=False, force_frame=None):
         """Write what is due at this snapshot: a time-series row and/or a VTK frame.
 
         Parameters
@@ -900,6 +909,9 @@ class Recorder:
         force : bool
             Write both now regardless of ``h5_every``/``vtk_every`` (e.g. the last step),
             unless this step is already written.
+        force_frame : bool or None
+            Whether ``force`` forces the VTK frame too (None: it does); False writes a
+            forced row with a frame only when one is due.
 
         Returns
         -------
@@ -916,8 +928,9 @@ class Recorder:
         self._track_material(s)
         # force=True never writes the same step twice (e.g. a final call at a step just written)
         do_h5 = (force and s.step != self._last_h5) or self._due(self._last_h5, self.h5_every, s.step)
+        frame = force if force_frame is None else bool(force and force_frame)
         do_vtk = self.vtk_every is not None and (
-            ((force or self._vtk_after_break) and s.step != self._last_vtk)
+            ((frame or self._vtk_after_break) and s.step != self._last_vtk)
             or self._due(self._last_vtk, self.vtk_every, s.step))
         if do_h5 or do_vtk:
             self._prune(s)
