@@ -253,3 +253,50 @@ def test_mechanism_names_with_fines():
     assert fg.mechanism([0.9], 1.0, fines_mass=0.1) == "chipping"
     assert fg.mechanism([0.9], 1.0) == "none"
     assert fg.mechanism([0.5, 0.4], 1.0, fines_mass=0.1) == "splitting"
+
+
+def test_merge_fines_adds_up_the_parts_as_one_rigid_partition():
+    parent = ImageParticle.from_mask(grains.angular_grain(20, seed=3), H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    pos, v, w = np.array([1e-3, 0, 2e-3]), np.array([0.1, 0.2, -0.3]), np.array([30.0, -10.0, 5.0])
+    kw = dict(pos=pos, rot=np.eye(3), vel=v, angvel=w)
+    third = np.arange(g.points.shape[0]) % 3
+    parts = [fg.fines_of_pieces(parent, g.points[third == k], **kw) for k in range(3)]
+    whole = fg.fines_of_pieces(parent, g.points, **kw)
+    m = fg.merge_fines([parts[0], None, parts[1], fg.FinesPart.empty(pos), parts[2]], pos)
+    assert m.n_voxels == whole.n_voxels and m.volume == pytest.approx(whole.volume, rel=1e-14)
+    assert m.mass == pytest.approx(whole.mass, rel=1e-14)
+    np.testing.assert_allclose(m.momentum, whole.momentum, rtol=1e-12)
+    np.testing.assert_allclose(m.centroid, whole.centroid, rtol=0, atol=1e-9 * H)
+    assert m.kinetic_energy == pytest.approx(whole.kinetic_energy, rel=1e-12)
+    assert fg.merge_fines([parts[1]], pos) is parts[1]
+    empty = fg.merge_fines([None, fg.FinesPart.empty(pos)], pos)
+    assert empty.n_voxels == 0 and empty.mass == 0.0 and np.all(empty.centroid == pos)
+
+
+def test_fragment_of_points_is_the_fragment_of_the_nearest_voxel():
+    """Against brute force over the parent's voxel centres (voxels of no fragment: -1)."""
+    parent = ImageParticle.from_mask(grains.angular_grain(24, seed=5), H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    c = g.points.mean(axis=0)
+    labels, _ = fg.label_pieces(g.mask, fg.sheet_codes(g.points, [_plane_sheet(g, c, [1.0, 0.2, 0.1])]))
+    frags = fg.make_fragments(parent, g, labels, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3),
+                              angvel=np.zeros(3), strength=1e8, weibull_m=3.0)
+    assert len(frags) == 2
+    # the second fragment's voxels "left as fines": pass only the first
+    rng = np.random.default_rng(4)
+    nodes = parent.body_to_grid(parent.nodes)
+    pts = np.r_[nodes + rng.normal(scale=0.3 * H, size=nodes.shape), g.points[rng.choice(g.n_voxels, 200)]]
+    got = fg.fragment_of_points(g, frags[:1], pts)
+    first = np.zeros(g.n_voxels, dtype=bool)
+    first[labels[g.mask] == 1] = True
+    d2 = np.concatenate([np.sort(np.linalg.norm(pts[k:k + 100, None] - g.points[None], axis=2), axis=1)[:, :2]
+                         for k in range(0, pts.shape[0], 100)])
+    idx = np.concatenate([np.argmin(np.linalg.norm(pts[k:k + 100, None] - g.points[None], axis=2), axis=1)
+                          for k in range(0, pts.shape[0], 100)])
+    want = np.where(first[idx], 0, -1)
+    # ties between two voxels at the same distance may go either way: compare the rest
+    clear = d2[:, 1] - d2[:, 0] > 1e-6 * H
+    assert clear.sum() > 0.5 * pts.shape[0]
+    np.testing.assert_array_equal(got[clear], want[clear])
+    assert set(np.unique(got)) == {-1, 0}

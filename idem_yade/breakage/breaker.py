@@ -13,6 +13,7 @@ The stages and how each is read are in DESIGN.md §5; the algorithms live in
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -26,6 +27,8 @@ from . import stress as _st
 
 __all__ = [
     "LOAD_TOLERANCE",
+    "CASCADE_DEPTH",
+    "PATCH_SAMPLES",
     "STAGES",
     "COSTS",
     "FIELD_LOADS",
@@ -42,6 +45,9 @@ log = logging.getLogger(__name__)
 #: volume-equivalent diameter (at least two voxels): contact points are at most a node
 #: overlap outside it, patch points (force-weighted means of nodes) inside it.
 LOAD_TOLERANCE = 0.05
+
+#: Most generations of fragments that break again at once in one event (``BreakageConfig.cascade``).
+CASCADE_DEPTH = 6
 
 #: Stage names of :attr:`BreakResult.timings`, in pipeline order.
 STAGES = ("stress", "field", "dijkstra", "sheet", "split", "particles")
@@ -100,6 +106,16 @@ class BreakageConfig:
         bend its fractures, but start none); "all" — every load.
     cost_percentiles : (float, float)
         Percentiles of S over the grain (0–100) that map to C = 1 + ε and C = ε.
+    cascade : bool
+        If True, the fragments of a failure are checked at once under their share of
+        the loads that broke it (each patch's disc of contact shared by its area on
+        each fragment):
+        one that meets the criterion with its own strength (Eq. 16) and can be cut
+        (at least twice the minimum fragment) breaks in the same event, and so on, up
+        to :data:`CASCADE_DEPTH` generations — a crack that branches, so that one
+        failure can give three pieces or more. False: one generation per call (the
+        pieces wait for the next check). The engines turn it on
+        (:func:`idem_yade.simulation.breakage_config`).
     random_strength : bool
         If True, :meth:`initial_strengths` draws σ_B per grain from a Weibull
         distribution of scale ``strength`` and modulus ``weibull_m``; off by default.
@@ -121,6 +137,7 @@ class BreakageConfig:
     cost: str = "stress"
     field_loads: str = "couple"
     cost_percentiles: tuple = (1.0, 99.0)
+    cascade: bool = False
     random_strength: bool = False
     seed: int | None = None
 
@@ -135,6 +152,8 @@ class BreakageConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.cascade, bool):
+            raise ValueError(f"cascade must be True or False, got {self.cascade!r}")
         if not (0.0 <= self.coupling_fraction <= 1.0):
             raise ValueError(f"coupling_fraction must be in [0, 1], got {self.coupling_fraction!r}")
         if not (isinstance(self.min_fragment_voxels, int) and self.min_fragment_voxels >= 1):
@@ -223,6 +242,11 @@ class BreakResult:
     field_members : tuple of tuple of int
         Per sheet, the loads (indices into ``loads``) whose Boussinesq fields make its
         cost.
+    rebroken : int
+        How many pieces broke again in the same event (``BreakageConfig.cascade``);
+        their sheets, paths and couples follow the parent's, their loads are appended
+        to ``loads`` (the couples index the whole), all in the parent's grid frame,
+        which fragments share.
     """
 
     broken: bool
@@ -242,6 +266,7 @@ class BreakResult:
     grid_translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
     loads: _fr.Loads | None = None
     field_members: tuple = ()
+    rebroken: int = 0
 
     def to_world(self, points_grid):
         """(..., 3) points in the parent's grid frame → world frame, m."""
@@ -433,6 +458,12 @@ def break_particle(
       largest raw piece stays a grain and the chips leave as fines (mechanism
       "chipping"); when every raw piece is below the minimum, the grain is comminuted.
 
+    With ``config.cascade``, the fragments are then checked at once under their share of
+    the patches (each patch's disc shared by the area on each fragment) and
+    those that fail and can be cut break in the same event (:data:`CASCADE_DEPTH`
+    generations at most): the result lists the last generation's fragments, all the
+    sheets, and the fines of every generation.
+
     Parameters
     ----------
     particle : ImageParticle
@@ -473,6 +504,15 @@ def break_particle(
         A non-finite or misshapen pose, velocity, point or force, or a load point too
         far outside the grain (naming the row, its distance and the tolerance).
     """
+    return _break(particle, pos=pos, rot=rot, vel=vel, angvel=angvel, patch_points=patch_points,
+                  patch_forces=patch_forces, node_points=node_points, node_forces=node_forces,
+                  patch_radii=patch_radii, strength=strength, original_volume=original_volume, config=config,
+                  depth=0)
+
+
+def _break(particle, *, pos, rot, vel, angvel, patch_points, patch_forces, node_points, node_forces, patch_radii,
+           strength, original_volume, config, depth):
+    """:func:`break_particle` at generation ``depth`` of a cascade (0: the grain the engine checks)."""
     config = BreakageConfig() if config is None else config
     t0 = time.perf_counter()
     timings = dict.fromkeys(STAGES, 0.0)
@@ -626,7 +666,7 @@ def break_particle(
         "breakage: %s into %d fragments (σ_v=%.4g Pa, σ_T=%.4g Pa)", mech, len(frags), state.von_mises, state.tresca
     )
     what = f"{len(frags)} fragments" + ("" if fines is None else f" and fines ({fines.n_voxels} voxels)")
-    return BreakResult(
+    res = BreakResult(
         broken=True,
         reason=f"broken: {mech} into {what}",
         mechanism=mech,
@@ -635,3 +675,125 @@ def break_particle(
         **common,
         **extra,
     )
+    if config.cascade and depth < CASCADE_DEPTH:
+        res = _cascade(res, particle, grain, pp, pf, radii, original_volume=v0, config=config, depth=depth)
+    return res
+
+
+#: Sample points per unit disc of a patch (a square lattice of this many steps across)
+#: when its force is shared among the fragments it straddles.
+PATCH_SAMPLES = 21
+
+
+def _disc_samples(point, force, radius, n=PATCH_SAMPLES):
+    """(m, 3) points of a disc of ``radius`` about ``point`` in the plane ⟂ ``force`` (world, m): a square lattice."""
+    q = np.linalg.norm(force)
+    e = force / q if q > 0.0 else np.array([0.0, 0.0, 1.0])
+    t = np.array([1.0, 0.0, 0.0]) if abs(e[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(e, t)
+    u /= np.linalg.norm(u)
+    v = np.cross(e, u)
+    x = np.linspace(-1.0, 1.0, n)
+    xx, yy = np.meshgrid(x, x, indexing="ij")
+    keep = xx**2 + yy**2 <= 1.0
+    return point + radius * (xx[keep, None] * u + yy[keep, None] * v)
+
+
+def _fragment_loads(res, grain, pp, pf, radii):
+    """Per fragment of ``res``: its share of the parent's patches, as the loads of :func:`_break`.
+
+    A patch is a disc of contact of its radius (at least a voxel, as Eq. 13 reads it)
+    about its point, in the plane normal to its force, with a uniform pressure. The
+    disc is sampled on a lattice (:data:`PATCH_SAMPLES` across, whatever the voxel size)
+    and each sample goes to the fragment of the parent voxel nearest to it
+    (:func:`~idem_yade.breakage.fragment.fragment_of_points`; samples on voxels that left
+    as fines are dropped). A fragment's share of the patch is the fraction of the
+    samples on it: force that fraction of the patch's, point their mean, radius their
+    spread ``√(2 ⟨|p − p̄|²⟩)`` (the radius of a uniform disc). A patch that a sheet cuts
+    through its middle is thus shared about evenly, as its pressure is — not by the few
+    contact nodes on each side, whose number depends on the resolution. Yields
+    ``(k, points, forces, radii)`` for each fragment with two loaded patches or more.
+    """
+    h = grain.voxel_size
+    shares = {}
+    for q in np.flatnonzero(np.linalg.norm(pf, axis=1) > 0.0):
+        r = h if radii is None else max(float(radii[q]), h)
+        disc = _disc_samples(pp[q], pf[q], r)
+        owner = _fg.fragment_of_points(grain, res.fragments, (disc - res.grid_translation) @ res.grid_rotation)
+        for k in np.unique(owner[owner >= 0]):
+            on = disc[owner == k]
+            c = on.mean(axis=0)
+            rad = math.sqrt(2.0 * float(np.mean(np.sum((on - c) ** 2, axis=1))))
+            shares.setdefault(int(k), []).append((c, pf[q] * (on.shape[0] / disc.shape[0]), rad))
+    for k in sorted(shares):
+        if len(shares[k]) >= 2:
+            pts, frc, rad = (np.array(x) for x in zip(*shares[k]))
+            yield k, pts, frc, rad
+
+
+def _cascade(res, particle, grain, pp, pf, radii, *, original_volume, config, depth):
+    """The fragments of ``res`` that fail at once under their share of the loads, broken in the same event.
+
+    A fragment is checked when it can be cut into two pieces above the minimum fragment
+    (at least twice its voxels) and carries two loaded patches or more
+    (:func:`_fragment_loads`; its stress, Eq. 10, from those patches); one whose stress
+    meets the criterion with its own strength (Eq. 16) is replaced by what
+    :func:`_break` makes of it (one generation deeper). A fragment that would be
+    comminuted is left whole: it is checked again by the engine with the contacts it
+    then has. Returns ``res`` itself when nothing broke again.
+    """
+    minimum = res.minimum
+    out = list(res.fragments)
+    later = {}
+    for k, pts, frc, rad in _fragment_loads(res, grain, pp, pf, radii):
+        f = res.fragments[k]
+        if f.n_voxels < 2 * minimum.voxels:
+            continue
+        try:
+            sub = _break(f.particle, pos=f.pos, rot=f.rot, vel=f.vel, angvel=f.angvel, patch_points=pts,
+                         patch_forces=frc, node_points=None, node_forces=None, patch_radii=rad,
+                         strength=f.strength, original_volume=original_volume, config=config, depth=depth + 1)
+        except ValueError as exc:  # a node share the checks refuse: leave the piece to the engine
+            log.debug("cascade: fragment %d of %d not checked: %s", k, len(out), exc)
+            continue
+        if sub.broken and sub.mechanism != "comminution":
+            later[k] = sub
+    if not later:
+        return res
+    frags, fines = [], [res.fines]
+    sheets, paths, points, couples, members = (list(res.sheets), list(res.paths), list(res.path_points),
+                                               list(res.couples), list(res.field_members))
+    loads = [res.loads]
+    offset = res.loads.n
+    rebroken = len(later)
+    for k, f in enumerate(out):
+        sub = later.get(k)
+        if sub is None:
+            frags.append(f)
+            continue
+        frags.extend(sub.fragments)
+        fines.append(sub.fines)
+        sheets += sub.sheets
+        paths += sub.paths
+        points += sub.path_points
+        couples += [(i + offset, j + offset) for i, j in sub.couples]
+        members += [tuple(m + offset for m in mm) for mm in sub.field_members]
+        loads.append(sub.loads)
+        offset += sub.loads.n
+        rebroken += sub.rebroken
+        for stage, t in sub.timings.items():
+            res.timings[stage] = res.timings.get(stage, 0.0) + t
+    n_moved = _fg.separate_siblings([f.particle for f in frags])
+    if n_moved:
+        log.debug("cascade: moved %d nodes out of the other generations' fragments", n_moved)
+    fine = _fg.merge_fines(fines, res.fines.centroid if res.fines is not None else frags[0].pos)
+    fine = None if fine.n_voxels == 0 else fine
+    all_loads = _fr.Loads(*(np.concatenate([getattr(ld, a) for ld in loads])
+                            for a in ("points", "forces", "radii", "moved", "floor_bound")))
+    mech = _fg.mechanism([f.mass for f in frags], particle.mass, fines_mass=0.0 if fine is None else fine.mass)
+    what = f"{len(frags)} fragments" + ("" if fine is None else f" and fines ({fine.n_voxels} voxels)")
+    log.info("cascade: %d pieces broke again at once; %s into %s", rebroken, mech, what)
+    return dataclasses.replace(
+        res, reason=f"broken: {mech} into {what} ({rebroken} pieces broke again at once)", mechanism=mech,
+        fragments=tuple(frags), fines=fine, sheets=tuple(sheets), paths=tuple(paths), path_points=tuple(points),
+        couples=tuple(couples), field_members=tuple(members), loads=all_loads, rebroken=rebroken)

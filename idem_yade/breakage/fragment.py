@@ -35,6 +35,8 @@ __all__ = [
     "minimum_fragment",
     "FinesPart",
     "fines_of_pieces",
+    "merge_fines",
+    "fragment_of_points",
     "separate_siblings",
     "keep_out",
     "Fragment",
@@ -232,6 +234,54 @@ def fines_of_pieces(parent, points_grid, *, pos, rot, vel, angvel):
         a.flags.writeable = False
     return FinesPart(n_voxels=int(n), volume=float(volume), mass=float(mass), momentum=momentum,
                      kinetic_energy=float(ke), centroid=c)
+
+
+def merge_fines(parts, pos):
+    """One :class:`FinesPart` of several (voxels, volume, mass, momentum and kinetic energy added;
+    the centroid mass-weighted); ``FinesPart.empty(pos)`` when none has mass. None entries are skipped."""
+    parts = [f for f in parts if f is not None and f.n_voxels > 0]
+    if not parts:
+        return FinesPart.empty(pos)
+    if len(parts) == 1:
+        return parts[0]
+    mass = float(sum(f.mass for f in parts))
+    momentum = np.sum([f.momentum for f in parts], axis=0)
+    centroid = np.sum([f.mass * f.centroid for f in parts], axis=0) / mass
+    for a in (momentum, centroid):
+        a.flags.writeable = False
+    return FinesPart(n_voxels=int(sum(f.n_voxels for f in parts)), volume=float(sum(f.volume for f in parts)),
+                     mass=mass, momentum=momentum, kinetic_energy=float(sum(f.kinetic_energy for f in parts)),
+                     centroid=centroid)
+
+
+def fragment_of_points(grain, fragments, points_grid):
+    """Which fragment of ``grain`` each point lies on: the fragment of the nearest voxel of the parent.
+
+    Parameters
+    ----------
+    grain : GrainVoxels
+        The parent's voxels (its box and grid frame, which the fragments share).
+    fragments : sequence of Fragment
+        The parent's fragments; voxels of the parent in none of them (fines) count as
+        a piece of their own.
+    points_grid : (n, 3) float
+        Points in the parent's grid frame, m (contact points: on or near its surface).
+
+    Returns
+    -------
+    (n,) int64
+        Index into ``fragments``, or −1 where the nearest voxel left as fines.
+    """
+    pts = np.asarray(points_grid, dtype=np.float64).reshape(-1, 3)
+    h = grain.voxel_size
+    labels = np.full(grain.mask.shape, -1, dtype=np.int64)  # -1: fines (a parent voxel in no fragment)
+    for k, f in enumerate(fragments):
+        idx = np.rint((f.particle.voxel_centres("grid") - grain.origin) / h).astype(np.int64)
+        labels[tuple(idx.T)] = k
+    from scipy.spatial import cKDTree
+
+    nearest = cKDTree(grain.points).query(pts)[1]
+    return labels[tuple(grain.index[nearest].T)]
 
 
 @dataclass(frozen=True)
