@@ -18,6 +18,13 @@ Tables (one function each; later sections add their own function and a line in `
    plane wall, and against a copy of itself, at node spacings of 1, 2 and 4 voxels (48
    voxels across), δ the approach from the first touch of the full-resolution surfaces.
    Target: the same at every spacing.
+3. :func:`crushing_convergence_section` — crushing past the first fracture (issue 12):
+   the same angular grain crushed to 0.2 mm at 32, 48 and 64 voxels, with
+   ``bench_crushing.py``'s functions: the grain count (fines excluded), B_r and the
+   largest fragment's mass fraction (target: within 25 % between 48 and 64 voxels), and a
+   figure of the three plate-force curves (``--figures DIR``: written there as
+   ``crushing_convergence_force.png``; else beside the runs' outputs). Several minutes;
+   ``--no-crushing-convergence`` skips it (``--quick``: 24 and 32 voxels to 0.1 mm).
 
 ``--quick`` runs a short version (24 and 32 voxels; the spacings at 32 voxels): about a
 minute alone. The full run takes a few minutes. The script uses only what every version
@@ -225,10 +232,35 @@ def print_stiffness(rows):
     print(f"spread (max/min): wall {max(ks) / min(ks):.3f}, pair {max(kp) / min(kp):.3f}; target: 1")
 
 
+def crushing_convergence_section(voxel_list=(32, 48, 64), travel=0.2e-3, *, figures=None, out_root=None):
+    """Table 3: the crushing convergence of ``bench_crushing.py`` (its functions), printed, and its force figure.
+
+    Returns the rows of :func:`bench_crushing.crushing_convergence`; the figure goes to
+    ``figures/crushing_convergence_force.png``, or beside the runs when ``figures`` is None.
+    """
+    import tempfile
+    from pathlib import Path
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    if here not in sys.path:
+        sys.path.insert(0, here)
+    import bench_crushing
+
+    root = Path(out_root) if out_root is not None else Path(tempfile.mkdtemp(prefix="crushing_convergence_"))
+    rows = bench_crushing.crushing_convergence(tuple(voxel_list), travel, root)
+    bench_crushing.print_convergence(rows)
+    path = Path(figures if figures is not None else root) / "crushing_convergence_force.png"
+    print("wrote", bench_crushing.plot_force_curves(rows, path))
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short version: 24 and 32 voxels")
     ap.add_argument("--voxels", type=int, nargs="+", help="resolutions of table 1 (the last is the reference)")
+    ap.add_argument("--no-crushing-convergence", action="store_true",
+                    help="skip table 3 (crushing to 0.2 mm at 32, 48, 64 voxels: several minutes)")
+    ap.add_argument("--figures", default=None, help="write table 3's figure here (e.g. docs/figures)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     if args.quick:
@@ -239,6 +271,12 @@ def main(argv=None):
         print_crushing(crushing_table(tuple(args.voxels or (24, 32, 48, 64))))
         print()
         print_stiffness(stiffness_table())
+    if not args.no_crushing_convergence:
+        print()
+        if args.quick:
+            crushing_convergence_section((24, 32), 0.1e-3, figures=args.figures)
+        else:
+            crushing_convergence_section(figures=args.figures)
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")
 
 

@@ -300,3 +300,25 @@ def test_fragment_of_points_is_the_fragment_of_the_nearest_voxel():
     assert clear.sum() > 0.5 * pts.shape[0]
     np.testing.assert_array_equal(got[clear], want[clear])
     assert set(np.unique(got)) == {-1, 0}
+
+
+def test_a_sliver_with_no_surface_of_its_own_joins_its_neighbour():
+    """A rod one voxel thick on a block: the parent's smoothed field is outside on it, so the rod alone
+    (bounded by that field) has no zero level; it joins the block, and no voxel is lost."""
+    m = np.zeros((24, 24, 34), dtype=bool)
+    m[2:22, 2:22, 2:22] = True
+    m[11, 11, 22:32] = True  # the rod
+    parent = ImageParticle.from_mask(m, H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    fin = np.zeros(m.shape, dtype=bool)
+    fin[11, 11, 22:32] = True
+    idx = np.rint(g.points / H).astype(int)  # the input mask's index of each grain voxel
+    on_fin = fin[tuple(idx.T)]
+    assert on_fin.sum() == fin.sum()
+    labels = np.zeros(g.mask.shape, dtype=np.int32)
+    labels[tuple(g.index.T)] = np.where(on_fin, 2, 1)
+    with pytest.raises(ValueError, match="Surface level"):  # the rod alone, bounded by the parent's field
+        ImageParticle.from_mask(fin, H, density=2650.0, parent=parent)
+    frags = fg.make_fragments(parent, g, labels, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3),
+                              angvel=np.zeros(3), strength=1e8, weibull_m=3.0)
+    assert len(frags) == 1 and frags[0].n_voxels == parent.n_voxels

@@ -661,14 +661,12 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
     vel = np.asarray(vel, dtype=np.float64).reshape(3)
     angvel = np.asarray(angvel, dtype=np.float64).reshape(3)
     h = parent.voxel_size
-    built = []
-    for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
-        if sl is None:
-            continue
-        piece = labels[sl] == lab
+    labels = np.array(labels, dtype=np.int32, copy=True)
+
+    def build(lab, sl):
         start = np.array([s.start for s in sl])
-        built.append(ImageParticle.from_mask(
-            piece,
+        return ImageParticle.from_mask(
+            labels[sl] == lab,
             h,
             density=parent.density,
             smoothing=parent.smoothing,
@@ -677,7 +675,36 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
             node_spacing=parent.node_spacing,
             origin=grain.origin + h * start,
             parent=parent,  # keeps the parent's nodes on the fragment's outer surface
-        ))
+        )
+
+    # A piece with no surface of its own (a sliver where the parent's smoothed field is
+    # already outside: bounded by it, its field never reaches zero) joins the neighbour it
+    # shares most faces with, as a piece below the minimum does, and that one is rebuilt.
+    cache = {}
+    while True:
+        boxes = ndimage.find_objects(labels)
+        failed = None
+        for lab, sl in enumerate(boxes, start=1):
+            if sl is None or lab in cache:
+                continue
+            try:
+                cache[lab] = build(lab, sl)
+            except ValueError as exc:
+                failed = (lab, sl, exc)
+                break
+        if failed is None:
+            break
+        lab, sl, exc = failed
+        grown = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
+        counts = _face_contacts(labels, lab, grown)
+        if not counts:
+            raise exc
+        target = max(counts, key=lambda k: (counts[k], -k))
+        log.info("fragment of %d voxels has no surface of its own (%s): it joins its neighbour",
+                 int((labels == lab).sum()), exc)
+        labels[labels == lab] = target
+        cache.pop(target, None)
+    built = [cache[lab] for lab in sorted(cache)]
     n_moved = separate_siblings(built)
     if n_moved:
         log.debug("moved %d fragment nodes out of their siblings", n_moved)
