@@ -248,7 +248,7 @@ def crushing_convergence_section(voxel_list=(32, 48, 64), travel=0.2e-3, *, figu
 
     root = Path(out_root) if out_root is not None else Path(tempfile.mkdtemp(prefix="crushing_convergence_"))
     rows = bench_crushing.crushing_convergence(tuple(voxel_list), travel, root)
-    bench_crushing.print_convergence(rows)
+    bench_crushing.print_convergence(rows, number=3)
     path = Path(figures if figures is not None else root) / "crushing_convergence_force.png"
     print("wrote", bench_crushing.plot_force_curves(rows, path))
     return rows

@@ -153,8 +153,9 @@ def crushing_convergence(voxel_list=(32, 48, 64), travel=0.2e-3, out_root=None):
     return rows
 
 
-def print_convergence(rows):
-    print(f"2. one angular grain (d = {DIAMETER * 1e3:g} mm) crushed to {rows[0]['travel'] * 1e3:.2f} mm, "
+def print_convergence(rows, number=2):
+    """Print :func:`crushing_convergence`'s rows as a table headed ``number`` (its place in the script that prints it)."""
+    print(f"{number}. one angular grain (d = {DIAMETER * 1e3:g} mm) crushed to {rows[0]['travel'] * 1e3:.2f} mm, "
           f"σ_B = {STRENGTH / 1e6:g} MPa, at {', '.join(str(r['voxels']) for r in rows)} voxels")
     print(f"{'voxels':>7}{'first F (N)':>12}{'max F (N)':>11}{'grains':>8}{'/finest':>9}{'B_r':>7}{'/finest':>9}"
           f"{'largest':>9}{'/finest':>9}{'fines':>7}{'events':>8}{'steps':>9}{'time (s)':>10}")

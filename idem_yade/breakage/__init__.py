@@ -9,7 +9,9 @@ placement, velocity, Weibull-scaled strength (Pa) and mass (kg). The fragments' 
 add up to the parent's exactly, with the fines: a failing grain that cannot be cut into
 two pieces above the minimum fragment (a fraction of its original grain's volume, or a
 length, with a voxel floor) is comminuted — no fragment, all of it fines — and chips
-below the minimum leave as fines. Nothing here moves a body or touches a host.
+below the minimum leave as fines. With ``BreakageConfig(cascade=True)`` (the engines'
+setting) the fragments that fail at once under their share of the parent's contacts
+break in the same call. Nothing here moves a body or touches a host.
 
 Modules, in the order of the method:
 
