@@ -65,47 +65,68 @@ def _poles(d, force):
     return np.array([[0, 0, r], [0, 0, -r]]), np.array([[0, 0, -force], [0, 0, force]])
 
 
+def _chord(d, force, angle_deg=40.0):
+    """Two loads pressing along a chord near the top of a sphere, at ±angle from its pole."""
+    r = 0.5 * d * H
+    a = np.radians(angle_deg)
+    return (r * np.array([[np.sin(a), 0, np.cos(a)], [-np.sin(a), 0, np.cos(a)]]),
+            np.array([[-force, 0, 0], [force, 0, 0]]))
+
+
+def _tresca(p, pts, frc):
+    return bk.check_criterion(p, pos=np.zeros(3), points=pts, forces=frc, strength=1.0).stresses.tresca
+
+
 @pytest.mark.parametrize("d", [32, 48])
-def test_pieces_that_fail_under_their_share_of_the_load_break_in_the_same_event(d):
+def test_halves_of_a_split_sphere_share_its_poles_evenly_and_hold(d):
     """A sphere split between its poles: each half carries half of each pole's patch (its disc
-    is cut through its middle), so its stress is the sphere's while its strength is 2^(1/3)
-    times higher (Eq. 16, m = 3). Just above the criterion, the halves hold: a split. Far
-    above it, they break at once, and their pieces: fragmentation, in one event."""
+    is cut through its middle by the sheet itself, not by the voxel faces beside it), so at
+    the instant the sphere fails its halves carry its stress while Eq. 16 makes them 2^(1/3)
+    times stronger (m = 3): they hold, however far past its strength the check found the
+    sphere."""
     p = _sphere(d)
     F = 40.0
     pts, frc = _poles(d, F)
     radii = np.full(2, 3 * H)
-    tresca = bk.check_criterion(p, pos=np.zeros(3), points=pts, forces=frc, strength=1.0).stresses.tresca
-    cfg = dict(cascade=True, min_fragment_fraction=0.02)
-
-    near = _brk(p, pts, frc, strength=tresca / 1.1, radii=radii, **cfg)
-    assert near.mechanism == "splitting" and len(near.fragments) == 2 and near.rebroken == 0
-
-    v, w = np.array([0.2, -0.1, 0.05]), np.array([30.0, 10.0, -20.0])
-    far = _brk(p, pts, frc, strength=tresca / 3.0, radii=radii, vel=v, angvel=w, **cfg)
-    one = _brk(p, pts, frc, strength=tresca / 3.0, radii=radii, vel=v, angvel=w, min_fragment_fraction=0.02)
-    assert one.mechanism == "splitting" and len(one.fragments) == 2  # without the cascade: one generation
-    assert far.broken and far.mechanism == "fragmentation" and len(far.fragments) >= 3
-    assert far.rebroken >= 2  # both halves
-    # the halves' shares of the poles: about half of each pole force each (the patch's disc
-    # cut through its middle, whatever the resolution), adding up to the whole
-    shares = list(bk._fragment_loads(one, fr.GrainVoxels.from_particle(p), pts, frc, radii))
+    for past in (1.05, 3.0):
+        res = _brk(p, pts, frc, strength=_tresca(p, pts, frc) / past, radii=radii, cascade=True,
+                   min_fragment_fraction=0.02)
+        assert res.mechanism == "splitting" and len(res.fragments) == 2 and res.rebroken == 0
+    shares = list(bk._fragment_loads(res, fr.GrainVoxels.from_particle(p), pts, frc, radii))
     assert [k for k, *_ in shares] == [0, 1]
     f_half = np.array([s[2] for s in shares])  # (half, pole, 3)
-    np.testing.assert_allclose(np.linalg.norm(f_half, axis=2), 0.5 * F, rtol=0.1)
+    np.testing.assert_allclose(np.linalg.norm(f_half, axis=2), 0.5 * F, rtol=0.05)
     np.testing.assert_allclose(f_half.sum(axis=0), frc, rtol=1e-12, atol=1e-12 * F)
-    assert len(far.couples) == len(far.sheets) == len(far.paths) == len(far.field_members)
-    assert max(max(c) for c in far.couples) < far.loads.n
-    # every voxel once: in a fragment or in the fines; mass and momentum conserved
-    fines = far.fines if far.fines is not None else fg.FinesPart.empty(np.zeros(3))
-    assert sum(f.n_voxels for f in far.fragments) + fines.n_voxels == p.n_voxels
-    assert abs(sum(f.mass for f in far.fragments) + fines.mass - p.mass) <= 1e-12 * p.mass
-    mom = sum(f.mass * f.vel for f in far.fragments) + fines.momentum
+
+
+@pytest.mark.parametrize("d", [32, 48])
+def test_a_cap_that_takes_half_the_load_breaks_in_the_same_event(d):
+    """Two loads pressing along a chord cut a cap off the sphere, and the cap carries half of
+    each on a twelfth of the volume: it fails at once, and the event is a fragmentation into
+    the sphere's body and the cap's two halves (one generation: a chip). Voxels, mass and
+    momentum are conserved through the generations, and the resolution changes none of it."""
+    p = _sphere(d)
+    pts, frc = _chord(d, 30.0)
+    v, w = np.array([0.2, -0.1, 0.05]), np.array([30.0, 10.0, -20.0])
+    kw = dict(strength=_tresca(p, pts, frc) / 1.05, radii=np.full(2, 3 * H), vel=v, angvel=w,
+              min_fragment_fraction=0.01)
+    one = _brk(p, pts, frc, **kw)
+    res = _brk(p, pts, frc, cascade=True, **kw)
+    assert one.mechanism == "chipping" and len(one.fragments) == 2
+    assert res.mechanism == "fragmentation" and len(res.fragments) == 3 and res.rebroken == 1
+    m = np.sort([f.mass for f in res.fragments]) / p.mass
+    body = max(f.mass for f in one.fragments) / p.mass
+    assert m[2] == pytest.approx(body, abs=1e-12)  # the body holds; the cap broke
+    assert 0.05 < 1 - body < 0.1 and m[0] > 0.35 * (1 - body)  # the cap in two halves
+    assert len(res.couples) == len(res.sheets) == len(res.paths) == len(res.field_members) == 2
+    assert max(max(c) for c in res.couples) < res.loads.n
+    fines = res.fines if res.fines is not None else fg.FinesPart.empty(np.zeros(3))
+    assert sum(f.n_voxels for f in res.fragments) + fines.n_voxels == p.n_voxels
+    assert abs(sum(f.mass for f in res.fragments) + fines.mass - p.mass) <= 1e-12 * p.mass
+    mom = sum(f.mass * f.vel for f in res.fragments) + fines.momentum
     np.testing.assert_allclose(mom, p.mass * v, rtol=1e-9)
-    assert min(f.n_voxels for f in far.fragments) >= far.minimum.voxels
-    # the voxels of the fragments do not overlap
-    vox = np.concatenate([np.rint(f.particle.voxel_centres("grid") / H) for f in far.fragments])
-    assert np.unique(vox, axis=0).shape[0] == vox.shape[0]
+    vox = np.concatenate([np.rint(f.particle.voxel_centres("grid") / H) for f in res.fragments])
+    assert np.unique(vox, axis=0).shape[0] == vox.shape[0]  # no voxel in two fragments
 
 
 def test_the_engines_turn_the_cascade_on_and_bad_values_are_refused():

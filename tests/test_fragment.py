@@ -322,3 +322,26 @@ def test_a_sliver_with_no_surface_of_its_own_joins_its_neighbour():
     frags = fg.make_fragments(parent, g, labels, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3),
                               angvel=np.zeros(3), strength=1e8, weibull_m=3.0)
     assert len(frags) == 1 and frags[0].n_voxels == parent.n_voxels
+
+
+def test_fragment_of_points_with_the_sheets_splits_at_the_sheet_not_the_voxel_faces():
+    """A plane sheet through a layer of voxel centres: those voxels go to one side, so the
+    voxel faces lie half a voxel off the sheet; points of a disc centred on the sheet split
+    evenly only when their side is read from the sheet."""
+    parent = ImageParticle.from_mask(grains.sphere(30), H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    c = g.points[np.argmin(np.linalg.norm(g.points - g.points.mean(axis=0), axis=1))]  # a voxel centre
+    sheet = _plane_sheet(g, c, [1.0, 0.0, 0.0])
+    labels, _ = fg.label_pieces(g.mask, fg.sheet_codes(g.points, [sheet]))
+    frags = fg.make_fragments(parent, g, labels, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3),
+                              angvel=np.zeros(3), strength=1e8, weibull_m=3.0)
+    assert len(frags) == 2
+    y, z = np.meshgrid(np.linspace(-2, 2, 41), np.linspace(-2, 2, 41), indexing="ij")
+    keep = y**2 + z**2 <= 4.0
+    disc = c + H * np.c_[np.zeros(keep.sum()), y[keep], z[keep]]  # a disc of radius 2 voxels in the sheet's plane,
+    disc = np.concatenate([disc + H * np.array([dx, 0, 0]) for dx in np.arange(-1.8, 1.9, 0.4)])  # thickened
+    by_sheet = fg.fragment_of_points(g, frags, disc, sheets=[sheet])
+    by_voxel = fg.fragment_of_points(g, frags, disc)
+    assert set(np.unique(by_sheet)) == {0, 1}
+    assert np.mean(by_sheet == 0) == pytest.approx(0.5, abs=0.01)
+    assert abs(np.mean(by_voxel == 0) - 0.5) >= 0.09  # one layer of ten on the wrong side

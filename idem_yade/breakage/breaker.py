@@ -108,8 +108,9 @@ class BreakageConfig:
         Percentiles of S over the grain (0–100) that map to C = 1 + ε and C = ε.
     cascade : bool
         If True, the fragments of a failure are checked at once under their share of
-        the loads that broke it (each patch's disc of contact shared by its area on
-        each fragment):
+        the loads that broke it, at the instant it failed (each patch's disc of
+        contact shared by its area on each fragment; the loads scaled to where the
+        parent just met its criterion):
         one that meets the criterion with its own strength (Eq. 16) and can be cut
         (at least twice the minimum fragment) breaks in the same event, and so on, up
         to :data:`CASCADE_DEPTH` generations — a crack that branches, so that one
@@ -705,9 +706,9 @@ def _fragment_loads(res, grain, pp, pf, radii):
     A patch is a disc of contact of its radius (at least a voxel, as Eq. 13 reads it)
     about its point, in the plane normal to its force, with a uniform pressure. The
     disc is sampled on a lattice (:data:`PATCH_SAMPLES` across, whatever the voxel size)
-    and each sample goes to the fragment of the parent voxel nearest to it
-    (:func:`~idem_yade.breakage.fragment.fragment_of_points`; samples on voxels that left
-    as fines are dropped). A fragment's share of the patch is the fraction of the
+    and each sample goes to the fragment on its side of the sheets
+    (:func:`~idem_yade.breakage.fragment.fragment_of_points` with the sheets; samples on
+    voxels that left as fines are dropped). A fragment's share of the patch is the fraction of the
     samples on it: force that fraction of the patch's, point their mean, radius their
     spread ``√(2 ⟨|p − p̄|²⟩)`` (the radius of a uniform disc). A patch that a sheet cuts
     through its middle is thus shared about evenly, as its pressure is — not by the few
@@ -719,7 +720,8 @@ def _fragment_loads(res, grain, pp, pf, radii):
     for q in np.flatnonzero(np.linalg.norm(pf, axis=1) > 0.0):
         r = h if radii is None else max(float(radii[q]), h)
         disc = _disc_samples(pp[q], pf[q], r)
-        owner = _fg.fragment_of_points(grain, res.fragments, (disc - res.grid_translation) @ res.grid_rotation)
+        owner = _fg.fragment_of_points(grain, res.fragments, (disc - res.grid_translation) @ res.grid_rotation,
+                                       sheets=res.sheets)
         for k in np.unique(owner[owner >= 0]):
             on = disc[owner == k]
             c = on.mean(axis=0)
@@ -731,12 +733,24 @@ def _fragment_loads(res, grain, pp, pf, radii):
             yield k, pts, frc, rad
 
 
+def _criterion_stress(state, criterion):
+    """The stress (Pa) that ``criterion`` compares with σ_B: the smaller of σ_v and σ_T for
+    "both" (both must exceed it), the larger for "either", else the one it names."""
+    v, t = float(state.von_mises), float(state.tresca)
+    return {"both": min(v, t), "either": max(v, t), "tresca": t, "von_mises": v}[criterion]
+
+
 def _cascade(res, particle, grain, pp, pf, radii, *, original_volume, config, depth):
     """The fragments of ``res`` that fail at once under their share of the loads, broken in the same event.
 
+    The pieces carry their shares (:func:`_fragment_loads`) of the loads at the instant
+    the parent failed: the loads as given, scaled by σ_B / σ_crit ≤ 1 (σ_crit the stress
+    the criterion compares with σ_B, :func:`_criterion_stress`; the stress is linear in
+    the loads), since the engine checks at intervals and finds a grain somewhat past its
+    strength. So whether the pieces fail with it does not depend on the check interval.
     A fragment is checked when it can be cut into two pieces above the minimum fragment
-    (at least twice its voxels) and carries two loaded patches or more
-    (:func:`_fragment_loads`; its stress, Eq. 10, from those patches); one whose stress
+    (at least twice its voxels) and carries two loaded patches or more (its stress,
+    Eq. 10, from those patches); one whose stress
     meets the criterion with its own strength (Eq. 16) is replaced by what
     :func:`_break` makes of it (one generation deeper). A fragment that would be
     comminuted is left whole: it is checked again by the engine with the contacts it
@@ -745,7 +759,9 @@ def _cascade(res, particle, grain, pp, pf, radii, *, original_volume, config, de
     minimum = res.minimum
     out = list(res.fragments)
     later = {}
+    at_failure = min(1.0, res.strength / _criterion_stress(res.stresses, config.criterion))
     for k, pts, frc, rad in _fragment_loads(res, grain, pp, pf, radii):
+        frc = at_failure * frc
         f = res.fragments[k]
         if f.n_voxels < 2 * minimum.voxels:
             continue

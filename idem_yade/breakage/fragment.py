@@ -254,8 +254,15 @@ def merge_fines(parts, pos):
                      centroid=centroid)
 
 
-def fragment_of_points(grain, fragments, points_grid):
-    """Which fragment of ``grain`` each point lies on: the fragment of the nearest voxel of the parent.
+def fragment_of_points(grain, fragments, points_grid, *, sheets=()):
+    """Which fragment of ``grain`` each point lies on.
+
+    Without ``sheets``: the fragment of the parent voxel nearest to the point. With the
+    sheets that cut the parent: the fragment of the nearest parent voxel on the same
+    side of every sheet as the point (its code, :func:`sheet_codes`), so that a point
+    goes to the side the continuous sheet puts it on, not the side of the voxel faces
+    (half a voxel off); a point whose code has no voxel within two voxels of it (a
+    piece merged into a neighbour) takes its nearest voxel's fragment.
 
     Parameters
     ----------
@@ -266,22 +273,36 @@ def fragment_of_points(grain, fragments, points_grid):
         a piece of their own.
     points_grid : (n, 3) float
         Points in the parent's grid frame, m (contact points: on or near its surface).
+    sheets : sequence of Sheet, keyword-only
+        The sheets that made ``fragments`` (in the same grid frame), or none.
 
     Returns
     -------
     (n,) int64
-        Index into ``fragments``, or −1 where the nearest voxel left as fines.
+        Index into ``fragments``, or −1 where that voxel left as fines.
     """
+    from scipy.spatial import cKDTree
+
     pts = np.asarray(points_grid, dtype=np.float64).reshape(-1, 3)
     h = grain.voxel_size
     labels = np.full(grain.mask.shape, -1, dtype=np.int64)  # -1: fines (a parent voxel in no fragment)
     for k, f in enumerate(fragments):
         idx = np.rint((f.particle.voxel_centres("grid") - grain.origin) / h).astype(np.int64)
         labels[tuple(idx.T)] = k
-    from scipy.spatial import cKDTree
-
-    nearest = cKDTree(grain.points).query(pts)[1]
-    return labels[tuple(grain.index[nearest].T)]
+    voxel_label = labels[tuple(grain.index.T)]
+    out = voxel_label[cKDTree(grain.points).query(pts)[1]]
+    if len(sheets) and pts.shape[0]:
+        vcode = sheet_codes(grain.points, sheets)
+        pcode = sheet_codes(pts, sheets)
+        for c in np.unique(pcode):
+            on = np.flatnonzero(pcode == c)
+            same = np.flatnonzero(vcode == c)
+            if same.size == 0:
+                continue
+            d, j = cKDTree(grain.points[same]).query(pts[on])
+            near = d <= 2.0 * h
+            out[on[near]] = voxel_label[same[j[near]]]
+    return out
 
 
 @dataclass(frozen=True)
