@@ -253,3 +253,95 @@ def test_mechanism_names_with_fines():
     assert fg.mechanism([0.9], 1.0, fines_mass=0.1) == "chipping"
     assert fg.mechanism([0.9], 1.0) == "none"
     assert fg.mechanism([0.5, 0.4], 1.0, fines_mass=0.1) == "splitting"
+
+
+def test_merge_fines_adds_up_the_parts_as_one_rigid_partition():
+    parent = ImageParticle.from_mask(grains.angular_grain(20, seed=3), H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    pos, v, w = np.array([1e-3, 0, 2e-3]), np.array([0.1, 0.2, -0.3]), np.array([30.0, -10.0, 5.0])
+    kw = dict(pos=pos, rot=np.eye(3), vel=v, angvel=w)
+    third = np.arange(g.points.shape[0]) % 3
+    parts = [fg.fines_of_pieces(parent, g.points[third == k], **kw) for k in range(3)]
+    whole = fg.fines_of_pieces(parent, g.points, **kw)
+    m = fg.merge_fines([parts[0], None, parts[1], fg.FinesPart.empty(pos), parts[2]], pos)
+    assert m.n_voxels == whole.n_voxels and m.volume == pytest.approx(whole.volume, rel=1e-14)
+    assert m.mass == pytest.approx(whole.mass, rel=1e-14)
+    np.testing.assert_allclose(m.momentum, whole.momentum, rtol=1e-12)
+    np.testing.assert_allclose(m.centroid, whole.centroid, rtol=0, atol=1e-9 * H)
+    assert m.kinetic_energy == pytest.approx(whole.kinetic_energy, rel=1e-12)
+    assert fg.merge_fines([parts[1]], pos) is parts[1]
+    empty = fg.merge_fines([None, fg.FinesPart.empty(pos)], pos)
+    assert empty.n_voxels == 0 and empty.mass == 0.0 and np.all(empty.centroid == pos)
+
+
+def test_fragment_of_points_is_the_fragment_of_the_nearest_voxel():
+    """Against brute force over the parent's voxel centres (voxels of no fragment: -1)."""
+    parent = ImageParticle.from_mask(grains.angular_grain(24, seed=5), H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    c = g.points.mean(axis=0)
+    labels, _ = fg.label_pieces(g.mask, fg.sheet_codes(g.points, [_plane_sheet(g, c, [1.0, 0.2, 0.1])]))
+    frags = fg.make_fragments(parent, g, labels, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3),
+                              angvel=np.zeros(3), strength=1e8, weibull_m=3.0)
+    assert len(frags) == 2
+    # the second fragment's voxels "left as fines": pass only the first
+    rng = np.random.default_rng(4)
+    nodes = parent.body_to_grid(parent.nodes)
+    pts = np.r_[nodes + rng.normal(scale=0.3 * H, size=nodes.shape), g.points[rng.choice(g.n_voxels, 200)]]
+    got = fg.fragment_of_points(g, frags[:1], pts)
+    first = np.zeros(g.n_voxels, dtype=bool)
+    first[labels[g.mask] == 1] = True
+    d2 = np.concatenate([np.sort(np.linalg.norm(pts[k:k + 100, None] - g.points[None], axis=2), axis=1)[:, :2]
+                         for k in range(0, pts.shape[0], 100)])
+    idx = np.concatenate([np.argmin(np.linalg.norm(pts[k:k + 100, None] - g.points[None], axis=2), axis=1)
+                          for k in range(0, pts.shape[0], 100)])
+    want = np.where(first[idx], 0, -1)
+    # ties between two voxels at the same distance may go either way: compare the rest
+    clear = d2[:, 1] - d2[:, 0] > 1e-6 * H
+    assert clear.sum() > 0.5 * pts.shape[0]
+    np.testing.assert_array_equal(got[clear], want[clear])
+    assert set(np.unique(got)) == {-1, 0}
+
+
+def test_a_sliver_with_no_surface_of_its_own_joins_its_neighbour():
+    """A rod one voxel thick on a block: the parent's smoothed field is outside on it, so the rod alone
+    (bounded by that field) has no zero level; it joins the block, and no voxel is lost."""
+    m = np.zeros((24, 24, 34), dtype=bool)
+    m[2:22, 2:22, 2:22] = True
+    m[11, 11, 22:32] = True  # the rod
+    parent = ImageParticle.from_mask(m, H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    fin = np.zeros(m.shape, dtype=bool)
+    fin[11, 11, 22:32] = True
+    idx = np.rint(g.points / H).astype(int)  # the input mask's index of each grain voxel
+    on_fin = fin[tuple(idx.T)]
+    assert on_fin.sum() == fin.sum()
+    labels = np.zeros(g.mask.shape, dtype=np.int32)
+    labels[tuple(g.index.T)] = np.where(on_fin, 2, 1)
+    with pytest.raises(ValueError, match="Surface level"):  # the rod alone, bounded by the parent's field
+        ImageParticle.from_mask(fin, H, density=2650.0, parent=parent)
+    frags = fg.make_fragments(parent, g, labels, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3),
+                              angvel=np.zeros(3), strength=1e8, weibull_m=3.0)
+    assert len(frags) == 1 and frags[0].n_voxels == parent.n_voxels
+
+
+def test_fragment_of_points_with_the_sheets_splits_at_the_sheet_not_the_voxel_faces():
+    """A plane sheet through a layer of voxel centres: those voxels go to one side, so the
+    voxel faces lie half a voxel off the sheet; points of a disc centred on the sheet split
+    evenly only when their side is read from the sheet."""
+    parent = ImageParticle.from_mask(grains.sphere(30), H, density=2650.0)
+    g = fr.GrainVoxels.from_particle(parent)
+    c = g.points[np.argmin(np.linalg.norm(g.points - g.points.mean(axis=0), axis=1))]  # a voxel centre
+    sheet = _plane_sheet(g, c, [1.0, 0.0, 0.0])
+    labels, _ = fg.label_pieces(g.mask, fg.sheet_codes(g.points, [sheet]))
+    frags = fg.make_fragments(parent, g, labels, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3),
+                              angvel=np.zeros(3), strength=1e8, weibull_m=3.0)
+    assert len(frags) == 2
+    y, z = np.meshgrid(np.linspace(-2, 2, 41), np.linspace(-2, 2, 41), indexing="ij")
+    keep = y**2 + z**2 <= 4.0
+    disc = c + H * np.c_[np.zeros(keep.sum()), y[keep], z[keep]]  # a disc of radius 2 voxels in the sheet's plane,
+    disc = np.concatenate([disc + H * np.array([dx, 0, 0]) for dx in np.arange(-1.8, 1.9, 0.4)])  # thickened
+    by_sheet = fg.fragment_of_points(g, frags, disc, sheets=[sheet])
+    by_voxel = fg.fragment_of_points(g, frags, disc)
+    assert set(np.unique(by_sheet)) == {0, 1}
+    assert np.mean(by_sheet == 0) == pytest.approx(0.5, abs=0.01)
+    assert abs(np.mean(by_voxel == 0) - 0.5) >= 0.09  # one layer of ten on the wrong side

@@ -35,6 +35,8 @@ __all__ = [
     "minimum_fragment",
     "FinesPart",
     "fines_of_pieces",
+    "merge_fines",
+    "fragment_of_points",
     "separate_siblings",
     "keep_out",
     "Fragment",
@@ -232,6 +234,75 @@ def fines_of_pieces(parent, points_grid, *, pos, rot, vel, angvel):
         a.flags.writeable = False
     return FinesPart(n_voxels=int(n), volume=float(volume), mass=float(mass), momentum=momentum,
                      kinetic_energy=float(ke), centroid=c)
+
+
+def merge_fines(parts, pos):
+    """One :class:`FinesPart` of several (voxels, volume, mass, momentum and kinetic energy added;
+    the centroid mass-weighted); ``FinesPart.empty(pos)`` when none has mass. None entries are skipped."""
+    parts = [f for f in parts if f is not None and f.n_voxels > 0]
+    if not parts:
+        return FinesPart.empty(pos)
+    if len(parts) == 1:
+        return parts[0]
+    mass = float(sum(f.mass for f in parts))
+    momentum = np.sum([f.momentum for f in parts], axis=0)
+    centroid = np.sum([f.mass * f.centroid for f in parts], axis=0) / mass
+    for a in (momentum, centroid):
+        a.flags.writeable = False
+    return FinesPart(n_voxels=int(sum(f.n_voxels for f in parts)), volume=float(sum(f.volume for f in parts)),
+                     mass=mass, momentum=momentum, kinetic_energy=float(sum(f.kinetic_energy for f in parts)),
+                     centroid=centroid)
+
+
+def fragment_of_points(grain, fragments, points_grid, *, sheets=()):
+    """Which fragment of ``grain`` each point lies on.
+
+    Without ``sheets``: the fragment of the parent voxel nearest to the point. With the
+    sheets that cut the parent: the fragment of the nearest parent voxel on the same
+    side of every sheet as the point (its code, :func:`sheet_codes`), so that a point
+    goes to the side the continuous sheet puts it on, not the side of the voxel faces
+    (half a voxel off); a point whose code has no voxel within two voxels of it (a
+    piece merged into a neighbour) takes its nearest voxel's fragment.
+
+    Parameters
+    ----------
+    grain : GrainVoxels
+        The parent's voxels (its box and grid frame, which the fragments share).
+    fragments : sequence of Fragment
+        The parent's fragments; voxels of the parent in none of them (fines) count as
+        a piece of their own.
+    points_grid : (n, 3) float
+        Points in the parent's grid frame, m (contact points: on or near its surface).
+    sheets : sequence of Sheet, keyword-only
+        The sheets that made ``fragments`` (in the same grid frame), or none.
+
+    Returns
+    -------
+    (n,) int64
+        Index into ``fragments``, or −1 where that voxel left as fines.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points_grid, dtype=np.float64).reshape(-1, 3)
+    h = grain.voxel_size
+    labels = np.full(grain.mask.shape, -1, dtype=np.int64)  # -1: fines (a parent voxel in no fragment)
+    for k, f in enumerate(fragments):
+        idx = np.rint((f.particle.voxel_centres("grid") - grain.origin) / h).astype(np.int64)
+        labels[tuple(idx.T)] = k
+    voxel_label = labels[tuple(grain.index.T)]
+    out = voxel_label[cKDTree(grain.points).query(pts)[1]]
+    if len(sheets) and pts.shape[0]:
+        vcode = sheet_codes(grain.points, sheets)
+        pcode = sheet_codes(pts, sheets)
+        for c in np.unique(pcode):
+            on = np.flatnonzero(pcode == c)
+            same = np.flatnonzero(vcode == c)
+            if same.size == 0:
+                continue
+            d, j = cKDTree(grain.points[same]).query(pts[on])
+            near = d <= 2.0 * h
+            out[on[near]] = voxel_label[same[j[near]]]
+    return out
 
 
 @dataclass(frozen=True)
@@ -611,14 +682,12 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
     vel = np.asarray(vel, dtype=np.float64).reshape(3)
     angvel = np.asarray(angvel, dtype=np.float64).reshape(3)
     h = parent.voxel_size
-    built = []
-    for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
-        if sl is None:
-            continue
-        piece = labels[sl] == lab
+    labels = np.array(labels, dtype=np.int32, copy=True)
+
+    def build(lab, sl):
         start = np.array([s.start for s in sl])
-        built.append(ImageParticle.from_mask(
-            piece,
+        return ImageParticle.from_mask(
+            labels[sl] == lab,
             h,
             density=parent.density,
             smoothing=parent.smoothing,
@@ -627,7 +696,36 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
             node_spacing=parent.node_spacing,
             origin=grain.origin + h * start,
             parent=parent,  # keeps the parent's nodes on the fragment's outer surface
-        ))
+        )
+
+    # A piece with no surface of its own (a sliver where the parent's smoothed field is
+    # already outside: bounded by it, its field never reaches zero) joins the neighbour it
+    # shares most faces with, as a piece below the minimum does, and that one is rebuilt.
+    cache = {}
+    while True:
+        boxes = ndimage.find_objects(labels)
+        failed = None
+        for lab, sl in enumerate(boxes, start=1):
+            if sl is None or lab in cache:
+                continue
+            try:
+                cache[lab] = build(lab, sl)
+            except ValueError as exc:
+                failed = (lab, sl, exc)
+                break
+        if failed is None:
+            break
+        lab, sl, exc = failed
+        grown = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
+        counts = _face_contacts(labels, lab, grown)
+        if not counts:
+            raise exc
+        target = max(counts, key=lambda k: (counts[k], -k))
+        log.info("fragment of %d voxels has no surface of its own (%s): it joins its neighbour",
+                 int((labels == lab).sum()), exc)
+        labels[labels == lab] = target
+        cache.pop(target, None)
+    built = [cache[lab] for lab in sorted(cache)]
     n_moved = separate_siblings(built)
     if n_moved:
         log.debug("moved %d fragment nodes out of their siblings", n_moved)
