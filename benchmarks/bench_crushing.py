@@ -48,7 +48,6 @@ from idem_yade import simulation as sim  # noqa: E402
 from idem_yade.experiments.setups import SingleSphereSetup  # noqa: E402
 from idem_yade.hosts.standalone import StandaloneHost  # noqa: E402
 from idem_yade.particles import grains  # noqa: E402
-from idem_yade.particles.particle import ImageParticle  # noqa: E402
 from idem_yade.results import analysis  # noqa: E402
 from idem_yade.results.output import Recorder  # noqa: E402
 
@@ -58,9 +57,14 @@ ANGULAR = dict(angularity=0.6, elongation=1.25, seed=1000)  # the first grain of
 
 
 def angular_particle(voxels):
-    """The convergence benchmark's angular grain at ``voxels`` across (the same shape at every resolution)."""
+    """The convergence benchmark's angular grain at ``voxels`` across (the same shape at every resolution).
+
+    Its nodes are placed as the set-ups place them (``SingleSphereSetup.particle``: a
+    spacing in metres, the same at every resolution), as for the sphere, so that only the
+    image is refined.
+    """
     h = DIAMETER / voxels
-    return ImageParticle.from_mask(grains.angular_grain(voxels, **ANGULAR), h, density=2650.0)
+    return SingleSphereSetup(grain_voxels=voxels).particle(grains.angular_grain(voxels, **ANGULAR), h)
 
 
 def crush(voxels, travel, out_dir, *, grain="sphere", every=200, **setup_kw):
