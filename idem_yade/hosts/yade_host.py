@@ -39,10 +39,12 @@ critical step of the bodies in contact; a fixed ``dt`` above the stable one is r
 from __future__ import annotations
 
 import __main__
+import collections
 import itertools
 import logging
 import math
 import os
+import struct
 import time
 from dataclasses import dataclass
 
@@ -88,6 +90,30 @@ _FAST_ATTRS = ("_run_kernel", "_dirty", "_force", "_torque", "_wall_force", "_in
 O = yade.O
 _ZERO = (0.0, 0.0, 0.0)
 _LABELS = itertools.count()
+_consume = collections.deque(maxlen=0).extend  # runs an iterator of calls (map) without keeping results
+_compress = itertools.compress
+
+
+def _bulk_state_reader():
+    """YADE's one-call reader of many bodies' states, or None where this YADE has none.
+
+    ``Subdomain.getStateValuesFromIds(ids)`` (made for YADE's MPI parallelism; built into
+    Debian's 2023.02a, it needs no MPI run and no subdomain in the scene) returns one flat
+    list of floats, 13 per body of ``ids``: ``pos`` (3), ``vel`` (3), ``angVel`` (3), ``ori``
+    as (x, y, z, w): the C++ doubles, exactly. An erased id aborts the process (a failed
+    assertion in YADE), so only the host's own ids are ever passed.
+    """
+    sub = getattr(_yw, "Subdomain", None)
+    if sub is None:
+        return None
+    try:
+        return sub().getStateValuesFromIds
+    except Exception:  # pragma: no cover (a YADE build without it)
+        return None
+
+
+#: ``ids -> [13 floats per body]``, one C++ call (:func:`_bulk_state_reader`); None → per-body reads
+_READ_STATES = _bulk_state_reader()
 
 
 def _check_particle(particle):
@@ -398,6 +424,20 @@ def wall_body(point, normal, velocity=_ZERO, *, color=(0.6, 0.6, 0.6)):
 # =======================================================================================
 
 
+def _write(setter, ids, values, written):
+    """``setter(ids[r], values[r].tolist())`` for each row ``r`` that differs, bit for bit, from ``written[r]``;
+    ``written`` (the values YADE holds) is updated. One ``map`` over the rows, no Python loop."""
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    changed = np.any(values.view(np.int64) != written.view(np.int64), axis=1)
+    if changed.all():
+        _consume(map(setter, ids, values.tolist()))
+        written[...] = values
+    elif changed.any():
+        sel = changed.tolist()
+        _consume(map(setter, _compress(ids, sel), _compress(values.tolist(), sel)))
+        written[changed] = values[changed]
+
+
 @dataclass(frozen=True)
 class HostTimings:
     """Wall-clock split of the contact steps since :meth:`YadeHost.reset_timings` (s).
@@ -652,14 +692,16 @@ class YadeHost:
         self._wall_ids_arr = self.model.wall_ids
         self._wall_list = [int(i) for i in self._wall_ids_arr]
         self._wall_states = [O.bodies[i].state for i in self._wall_list]
-        self.refresh_walls()
-        self._body_written = [True] * len(self._states)
         nb = len(self._states)
+        # the permanent forces and torques last written to YADE (NaN: none yet, so the first step writes all)
+        self._f_written = np.full((nb, 3), np.nan)
+        self._t_written = np.full((nb, 3), np.nan)
         self._inv_mass = np.array([1.0 / self.particles[i].mass for i in self._id_list], dtype=np.float64)
         self._buf = np.zeros(13 * nb)  # positions, orientations, velocities, angular velocities, C-contiguous views
         b = self._buf
         self._views = (b[: 3 * nb].reshape(nb, 3), b[3 * nb: 7 * nb].reshape(nb, 4), b[7 * nb: 10 * nb].reshape(nb, 3),
                        b[10 * nb:].reshape(nb, 3))
+        self.refresh_walls()  # (also the list of ids read each step, grains then moving walls)
         self._result = None
         self._fast_valid = False
 
@@ -678,8 +720,12 @@ class YadeHost:
                             for i, sv in self._servos.items()]
         servo_rows = {r for r, *_ in self._servo_rows}
         self._moving = [(r, s) for r, s in enumerate(ws) if np.any(self._wall_vel[r] != 0.0) or r in servo_rows]
-        self._wall_written = [True] * len(ws)
+        self._moving_rows = [r for r, _ in self._moving]
+        self._wall_f_written = np.full((len(ws), 3), np.nan)
         self._work_arr = np.array([self._work.get(i, 0.0) for i in self._wall_list], dtype=np.float64)
+        # one bulk read per step: the grains, then the moving walls (13 doubles each)
+        self._read_ids = self._id_list + [self._wall_list[r] for r in self._moving_rows]
+        self._read_struct = struct.Struct(f"{13 * len(self._read_ids)}d")
 
     def set_wall_velocity(self, id, velocity):
         """Set wall ``id``'s constant velocity (m/s) in YADE and in the host's wall cache."""
@@ -735,6 +781,9 @@ class YadeHost:
         if not self._states:
             z = np.zeros((0, 3))
             return z, np.zeros((0, 4)), z.copy(), z.copy()
+        if _READ_STATES is not None:
+            a = np.array(_READ_STATES(self._id_list), dtype=np.float64).reshape(-1, 13)
+            return a[:, 0:3].copy(), a[:, [12, 9, 10, 11]], a[:, 3:6].copy(), a[:, 6:9].copy()
         a = np.array([s.pos.__getinitargs__() + s.ori.__getinitargs__() + s.vel.__getinitargs__()
                       + s.angVel.__getinitargs__() for s in self._states])
         return a[:, 0:3], a[:, 3:7], a[:, 7:10], a[:, 10:13]
@@ -813,12 +862,15 @@ class YadeHost:
         ``NewtonIntegrator``), or by :meth:`run` before each ``O.step()``. ``details``:
         keep the node details in :attr:`last` (also done on steps a hook will see).
 
-        Strategy (speed): the states of all grains are read into one flat buffer,
-        quantity by quantity (positions of all grains, then orientations, ...), so each
-        quantity is a C-contiguous view; only the positions of moving walls are read
-        (their velocities are constant, :meth:`refresh_walls`); forces go back as
-        lists to ``setPermF``/``setPermT``, skipping grains and walls whose force is and
-        was zero.
+        Strategy (speed): the states of all grains and the positions of the moving walls
+        (the others' are constant, as every wall's velocity between
+        :meth:`refresh_walls`) come from YADE in one C++ call (:func:`_bulk_state_reader`),
+        as one list of floats turned into an array by ``struct`` and copied into one flat
+        buffer quantity by quantity (positions of all grains, then orientations, ...), so
+        each quantity is a C-contiguous view. Forces go back as lists to
+        ``setPermF``/``setPermT`` through ``map`` (no Python loop per body), skipping
+        each grain's force, each grain's torque and each wall's force that is bit for bit
+        the one YADE already holds (a grain out of contact: zero, step after step).
         Without details, the contact kernel runs without building a ContactResult
         (:attr:`last` builds it when asked), as the standalone engine does.
         """
@@ -833,14 +885,27 @@ class YadeHost:
             t1 = time.perf_counter()
         states = self._states
         if states:
-            buf = self._buf
-            buf[:] = np.fromiter(_chain([s.pos.__getinitargs__() for s in states] + [s.ori.__getinitargs__() for s in states]
-                                        + [s.vel.__getinitargs__() for s in states]
-                                        + [s.angVel.__getinitargs__() for s in states]), np.float64, buf.size)
             pos, quat, vel, angvel = self._views
             wp, wv = self._wall_pos, self._wall_vel
-            for r, s in self._moving:
-                wp[r] = s.pos.__getinitargs__()
+            if _READ_STATES is not None:
+                nb = len(states)
+                a = np.frombuffer(self._read_struct.pack(*_READ_STATES(self._read_ids)), np.float64).reshape(-1, 13)
+                g = a[:nb]
+                pos[...] = g[:, 0:3]
+                vel[...] = g[:, 3:6]
+                angvel[...] = g[:, 6:9]
+                quat[:, 0] = g[:, 12]  # YADE's (x, y, z, w) → (w, x, y, z)
+                quat[:, 1:] = g[:, 9:12]
+                if self._moving_rows:
+                    wp[self._moving_rows] = a[nb:, 0:3]
+            else:
+                self._buf[:] = np.fromiter(_chain([s.pos.__getinitargs__() for s in states]
+                                                  + [s.ori.__getinitargs__() for s in states]
+                                                  + [s.vel.__getinitargs__() for s in states]
+                                                  + [s.angVel.__getinitargs__() for s in states]), np.float64,
+                                           self._buf.size)
+                for r, s in self._moving:
+                    wp[r] = s.pos.__getinitargs__()
             if timing:
                 t2 = time.perf_counter()
             m = self.model
@@ -867,21 +932,11 @@ class YadeHost:
             self.friction += m._fpar.item(F_DISSIPATION)
             if timing:
                 t3 = time.perf_counter()
-            set_f = O.forces.setPermF
-            set_t = O.forces.setPermT
-            written = self._body_written
-            for r, (i, f, t) in enumerate(zip(self._id_list, force.tolist(), torque.tolist())):
-                nz = f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0 or t[0] != 0.0 or t[1] != 0.0 or t[2] != 0.0
-                if nz or written[r]:
-                    set_f(i, f)
-                    set_t(i, t)
-                    written[r] = nz
-            written = self._wall_written
-            for r, (i, f) in enumerate(zip(self._wall_list, wall_force.tolist())):
-                nz = f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0
-                if nz or written[r]:
-                    set_f(i, f)
-                    written[r] = nz
+            forces = O.forces
+            _write(forces.setPermF, self._id_list, force, self._f_written)
+            _write(forces.setPermT, self._id_list, torque, self._t_written)
+            if self._wall_list:
+                _write(forces.setPermF, self._wall_list, wall_force, self._wall_f_written)
             if self._moving:
                 dt = O.dt
                 fpar = m._fpar  # each wall's contact stiffness in fpar[N_FPAR:]
