@@ -21,9 +21,14 @@ wall moves down at 0.5 m/s, dt = 1 ns, Table 1 contacts (per area).
   with our surface nodes, ``Ig2_LevelSet_LevelSet_ScGeom``, ``Ig2_Wall_LevelSet_ScGeom``,
   ``Law2_ScGeom_FrictPhys_CundallStrack``, ``InsertionSortCollider``, YADE run with
   ``-j1``), timed as the slope of ``O.run`` (its fixed cost on return cancels).
-- **breakage** (standalone, 1 thread): a check where nothing breaks
-  (``Simulation.check_breakage``), a breakage (one loaded grain made weak) and the step
-  after it, against a normal step; the first breakage is a warm-up, the second is timed.
+- **hosted / standalone**: both engines in the YADE process, chunks alternating, so they
+  share the machine's load; the median of the per-chunk ratios, and the hosted step split
+  into reading the states, the contact step, writing the forces and ``O.step()``.
+- **breakage** (both engines, 1 thread): a check where nothing breaks
+  (``Simulation.check_breakage``), a breakage (one loaded grain made weak; the time of
+  the check that breaks it, the fragments' set-up included: their node areas, clusters
+  and the pair list updated around them) and the step after it, against a normal step;
+  the first breakage is a warm-up, the second is timed.
 
 The machine's load average is printed: on a shared machine a 2-thread step waits for the
 slower thread, so speed-ups need an idle machine.
@@ -150,17 +155,25 @@ def bench_standalone(n, steps, repeat, threads):
                 per_step={str(t): v for t, v in out.items()})
 
 
-def bench_breakage(n, repeat):
-    """Seconds of a normal step, a check where nothing breaks, a breakage and the step after (1 thread)."""
+def standalone_host(n):
+    from idem_yade.hosts.standalone import StandaloneHost
+
+    return StandaloneHost(pack(n))
+
+
+def bench_breakage(n, repeat, make_host=standalone_host):
+    """Seconds of a normal step, a check where nothing breaks, a breakage and the step after (1 thread).
+
+    ``make_host(n)``: the :class:`~idem_yade.hosts.base.Host` of the ``n``-grain pack
+    (standalone, or YADE's in the YADE part).
+    """
     import numba
 
-    from idem_yade.hosts.standalone import StandaloneHost
     from idem_yade.simulation import Simulation, breakage_config
 
     numba.set_num_threads(1)
-    scene = pack(n)
-    host = StandaloneHost(scene)
-    host.set_wall_velocity(scene.top_wall, (0.0, 0.0, -0.5))
+    host = make_host(n)
+    host.set_wall_velocity(host.top_wall, (0.0, 0.0, -0.5))
     s = setup()
     sim = Simulation(host, 0, config=breakage_config(s, strength=1e12))
     host.advance(20, want_details=False)
@@ -185,7 +198,7 @@ def bench_breakage(n, repeat):
         views = sorted(host.bodies(), key=lambda v: -res.patches(v.id).n)
         weak = views[k:k + 1]  # one grain, the k-th most loaded
         for v in weak:
-            scene.bodies[v.id].meta["strength"] = 1.0
+            v.meta["strength"] = 1.0  # the host's own meta dict
         t0 = time.perf_counter()
         events = sim.check_breakage()
         t_break = time.perf_counter() - t0
@@ -194,10 +207,9 @@ def bench_breakage(n, repeat):
         t_after = time.perf_counter() - t0
         res_breaks.append((len(events), t_break, t_after))
         for v in weak:
-            if v.id in scene.bodies:
-                scene.bodies[v.id].meta["strength"] = 1e12
+            v.meta["strength"] = 1e12
     out.update(breaks=res_breaks[1][0], breakage=res_breaks[1][1], after=res_breaks[1][2],
-               updates=host.engine.model.n_updates)
+               updates=host.model.n_updates)
     return out
 
 
@@ -206,22 +218,62 @@ def bench_breakage(n, repeat):
 # ---------------------------------------------------------------------------------------
 
 def bench_yade_hosted(n, steps, repeat, threads):
+    """The YADE-hosted step and, in the same process, the standalone one, chunks alternating.
+
+    Returns µs-per-step medians of both, the median of the per-chunk ratios, and the
+    hosted step split into its parts (:class:`~idem_yade.hosts.yade_host.HostTimings`).
+    """
+    import numba
     from yade import O
 
     from idem_yade.hosts.yade_host import YadeHost
+    from idem_yade.mechanics.integrator import Engine
 
     O.reset()
     scene = pack(n)
     host, ids = YadeHost.from_scene(scene, shape="none")
     host.install(collider=False)
     host.set_wall_velocity(ids[scene.top_wall], (0.0, 0.0, -0.5))
-    import numba
-
+    sa_scene = pack(n)
+    engine = Engine(sa_scene)
+    engine.set_wall_velocity(sa_scene.top_wall, (0.0, 0.0, -0.5))
     for t in threads:
         numba.set_num_threads(t)
         host.run(5)
-    out = alternate(host.run, steps, repeat, threads)
-    return dict(n=n, per_step={str(t): v for t, v in out.items()})
+        engine.step(5)
+    times = {(k, t): [] for k in ("hosted", "standalone") for t in threads}
+    parts = {t: [] for t in threads}
+    for _ in range(repeat):
+        for t in threads:
+            numba.set_num_threads(t)
+            t0 = time.perf_counter()
+            engine.step(steps)
+            times[("standalone", t)].append((time.perf_counter() - t0) / steps)
+            host.reset_timings()
+            host.timing = True
+            t0 = time.perf_counter()
+            host.run(steps)
+            times[("hosted", t)].append((time.perf_counter() - t0) / steps)
+            host.timing = False
+            tm = host.timings()
+            parts[t].append([tm.read / tm.steps, tm.contact / tm.steps, tm.write / tm.steps,
+                             (tm.total - tm.read - tm.contact - tm.write - tm.hooks) / tm.steps])
+    numba.set_num_threads(max(threads))
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    return dict(n=n, per_step={str(t): med[("hosted", t)] for t in threads},
+                standalone={str(t): med[("standalone", t)] for t in threads},
+                ratio={str(t): float(np.median(np.array(times[("hosted", t)]) / np.array(times[("standalone", t)])))
+                       for t in threads},
+                parts={str(t): np.median(np.array(parts[t]), axis=0).tolist() for t in threads})
+
+
+def yade_sim_host(n):
+    from yade import O
+
+    from idem_yade.hosts.yade_host import YadeSimHost
+
+    O.reset()
+    return YadeSimHost(pack(n), shape="none")
 
 
 def bench_yade_native(n, steps):
@@ -284,6 +336,10 @@ def yade_main(args):
     for n in args.sizes:
         rows.append(dict(kind="hosted", **bench_yade_hosted(n, args.steps, args.repeat, args.threads)))
         print("YADEJSON " + json.dumps(rows[-1]), flush=True)
+    for n in args.sizes:
+        if n <= args.breakage_max:
+            rows.append(dict(kind="breakage", **bench_breakage(n, args.repeat, yade_sim_host)))
+            print("YADEJSON " + json.dumps(rows[-1]), flush=True)
     if not args.no_native:
         numba.set_num_threads(1)
         for n in args.sizes:
@@ -316,7 +372,8 @@ def main(args):
         cmd = [exe, "-j1", "-n", "-x", os.path.join(HERE, "bench_pack.py"), "--yade-part",
                "--sizes", *map(str, args.sizes), "--steps", str(args.steps), "--repeat", str(args.repeat),
                "--threads", *map(str, args.threads), "--native-max", str(args.native_max),
-               "--native-steps", str(args.native_steps)] + (["--no-native"] if args.no_native else [])
+               "--native-steps", str(args.native_steps), "--breakage-max", str(args.breakage_max)] \
+            + (["--no-native"] if args.no_native else [])
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
         for line in proc.stdout.splitlines():
             if line.startswith("YADEJSON "):
@@ -327,28 +384,44 @@ def main(args):
     print(f"load average at the end: {load_average():.2f}")
     us = 1e6
     print()
+    # hosted / standalone: the median of the per-chunk ratios of the YADE process, where
+    # both engines ran alternately (the standalone column is this process's own run)
     head = f"{'grains':>7} {'nodes':>6} {'threads':>8} {'standalone µs':>14} {'YADE-hosted µs':>15} " \
            f"{'hosted/sa':>10} {'YADE native µs':>15} {'ours/native':>12}"
     print(head)
     print("-" * len(head))
     for n in args.sizes:
         nat = yd.get(("native", n))
+        hosted = yd.get(("hosted", n), {})
         for t in args.threads:
             s = sa[n]["per_step"][str(t)]
-            h = yd.get(("hosted", n), {}).get("per_step", {}).get(str(t))
+            h = hosted.get("per_step", {}).get(str(t))
+            ratio = hosted.get("ratio", {}).get(str(t), math.nan)
             print(f"{n:>7} {sa[n]['nodes']:>6.0f} {t:>8} {s * us:>14,.0f} "
-                  f"{(h * us if h else math.nan):>15,.0f} {(h / s if h else math.nan):>10.2f} "
+                  f"{(h * us if h else math.nan):>15,.0f} {ratio:>10.2f} "
                   f"{(nat['per_step'] * us if nat else math.nan):>15,.0f} "
                   f"{(min(s, h or math.inf) / nat['per_step'] if nat else math.nan):>12.3f}")
         if len(args.threads) > 1:
             t1, t2 = sa[n]["per_step"][str(args.threads[0])], sa[n]["per_step"][str(args.threads[-1])]
             print(f"{'':>7} speed-up standalone {args.threads[-1]} vs {args.threads[0]} thread(s): {t1 / t2:.2f} ×")
     print()
-    for n, r in br.items():
-        print(f"breakage, {n} grains (1 thread): normal step {r['step'] * us:,.0f} µs; check where nothing breaks "
-              f"{r['check'] * us:,.0f} µs ({r['check'] / r['step']:.2f} steps); {r['breaks']} breakages "
-              f"{r['breakage'] * 1e3:,.0f} ms; the step after {r['after'] * 1e3:,.1f} ms "
-              f"({r['after'] / r['step']:.1f} steps)")
+    for n in args.sizes:
+        hosted = yd.get(("hosted", n))
+        if not hosted:
+            continue
+        for t in args.threads:
+            r, c, w, rest = (x * us for x in hosted["parts"][str(t)])
+            print(f"YADE-hosted step, {n} grains, {t} thread(s): {hosted['per_step'][str(t)] * us:,.0f} µs = read states "
+                  f"{r:,.0f} + contact step {c:,.0f} + write forces {w:,.0f} + O.step (NewtonIntegrator) {rest:,.0f}; "
+                  f"standalone in the same process {hosted['standalone'][str(t)] * us:,.0f} µs")
+    print()
+    rows = [("standalone", n, r) for n, r in br.items()] + [("YADE-hosted", n, r) for (k, n), r in sorted(yd.items())
+                                                            if k == "breakage"]
+    for engine, n, r in rows:
+        print(f"breakage, {engine}, {n} grains (1 thread): normal step {r['step'] * us:,.0f} µs; check where nothing "
+              f"breaks {r['check'] * us:,.0f} µs ({r['check'] / r['step']:.2f} steps); {r['breaks']} breakage(s) "
+              f"{r['breakage'] * 1e3:,.0f} ms (the fragments' set-up included); the step after "
+              f"{r['after'] * 1e3:,.2f} ms ({r['after'] / r['step']:.1f} steps)")
 
 
 def parse(argv):

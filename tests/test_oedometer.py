@@ -451,10 +451,13 @@ def test_two_grains_broken_at_one_check_update_the_contacts_incrementally(graded
             scene.bodies[i].meta["strength"] = 1.0  # the most loaded grains break at the next check
         sim = Simulation(host, 0, config=breakage_config(setup, strength=1e12))
         rebuilds, updates = model.n_rebuilds, model.n_updates
-        assert len(sim.check_breakage()) >= 2
+        events = sim.check_breakage()
+        assert len(events) >= 2
+        if incremental:  # updated at each breakage, before the step after it
+            assert model.n_updates == updates + len(events) and model._pending is None
         host.advance(200, want_details=True)
         if incremental:
-            assert model.n_updates == updates + 1 and model.n_rebuilds == rebuilds  # in place, not rebuilt
+            assert model.n_updates == updates + len(events) and model.n_rebuilds == rebuilds  # in place, not rebuilt
         else:
             assert model.n_updates == updates and model.n_rebuilds > rebuilds
         forces[incremental] = dict(zip(host.engine.ids.tolist(), host.contacts().force))

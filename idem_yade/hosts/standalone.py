@@ -138,6 +138,8 @@ class StandaloneHost(HostBase):
     def replace(self, parent_id, fragments):
         self.engine.sync()
         new = self.scene.replace_body(parent_id, fragments)
+        # the fragments' set-up (geometry, pairs) now, at the breakage, not in the next step
+        self.engine.sync_from_scene()
         return [b.id for b in new]
 
     def set_wall_velocity(self, id, velocity):

@@ -602,6 +602,7 @@ class YadeHost:
         del self.particles[id]
         del self.meta[id]
         self._sync()
+        self._update_pairs()
 
     def replace(self, id, pieces):
         """Replace grain ``id`` by new grains in the middle of a run (breakage).
@@ -627,7 +628,16 @@ class YadeHost:
         del self.meta[id]
         ids = self.add_particles(pieces, _replacing=id)
         self._check_dt_bodies()
+        self._update_pairs()
         return ids
+
+    def _update_pairs(self):
+        """After a replacement or removal: the pair list updated now, from the states the next step reads
+        (YADE has not moved since), so that step costs about a normal one."""
+        if self._states:
+            self._read_states()
+            pos, quat, _, _ = self._views
+            self.model.update_pairs(pos, quat, self._wall_pos)
 
     def _check_dt_bodies(self):
         """Mid-run, a fixed dt above the stable step of the new bodies is logged (once per halving)."""
@@ -885,27 +895,9 @@ class YadeHost:
             t1 = time.perf_counter()
         states = self._states
         if states:
+            self._read_states()
             pos, quat, vel, angvel = self._views
             wp, wv = self._wall_pos, self._wall_vel
-            if _READ_STATES is not None:
-                nb = len(states)
-                a = np.frombuffer(self._read_struct.pack(*_READ_STATES(self._read_ids)), np.float64).reshape(-1, 13)
-                g = a[:nb]
-                pos[...] = g[:, 0:3]
-                vel[...] = g[:, 3:6]
-                angvel[...] = g[:, 6:9]
-                quat[:, 0] = g[:, 12]  # YADE's (x, y, z, w) → (w, x, y, z)
-                quat[:, 1:] = g[:, 9:12]
-                if self._moving_rows:
-                    wp[self._moving_rows] = a[nb:, 0:3]
-            else:
-                self._buf[:] = np.fromiter(_chain([s.pos.__getinitargs__() for s in states]
-                                                  + [s.ori.__getinitargs__() for s in states]
-                                                  + [s.vel.__getinitargs__() for s in states]
-                                                  + [s.angVel.__getinitargs__() for s in states]), np.float64,
-                                           self._buf.size)
-                for r, s in self._moving:
-                    wp[r] = s.pos.__getinitargs__()
             if timing:
                 t2 = time.perf_counter()
             m = self.model
@@ -958,6 +950,31 @@ class YadeHost:
             c[2] += t3 - t2
             c[3] += t4 - t3
             c[4] += t1 - t0
+
+    def _read_states(self):
+        """The grains' states into :attr:`_views` and the moving walls' positions into ``_wall_pos``, from YADE."""
+        states = self._states
+        pos, quat, vel, angvel = self._views
+        wp = self._wall_pos
+        if _READ_STATES is not None:
+            nb = len(states)
+            a = np.frombuffer(self._read_struct.pack(*_READ_STATES(self._read_ids)), np.float64).reshape(-1, 13)
+            g = a[:nb]
+            pos[...] = g[:, 0:3]
+            vel[...] = g[:, 3:6]
+            angvel[...] = g[:, 6:9]
+            quat[:, 0] = g[:, 12]  # YADE's (x, y, z, w) → (w, x, y, z)
+            quat[:, 1:] = g[:, 9:12]
+            if self._moving_rows:
+                wp[self._moving_rows] = a[nb:, 0:3]
+        else:
+            self._buf[:] = np.fromiter(_chain([s.pos.__getinitargs__() for s in states]
+                                              + [s.ori.__getinitargs__() for s in states]
+                                              + [s.vel.__getinitargs__() for s in states]
+                                              + [s.angVel.__getinitargs__() for s in states]), np.float64,
+                                       self._buf.size)
+            for r, s in self._moving:
+                wp[r] = s.pos.__getinitargs__()
 
     def timings(self):
         """:class:`HostTimings` of the steps since :meth:`reset_timings`, while :attr:`timing` was on."""

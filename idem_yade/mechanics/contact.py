@@ -1127,9 +1127,7 @@ class ContactModel:
         self._recheck_cl = caps["_recheck_cl"][:ncl]
         self._recheck_cl[:] = -1.0
         self._pout = np.zeros((table.shape[0], POUT))  # the kernel's per-pair outputs
-        if self._rec_int.shape[0] < off:
-            self._rec_int = np.zeros((off, 3), dtype=np.int64)
-            self._rec_flt = np.zeros((off, 10))
+        self._ensure_records(off)
         self._ref_pos = pos.copy()
         self._ref_quat = quat.copy()
         self._ref_wall = wall_pos.copy()
@@ -1177,7 +1175,14 @@ class ContactModel:
         ref_pos[fresh] = pos[fresh]
         ref_quat[fresh] = quat[fresh]
         old_skin = self._skin
+        old_bout, old_last = self._bout, self._last_ids
         self._pack_bodies(keep_skin=True)
+        # the kept bodies' poses of the last step (replace_body reads them) until the next step writes them
+        row_of = {int(i): k for k, i in enumerate(old_last.tolist())}
+        src = np.array([row_of.get(int(i), -1) for i in new_ids.tolist()], dtype=np.int64)
+        have = (src >= 0) & (src < old_bout.shape[0])
+        self._bout[have] = old_bout[src[have]]
+        self._last_ids = new_ids
         reach = self.params.margin + old_skin + self._skin
         rad = self._radius
         ids = new_ids
@@ -1235,12 +1240,47 @@ class ContactModel:
         self._append("_recheck", np.full(extra, -1.0))
         self._travel = np.concatenate([travel, np.zeros(add.shape[0])])
         self._pout = np.zeros((self._pairs.shape[0], POUT))
-        if self._rec_int.shape[0] < self._histbuf.shape[0]:
-            self._rec_int = np.zeros((self._histbuf.shape[0], 3), dtype=np.int64)
-            self._rec_flt = np.zeros((self._histbuf.shape[0], 10))
+        self._ensure_records(self._histbuf.shape[0])
         self._ref_pos = ref_pos
         self._ref_quat = ref_quat
         self.n_updates += 1
+
+    def _ensure_records(self, n):
+        """Room for ``n`` node records (one per slab row: the kernel writes a pair's at its slab offset).
+
+        Strategy: the record buffers are scratch, written before they are read, so they are
+        made uninitialised (a zeroed buffer of a thousand grains' slabs is tens of MB, whose
+        clearing cost milliseconds), with a quarter to spare so that the few slabs a
+        breakage appends seldom reallocate them.
+        """
+        if self._rec_int.shape[0] < n:
+            room = n + n // 4 + 1024
+            self._rec_int = np.empty((room, 3), dtype=np.int64)
+            self._rec_flt = np.empty((room, 10))
+
+    def update_pairs(self, pos, quat, wall_pos=None):
+        """Bring the pair list up to date now after :meth:`replace_body`/:meth:`remove_body`, not at the next step.
+
+        The incremental update the next :meth:`compute` would make (the changed bodies'
+        pairs searched around them, the others' rows kept) is made here from the state
+        given (rows in :attr:`ids` order, walls in :attr:`wall_ids` order), which must be
+        the state of that next step — a host calls this at a breakage, between two steps,
+        so that the step after it costs a normal step (plus the fragments' first full
+        queries). The bodies' last poses are kept, so a further :meth:`replace_body`
+        before the next step inherits histories as if none had been applied. Without a
+        pending incremental change (a full rebuild is due, or nothing changed) it does
+        nothing. Returns True if the list was updated.
+        """
+        if self._pending is None or self._dirty or not self._pairs_valid:
+            return False
+        nb, nw = self._ids.size, self._wall_ids.size
+        pos = _as_rows(pos, (nb, 3), "pos")
+        quat = _as_rows(quat, (nb, 4), "quat")
+        wall_pos = self._F64_0x3 if wall_pos is None and nw == 0 else _as_rows(wall_pos, (nw, 3), "wall_pos")
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat)) and np.all(np.isfinite(wall_pos))):
+            return False  # left to the next step, which reports the bad state
+        self._apply_pending(pos, quat, wall_pos)
+        return True
 
     def _append(self, name, rows):
         """Append ``rows`` to the slab array ``name`` (a view of a buffer with room to spare).

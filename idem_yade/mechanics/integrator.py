@@ -725,8 +725,16 @@ class Engine:
         self._advance(n, want_details)
 
     def sync_from_scene(self):
-        """Re-read the scene (after bodies or walls were changed from outside the engine)."""
+        """Re-read the scene (after bodies or walls were changed from outside the engine).
+
+        The contact model takes the changes at once: the new bodies' geometry (node
+        areas, clusters) and, after bodies were replaced or removed, the pair list updated
+        around them (:meth:`ContactModel.update_pairs
+        <idem_yade.mechanics.contact.ContactModel.update_pairs>`), so that a host calling
+        this at a breakage makes the step after it cost about a normal step.
+        """
         self._pack()
+        self.model.update_pairs(self.pos, self.quat, self.wall_pos)
 
     def run(self, n_steps, *, callback=None, every=None, progress=True, progress_every=5.0):
         """Advance ``n_steps`` steps, calling ``callback(engine)`` every ``every`` steps.
