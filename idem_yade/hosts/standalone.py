@@ -115,11 +115,22 @@ class StandaloneHost(HostBase):
         return self.engine.last_contacts
 
     def bodies(self):
-        self.engine.sync()
-        return [
-            BodyView(b.id, b.particle, b.pos.copy(), b.quat.copy(), b.vel.copy(), b.angvel.copy(), b.meta)
-            for b in self.scene.bodies.values()
-        ]
+        e = self.engine
+        if self.scene.version != e._version:  # bodies changed since the engine's last pack: the scene's own states
+            e.sync()
+            return [
+                BodyView(b.id, b.particle, b.pos.copy(), b.quat.copy(), b.vel.copy(), b.angvel.copy(), b.meta)
+                for b in self.scene.bodies.values()
+            ]
+        # Strategy: the views' states are rows of one copy of each of the engine's live
+        # arrays (a copy per body and quantity was most of a breakage check's cost)
+        row = dict(zip(e.ids.tolist(), range(e.ids.size)))
+        pos, quat, vel, angvel = e.pos.copy(), e.quat.copy(), e.vel.copy(), e.angvel.copy()
+        views = []
+        for b in self.scene.bodies.values():
+            k = row[b.id]
+            views.append(BodyView(b.id, b.particle, pos[k], quat[k], vel[k], angvel[k], b.meta))
+        return views
 
     def particles(self):
         return {b.id: b.particle for b in self.scene.bodies.values()}
