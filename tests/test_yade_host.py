@@ -156,6 +156,9 @@ def test_replace_body_mid_run(tmp_path):
     assert all(f[2] < 0.0 for f in r["forces"])  # each fragment is pressed by the top wall
     total = np.sum(r["forces"], axis=0) + np.sum(r["wall_force"], axis=0)
     assert np.abs(total).max() <= 1e-12 * np.abs(r["forces"]).max()  # action = reaction
+    # the states read in one call (pos, quat (w, x, y, z), vel, angvel) are YADE's, bit for bit
+    for bulk in r["bulk_states"]:
+        np.testing.assert_array_equal(bulk, r["per_body_states"])
 
 
 # ---------------------------------------------------------------------------------------

@@ -16,10 +16,16 @@ YADE's conventions are converted here only:
 - every grain and wall has ``mask = 0``, so a YADE collider, if one runs, makes no
   interaction of its own;
 - our forces are written as YADE *permanent* forces (``O.forces.setPermF/setPermT``),
-  set anew at every step (a zero force is not rewritten while it stays zero), so the
-  same step function works from a ``PyRunner`` in ``O.engines`` (``O.run()``, the GUI)
-  and from the faster Python loop :meth:`YadeHost.run`; ``O.forces.f(id)`` reads them
-  as usual.
+  set anew at every step (a force bit for bit the one written before, as the zero
+  force of a grain out of contact, is not rewritten: the host owns its bodies'
+  permanent forces, and a script that clears them, ``O.forces.reset()``, must not run
+  between its steps), so the same step function works from a ``PyRunner`` in
+  ``O.engines`` (``O.run()``, the GUI) and from the faster Python loop
+  :meth:`YadeHost.run`; ``O.forces.f(id)`` reads them as usual;
+- the states are read in one call for all grains (:func:`_bulk_state_reader`), so a
+  grain of the host must be erased through it (:meth:`YadeHost.remove`,
+  :meth:`YadeHost.replace`), never with ``O.bodies.erase`` behind its back (YADE aborts
+  on an erased id).
 
 :class:`YadeSimHost` is the YADE side of :class:`idem_yade.simulation.Simulation`
 (breakage, outputs); :func:`idem_yade.yade_run.run_script` is what the scripts in

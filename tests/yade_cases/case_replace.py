@@ -120,6 +120,11 @@ O.bodies[top].state.vel = (0.0, 0.0, 0.0)
 host.run(1)
 pos, quat, vel, angvel = host.states()
 res = host.last
+# the one-call state reader against YADE's per-body accessors, bit for bit
+per_body = [np.array([s.pos.__getinitargs__() + s.ori.__getinitargs__() + s.vel.__getinitargs__()
+                      + s.angVel.__getinitargs__() for s in (O.bodies[i].state for i in host.ids)])]
+host._read_states()
+bulk_states = [np.hstack(host.states()), np.hstack(host._views)]
 _common.write(dict(
     events=events, iter_after_orun=mode1, iter=O.iter, ids=host.ids,
     finite=bool(np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and np.all(np.isfinite(angvel))),
@@ -128,4 +133,5 @@ _common.write(dict(
     model_wall_force=res.wall_force.tolist(), result_wall_ids=[int(i) for i in res.wall_ids],
     forces=[list(O.forces.f(i)) for i in host.ids], model_force=res.force.tolist(),
     torques=[list(O.forces.t(i)) for i in host.ids], model_torque=res.torque.tolist(),
+    per_body_states=per_body[0].tolist(), bulk_states=[a.tolist() for a in bulk_states],
 ))
