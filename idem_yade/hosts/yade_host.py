@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import __main__
 import collections
+import gc
 import itertools
 import logging
 import math
@@ -931,10 +932,21 @@ class YadeHost:
             if timing:
                 t3 = time.perf_counter()
             forces = O.forces
-            _write(forces.setPermF, self._id_list, force, self._f_written)
-            _write(forces.setPermT, self._id_list, torque, self._t_written)
-            if self._wall_list:
-                _write(forces.setPermF, self._wall_list, wall_force, self._wall_f_written)
+            # The rows go to YADE as lists, one per body and quantity; they die at once and
+            # make no reference cycles, so Python's cyclic collector is held off meanwhile:
+            # it would run once every 700 lists, through every object of the process
+            # (measured at 4,000 grains: 6.3 ms of writing a step with it, 2.2 ms without).
+            gc_on = gc.isenabled()
+            if gc_on:
+                gc.disable()
+            try:
+                _write(forces.setPermF, self._id_list, force, self._f_written)
+                _write(forces.setPermT, self._id_list, torque, self._t_written)
+                if self._wall_list:
+                    _write(forces.setPermF, self._wall_list, wall_force, self._wall_f_written)
+            finally:
+                if gc_on:
+                    gc.enable()
             if self._moving:
                 dt = O.dt
                 fpar = m._fpar  # each wall's contact stiffness in fpar[N_FPAR:]
