@@ -16,7 +16,7 @@ YADE's conventions are converted here only:
 - every grain and wall has ``mask = 0``, so a YADE collider, if one runs, makes no
   interaction of its own;
 - our forces are written as YADE *permanent* forces (``O.forces.setPermF/setPermT``),
-  set anew at every step (a force bit for bit the one written before, as the zero
+  set anew at every step (a force equal to the one written before, as the zero
   force of a grain out of contact, is not rewritten: the host owns its bodies'
   permanent forces, and a script that clears them, ``O.forces.reset()``, must not run
   between its steps), so the same step function works from a ``PyRunner`` in
@@ -431,11 +431,30 @@ def wall_body(point, normal, velocity=_ZERO, *, color=(0.6, 0.6, 0.6)):
 # =======================================================================================
 
 
+#: Below this many rows, states are read body by body and forces written in a plain loop:
+#: for a few bodies numpy's fixed costs (a few µs a call) exceed the per-body ones.
+_FEW = 32
+
+
+def _written_store(n):
+    """What :func:`_write` keeps of the rows YADE holds: none yet (NaN, so the first call writes all)."""
+    return [[math.nan] * 3 for _ in range(n)] if n < _FEW else np.full((n, 3), np.nan)
+
+
 def _write(setter, ids, values, written):
-    """``setter(ids[r], values[r].tolist())`` for each row ``r`` that differs, bit for bit, from ``written[r]``;
-    ``written`` (the values YADE holds) is updated. One ``map`` over the rows, no Python loop."""
-    values = np.ascontiguousarray(values, dtype=np.float64)
-    changed = np.any(values.view(np.int64) != written.view(np.int64), axis=1)
+    """``setter(ids[r], values[r].tolist())`` for each row ``r`` that differs from ``written[r]``, which is updated.
+
+    ``written`` (:func:`_written_store`) holds the rows YADE holds; a row equal to it
+    component by component (a zero of either sign equal to zero) is not rewritten. Many
+    rows: one ``map`` over them, no Python loop; few: a plain loop.
+    """
+    if type(written) is list:
+        for r, (i, f) in enumerate(zip(ids, values.tolist())):
+            if f != written[r]:
+                setter(i, f)
+                written[r] = f
+        return
+    changed = np.any(values != written, axis=1)
     if changed.all():
         _consume(map(setter, ids, values.tolist()))
         written[...] = values
@@ -711,8 +730,8 @@ class YadeHost:
         self._wall_states = [O.bodies[i].state for i in self._wall_list]
         nb = len(self._states)
         # the permanent forces and torques last written to YADE (NaN: none yet, so the first step writes all)
-        self._f_written = np.full((nb, 3), np.nan)
-        self._t_written = np.full((nb, 3), np.nan)
+        self._f_written = _written_store(nb)
+        self._t_written = _written_store(nb)
         self._inv_mass = np.array([1.0 / self.particles[i].mass for i in self._id_list], dtype=np.float64)
         self._buf = np.zeros(13 * nb)  # positions, orientations, velocities, angular velocities, C-contiguous views
         b = self._buf
@@ -738,7 +757,7 @@ class YadeHost:
         servo_rows = {r for r, *_ in self._servo_rows}
         self._moving = [(r, s) for r, s in enumerate(ws) if np.any(self._wall_vel[r] != 0.0) or r in servo_rows]
         self._moving_rows = [r for r, _ in self._moving]
-        self._wall_f_written = np.full((len(ws), 3), np.nan)
+        self._wall_f_written = _written_store(len(ws))
         self._work_arr = np.array([self._work.get(i, 0.0) for i in self._wall_list], dtype=np.float64)
         # one bulk read per step: the grains, then the moving walls (13 doubles each)
         self._read_ids = self._id_list + [self._wall_list[r] for r in self._moving_rows]
@@ -798,7 +817,7 @@ class YadeHost:
         if not self._states:
             z = np.zeros((0, 3))
             return z, np.zeros((0, 4)), z.copy(), z.copy()
-        if _READ_STATES is not None:
+        if _READ_STATES is not None and len(self._states) >= _FEW:
             a = np.array(_READ_STATES(self._id_list), dtype=np.float64).reshape(-1, 13)
             return a[:, 0:3].copy(), a[:, [12, 9, 10, 11]], a[:, 3:6].copy(), a[:, 6:9].copy()
         a = np.array([s.pos.__getinitargs__() + s.ori.__getinitargs__() + s.vel.__getinitargs__()
@@ -886,8 +905,10 @@ class YadeHost:
         buffer quantity by quantity (positions of all grains, then orientations, ...), so
         each quantity is a C-contiguous view. Forces go back as lists to
         ``setPermF``/``setPermT`` through ``map`` (no Python loop per body), skipping
-        each grain's force, each grain's torque and each wall's force that is bit for bit
-        the one YADE already holds (a grain out of contact: zero, step after step).
+        each grain's force, each grain's torque and each wall's force that equals the
+        one YADE already holds (a grain out of contact: zero, step after step). With
+        fewer than ``_FEW`` grains, plain per-body reads and loops (numpy's fixed costs
+        would dominate).
         Without details, the contact kernel runs without building a ContactResult
         (:attr:`last` builds it when asked), as the standalone engine does.
         """
@@ -974,8 +995,8 @@ class YadeHost:
         states = self._states
         pos, quat, vel, angvel = self._views
         wp = self._wall_pos
-        if _READ_STATES is not None:
-            nb = len(states)
+        nb = len(states)
+        if _READ_STATES is not None and nb >= _FEW:
             a = np.frombuffer(self._read_struct.pack(*_READ_STATES(self._read_ids)), np.float64).reshape(-1, 13)
             g = a[:nb]
             pos[...] = g[:, 0:3]
