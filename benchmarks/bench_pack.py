@@ -386,7 +386,7 @@ def main(args):
     print()
     # hosted / standalone: the median of the per-chunk ratios of the YADE process, where
     # both engines ran alternately (the standalone column is this process's own run)
-    head = f"{'grains':>7} {'nodes':>6} {'threads':>8} {'standalone µs':>14} {'YADE-hosted µs':>15} " \
+    head = f"{'grains':>7} {'nodes':>6} {'threads':>8} {'standalone µs':>14} {'(in YADE) µs':>13} {'YADE-hosted µs':>15} " \
            f"{'hosted/sa':>10} {'YADE native µs':>15} {'ours/native':>12}"
     print(head)
     print("-" * len(head))
@@ -396,8 +396,9 @@ def main(args):
         for t in args.threads:
             s = sa[n]["per_step"][str(t)]
             h = hosted.get("per_step", {}).get(str(t))
+            s_in = hosted.get("standalone", {}).get(str(t), math.nan)
             ratio = hosted.get("ratio", {}).get(str(t), math.nan)
-            print(f"{n:>7} {sa[n]['nodes']:>6.0f} {t:>8} {s * us:>14,.0f} "
+            print(f"{n:>7} {sa[n]['nodes']:>6.0f} {t:>8} {s * us:>14,.0f} {s_in * us:>13,.0f} "
                   f"{(h * us if h else math.nan):>15,.0f} {ratio:>10.2f} "
                   f"{(nat['per_step'] * us if nat else math.nan):>15,.0f} "
                   f"{(min(s, h or math.inf) / nat['per_step'] if nat else math.nan):>12.3f}")
