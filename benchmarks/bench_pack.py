@@ -28,7 +28,9 @@ wall moves down at 0.5 m/s, dt = 1 ns, Table 1 contacts (per area).
   (``Simulation.check_breakage``), a breakage (one loaded grain made weak; the time of
   the check that breaks it, the fragments' set-up included: their node areas, clusters
   and the pair list updated around them) and the step after it, against a normal step;
-  the first breakage is a warm-up, the second is timed.
+  the first breakage is a warm-up, the second is timed with a plain step after it, the
+  third with the step ``Simulation.run`` makes after a breakage (with the contact details,
+  and the released energy settled from them).
 
 The machine's load average is printed: on a shared machine a 2-thread step waits for the
 slower thread, so speed-ups need an idle machine.
@@ -192,7 +194,10 @@ def bench_breakage(n, repeat, make_host=standalone_host):
         checks.append(time.perf_counter() - t0)
     out = dict(n=n, step=step, check=float(np.median(checks)))
     res_breaks = []
-    for k in range(2):  # the first breakage warms up (numba caches, imports); the second is timed
+    # the first breakage warms up (numba caches, imports); the second is timed with the step
+    # after it alone, the third with that step as Simulation.run makes it (with the contact
+    # details, and the energy the replacement released settled from them)
+    for k in range(3):
         host.advance(1, want_details=True)
         res = host.contacts()
         views = sorted(host.bodies(), key=lambda v: -res.patches(v.id).n)
@@ -203,13 +208,19 @@ def bench_breakage(n, repeat, make_host=standalone_host):
         events = sim.check_breakage()
         t_break = time.perf_counter() - t0
         t0 = time.perf_counter()
-        host.advance(1, want_details=False)
+        if k < 2:
+            host.advance(1, want_details=False)
+            sim._pending = None  # (the energy account is not followed here)
+        else:
+            host.advance(1, want_details=True)
+            if sim._pending is not None:
+                sim._settle_energy()
         t_after = time.perf_counter() - t0
         res_breaks.append((len(events), t_break, t_after))
         for v in weak:
             v.meta["strength"] = 1e12
     out.update(breaks=res_breaks[1][0], breakage=res_breaks[1][1], after=res_breaks[1][2],
-               updates=host.model.n_updates)
+               after_run=res_breaks[2][2], updates=host.model.n_updates)
     return out
 
 
@@ -422,7 +433,8 @@ def main(args):
         print(f"breakage, {engine}, {n} grains (1 thread): normal step {r['step'] * us:,.0f} µs; check where nothing "
               f"breaks {r['check'] * us:,.0f} µs ({r['check'] / r['step']:.2f} steps); {r['breaks']} breakage(s) "
               f"{r['breakage'] * 1e3:,.0f} ms (the fragments' set-up included); the step after "
-              f"{r['after'] * 1e3:,.2f} ms ({r['after'] / r['step']:.1f} steps)")
+              f"{r['after'] * 1e3:,.2f} ms ({r['after'] / r['step']:.1f} steps), as a run makes it (details, "
+              f"energy settled) {r['after_run'] * 1e3:,.2f} ms ({r['after_run'] / r['step']:.1f} steps)")
 
 
 def parse(argv):

@@ -1241,6 +1241,10 @@ class ContactModel:
         self._travel = np.concatenate([travel, np.zeros(add.shape[0])])
         self._pout = np.zeros((self._pairs.shape[0], POUT))
         self._ensure_records(self._histbuf.shape[0])
+        # the new pairs' record rows (their slabs' offsets) touched now: the first step
+        # with details would otherwise fault their fresh pages in (5-6 ms at 125 grains)
+        self._rec_int[total:total + extra] = 0
+        self._rec_flt[total:total + extra] = 0.0
         self._ref_pos = ref_pos
         self._ref_quat = ref_quat
         self.n_updates += 1
