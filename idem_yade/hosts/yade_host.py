@@ -16,10 +16,16 @@ YADE's conventions are converted here only:
 - every grain and wall has ``mask = 0``, so a YADE collider, if one runs, makes no
   interaction of its own;
 - our forces are written as YADE *permanent* forces (``O.forces.setPermF/setPermT``),
-  set anew at every step (a zero force is not rewritten while it stays zero), so the
-  same step function works from a ``PyRunner`` in ``O.engines`` (``O.run()``, the GUI)
-  and from the faster Python loop :meth:`YadeHost.run`; ``O.forces.f(id)`` reads them
-  as usual.
+  set anew at every step (a force equal to the one written before, as the zero
+  force of a grain out of contact, is not rewritten: the host owns its bodies'
+  permanent forces, and a script that clears them, ``O.forces.reset()``, must not run
+  between its steps), so the same step function works from a ``PyRunner`` in
+  ``O.engines`` (``O.run()``, the GUI) and from the faster Python loop
+  :meth:`YadeHost.run`; ``O.forces.f(id)`` reads them as usual;
+- the states are read in one call for all grains (:func:`_bulk_state_reader`), so a
+  grain of the host must be erased through it (:meth:`YadeHost.remove`,
+  :meth:`YadeHost.replace`), never with ``O.bodies.erase`` behind its back (YADE aborts
+  on an erased id).
 
 :class:`YadeSimHost` is the YADE side of :class:`idem_yade.simulation.Simulation`
 (breakage, outputs); :func:`idem_yade.yade_run.run_script` is what the scripts in
@@ -39,10 +45,13 @@ critical step of the bodies in contact; a fixed ``dt`` above the stable one is r
 from __future__ import annotations
 
 import __main__
+import collections
+import gc
 import itertools
 import logging
 import math
 import os
+import struct
 import time
 from dataclasses import dataclass
 
@@ -88,6 +97,30 @@ _FAST_ATTRS = ("_run_kernel", "_dirty", "_force", "_torque", "_wall_force", "_in
 O = yade.O
 _ZERO = (0.0, 0.0, 0.0)
 _LABELS = itertools.count()
+_consume = collections.deque(maxlen=0).extend  # runs an iterator of calls (map) without keeping results
+_compress = itertools.compress
+
+
+def _bulk_state_reader():
+    """YADE's one-call reader of many bodies' states, or None where this YADE has none.
+
+    ``Subdomain.getStateValuesFromIds(ids)`` (made for YADE's MPI parallelism; built into
+    Debian's 2023.02a, it needs no MPI run and no subdomain in the scene) returns one flat
+    list of floats, 13 per body of ``ids``: ``pos`` (3), ``vel`` (3), ``angVel`` (3), ``ori``
+    as (x, y, z, w): the C++ doubles, exactly. An erased id aborts the process (a failed
+    assertion in YADE), so only the host's own ids are ever passed.
+    """
+    sub = getattr(_yw, "Subdomain", None)
+    if sub is None:
+        return None
+    try:
+        return sub().getStateValuesFromIds
+    except Exception:  # pragma: no cover (a YADE build without it)
+        return None
+
+
+#: ``ids -> [13 floats per body]``, one C++ call (:func:`_bulk_state_reader`); None → per-body reads
+_READ_STATES = _bulk_state_reader()
 
 
 def _check_particle(particle):
@@ -398,6 +431,39 @@ def wall_body(point, normal, velocity=_ZERO, *, color=(0.6, 0.6, 0.6)):
 # =======================================================================================
 
 
+#: Below this many rows, states are read body by body and forces written in a plain loop:
+#: for a few bodies numpy's fixed costs (a few µs a call) exceed the per-body ones.
+_FEW = 32
+
+
+def _written_store(n):
+    """What :func:`_write` keeps of the rows YADE holds: none yet (NaN, so the first call writes all)."""
+    return [[math.nan] * 3 for _ in range(n)] if n < _FEW else np.full((n, 3), np.nan)
+
+
+def _write(setter, ids, values, written):
+    """``setter(ids[r], values[r].tolist())`` for each row ``r`` that differs from ``written[r]``, which is updated.
+
+    ``written`` (:func:`_written_store`) holds the rows YADE holds; a row equal to it
+    component by component (a zero of either sign equal to zero) is not rewritten. Many
+    rows: one ``map`` over them, no Python loop; few: a plain loop.
+    """
+    if type(written) is list:
+        for r, (i, f) in enumerate(zip(ids, values.tolist())):
+            if f != written[r]:
+                setter(i, f)
+                written[r] = f
+        return
+    changed = np.any(values != written, axis=1)
+    if changed.all():
+        _consume(map(setter, ids, values.tolist()))
+        written[...] = values
+    elif changed.any():
+        sel = changed.tolist()
+        _consume(map(setter, _compress(ids, sel), _compress(values.tolist(), sel)))
+        written[changed] = values[changed]
+
+
 @dataclass(frozen=True)
 class HostTimings:
     """Wall-clock split of the contact steps since :meth:`YadeHost.reset_timings` (s).
@@ -562,6 +628,7 @@ class YadeHost:
         del self.particles[id]
         del self.meta[id]
         self._sync()
+        self._update_pairs()
 
     def replace(self, id, pieces):
         """Replace grain ``id`` by new grains in the middle of a run (breakage).
@@ -587,7 +654,16 @@ class YadeHost:
         del self.meta[id]
         ids = self.add_particles(pieces, _replacing=id)
         self._check_dt_bodies()
+        self._update_pairs()
         return ids
+
+    def _update_pairs(self):
+        """After a replacement or removal: the pair list updated now, from the states the next step reads
+        (YADE has not moved since), so that step costs about a normal one."""
+        if self._states:
+            self._read_states()
+            pos, quat, _, _ = self._views
+            self.model.update_pairs(pos, quat, self._wall_pos)
 
     def _check_dt_bodies(self):
         """Mid-run, a fixed dt above the stable step of the new bodies is logged (once per halving)."""
@@ -652,14 +728,16 @@ class YadeHost:
         self._wall_ids_arr = self.model.wall_ids
         self._wall_list = [int(i) for i in self._wall_ids_arr]
         self._wall_states = [O.bodies[i].state for i in self._wall_list]
-        self.refresh_walls()
-        self._body_written = [True] * len(self._states)
         nb = len(self._states)
+        # the permanent forces and torques last written to YADE (NaN: none yet, so the first step writes all)
+        self._f_written = _written_store(nb)
+        self._t_written = _written_store(nb)
         self._inv_mass = np.array([1.0 / self.particles[i].mass for i in self._id_list], dtype=np.float64)
         self._buf = np.zeros(13 * nb)  # positions, orientations, velocities, angular velocities, C-contiguous views
         b = self._buf
         self._views = (b[: 3 * nb].reshape(nb, 3), b[3 * nb: 7 * nb].reshape(nb, 4), b[7 * nb: 10 * nb].reshape(nb, 3),
                        b[10 * nb:].reshape(nb, 3))
+        self.refresh_walls()  # (also the list of ids read each step, grains then moving walls)
         self._result = None
         self._fast_valid = False
 
@@ -678,8 +756,12 @@ class YadeHost:
                             for i, sv in self._servos.items()]
         servo_rows = {r for r, *_ in self._servo_rows}
         self._moving = [(r, s) for r, s in enumerate(ws) if np.any(self._wall_vel[r] != 0.0) or r in servo_rows]
-        self._wall_written = [True] * len(ws)
+        self._moving_rows = [r for r, _ in self._moving]
+        self._wall_f_written = _written_store(len(ws))
         self._work_arr = np.array([self._work.get(i, 0.0) for i in self._wall_list], dtype=np.float64)
+        # one bulk read per step: the grains, then the moving walls (13 doubles each)
+        self._read_ids = self._id_list + [self._wall_list[r] for r in self._moving_rows]
+        self._read_struct = struct.Struct(f"{13 * len(self._read_ids)}d")
 
     def set_wall_velocity(self, id, velocity):
         """Set wall ``id``'s constant velocity (m/s) in YADE and in the host's wall cache."""
@@ -735,6 +817,9 @@ class YadeHost:
         if not self._states:
             z = np.zeros((0, 3))
             return z, np.zeros((0, 4)), z.copy(), z.copy()
+        if _READ_STATES is not None and len(self._states) >= _FEW:
+            a = np.array(_READ_STATES(self._id_list), dtype=np.float64).reshape(-1, 13)
+            return a[:, 0:3].copy(), a[:, [12, 9, 10, 11]], a[:, 3:6].copy(), a[:, 6:9].copy()
         a = np.array([s.pos.__getinitargs__() + s.ori.__getinitargs__() + s.vel.__getinitargs__()
                       + s.angVel.__getinitargs__() for s in self._states])
         return a[:, 0:3], a[:, 3:7], a[:, 7:10], a[:, 10:13]
@@ -813,12 +898,17 @@ class YadeHost:
         ``NewtonIntegrator``), or by :meth:`run` before each ``O.step()``. ``details``:
         keep the node details in :attr:`last` (also done on steps a hook will see).
 
-        Strategy (speed): the states of all grains are read into one flat buffer,
-        quantity by quantity (positions of all grains, then orientations, ...), so each
-        quantity is a C-contiguous view; only the positions of moving walls are read
-        (their velocities are constant, :meth:`refresh_walls`); forces go back as
-        lists to ``setPermF``/``setPermT``, skipping grains and walls whose force is and
-        was zero.
+        Strategy (speed): the states of all grains and the positions of the moving walls
+        (the others' are constant, as every wall's velocity between
+        :meth:`refresh_walls`) come from YADE in one C++ call (:func:`_bulk_state_reader`),
+        as one list of floats turned into an array by ``struct`` and copied into one flat
+        buffer quantity by quantity (positions of all grains, then orientations, ...), so
+        each quantity is a C-contiguous view. Forces go back as lists to
+        ``setPermF``/``setPermT`` through ``map`` (no Python loop per body), skipping
+        each grain's force, each grain's torque and each wall's force that equals the
+        one YADE already holds (a grain out of contact: zero, step after step). With
+        fewer than ``_FEW`` grains, plain per-body reads and loops (numpy's fixed costs
+        would dominate).
         Without details, the contact kernel runs without building a ContactResult
         (:attr:`last` builds it when asked), as the standalone engine does.
         """
@@ -833,14 +923,9 @@ class YadeHost:
             t1 = time.perf_counter()
         states = self._states
         if states:
-            buf = self._buf
-            buf[:] = np.fromiter(_chain([s.pos.__getinitargs__() for s in states] + [s.ori.__getinitargs__() for s in states]
-                                        + [s.vel.__getinitargs__() for s in states]
-                                        + [s.angVel.__getinitargs__() for s in states]), np.float64, buf.size)
+            self._read_states()
             pos, quat, vel, angvel = self._views
             wp, wv = self._wall_pos, self._wall_vel
-            for r, s in self._moving:
-                wp[r] = s.pos.__getinitargs__()
             if timing:
                 t2 = time.perf_counter()
             m = self.model
@@ -867,21 +952,22 @@ class YadeHost:
             self.friction += m._fpar.item(F_DISSIPATION)
             if timing:
                 t3 = time.perf_counter()
-            set_f = O.forces.setPermF
-            set_t = O.forces.setPermT
-            written = self._body_written
-            for r, (i, f, t) in enumerate(zip(self._id_list, force.tolist(), torque.tolist())):
-                nz = f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0 or t[0] != 0.0 or t[1] != 0.0 or t[2] != 0.0
-                if nz or written[r]:
-                    set_f(i, f)
-                    set_t(i, t)
-                    written[r] = nz
-            written = self._wall_written
-            for r, (i, f) in enumerate(zip(self._wall_list, wall_force.tolist())):
-                nz = f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0
-                if nz or written[r]:
-                    set_f(i, f)
-                    written[r] = nz
+            forces = O.forces
+            # The rows go to YADE as lists, one per body and quantity; they die at once and
+            # make no reference cycles, so Python's cyclic collector is held off meanwhile:
+            # it would run once every 700 lists, through every object of the process
+            # (measured at 4,000 grains: 6.3 ms of writing a step with it, 2.2 ms without).
+            gc_on = gc.isenabled()
+            if gc_on:
+                gc.disable()
+            try:
+                _write(forces.setPermF, self._id_list, force, self._f_written)
+                _write(forces.setPermT, self._id_list, torque, self._t_written)
+                if self._wall_list:
+                    _write(forces.setPermF, self._wall_list, wall_force, self._wall_f_written)
+            finally:
+                if gc_on:
+                    gc.enable()
             if self._moving:
                 dt = O.dt
                 fpar = m._fpar  # each wall's contact stiffness in fpar[N_FPAR:]
@@ -903,6 +989,31 @@ class YadeHost:
             c[2] += t3 - t2
             c[3] += t4 - t3
             c[4] += t1 - t0
+
+    def _read_states(self):
+        """The grains' states into :attr:`_views` and the moving walls' positions into ``_wall_pos``, from YADE."""
+        states = self._states
+        pos, quat, vel, angvel = self._views
+        wp = self._wall_pos
+        nb = len(states)
+        if _READ_STATES is not None and nb >= _FEW:
+            a = np.frombuffer(self._read_struct.pack(*_READ_STATES(self._read_ids)), np.float64).reshape(-1, 13)
+            g = a[:nb]
+            pos[...] = g[:, 0:3]
+            vel[...] = g[:, 3:6]
+            angvel[...] = g[:, 6:9]
+            quat[:, 0] = g[:, 12]  # YADE's (x, y, z, w) → (w, x, y, z)
+            quat[:, 1:] = g[:, 9:12]
+            if self._moving_rows:
+                wp[self._moving_rows] = a[nb:, 0:3]
+        else:
+            self._buf[:] = np.fromiter(_chain([s.pos.__getinitargs__() for s in states]
+                                              + [s.ori.__getinitargs__() for s in states]
+                                              + [s.vel.__getinitargs__() for s in states]
+                                              + [s.angVel.__getinitargs__() for s in states]), np.float64,
+                                       self._buf.size)
+            for r, s in self._moving:
+                wp[r] = s.pos.__getinitargs__()
 
     def timings(self):
         """:class:`HostTimings` of the steps since :meth:`reset_timings`, while :attr:`timing` was on."""
