@@ -353,8 +353,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     config = _sim.breakage_config(setup) if setup.breakage else None
     setup.check_memory()
     ck = None
-    oedometer = setup.name == "oedometer"  # its stages are not checkpointed: it is run again instead
-    if out and not oedometer:
+    oedometer = setup.name == "oedometer"  # its programme writes the checkpoints (idem_yade.loading)
+    if out:
         check_output_dir(out, opt["overwrite"])
         ck = Checkpointer(CHECKPOINT_NAME, every_steps=opt["checkpoint_every"],
                           every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint)
@@ -370,15 +370,16 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
           f"{n_steps * setup.dt * setup.top_velocity * 1e3:.4g} mm; breakage {'on' if setup.breakage else 'off'}; "
           f"scene built in {t_build:.1f} s", flush=True)
     summary = _Summary(sim_host, opt["summary_every"]) if opt["summary"] else None
-    run_info = dict(experiment=experiment, setup=_setup_fields(setup), engine="yade", out_dir=out, n_steps=n_steps,
+    run_info = dict(experiment=experiment, setup=_setup_fields(setup), engine="yade", out_dir=out,
+                    n_steps=opt["max_steps"] if oedometer else n_steps,
                     vtk=True, checkpoint_every=opt["checkpoint_every"], checkpoint_seconds=opt["checkpoint_seconds"],
                     keep_partial=opt["keep_partial"], engine_options=dict(shape=opt["shape"]))
     # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
     end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] is None and not oedometer else None
     sim = _sim.Simulation(sim_host, 0 if oedometer else n_steps, config=config, check_every=setup.check_every,
                           output_every=setup.output_every, progress=_progress(sim_host),
-                          progress_seconds=opt["progress_seconds"], checkpointer=ck, run_info=run_info,
-                          end_time=end_time)
+                          progress_seconds=opt["progress_seconds"], checkpointer=None if oedometer else ck,
+                          run_info=run_info, end_time=end_time)
     if summary is not None:
         sim.parts["summary"] = summary
     # 3. only now the outputs
@@ -403,9 +404,10 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
                             shapes=bool(getattr(setup, "record_shapes", True)))
         if programme is not None:
             programme.attach(recorder)
+            programme.checkpointer = ck
         else:
             sim.recorder = recorder
-            ck.path = recorder.out_dir / CHECKPOINT_NAME
+        ck.path = recorder.out_dir / CHECKPOINT_NAME
     return _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, _scene_box(scene, setup),
                programme=programme)
 
@@ -442,16 +444,26 @@ def _resume_script(experiment, setup, opt, on_checkpoint):
     ck = Checkpointer(os.path.join(folder, CHECKPOINT_NAME), every_steps=run.get("checkpoint_every"),
                       every_seconds=run.get("checkpoint_seconds"), on_write=on_checkpoint)
     recorder = Recorder.resume(folder, state["recorder"], target=out, keep_partial=keep)
-    sim = _sim.Simulation.from_state(sim_host, state, recorder=recorder, progress=_progress(sim_host),
-                                     progress_seconds=opt["progress_seconds"], checkpointer=ck)
+    oedometer = experiment == "oedometer"
+    sim = _sim.Simulation.from_state(sim_host, state, recorder=None if oedometer else recorder,
+                                     progress=_progress(sim_host), progress_seconds=opt["progress_seconds"],
+                                     checkpointer=None if oedometer else ck)
     if summary is not None:
         sim.parts["summary"] = summary
+    programme = None
+    if oedometer:  # the loading programme goes on in the stage it stopped in, and writes the checkpoints
+        from .loading import OedometerRun
+
+        programme = OedometerRun.from_state(sim, setup, state["parts"]["oedometer"], max_steps=run.get("n_steps"))
+        programme.attach(recorder)
+        programme.checkpointer = ck
     end = sim._end
-    print(f"[idem_yade] {experiment}: resuming {out} at step {sim_host.step:,} of {end:,} "
+    where = f"stage {programme.stage + 1} of {len(programme.stages)}" if oedometer else f"of {end:,}"
+    print(f"[idem_yade] {experiment}: resuming {out} at step {sim_host.step:,} {where} "
           f"({len(sim_host.host.ids)} grains, {sim.n_events} breakages so far)", flush=True)
     views = sim_host.bodies()
     box = _scene_box(_Grains({v.id: _Grain(v.pos, v.particle) for v in views}), setup)
-    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, end, box)
+    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, end, box, programme=programme)
 
 
 class _Grain:

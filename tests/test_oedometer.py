@@ -583,3 +583,47 @@ def test_an_oedometer_killed_after_a_checkpoint_resumes_bit_for_bit(graded_pack,
     assert n > 60 and diffs == []
     with pytest.raises(ValueError, match="complete"):
         resume(tmp_path / "killed", progress=False)
+
+
+def test_a_yade_hosted_oedometer_killed_after_a_checkpoint_resumes_to_round_off(graded_pack, tmp_path):
+    """The same through YADE (``yade_scripts/oedometer.py``): SIGKILL right after a checkpoint
+    inside the compression, then ``resume=1``; the series equal the uninterrupted run's to
+    round-off (YADE's ``O.time`` cannot be set, so the time columns differ at ~1e-13)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "tools"))
+    import compare_runs
+
+    _, _, path = graded_pack
+    params = dict(GRADED, pack_file=path, target_strain=0.003, top_velocity=4.0, strength=10e6, unload=1,
+                  unload_stress=0.5e6, shape="none", checkpoint_every=250, progress_seconds=0)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("DISPLAY", None)
+
+    def run(kill_at, out, *extra):
+        cmd = ["yade", "-n", "-x", str(root / "tests" / "run_and_kill.py"), "yade", str(kill_at), str(out),
+               "experiment=oedometer"] + [f"{k}={v}" for k, v in params.items()] + list(extra)
+        return subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+
+    proc = run(-1, tmp_path / "whole")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    with h5py.File(tmp_path / "whole" / "timeseries.h5", "r") as f:
+        first = int(f["events/step"][0])  # a breakage before the kill
+        ends = f.attrs["oedometer_stage_ends"]
+        compression_end = int(f["oedometer/step"][ends[0]])
+    kill_at = first + 250
+    assert kill_at + 500 < compression_end
+    proc = run(kill_at, tmp_path / "killed")
+    assert proc.returncode == -signal.SIGKILL, proc.stdout[-3000:] + proc.stderr[-3000:]
+    proc = subprocess.run(["yade", "-n", "-x", str(root / "yade_scripts" / "oedometer.py"), f"out={tmp_path / 'killed'}",
+                           "resume=1", "shape=none"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "resuming" in proc.stdout and "stage 1 of 2" in proc.stdout
+    diffs, n = compare_runs.compare(tmp_path / "whole", tmp_path / "killed", rtol=1e-12)
+    assert n > 60 and diffs == []

@@ -159,6 +159,9 @@ def test_replace_body_mid_run(tmp_path):
     # the states read in one call (pos, quat (w, x, y, z), vel, angvel) are YADE's, bit for bit
     for bulk in r["bulk_states"]:
         np.testing.assert_array_equal(bulk, r["per_body_states"])
+    # setting a wall's velocity keeps the work done since the last replacement (it used to fall
+    # back to the value at that replacement); the moving top wall has done work on the grains
+    assert r["work_after"] == r["work_before"] and r["work_before"][1] > 0.0
 
 
 # ---------------------------------------------------------------------------------------

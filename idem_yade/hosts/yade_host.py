@@ -749,6 +749,9 @@ class YadeHost:
         wall's ``state.pos`` or ``state.vel`` yourself (or use :meth:`set_wall_velocity`).
         """
         ws = self._wall_states
+        work = getattr(self, "_work_arr", None)
+        if work is not None and len(work) == len(self._wall_list):  # the work so far is kept (not the last _sync's)
+            self._work.update(zip(self._wall_list, work.tolist()))
         self._wall_pos = np.array([s.pos.__getinitargs__() for s in ws], dtype=np.float64).reshape(len(ws), 3)
         self._wall_vel = np.array([s.vel.__getinitargs__() for s in ws], dtype=np.float64).reshape(len(ws), 3)
         self._servos = {i: sv for i, sv in self._servos.items() if i in self.walls}
@@ -1181,6 +1184,8 @@ class YadeSimHost(HostBase):
             "dt_max": float(h.dt), "timestep": h.timestep, "dt_set": h._dt_set, "allow_large_dt": h.allow_large_dt,
             "dt_warned": getattr(h, "_dt_warned", None),
             "work": h.work.copy(), "friction": float(h.friction),
+            # the walls' controls and work (an oedometer's servo and its work account)
+            "servos": dict(h._servos), "wall_work": h.wall_work(),
             "model": h.model.get_state(),
         }
 
@@ -1223,6 +1228,9 @@ class YadeSimHost(HostBase):
             s = O.bodies[w["id"]].state
             s.pos = _Vector3(*w["point"].tolist())
             s.vel = _Vector3(*w["velocity"].tolist())
+        h._servos = {int(i): sv for i, sv in (state.get("servos") or {}).items()}
+        h._work = {int(i): float(w) for i, w in (state.get("wall_work") or {}).items()}
+        h._work_arr = np.array([h._work.get(i, 0.0) for i in h._wall_list], dtype=np.float64)
         h.refresh_walls()
         h.timestep = ts  # the rule as it was (its step in force, its range)
         h._next_dt = ts.next

@@ -125,7 +125,12 @@ per_body = [np.array([s.pos.__getinitargs__() + s.ori.__getinitargs__() + s.vel.
                       + s.angVel.__getinitargs__() for s in (O.bodies[i].state for i in host.ids)])]
 host._read_states()
 bulk_states = [np.hstack(host.states()), np.hstack(host._views)]
+# a wall's control set mid-run keeps the work the walls did since the last replacement
+work_before = host.wall_work()
+host.set_wall_velocity(top, (0.0, 0.0, -1.0))
+work_after = host.wall_work()
 _common.write(dict(
+    work_before=[work_before[wall], work_before[top]], work_after=[work_after[wall], work_after[top]],
     events=events, iter_after_orun=mode1, iter=O.iter, ids=host.ids,
     finite=bool(np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and np.all(np.isfinite(angvel))),
     voxel_size=h, result_ids=[int(i) for i in res.ids],
