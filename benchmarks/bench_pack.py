@@ -29,8 +29,8 @@ wall moves down at 0.5 m/s, dt = 1 ns, Table 1 contacts (per area).
   the check that breaks it, the fragments' set-up included: their node areas, clusters
   and the pair list updated around them) and the step after it, against a normal step;
   the first breakage is a warm-up, the second is timed with a plain step after it, the
-  third with the step ``Simulation.run`` makes after a breakage (with the contact details,
-  and the released energy settled from them).
+  third with the step ``Simulation.run`` makes after a breakage (the released energy
+  settled from the kernel's own sum of the elastic energy, so without the contact details).
 
 The machine's load average is printed: on a shared machine a 2-thread step waits for the
 slower thread, so speed-ups need an idle machine.
@@ -195,8 +195,9 @@ def bench_breakage(n, repeat, make_host=standalone_host):
     out = dict(n=n, step=step, check=float(np.median(checks)))
     res_breaks = []
     # the first breakage warms up (numba caches, imports); the second is timed with the step
-    # after it alone, the third with that step as Simulation.run makes it (with the contact
-    # details, and the energy the replacement released settled from them)
+    # after it alone, the third with that step as Simulation.run makes it (the energy the
+    # replacement released settled, with the contact details only if the model does not sum
+    # its elastic energy itself)
     for k in range(3):
         host.advance(1, want_details=True)
         res = host.contacts()
@@ -212,7 +213,7 @@ def bench_breakage(n, repeat, make_host=standalone_host):
             host.advance(1, want_details=False)
             sim._pending = None  # (the energy account is not followed here)
         else:
-            host.advance(1, want_details=True)
+            host.advance(1, want_details=sim._pending is not None and sim.settle_needs_details())
             if sim._pending is not None:
                 sim._settle_energy()
         t_after = time.perf_counter() - t0
@@ -433,8 +434,8 @@ def main(args):
         print(f"breakage, {engine}, {n} grains (1 thread): normal step {r['step'] * us:,.0f} µs; check where nothing "
               f"breaks {r['check'] * us:,.0f} µs ({r['check'] / r['step']:.2f} steps); {r['breaks']} breakage(s) "
               f"{r['breakage'] * 1e3:,.0f} ms (the fragments' set-up included); the step after "
-              f"{r['after'] * 1e3:,.2f} ms ({r['after'] / r['step']:.1f} steps), as a run makes it (details, "
-              f"energy settled) {r['after_run'] * 1e3:,.2f} ms ({r['after_run'] / r['step']:.1f} steps)")
+              f"{r['after'] * 1e3:,.2f} ms ({r['after'] / r['step']:.1f} steps), as a run makes it (energy "
+              f"settled) {r['after_run'] * 1e3:,.2f} ms ({r['after_run'] / r['step']:.1f} steps)")
 
 
 def parse(argv):

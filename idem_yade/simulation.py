@@ -515,6 +515,13 @@ class Simulation:
                             "physical size: %s; refine the image to resolve it", self.host.step, gid,
                             minimum.describe())
 
+    def settle_needs_details(self):
+        """Whether the step after a replacement needs the contact details for :meth:`_settle_energy`:
+        not when the contact model sums the elastic energy itself (``ContactResult.elastic_energy``,
+        every step), which is all :func:`contact_elastic_energy` reads for the total."""
+        total = getattr(self.host.contacts(), "elastic_energy", None)
+        return not isinstance(total, (float, int, np.floating))
+
     def _settle_energy(self):
         """After a check that replaced grains and one more step: the elastic energy the replacement released.
 
@@ -527,7 +534,7 @@ class Simulation:
         p, self._pending = self._pending, None
         contacts = self.host.contacts()
         views = self.host.bodies()
-        if contacts is None or not contacts.has_details:
+        if contacts is None or not (contacts.has_details or not self.settle_needs_details()):
             log.debug("no contact details after a breakage: its elastic energy is not measured")
             return
         elastic = contact_elastic_energy(contacts, [v.id for v in views], self._ratio)
@@ -637,7 +644,7 @@ class Simulation:
             at_check = self.config is not None and nxt % self.check_every == 0
             at_output = nxt % self.output_every == 0 or nxt == end
             t = _time.perf_counter()
-            host.advance(nxt - s, want_details=at_check or at_output or settle)
+            host.advance(nxt - s, want_details=at_check or at_output or (settle and self.settle_needs_details()))
             self.timings["contact"] += _time.perf_counter() - t
             if settle:
                 self._settle_energy()
