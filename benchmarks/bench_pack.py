@@ -28,9 +28,10 @@ wall moves down at 0.5 m/s, dt = 1 ns, Table 1 contacts (per area).
   (``Simulation.check_breakage``), a breakage (one loaded grain made weak; the time of
   the check that breaks it, the fragments' set-up included: their node areas, clusters
   and the pair list updated around them) and the step after it, against a normal step;
-  the first breakage is a warm-up, the second is timed with a plain step after it, the
-  third with the step ``Simulation.run`` makes after a breakage (the released energy
-  settled from the kernel's own sum of the elastic energy, so without the contact details).
+  the first breakage is a warm-up, then :data:`BREAKAGE_PAIRS` breakages are timed with a
+  plain step after them and as many, alternating, with the step ``Simulation.run`` makes
+  after a breakage (the released energy settled from the kernel's own sum of the elastic
+  energy, so without the contact details); medians.
 
 The machine's load average is printed: on a shared machine a 2-thread step waits for the
 slower thread, so speed-ups need an idle machine.
@@ -163,6 +164,10 @@ def standalone_host(n):
     return StandaloneHost(pack(n))
 
 
+#: Breakages timed by :func:`bench_breakage` for each of its two measures of the step after.
+BREAKAGE_PAIRS = 3
+
+
 def bench_breakage(n, repeat, make_host=standalone_host):
     """Seconds of a normal step, a check where nothing breaks, a breakage and the step after (1 thread).
 
@@ -194,11 +199,11 @@ def bench_breakage(n, repeat, make_host=standalone_host):
         checks.append(time.perf_counter() - t0)
     out = dict(n=n, step=step, check=float(np.median(checks)))
     res_breaks = []
-    # the first breakage warms up (numba caches, imports); the second is timed with the step
-    # after it alone, the third with that step as Simulation.run makes it (the energy the
-    # replacement released settled, with the contact details only if the model does not sum
-    # its elastic energy itself)
-    for k in range(3):
+    # the first breakage warms up (numba caches, imports); then breakages alternate between
+    # the step after it alone and that step as Simulation.run makes it (the energy the
+    # replacement released settled, with the contact details only if the model does not
+    # sum its elastic energy itself); medians of each
+    for k in range(1 + 2 * BREAKAGE_PAIRS):
         host.advance(1, want_details=True)
         res = host.contacts()
         views = sorted(host.bodies(), key=lambda v: -res.patches(v.id).n)
@@ -208,8 +213,9 @@ def bench_breakage(n, repeat, make_host=standalone_host):
         t0 = time.perf_counter()
         events = sim.check_breakage()
         t_break = time.perf_counter() - t0
+        as_run = k > 0 and k % 2 == 0
         t0 = time.perf_counter()
-        if k < 2:
+        if not as_run:
             host.advance(1, want_details=False)
             sim._pending = None  # (the energy account is not followed here)
         else:
@@ -217,11 +223,15 @@ def bench_breakage(n, repeat, make_host=standalone_host):
             if sim._pending is not None:
                 sim._settle_energy()
         t_after = time.perf_counter() - t0
-        res_breaks.append((len(events), t_break, t_after))
+        if k > 0:
+            res_breaks.append((len(events), t_break, t_after, as_run))
         for v in weak:
             v.meta["strength"] = 1e12
-    out.update(breaks=res_breaks[1][0], breakage=res_breaks[1][1], after=res_breaks[1][2],
-               after_run=res_breaks[2][2], updates=host.model.n_updates)
+    alone = [r for r in res_breaks if not r[3]]
+    run = [r for r in res_breaks if r[3]]
+    out.update(breaks=int(np.median([r[0] for r in alone])), breakage=float(np.median([r[1] for r in res_breaks])),
+               after=float(np.median([r[2] for r in alone])), after_run=float(np.median([r[2] for r in run])),
+               updates=host.model.n_updates)
     return out
 
 
