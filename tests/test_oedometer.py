@@ -245,7 +245,11 @@ def test_compression_to_the_target_strain_with_breakage(graded_run):
     assert br[-1] > 0.0  # and rises once grains break
     assert np.all(np.diff(br) >= -1e-12)  # it never falls (no grain heals)
     i_n = np.array([r["inertial_number"] for r in rows[1:]])
-    assert np.all(np.isfinite(i_n) & (i_n > 0.0))
+    sv = np.array([r["sigma_v"] for r in rows[1:]])
+    # finite and positive under load; infinite at a row where the top wall has lost its contacts
+    # (a breakage just below it), as results.pack.inertial_number documents
+    assert (sv > 0.0).sum() >= len(sv) - 2
+    assert np.all(np.isfinite(i_n[sv > 0.0]) & (i_n[sv > 0.0] > 0.0)) and np.all(np.isinf(i_n[sv <= 0.0]))
     kw = np.array([r["kinetic_to_work"] for r in rows])
     ke = np.array([r["kinetic_energy"] for r in rows])
     work = np.array([r["wall_work"] for r in rows])
