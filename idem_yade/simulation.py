@@ -486,20 +486,25 @@ class Simulation:
         return new_events
 
     def _keep_out(self, res, parent, patches, views):
-        """New fracture-face nodes of the fragments out of the walls and grains the parent touched
-        (:func:`idem_yade.breakage.fragment.keep_out`): breaking puts no new spring into a contact."""
+        """New fracture-face nodes of the fragments out of the walls the parent touched and the grains
+        around it (:func:`idem_yade.breakage.fragment.keep_out`): breaking puts no new spring into a contact.
+
+        The grains are every one whose bounding sphere reaches the parent's, not only those it
+        has springs with: nodes sample a surface every so often, so two surfaces can overlap
+        between them unseen, and a fragment's new node can land in such an overlap.
+        """
         from .breakage.fragment import keep_out
 
         ids, wpos, wnormal, *_ = self.host.wall_state()
         wall_of = {int(i): k for k, i in enumerate(ids)}
-        by_id = {v.id: v for v in views}
         walls, bodies = [], []
         for other, is_wall in zip(patches.other.tolist(), patches.is_wall.tolist()):
             if is_wall or other in wall_of:
                 k = wall_of[int(other)]
                 walls.append((wpos[k], wnormal[k]))
-            elif other in by_id:
-                v = by_id[other]
+        r0 = parent.particle.bounding_radius
+        for v in views:
+            if v.id != parent.id and np.linalg.norm(v.pos - parent.pos) <= r0 + v.particle.bounding_radius:
                 bodies.append((v.particle, v.pos, quat_to_matrix(v.quat)))
         moved = keep_out(res.fragments, parent.particle, walls=walls, bodies=bodies)
         if moved:

@@ -163,3 +163,35 @@ def test_figures_of_the_grading_breakage_and_energy_account(crushed, tmp_path):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 30_000, name
     with pytest.raises(ValueError, match="unknown figure"):
         plots.plot_figure(out, "nothing.png")
+
+
+def test_the_energy_account_closes_where_a_fragment_lands_in_an_unseen_overlap(tmp_path):
+    """The same run with one BLAS thread (as in the Docker image) takes another trajectory: at
+    step 38,400 a fragment's new node lands where its parent's surface overlapped a grain it
+    had no spring with, by 12 µm between nodes. That node is moved out with the others (the
+    grains around the parent, not only its contacts, are obstacles for keep_out); left in,
+    its spring held 1e-4 J from nothing and the account opened by 8.5 % of the work."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from idem_yade.experiments.setups import SingleSphereSetup\n"
+        "from idem_yade.simulation import run_standalone\n"
+        "from idem_yade.results import analysis\n"
+        "setup = SingleSphereSetup(grain_voxels=24, output_every=500, vtk_every=10**9)\n"
+        "run_standalone(setup, sys.argv[1], progress=False, n_steps=60000, vtk=False)\n"
+        "ts = analysis.load_timeseries(sys.argv[1])\n"
+        "work = ts['energy_wall_work'] + ts['energy_gravity_work']\n"
+        "m = work > 0\n"
+        "print(np.max(np.abs(ts['energy_residual'][m]) / work[m]), ts['grain_count'][-1])\n"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=root)
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "run")], env=env, cwd=root,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    worst, grains = proc.stdout.split()[-2:]
+    assert int(grains) > 3  # it broke
+    assert float(worst) <= 0.05
