@@ -24,11 +24,10 @@ import logging
 from pathlib import Path
 
 import numpy as np
-from matplotlib.figure import Figure
 
+from . import _figures
 from . import analysis as _an
 from . import pack as _pack
-from ._format import caption
 
 __all__ = ["plot_oedometer", "OEDOMETER_PLOTS"]
 
@@ -38,20 +37,15 @@ log = logging.getLogger(__name__)
 OEDOMETER_PLOTS = ("oedometer_compression.png", "oedometer_grading.png", "oedometer_breakage.png",
                    "oedometer_state.png")
 
-_DPI = 130
 
 
 def _figure(title, params, ncols, size):
-    fig = Figure(figsize=size, layout="constrained")
-    axes = fig.subplots(1, ncols, squeeze=False)[0]
-    fig.suptitle(f"{title}\n{caption(params)}", fontsize=10)
-    return fig, axes
+    """A titled figure of one row of ``ncols`` axes (:func:`._figures.figure`)."""
+    fig, axes = _figures.figure(title, params, ncols=ncols, size=size)
+    return fig, axes[0]
 
 
-def _save(fig, path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=_DPI)
-    return path
+_save = _figures.save
 
 
 def _first_break(t):

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
-from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
 from . import analysis as _an
+from . import _figures
 from ._format import caption, num as _num, prefix as _prefix
 from .analysis import SHAPE_FIELDS
 
@@ -42,7 +42,6 @@ PLOT_NAMES = {
     "energy_account.png": "energy account",
 }
 
-_DPI = 130
 #: Descriptor -> (label, factor from SI to the plotted unit). The first six are the paper's
 #: Figs. 21 and 23 (Eqs. 17-20, surface area and volume); the others are ours.
 _SHAPE_LABELS = {
@@ -61,17 +60,8 @@ _SHAPE_LABELS = {
 _SHAPE_PLOTTED = ("aspect_ratio", "elongation", "roughness", "sphericity", "surface_area", "volume")
 
 
-def _figure(title, params, *, ncols=1, nrows=1, size=(7.0, 4.5), sharex=False, **kw):
-    fig = Figure(figsize=size, layout="constrained")
-    axes = fig.subplots(nrows, ncols, sharex=sharex, squeeze=False, **kw)
-    fig.suptitle(f"{title}\n{caption(params)}", fontsize=10)
-    return fig, axes
-
-
-def _save(fig, path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=_DPI)
-    return path
+_figure = _figures.figure
+_save = _figures.save
 
 
 def _xaxis(series):
