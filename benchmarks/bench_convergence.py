@@ -24,11 +24,14 @@ Tables (one function each; later sections add their own function and a line in `
    Target: the same at every spacing.
 3. :func:`crushing_convergence_section` — crushing past the first fracture (issue 12):
    the same angular grain crushed to 0.2 mm at 32, 48 and 64 voxels, with
-   ``bench_crushing.py``'s functions: the grain count (fines excluded), B_r and the
-   largest fragment's mass fraction (target: within 25 % between 48 and 64 voxels), and a
-   figure of the three plate-force curves (``--figures DIR``: written there as
-   ``crushing_convergence_force.png``; else beside the runs' outputs). Several minutes;
-   ``--no-crushing-convergence`` skips it (``--quick``: 24 and 32 voxels to 0.1 mm).
+   ``bench_crushing.py``'s functions, eight runs a resolution with the grain turned about
+   the loading axis (a symmetry of the test; one run past the first fracture is one
+   sample of a cascade sensitive to rounding): the means of the grain count (fines
+   excluded), B_r and the largest fragment's mass fraction (target: within 25 % between
+   48 and 64 voxels), and a figure of the plate-force curves (``--figures DIR``: written
+   there as ``crushing_convergence_force.png``; else beside the runs' outputs). About a quarter
+   of an hour, two runs at a time; ``--no-crushing-convergence`` skips it
+   (``--quick``: 24 and 32 voxels to 0.1 mm, three turns).
 
 ``--quick`` runs a short version (tables 1–2 at 24, 32 and 48 voxels, the spacings at 32
 voxels; table 3 at 24 and 32 voxels to 0.1 mm). Tables 1 and 2 take under a minute here
@@ -283,10 +286,12 @@ def print_stiffness(rows):
     print(f"spread (max/min): wall {max(ks) / min(ks):.3f}, pair {max(kp) / min(kp):.3f}; target: 1")
 
 
-def crushing_convergence_section(voxel_list=(32, 48, 64), travel=0.2e-3, *, figures=None, out_root=None):
+def crushing_convergence_section(voxel_list=(32, 48, 64), travel=0.2e-3, *, figures=None, out_root=None,
+                                 azimuths=None):
     """Table 3: the crushing convergence of ``bench_crushing.py`` (its functions), printed, and its force figure.
 
-    Returns the rows of :func:`bench_crushing.crushing_convergence`; the figure goes to
+    Returns the rows of :func:`bench_crushing.crushing_convergence` (``azimuths``: its turns of
+    the grain, None → its default eight); the figure goes to
     ``figures/crushing_convergence_force.png``, or beside the runs when ``figures`` is None.
     """
     import tempfile
@@ -298,7 +303,8 @@ def crushing_convergence_section(voxel_list=(32, 48, 64), travel=0.2e-3, *, figu
     import bench_crushing
 
     root = Path(out_root) if out_root is not None else Path(tempfile.mkdtemp(prefix="crushing_convergence_"))
-    rows = bench_crushing.crushing_convergence(tuple(voxel_list), travel, root)
+    kw = {} if azimuths is None else dict(azimuths=tuple(azimuths))
+    rows = bench_crushing.crushing_convergence(tuple(voxel_list), travel, root, **kw)
     bench_crushing.print_convergence(rows, number=3)
     path = Path(figures if figures is not None else root) / "crushing_convergence_force.png"
     print("wrote", bench_crushing.plot_force_curves(rows, path))
@@ -326,7 +332,7 @@ def main(argv=None):
     if not args.no_crushing_convergence:
         print()
         if args.quick:
-            crushing_convergence_section((24, 32), 0.1e-3, figures=args.figures)
+            crushing_convergence_section((24, 32), 0.1e-3, figures=args.figures, azimuths=(0.0, 30.0, 60.0))
         else:
             crushing_convergence_section(figures=args.figures)
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")

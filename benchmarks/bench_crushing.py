@@ -18,15 +18,18 @@ Parts (one function each, so that ``bench_convergence.py`` can call them):
    every output row; the energy account closed to 5 % of the work; under 5 minutes.
 2. :func:`crushing_convergence` — one angular grain (the first grain of the
    three-particle set-up, the same shape at every resolution) crushed to 0.2 mm at 32,
-   48 and 64 voxels. Targets: the grain count (fines excluded), B_r and the largest
-   fragment's mass fraction within 25 % between 48 and 64 voxels; force curves alike
-   (the figure of :func:`plot_force_curves`).
+   48 and 64 voxels, each as an ensemble of eight runs with the grain turned about the
+   loading axis (a symmetry of the test: one run past the first fracture is one sample
+   of a cascade that is sensitive to rounding). Targets: the ensemble means of the grain
+   count (fines excluded), B_r and the largest fragment's mass fraction within 25 %
+   between 48 and 64 voxels; force curves alike (the figure of :func:`plot_force_curves`).
+   The runs go two at a time, one per core.
 3. :func:`three_particle` — the default three-particle run (Figs. 10–21): its grain
    count, smallest mass fraction and B_r at the end, beside the paper's 10 grains and
    1/10 (nothing is tuned to match them).
 
 ``--quick``: the sphere at 32 voxels to 0.15 mm; the convergence at 24 and 32 voxels to
-0.1 mm; the three particles at 24 voxels to 0.15 mm. Timings are of this machine, one
+0.1 mm, three turns each; the three particles at 24 voxels to 0.15 mm. Timings are of this machine, one
 core; nothing here is asserted.
 """
 
@@ -67,7 +70,7 @@ def angular_particle(voxels):
     return SingleSphereSetup(grain_voxels=voxels).particle(grains.angular_grain(voxels, **ANGULAR), h)
 
 
-def crush(voxels, travel, out_dir, *, grain="sphere", every=200, **setup_kw):
+def crush(voxels, travel, out_dir, *, grain="sphere", every=200, azimuth=0.0, **setup_kw):
     """Crush one grain between plates until the top plate has travelled ``travel`` (m); write ``out_dir``.
 
     Returns a dict of what the run amounts to: ``voxels``, ``steps``, ``seconds``,
@@ -78,13 +81,14 @@ def crush(voxels, travel, out_dir, *, grain="sphere", every=200, **setup_kw):
     (fraction of the mass), ``relative_breakage`` (B_r), ``mass_balance`` (largest
     |grains + fines − initial| / initial over the rows), ``energy_residual`` (largest
     |residual| / work over the rows with work), ``floor_binds`` (the voxel floor set a
-    minimum fragment), ``out``.
+    minimum fragment), ``out``. ``azimuth``: the grain turned about the loading axis, degrees
+    (:func:`turn_about_loading_axis`).
     """
     t0 = time.perf_counter()
     setup = SingleSphereSetup(grain_voxels=voxels, strength=STRENGTH, check_every=every, output_every=every,
                               vtk_every=10**9, **setup_kw)
     particles = [angular_particle(voxels)] if grain == "angular" else None
-    host = StandaloneHost(setup.build(particles=particles))
+    host = StandaloneHost(turn_about_loading_axis(setup.build(particles=particles), azimuth))
     with Recorder(out_dir, params=sim.run_params(setup, "standalone") | {"grain": grain}, overwrite=True,
                   h5_every=every, vtk_every=None, shapes=False) as rec:
         n = int(math.ceil(travel / (setup.top_velocity * setup.dt)))
@@ -145,46 +149,169 @@ def print_single_sphere(r):
     print(f"   {r['steps']:,} steps in {r['seconds']:.0f} s (target < 300 s)")
 
 
-def crushing_convergence(voxel_list=(32, 48, 64), travel=0.2e-3, out_root=None):
-    """Part 2: one angular grain crushed to ``travel`` at each resolution; rows of :func:`crush`,
-    each with ``*_vs_finest`` ratios of grains, B_r and the largest fraction to the finest run."""
+#: Turns of the grain about the loading axis (degrees) that make the convergence ensemble: eight, all
+#: different modulo 90° (a quarter turn permutes the grid's axes exactly, so it repeats a run's first
+#: breakages bit for bit)
+AZIMUTHS = tuple(11.25 * k for k in range(8))
+#: What the convergence compares, ensemble means at each resolution
+CONVERGENCE_KEYS = ("grains", "relative_breakage", "largest_fraction")
+
+
+def turn_about_loading_axis(scene, azimuth):
+    """Turn every grain of ``scene`` by ``azimuth`` degrees about the vertical (loading) axis through its centroid.
+
+    Between two horizontal plates under vertical gravity this is a symmetry: the turned
+    grain is the same experiment. Only the rounding differs (the grid frame's loads are
+    the same numbers turned back), so the spread of what follows is the run's sensitivity
+    to its own rounding.
+    """
+    half = math.radians(azimuth) / 2.0
+    turn = np.array([math.cos(half), 0.0, 0.0, math.sin(half)])
+    for b in scene.bodies.values():
+        w1, v1 = turn[0], turn[1:]
+        w2, v2 = b.quat[0], b.quat[1:]
+        b.quat = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+    return scene
+
+
+def _crush_member(job):
+    """One member of the convergence ensemble, in a worker process (one numba thread: the workers share the cores)."""
+    import numba
+
+    numba.set_num_threads(1)
+    voxels, azimuth, travel, out_dir = job
+    r = crush(voxels, travel, out_dir, grain="angular", azimuth=azimuth)
+    r["azimuth"] = azimuth
+    return r
+
+
+def _ensemble_row(members):
+    """The convergence row of one resolution: ``members`` (dicts of :func:`crush`) and, for each
+    measure, its mean (the key itself), ``_sd`` (sample standard deviation), ``_min`` and ``_max``."""
+    row = dict(voxels=members[0]["voxels"], travel=float(np.mean([m["travel"] for m in members])), members=members,
+               steps=int(np.mean([m["steps"] for m in members])), seconds=float(sum(m["seconds"] for m in members)),
+               events=float(np.mean([sum(m["mechanisms"].values()) for m in members])),
+               mass_balance=max(m["mass_balance"] for m in members),
+               energy_residual=max(m["energy_residual"] for m in members))
+    for key in CONVERGENCE_KEYS + ("first_force", "max_force", "fines"):
+        v = np.array([m[key] for m in members], dtype=float)
+        row[key] = float(v.mean())
+        row[f"{key}_sd"] = float(v.std(ddof=1)) if v.size > 1 else 0.0
+        row[f"{key}_min"], row[f"{key}_max"] = float(v.min()), float(v.max())
+    return row
+
+
+def crushing_convergence(voxel_list=(32, 48, 64), travel=0.2e-3, out_root=None, *, azimuths=AZIMUTHS, workers=None):
+    """Part 2: one angular grain crushed to ``travel`` at each resolution, as an ensemble over ``azimuths``.
+
+    A crushing run past its first fracture is a cascade of breakages, each decided by
+    the loads of the moment: its end state (how many pieces, which is the largest) is
+    sensitive to rounding, so one run is one sample. Turning the grain about the loading
+    axis (:func:`turn_about_loading_axis`), a symmetry of the test, gives as many samples
+    of the same experiment; the convergence compares their means. The runs go to
+    ``out_root/angular_<voxels>_az<degrees>``, ``workers`` processes at a time (None: one
+    per core; 1: in this process).
+
+    Returns one row per resolution (:func:`_ensemble_row`), with ``<key>_vs_finest``: the
+    ratio of the means of grains, B_r and the largest fraction to the finest row's.
+    """
     root = Path(out_root) if out_root is not None else Path(tempfile.mkdtemp(prefix="crushing_"))
-    rows = [crush(n, travel, root / f"angular_{n}", grain="angular") for n in voxel_list]
+    jobs = [(n, float(az), travel, root / f"angular_{n}_az{az:g}") for n in voxel_list for az in azimuths]
+    workers = min(len(jobs), os.cpu_count() or 1) if workers is None else int(workers)
+    if workers > 1:
+        import concurrent.futures
+        import multiprocessing
+
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            done = list(pool.map(_crush_member, jobs))
+    else:
+        done = [dict(crush(n, t, o, grain="angular", azimuth=az), azimuth=az) for n, az, t, o in jobs]
+    rows = [_ensemble_row([r for r in done if r["voxels"] == n]) for n in voxel_list]
     ref = rows[-1]
     for r in rows:
-        for key in ("grains", "relative_breakage", "largest_fraction"):
+        for key in CONVERGENCE_KEYS:
             r[f"{key}_vs_finest"] = r[key] / ref[key] if ref[key] else math.nan
     return rows
 
 
+def convergence_verdict(rows, *, tol=0.25):
+    """``{measure: within tol}`` for the ensemble means of the two finest rows (relative to the finest)."""
+    a, b = rows[-2], rows[-1]
+    return {key: abs(a[key] - b[key]) <= tol * abs(b[key]) for key in CONVERGENCE_KEYS}
+
+
 def print_convergence(rows, number=2):
     """Print :func:`crushing_convergence`'s rows as a table headed ``number`` (its place in the script that prints it)."""
+    n_members = len(rows[0]["members"])
     print(f"{number}. one angular grain (d = {DIAMETER * 1e3:g} mm) crushed to {rows[0]['travel'] * 1e3:.2f} mm, "
-          f"σ_B = {STRENGTH / 1e6:g} MPa, at {', '.join(str(r['voxels']) for r in rows)} voxels")
-    print(f"{'voxels':>7}{'first F (N)':>12}{'max F (N)':>11}{'grains':>8}{'/finest':>9}{'B_r':>7}{'/finest':>9}"
-          f"{'largest':>9}{'/finest':>9}{'fines':>7}{'events':>8}{'steps':>9}{'time (s)':>10}")
+          f"σ_B = {STRENGTH / 1e6:g} MPa, at {', '.join(str(r['voxels']) for r in rows)} voxels; each row the mean "
+          f"± standard deviation of {n_members} runs, the grain turned about the loading axis by "
+          f"{', '.join(format(m['azimuth'], 'g') for m in rows[0]['members'])}°")
+    print(f"{'voxels':>7}{'first F (N)':>12}{'max F (N)':>11}{'grains':>13}{'/finest':>9}{'B_r':>15}{'/finest':>9}"
+          f"{'largest':>15}{'/finest':>9}{'fines':>7}{'events':>8}{'steps':>9}{'time (s)':>10}")
     for r in rows:
-        print(f"{r['voxels']:>7d}{r['first_force']:>12.2f}{r['max_force']:>11.2f}{r['grains']:>8d}"
-              f"{r['grains_vs_finest']:>9.2f}{r['relative_breakage']:>7.3f}{r['relative_breakage_vs_finest']:>9.2f}"
-              f"{r['largest_fraction']:>9.3f}{r['largest_fraction_vs_finest']:>9.2f}{r['fines']:>7.3f}"
-              f"{sum(r['mechanisms'].values()):>8d}{r['steps']:>9,d}{r['seconds']:>10.0f}")
-    print("target: grains, B_r and largest fraction within 25 % between the two finest")
+        print(f"{r['voxels']:>7d}{r['first_force']:>12.2f}{r['max_force']:>11.2f}"
+              f"{r['grains']:>7.1f} ± {r['grains_sd']:<3.1f}{r['grains_vs_finest']:>9.2f}"
+              f"{r['relative_breakage']:>8.3f} ± {r['relative_breakage_sd']:<4.3f}{r['relative_breakage_vs_finest']:>9.2f}"
+              f"{r['largest_fraction']:>8.3f} ± {r['largest_fraction_sd']:<4.3f}{r['largest_fraction_vs_finest']:>9.2f}"
+              f"{r['fines']:>7.3f}{r['events']:>8.0f}{r['steps']:>9,d}{r['seconds']:>10.0f}")
+    print("each run (grains / B_r / largest):")
+    for r in rows:
+        cells = "  ".join(f"{m['azimuth']:>3g}°: {m['grains']} / {m['relative_breakage']:.3f} / "
+                          f"{m['largest_fraction']:.3f}" for m in r["members"])
+        print(f"{r['voxels']:>7d}  {cells}")
+    verdict = convergence_verdict(rows)
+    print("target: the means of grains, B_r and largest fraction within 25 % between the two finest: "
+          + ", ".join(f"{k} {'yes' if ok else 'NO'}" for k, ok in verdict.items()))
+    print(f"mass balance ≤ {max(r['mass_balance'] for r in rows):.1e}; energy residual ≤ "
+          f"{max(r['energy_residual'] for r in rows):.2%} of the work; time: the sum over a row's runs "
+          f"(run two at a time on this machine's two cores)")
 
 
-def plot_force_curves(rows, path):
-    """The top-plate force against travel of each run of :func:`crushing_convergence`, one PNG."""
+def plot_force_curves(rows, path, *, window=10e-6, first=0.05e-3):
+    """The top-plate force against travel of the runs of :func:`crushing_convergence`, one PNG, two panels.
+
+    Left: every run up to ``first`` of travel (the first fractures), one colour per
+    resolution. Right: over the whole travel, each resolution's ensemble mean of the force
+    averaged over windows of ``window`` of travel (m), with the band between its runs'
+    smallest and largest window averages.
+    """
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7.0, 4.5), layout="constrained")
-    ax = fig.subplots()
-    for r in rows:
-        ts = analysis.load_timeseries(r["out"])
-        ax.plot(ts["top_displacement"] * 1e3, ts["top_force"], lw=1.2, label=f"{r['voxels']} voxels")
-    ax.set_xlabel("top-plate travel (mm)")
-    ax.set_ylabel("top-plate force (N)")
-    ax.set_title(f"One angular grain crushed between plates, σ_B = {STRENGTH / 1e6:g} MPa: the image refined", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend()
+    from idem_yade.results.palette import GRAIN_PALETTE
+
+    fig = Figure(figsize=(10.0, 4.2), layout="constrained")
+    ax0, ax1 = fig.subplots(1, 2, gridspec_kw=dict(width_ratios=(1, 1.6)))
+    travel = max(r["travel"] for r in rows)
+    edges = np.linspace(0.0, travel, max(1, int(round(travel / window))) + 1)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    for k, r in enumerate(rows):
+        colour = GRAIN_PALETTE[k % 10]
+        means = []
+        for j, m in enumerate(r["members"]):
+            ts = analysis.load_timeseries(m["out"])
+            x, f = ts["top_displacement"], ts["top_force"]
+            early = x <= first
+            ax0.plot(x[early] * 1e3, f[early], lw=0.8, alpha=0.7, color=colour,
+                     label=f"{r['voxels']} voxels" if j == 0 else None)
+            which = np.clip(np.digitize(x, edges) - 1, 0, centres.size - 1)
+            sums = np.bincount(which, weights=f, minlength=edges.size)[: centres.size]
+            counts = np.bincount(which, minlength=edges.size)[: centres.size]
+            means.append(np.where(counts > 0, sums / np.maximum(counts, 1), np.nan))
+        means = np.array(means)
+        ax1.fill_between(centres * 1e3, np.nanmin(means, axis=0), np.nanmax(means, axis=0), color=colour, alpha=0.18,
+                         lw=0)
+        ax1.plot(centres * 1e3, np.nanmean(means, axis=0), color=colour, lw=1.6,
+                 label=f"{r['voxels']} voxels: mean of {len(r['members'])} runs")
+    ax0.set_title(f"each run, to {first * 1e3:g} mm: the first fractures", fontsize=10)
+    ax1.set_title(f"force averaged over {window * 1e6:g} µm of travel: mean and range of the runs", fontsize=10)
+    for ax in (ax0, ax1):
+        ax.set_xlabel("top-plate travel (mm)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    ax0.set_ylabel("top-plate force (N)")
+    fig.suptitle(f"One angular grain crushed between plates (σ_B = {STRENGTH / 1e6:g} MPa), the image refined; "
+                 "the runs: the grain turned about the loading axis", fontsize=10)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
     return Path(path)
@@ -250,7 +377,8 @@ def main(argv=None):
                               ("single_sphere_energy.png", "energy_account.png")):
                 print("wrote", plots.plot_figure(r["out"], fig, Path(a.figures) / name))
     if a.part in ("all", "convergence"):
-        rows = crushing_convergence((24, 32), 0.1e-3, out) if a.quick else crushing_convergence(out_root=out)
+        rows = crushing_convergence((24, 32), 0.1e-3, out, azimuths=(0.0, 30.0, 60.0)) if a.quick \
+            else crushing_convergence(out_root=out)
         print_convergence(rows)
         path = Path(a.figures or out) / "crushing_convergence_force.png"
         print("wrote", plot_force_curves(rows, path))

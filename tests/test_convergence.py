@@ -6,6 +6,9 @@ first fracture within 10 % of the 64-voxel values. At the paper's 2 m/s the grai
 between the plates, so each plate's force alone is not converged (it depends on the
 phase of the ringing at the check that breaks the grain); at 0.5 m/s it is, within 10 %.
 A few seconds a resolution.
+
+Past the first fracture (table 3, issue 12) the benchmark averages runs of the grain
+turned about the loading axis; the last test checks that those runs are one experiment.
 """
 
 import importlib.util
@@ -37,3 +40,39 @@ def test_first_fracture_load_and_travel_converge_from_32_voxels(bench, speed, co
     verdict = bench.crushing_verdict(rows)
     for key in converged:
         assert verdict[key], (key, [(r["voxels"], round(r[key], 3)) for r in rows])
+
+
+@pytest.fixture(scope="module")
+def crushing():
+    spec = importlib.util.spec_from_file_location("bench_crushing", _PATH.parent / "bench_crushing.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_turning_the_grain_about_the_loading_axis_is_the_same_experiment(crushing, tmp_path):
+    """The crushing convergence (bench_convergence table 3) averages runs of one grain turned about the
+    loading axis: that is a symmetry of the plates, so up to the first fracture the turned runs are the
+    same run (the same check breaks the grain, into the same pieces: equal to a few voxels; the criterion
+    stress to rounding carried through the contacts), and the orientation the grain is given is kept."""
+    import numpy as np
+
+    runs = {}
+    for az in (0.0, 30.0):
+        r = crushing.crush(24, 0.03e-3, tmp_path / f"az{az:g}", grain="angular", azimuth=az)
+        ev = crushing.analysis.load_run(r["out"]).events
+        runs[az] = r, ev
+    (r0, e0), (r1, e1) = runs[0.0], runs[30.0]
+    assert e0["step"].size >= 1 and e1["step"].size >= 1
+    assert e0["step"][0] == e1["step"][0]
+    assert e0["mechanism"][0] == e1["mechanism"][0]
+    m0, m1 = np.sort(e0["masses"][0]), np.sort(e1["masses"][0])
+    assert m0.size == m1.size
+    np.testing.assert_allclose(m1, m0, rtol=0.0, atol=1e-3 * m0.sum())  # a few voxels of the grain's ~7,000
+    assert e1["sigma_v"][0] == pytest.approx(e0["sigma_v"][0], rel=0.01)
+    assert r1["first_force"] == pytest.approx(r0["first_force"], rel=0.01)
+    # the turn itself: the grain's orientation is a rotation by 30° about z
+    scene = crushing.turn_about_loading_axis(
+        crushing.SingleSphereSetup(grain_voxels=24).build(particles=[crushing.angular_particle(24)]), 30.0)
+    (body,) = scene.bodies.values()
+    np.testing.assert_allclose(body.quat, [np.cos(np.radians(15.0)), 0.0, 0.0, np.sin(np.radians(15.0))], atol=1e-15)

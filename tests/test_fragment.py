@@ -345,3 +345,56 @@ def test_fragment_of_points_with_the_sheets_splits_at_the_sheet_not_the_voxel_fa
     assert set(np.unique(by_sheet)) == {0, 1}
     assert np.mean(by_sheet == 0) == pytest.approx(0.5, abs=0.01)
     assert abs(np.mean(by_voxel == 0) - 0.5) >= 0.09  # one layer of ten on the wrong side
+
+
+def _cube_parent():
+    """A 12-voxel cube (sharp corners: the smoothing rounds a corner voxel off the surface)."""
+    mask = np.zeros((14, 14, 14), bool)
+    mask[1:13, 1:13, 1:13] = True
+    parent = ImageParticle.from_mask(mask, 1e-4, density=2650.0)
+    return parent, fr.GrainVoxels.from_particle(parent)
+
+
+def _fragments(parent, grain, labels, **kw):
+    return fg.make_fragments(parent, grain, labels, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3),
+                             angvel=np.zeros(3), strength=1e7, weibull_m=3.0, **kw)
+
+
+def test_a_piece_without_a_surface_that_touches_another_only_along_an_edge_joins_it():
+    """The cube's corner voxel alone has no surface (its bounded, smoothed field never reaches zero);
+    it touches the other piece only along an edge (no shared face), and joins it all the same."""
+    parent, grain = _cube_parent()
+    corner = (1, 1, 1)
+    alone = np.zeros(grain.mask.shape, np.int32)
+    alone[corner] = 1
+    with pytest.raises(fg.UnresolvedPiece, match="1 voxels has no surface"):
+        _fragments(parent, grain, alone, allow_partial=True)  # alone: nothing to join
+    labels = np.zeros(grain.mask.shape, np.int32)
+    labels[2:6, 2:6, 1:5] = 2  # voxel (2, 2, 1) is the corner voxel's edge neighbour; no face is shared
+    labels[corner] = 1
+    (piece,) = _fragments(parent, grain, labels, allow_partial=True)
+    assert piece.n_voxels == 64 + 1
+    assert piece.mass == pytest.approx(65 * 2650.0 * 1e-12, rel=1e-12)
+
+
+def test_a_grain_whose_remaining_piece_cannot_be_resolved_is_comminuted(monkeypatch):
+    """When what the sheets leave is a piece with no surface and nothing to join, the grain is fines
+    (all its mass), not an error that stops the run."""
+    from idem_yade.breakage import breaker
+
+    particle = ImageParticle.from_mask(grains.sphere(24), 1e-3 / 24, density=2650.0)
+    z = particle.nodes[:, 2]
+    top, bottom = particle.nodes[[np.argmax(z)]], particle.nodes[[np.argmin(z)]]
+
+    def unresolved(*args, **kwargs):
+        raise fg.UnresolvedPiece("a piece of 3 voxels has no surface of its own and touches no other piece")
+
+    monkeypatch.setattr(fg, "make_fragments", unresolved)
+    res = breaker.break_particle(particle, pos=np.zeros(3), rot=np.eye(3), vel=np.zeros(3), angvel=np.zeros(3),
+                                 patch_points=np.vstack([top, bottom]), patch_forces=np.array([[0, 0, -60.0], [0, 0, 60.0]]),
+                                 patch_radii=np.full(2, 2e-5), strength=1e6,
+                                 config=breaker.BreakageConfig(strength=1e6, cascade=False))
+    assert res.broken and res.mechanism == "comminution"
+    assert "cannot be resolved" in res.reason
+    assert not res.fragments
+    assert res.fines.mass == pytest.approx(particle.mass, rel=1e-12)

@@ -656,10 +656,13 @@ def _break(particle, *, pos, rot, vel, angvel, patch_points, patch_forces, node_
                  particle.n_voxels, minimum.describe())
 
     t = time.perf_counter()
-    frags = _fg.make_fragments(
-        particle, grain, labels, pos=pos, rot=rot, vel=vel, angvel=angvel, strength=s, weibull_m=config.weibull_m,
-        allow_partial=fines is not None,
-    )
+    try:
+        frags = _fg.make_fragments(
+            particle, grain, labels, pos=pos, rot=rot, vel=vel, angvel=angvel, strength=s, weibull_m=config.weibull_m,
+            allow_partial=fines is not None,
+        )
+    except _fg.UnresolvedPiece as exc:  # what is left is thinner than this image resolves: all of it is fines
+        return comminuted(f"what the sheets leave cannot be resolved at this voxel size: {exc}", **extra)
     timings["particles"] = time.perf_counter() - t
     mech = _fg.mechanism([f.mass for f in frags], particle.mass, fines_mass=0.0 if fines is None else fines.mass)
     timings["total"] = time.perf_counter() - t0

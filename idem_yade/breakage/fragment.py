@@ -30,6 +30,7 @@ from .stress import size_effect_strength
 
 __all__ = [
     "CHIP_FRACTION",
+    "UnresolvedPiece",
     "MINIMUM_LIMITS",
     "MinimumFragment",
     "minimum_fragment",
@@ -53,6 +54,12 @@ log = logging.getLogger(__name__)
 CHIP_FRACTION = 0.2
 
 _STRUCT26 = np.ones((3, 3, 3), dtype=bool)
+
+
+class UnresolvedPiece(ValueError):
+    """A piece has no surface of its own at this voxel size (its bounded, smoothed field never
+    reaches zero) and no other piece to join: it cannot be a grain (:func:`make_fragments`)."""
+
 
 #: What may set the minimum fragment: the fraction of the original grain's volume, the
 #: length given, or the voxel floor (the resolution).
@@ -419,6 +426,19 @@ def _face_contacts(labels, piece, sl):
     return counts
 
 
+def _neighbour_contacts(labels, piece, sl):
+    """``{label: count}`` of the pieces ``piece`` touches inside slice ``sl``: shared voxel faces
+    (:func:`_face_contacts`), or, for a piece that touches others only along edges or corners,
+    their voxels among its 26-neighbours; empty when it touches none."""
+    counts = _face_contacts(labels, piece, sl)
+    if counts:
+        return counts
+    box = labels[sl]
+    near = ndimage.binary_dilation(box == piece, structure=_STRUCT26)
+    others = box[near & (box != piece) & (box > 0)]
+    return {int(k): int(v) for k, v in zip(*np.unique(others, return_counts=True))}
+
+
 def merge_small(labels, min_voxels):
     """Join pieces smaller than ``min_voxels`` to the neighbour they share most faces with.
 
@@ -452,11 +472,7 @@ def merge_small(labels, min_voxels):
             break
         piece = min(small, key=lambda i: (sizes[i], i))
         grown = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in boxes[piece])
-        counts = _face_contacts(lab, piece, grown)
-        if not counts:
-            near = ndimage.binary_dilation(lab[grown] == piece, structure=_STRUCT26)
-            others = lab[grown][near & (lab[grown] != piece) & (lab[grown] > 0)]
-            counts = {int(k): int(v) for k, v in zip(*np.unique(others, return_counts=True))}
+        counts = _neighbour_contacts(lab, piece, grown)
         if not counts:  # cannot happen for pieces of one 26-connected grain
             raise ValueError(f"piece {piece} of {sizes[piece]} voxels touches no other piece")
         target = max(counts, key=lambda k: (counts[k], sizes[k], -k))
@@ -669,6 +685,11 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
     -------
     tuple of Fragment
         In label order.
+
+    Raises
+    ------
+    UnresolvedPiece
+        A piece has no surface at this voxel size and no other piece to join.
     """
     labels = np.asarray(labels)
     if labels.shape != grain.mask.shape:
@@ -700,7 +721,9 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
 
     # A piece with no surface of its own (a sliver where the parent's smoothed field is
     # already outside: bounded by it, its field never reaches zero) joins the neighbour it
-    # shares most faces with, as a piece below the minimum does, and that one is rebuilt.
+    # shares most faces with (or, touching only along edges or corners, the most
+    # 26-neighbours), as a piece below the minimum does, and that one is rebuilt. A piece
+    # with no neighbour (the one piece left of a chipping into fines) is UnresolvedPiece.
     cache = {}
     while True:
         boxes = ndimage.find_objects(labels)
@@ -717,9 +740,10 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
             break
         lab, sl, exc = failed
         grown = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
-        counts = _face_contacts(labels, lab, grown)
+        counts = _neighbour_contacts(labels, lab, grown)
         if not counts:
-            raise exc
+            raise UnresolvedPiece(f"a piece of {int((labels == lab).sum())} voxels has no surface of its own ({exc}) "
+                                  "and touches no other piece") from exc
         target = max(counts, key=lambda k: (counts[k], -k))
         log.info("fragment of %d voxels has no surface of its own (%s): it joins its neighbour",
                  int((labels == lab).sum()), exc)
