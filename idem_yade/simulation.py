@@ -36,9 +36,10 @@ import numpy as np
 
 from .breakage import breaker as _bk
 from .hosts.standalone import StandaloneHost
+from .hosts.base import views_kinetic_energy
 from .mechanics.contact import spot_link_distance
 from .particles.frames import matrix_to_quat, quat_to_matrix
-from .results.analysis import EnergyAccount, kinetic_energy
+from .results.analysis import EnergyAccount
 
 __all__ = [
     "BreakEvent",
@@ -225,12 +226,10 @@ def _spot_points_on_grain(view, patches, nodes):
     return pts
 
 
-def _views_kinetic_energy(views):
-    if not views:
-        return 0.0
-    return kinetic_energy(np.array([v.particle.mass for v in views]), np.array([v.particle.inertia for v in views]),
-                          np.array([v.quat for v in views]), np.array([v.vel for v in views]),
-                          np.array([v.angvel for v in views])).total
+def _host_kinetic_energy(host):
+    """The grains' kinetic energy from the host (its arrays), or from its body views (a host without the call)."""
+    fn = getattr(host, "kinetic_energy", None)
+    return float(fn()) if fn is not None else views_kinetic_energy(host.bodies())
 
 
 def check_steps(value, name="n_steps"):
@@ -376,26 +375,23 @@ class Simulation:
         """
         if not views:
             return set()
-        rows = {int(i): k for k, i in enumerate(contacts.ids)}
-        order = [rows.get(int(v.id)) for v in views]
-        if any(k is None for k in order):  # a body the contacts do not know: check them all
+        rows = dict(zip(contacts.ids.tolist(), range(len(contacts.ids))))
+        order = [rows.get(v.id) for v in views]
+        if None in order:  # a body the contacts do not know: check them all
             return {v.id for v in views}
         n = len(contacts.ids)
         centroids = np.zeros((n, 3))
         volumes = np.ones(n)
-        for k, v in zip(order, views):
-            centroids[k] = v.pos
-            volumes[k] = v.particle.volume
+        centroids[order] = [v.pos for v in views]
+        volumes[order] = [v.particle.volume for v in views]
         sig = contacts.stress_tensors(centroids, volumes)
         p = np.linalg.eigvalsh(sig)  # ascending
         tresca = 0.5 * (p[:, 2] - p[:, 0])
         mises = np.sqrt(0.5 * ((p[:, 0] - p[:, 1]) ** 2 + (p[:, 1] - p[:, 2]) ** 2 + (p[:, 2] - p[:, 0]) ** 2))
-        out = set()
-        for k, v in zip(order, views):
-            strength = float(v.meta.get("strength", self.config.strength))
-            if max(tresca[k], mises[k]) >= 0.99 * strength:
-                out.add(v.id)
-        return out
+        default = self.config.strength
+        strength = np.array([v.meta.get("strength", default) for v in views], dtype=np.float64)
+        may = np.maximum(tresca[order], mises[order]) >= 0.99 * strength
+        return {v.id for v, m in zip(views, may.tolist()) if m}
 
     def check_breakage(self):
         """Check every grain in contact; replace the broken ones (erase the comminuted ones). Returns the new events."""
@@ -437,7 +433,7 @@ class Simulation:
                 continue
             if pending is None:  # the state before the first replacement, for the energy account
                 pending = dict(elastic=contact_elastic_energy(contacts, ids, self._ratio),
-                               kinetic=_views_kinetic_energy(views), fines_elastic=0.0, fines_kinetic=0.0)
+                               kinetic=views_kinetic_energy(views), fines_elastic=0.0, fines_kinetic=0.0)
             self._report_minimum(view.id, res.minimum)
             if res.fines is not None:
                 springs = 0.0
@@ -479,7 +475,7 @@ class Simulation:
                                            fines_mass=ev.fines_mass, min_fragment_volume=ev.min_fragment_volume,
                                            min_fragment_limit=ev.min_fragment_limit)
         if pending is not None:
-            pending["kinetic_after"] = _views_kinetic_energy(self.host.bodies())
+            pending["kinetic_after"] = _host_kinetic_energy(self.host)
             pending["work_after"] = self.host.energy()
             self._pending = pending
         self.events.extend(new_events)
@@ -538,15 +534,16 @@ class Simulation:
         """
         p, self._pending = self._pending, None
         contacts = self.host.contacts()
-        views = self.host.bodies()
         if contacts is None or not (contacts.has_details or not self.settle_needs_details()):
             log.debug("no contact details after a breakage: its elastic energy is not measured")
             return
-        elastic = contact_elastic_energy(contacts, [v.id for v in views], self._ratio)
+        # (the kernel's sum when it gives one, so no body views: this runs on the step after every breakage)
+        ids = [v.id for v in self.host.bodies()] if self.settle_needs_details() else ()
+        elastic = contact_elastic_energy(contacts, ids, self._ratio)
         w0, w1 = p["work_after"], self.host.energy()
         d = {k: w1[k] - w0[k] for k in w1}
         friction = 0.0 if math.isnan(d["friction"]) else d["friction"]
-        motion = d["wall_work"] + d["gravity_work"] - (_views_kinetic_energy(views) - p["kinetic_after"]) \
+        motion = d["wall_work"] + d["gravity_work"] - (_host_kinetic_energy(self.host) - p["kinetic_after"]) \
             - d["damping"] - friction
         elastic_after_replacement = elastic - motion
         released = p["elastic"] - elastic_after_replacement - p["fines_elastic"]
@@ -566,7 +563,7 @@ class Simulation:
         else:
             elastic = math.nan
         return EnergyAccount(wall_work=w["wall_work"], gravity_work=w["gravity_work"], elastic=elastic,
-                             kinetic=_views_kinetic_energy(views), damping=w["damping"], friction=w["friction"],
+                             kinetic=views_kinetic_energy(views), damping=w["damping"], friction=w["friction"],
                              fines=self.fines.energy, breakage=self._breakage_energy)
 
     def mass_balance(self):

@@ -86,7 +86,8 @@ def test_the_fines_record_keeps_mass_volume_momentum_and_the_events_say_comminut
 def test_yade_erases_the_comminuted_grain_and_sums_the_same_work(trapped, tmp_path):
     """The same run hosted by YADE: the grain is erased from O.bodies, its mass goes to the
     fines, the mass balance holds at every row; and on a scene whose trajectory both
-    hosts share (the kicked three particles), the hosts' work sums agree."""
+    hosts share (the kicked three particles), the hosts' work sums agree, and the YADE host's kinetic
+    energy from its bulk states is its body views' sum."""
     from _scenes import kicked_three_particle
     from idem_yade.mechanics.integrator import WORK_TERMS, Engine
 
@@ -124,3 +125,6 @@ def test_yade_erases_the_comminuted_grain_and_sums_the_same_work(trapped, tmp_pa
     for k, name in enumerate(WORK_TERMS):
         assert abs(y["work"][k]) > 0.0, name
         assert y["work"][k] == pytest.approx(engine.work[k], rel=1e-6), name
+    # YadeSimHost.kinetic_energy (one bulk read, the settling after a breakage) is its views' sum
+    assert y["kinetic_arrays"] > 0.0
+    assert y["kinetic_arrays"] == pytest.approx(y["kinetic_views"], rel=1e-12)

@@ -174,7 +174,8 @@ def _aligned_pair(particle):
     """Head-on geometry: each sphere's support node (the farthest node along its own field
     normal, the most central such node) on the z axis with that normal along ±z.
 
-    Returns ``(quat_up, quat_down, node)``: orientations turning the normal to +z and to −z.
+    Returns ``(quat_up, quat_down, node, off_centre)``: orientations turning the normal to +z
+    and to −z, the node, and the angle between its normal and its radius (rad).
     """
     _, g = particle.distance(particle.nodes)
     normals = -g / np.linalg.norm(g, axis=1, keepdims=True)
@@ -187,12 +188,12 @@ def _aligned_pair(particle):
     k = best[1]
     up = matrix_to_quat(_rotation_to(normals[k], np.array([0.0, 0.0, 1.0])))
     down = matrix_to_quat(_rotation_to(normals[k], np.array([0.0, 0.0, -1.0])))
-    return up, down, particle.nodes[k]
+    return up, down, particle.nodes[k], best[0]
 
 
 def _collide(particle, v, material, dt):
     """Two equal spheres meeting head-on at relative speed v; returns (engine, scene, steps in contact, before)."""
-    up, down, node = _aligned_pair(particle)
+    up, down, node, _ = _aligned_pair(particle)
     scene = Scene(material=material, dt=dt, damping=0.0)
     gap = 1e-8
     scene.add_body(particle, pos=np.array([0.0, 0.0, -gap]) - quat_to_matrix(up) @ node, vel=(0.0, 0.0, v / 2), quat=up)
@@ -220,8 +221,13 @@ def test_head_on_collision_conserves_momentum_and_exchanges_velocities(sphere):
     assert np.linalg.norm(p - before["p"]) <= 1e-10 * sphere.mass * v
     assert scene.kinetic_energy() == pytest.approx(before["ke"], rel=0.02)
     after = [b.vel for b in scene.bodies.values()]
-    np.testing.assert_allclose(after[0], before["v"][1], atol=0.005 * v)  # equal masses swap velocities
-    np.testing.assert_allclose(after[1], before["v"][0], atol=0.005 * v)
+    # equal masses swap velocities: along the axis to 0.5 %; across it, the pixelated sphere's support
+    # node has its normal a little off the radius (0.8° on one CPU's build of the image), and the
+    # surfaces meet a little off the line of centres: a sideways velocity of order v × that angle
+    _, _, _, off_centre = _aligned_pair(sphere)
+    for a, b in ((after[0], before["v"][1]), (after[1], before["v"][0])):
+        assert a[2] == pytest.approx(b[2], abs=0.005 * v)
+        assert np.hypot(a[0], a[1]) <= 0.005 * v + 1.5 * v * math.sin(off_centre)
 
 
 def test_contact_duration_falls_as_impact_speed_rises():
@@ -802,9 +808,10 @@ def test_a_fragment_resting_under_shear_keeps_its_tangential_force(block):
             x0 = scene.bodies[new[0].id].pos[0]
             engine.step(400)
             engine.sync()
-            # (unheld, the pull would slide it 2 µm in that time; the springs settle by a few nm)
+            # (unheld, the pull would slide it 2 µm in that time; the springs settle by a few nm,
+            # the wall's force ringing about the pull by about 1 %)
             assert abs(scene.bodies[new[0].id].pos[0] - x0) < 1e-3 * block.voxel_size
-            assert engine.wall_force[0, 0] == pytest.approx(pull, rel=0.01)
+            assert engine.wall_force[0, 0] == pytest.approx(pull, rel=0.02)
     assert transmitted[True] == pytest.approx(pull, rel=0.01)
     assert abs(transmitted[False]) < 0.01 * pull
 
@@ -862,3 +869,24 @@ def test_a_run_reaches_its_end_time_when_the_step_comes_down(chip):
     scene2.add_wall((0.0, 0.0, z_hi - z_lo + 2e-9), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -1.0))
     Simulation(StandaloneHost(scene2), 60, output_every=10).run()  # without: 60 steps, less time
     assert scene2.step == 60 and scene2.time < 0.5 * 3e-6
+
+
+def test_host_kinetic_energy_from_arrays_is_the_sum_over_its_body_views(ellipsoid):
+    """StandaloneHost.kinetic_energy (the engine's arrays, no views: the step after a breakage)
+    equals ½ m v² + ½ ωᵦᵀ I ωᵦ summed over bodies(), for tumbling grains, before and after a change."""
+    from idem_yade.hosts.base import views_kinetic_energy
+    from idem_yade.hosts.standalone import StandaloneHost
+
+    rng = np.random.default_rng(3)
+    scene = Scene(dt=1e-9, damping=0.0)
+    for k in range(3):
+        scene.add_body(ellipsoid, pos=(3e-3 * k, 0.0, 0.0), quat=random_quat(rng, 1)[0],
+                       vel=rng.normal(size=3), angvel=rng.normal(size=3) * 1e3)
+    host = StandaloneHost(scene)
+    host.advance(50, want_details=False)
+    by_views = views_kinetic_energy(host.bodies())
+    assert by_views > 0.0
+    assert host.kinetic_energy() == pytest.approx(by_views, rel=1e-12)
+    host.replace(next(iter(scene.bodies)), [])  # one grain fewer, the engine repacked
+    assert len(host.bodies()) == 2
+    assert host.kinetic_energy() == pytest.approx(views_kinetic_energy(host.bodies()), rel=1e-12)

@@ -21,9 +21,16 @@ import numpy as np
 # ---------------------------------------------------------------------------------------
 
 
+#: A point this close to a sheet (in its node spacings) is on its upper side: a voxel centre
+#: on the sheet (contacts snapped to voxel centres, a sheet along a row of them) goes to the
+#: same side whatever the last bits of the rounding, on every machine.
+SIDE_TOLERANCE = 1e-9
+
+
 @numba.njit(cache=True)
 def side_kernel(pts, origin, frame, u0, v0, hs, height, out):
-    """``out[n] = w_n >= h(u_n, v_n)`` for grid-frame points (bilinear h, clamped)."""
+    """``out[n] = w_n >= h(u_n, v_n) − SIDE_TOLERANCE · hs`` for grid-frame points (bilinear h, clamped)."""
+    tol = SIDE_TOLERANCE * hs
     nu, nv = height.shape
     for n in range(pts.shape[0]):
         dx = pts[n, 0] - origin[0]
@@ -42,7 +49,7 @@ def side_kernel(pts, origin, frame, u0, v0, hs, height, out):
         iv1 = min(iv + 1, nv - 1)
         h0 = height[iu, iv] + tv * (height[iu, iv1] - height[iu, iv])
         h1 = height[iu1, iv] + tv * (height[iu1, iv1] - height[iu1, iv])
-        out[n] = w >= h0 + tu * (h1 - h0)
+        out[n] = w >= h0 + tu * (h1 - h0) - tol
 
 
 # ---------------------------------------------------------------------------------------

@@ -340,7 +340,9 @@ class Sheet:
         return h0 + tu * (h1 - h0)
 
     def side(self, points_grid):
-        """(N,) bool: True where ``w ≥ h(u, v)`` (the side function of Eq. 15; numba kernel)."""
+        """(N,) bool: True where ``w ≥ h(u, v)`` (the side function of Eq. 15; numba kernel), a point on
+        the sheet to rounding (within :data:`~idem_yade.breakage._fracture_kernel.SIDE_TOLERANCE`
+        node spacings) on the upper side."""
         pts = np.ascontiguousarray(points_grid, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
@@ -353,7 +355,8 @@ class Sheet:
     def side_numpy(self, points_grid):
         """Plain-numpy reference of :meth:`side`."""
         loc = self.local(points_grid)
-        return loc[:, 2] >= self.height_at(loc[:, 0], loc[:, 1])
+        hs = self.u[1] - self.u[0] if self.u.size > 1 else 1.0
+        return loc[:, 2] >= self.height_at(loc[:, 0], loc[:, 1]) - _k.SIDE_TOLERANCE * hs
 
     def surface(self):
         """(nu, nv, 3) grid-frame points of the sheet's nodes, m (see :attr:`inside`)."""
@@ -390,8 +393,9 @@ def couple_contacts(forces, *, fraction=0.5):
     Returns
     -------
     tuple of (int, int)
-        ``(strongest, other)`` index pairs, by decreasing ``|f_other|`` (ties: lower
-        index first); n usable contacts give up to n − 1 couples, each one sheet.
+        ``(strongest, other)`` index pairs, by decreasing ``|f_other|`` (ties, to 1e-9 of
+        the strongest: lower index first); n usable contacts give up to n − 1 couples,
+        each one sheet.
     """
     f = np.asarray(forces, dtype=np.float64)
     if f.ndim != 2 or f.shape[1] != 3:
@@ -402,7 +406,9 @@ def couple_contacts(forces, *, fraction=0.5):
     mag = np.linalg.norm(f, axis=1)
     if f.shape[0] < 2 or not np.any(mag > 0.0):
         return ()
-    order = np.lexsort((np.arange(mag.size), -mag))
+    # forces equal to 1e-9 of the strongest are a tie, whatever the rounding: the lower index first
+    level = np.rint(mag / mag.max() * 1e9)
+    order = np.lexsort((np.arange(mag.size), -level))
     top = int(order[0])
     limit = fraction * mag[top]
     return tuple((top, int(j)) for j in order[1:] if mag[j] > 0.0 and mag[j] >= limit)

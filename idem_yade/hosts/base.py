@@ -12,21 +12,25 @@ from __future__ import annotations
 
 import math
 import logging
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from ..results.analysis import kinetic_energy
 from ..results.output import Snapshot
 
-__all__ = ["BodyView", "Host", "HostBase", "make_snapshot", "initial_of", "refuse_overlaps", "overlap_tolerance"]
+__all__ = ["BodyView", "Host", "HostBase", "make_snapshot", "initial_of", "views_kinetic_energy", "refuse_overlaps",
+           "overlap_tolerance"]
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class BodyView:
-    """What breakage needs of one grain at a check (world frame, SI)."""
+class BodyView(NamedTuple):
+    """What breakage needs of one grain at a check (world frame, SI).
+
+    A named tuple: a check builds one per grain, and a tuple is made in a fifth of the
+    time of a frozen dataclass (which sets each field through ``object.__setattr__``).
+    """
 
     id: int
     particle: object
@@ -83,6 +87,9 @@ class Host(Protocol):
 
     def dt_range(self) -> tuple:
         """``(smallest, largest)`` time step since the last call, s."""
+
+    def kinetic_energy(self) -> float:
+        """Translational + rotational kinetic energy of the grains now, J."""
 
 
 # ---------------------------------------------------------------------------------------
@@ -182,6 +189,11 @@ class HostBase:
         """Energy dissipated by Coulomb slip so far, J; NaN when the host does not sum it."""
         return math.nan
 
+    def kinetic_energy(self):
+        """Translational + rotational kinetic energy of the grains now, J (from :meth:`bodies`;
+        a host with its states in arrays gives it from them)."""
+        return views_kinetic_energy(self.bodies())
+
     def snapshot(self):
         ids, pos, normal, vel, force = self.wall_state()
         dt = getattr(self, "dt", None)
@@ -192,6 +204,15 @@ class HostBase:
             bottom_wall=self.bottom_wall, contacts=self.contacts(), initial=self._initial,
             dt=dt, dt_range=dt_range,
         )
+
+
+def views_kinetic_energy(views):
+    """Translational + rotational kinetic energy of :class:`BodyView` s, J."""
+    if not views:
+        return 0.0
+    return kinetic_energy(np.array([v.particle.mass for v in views]), np.array([v.particle.inertia for v in views]),
+                          np.array([v.quat for v in views]), np.array([v.vel for v in views]),
+                          np.array([v.angvel for v in views])).total
 
 
 def initial_of(views):

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..mechanics.integrator import Engine
 from ..mechanics.scene import Scene
+from ..results.analysis import kinetic_energy
 from .base import BodyView, HostBase, initial_of
 
 __all__ = ["StandaloneHost"]
@@ -124,16 +125,27 @@ class StandaloneHost(HostBase):
             ]
         # Strategy: the views' states are rows of one copy of each of the engine's live
         # arrays (a copy per body and quantity was most of a breakage check's cost)
-        row = dict(zip(e.ids.tolist(), range(e.ids.size)))
-        pos, quat, vel, angvel = e.pos.copy(), e.quat.copy(), e.vel.copy(), e.angvel.copy()
-        views = []
-        for b in self.scene.bodies.values():
-            k = row[b.id]
-            views.append(BodyView(b.id, b.particle, pos[k], quat[k], vel[k], angvel[k], b.meta))
-        return views
+        # (rows as ``list(array)``: numpy makes the row views in one call)
+        ids = e.ids.tolist()
+        bodies = self.scene.bodies
+        rows = [list(a.copy()) for a in (e.pos, e.quat, e.vel, e.angvel)]
+        if ids != list(bodies):  # the engine's rows in another order than the scene's bodies
+            row = dict(zip(ids, range(len(ids))))
+            rows = [[r[row[i]] for i in bodies] for r in rows]
+            ids = list(bodies)
+        return [BodyView(i, b.particle, p, q, v, w, b.meta)
+                for i, b, p, q, v, w in zip(ids, map(bodies.__getitem__, ids), *rows)]
 
     def particles(self):
         return {b.id: b.particle for b in self.scene.bodies.values()}
+
+    def kinetic_energy(self):
+        """Kinetic energy of the grains, J: from the engine's arrays, no body views (the scene's
+        states when bodies changed since the engine's last pack)."""
+        e = self.engine
+        if self.scene.version != e._version or e.ids.size == 0:
+            return super().kinetic_energy()
+        return kinetic_energy(1.0 / e.inv_mass, e.inertia, e.quat, e.vel, e.angvel).total
 
     @property
     def model(self):

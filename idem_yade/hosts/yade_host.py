@@ -70,6 +70,7 @@ from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
 from ..mechanics.scene import _vec3
 from ..mechanics.servo import WallServo, servo_speed
+from ..results.analysis import kinetic_energy as _kinetic_energy
 from ..results.palette import grain_colour
 from .base import BodyView, HostBase, initial_of, overlap_tolerance, refuse_overlaps
 
@@ -442,7 +443,7 @@ def _written_store(n):
 
 
 def _write(setter, ids, values, written):
-    """``setter(ids[r], values[r].tolist())`` for each row ``r`` that differs from ``written[r]``, which is updated.
+    """``setter(ids[r], tuple(values[r]))`` for each row ``r`` that differs from ``written[r]``, which is updated.
 
     ``written`` (:func:`_written_store`) holds the rows YADE holds; a row equal to it
     component by component (a zero of either sign equal to zero) is not rewritten. Many
@@ -456,12 +457,18 @@ def _write(setter, ids, values, written):
         return
     changed = np.any(values != written, axis=1)
     if changed.all():
-        _consume(map(setter, ids, values.tolist()))
+        _consume(map(setter, ids, _rows(values)))
         written[...] = values
     elif changed.any():
         sel = changed.tolist()
-        _consume(map(setter, _compress(ids, sel), _compress(values.tolist(), sel)))
+        _consume(map(setter, _compress(ids, sel), _compress(_rows(values), sel)))
         written[changed] = values[changed]
+
+
+def _rows(values):
+    """The rows of a (n, 3) array as tuples of floats, the cheapest argument YADE's ``Vector3r`` takes:
+    ``zip`` of the three columns' lists (measured: a quarter less time writing than lists of rows)."""
+    return zip(*values.T.tolist())
 
 
 @dataclass(frozen=True)
@@ -733,6 +740,7 @@ class YadeHost:
         self._f_written = _written_store(nb)
         self._t_written = _written_store(nb)
         self._inv_mass = np.array([1.0 / self.particles[i].mass for i in self._id_list], dtype=np.float64)
+        self._inertia = np.array([self.particles[i].inertia for i in self._id_list], dtype=np.float64).reshape(-1, 3)
         self._buf = np.zeros(13 * nb)  # positions, orientations, velocities, angular velocities, C-contiguous views
         b = self._buf
         self._views = (b[: 3 * nb].reshape(nb, 3), b[3 * nb: 7 * nb].reshape(nb, 4), b[7 * nb: 10 * nb].reshape(nb, 3),
@@ -906,7 +914,7 @@ class YadeHost:
         :meth:`refresh_walls`) come from YADE in one C++ call (:func:`_bulk_state_reader`),
         as one list of floats turned into an array by ``struct`` and copied into one flat
         buffer quantity by quantity (positions of all grains, then orientations, ...), so
-        each quantity is a C-contiguous view. Forces go back as lists to
+        each quantity is a C-contiguous view. Forces go back as tuples (:func:`_rows`) to
         ``setPermF``/``setPermT`` through ``map`` (no Python loop per body), skipping
         each grain's force, each grain's torque and each wall's force that equals the
         one YADE already holds (a grain out of contact: zero, step after step). With
@@ -956,9 +964,9 @@ class YadeHost:
             if timing:
                 t3 = time.perf_counter()
             forces = O.forces
-            # The rows go to YADE as lists, one per body and quantity; they die at once and
+            # The rows go to YADE as tuples, one per body and quantity; they die at once and
             # make no reference cycles, so Python's cyclic collector is held off meanwhile:
-            # it would run once every 700 lists, through every object of the process
+            # it would run once every 700 new tuples, through every object of the process
             # (measured at 4,000 grains: 6.3 ms of writing a step with it, 2.2 ms without).
             gc_on = gc.isenabled()
             if gc_on:
@@ -1286,13 +1294,21 @@ class YadeSimHost(HostBase):
         return self.host.last
 
     def bodies(self):
-        pos, quat, vel, angvel = self.host.states()
         h = self.host
-        return [BodyView(i, h.particles[i], pos[k], quat[k], vel[k], angvel[k], h.meta[i])
-                for k, i in enumerate(h.ids)]
+        particles, meta = h.particles, h.meta
+        return [BodyView(i, particles[i], p, q, v, w, meta[i])
+                for i, p, q, v, w in zip(h.ids, *(list(a) for a in h.states()))]
 
     def particles(self):
         return dict(self.host.particles)
+
+    def kinetic_energy(self):
+        """Kinetic energy of the grains, J: from one bulk read of their states, no body views."""
+        h = self.host
+        if not h.ids:
+            return 0.0
+        pos, quat, vel, angvel = h.states()
+        return _kinetic_energy(1.0 / h._inv_mass, h._inertia, quat, vel, angvel).total
 
     @property
     def model(self):

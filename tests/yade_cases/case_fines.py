@@ -6,7 +6,9 @@ The trapped-grain set-up of tests/test_fines.py, hosted by YADE through
 of the host match the standalone engine's.
 
 Part B: the kicked three-particle scene (no breakage) for ``N_WORK`` steps: the host's
-work sums (damping, gravity, walls), to compare with the standalone engine's.
+work sums (damping, gravity, walls), to compare with the standalone engine's. Part C: the
+same scene through :class:`YadeSimHost`, 200 steps: its kinetic energy from the bulk
+states and from the body views.
 
 Run: yade -n -x tests/yade_cases/case_fines.py OUT.json OUT_DIR N_STEPS N_WORK
 """
@@ -24,6 +26,7 @@ from idem_yade.hosts.yade_host import YadeSimHost  # noqa: E402
 from idem_yade.results.output import Recorder  # noqa: E402
 
 from _scenes import kicked_three_particle, trapped_setup  # noqa: E402
+from idem_yade.hosts.base import views_kinetic_energy  # noqa: E402
 from idem_yade.hosts.yade_host import YadeHost  # noqa: E402
 
 out_dir, n_steps, n_work = sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
@@ -51,4 +54,12 @@ host.install()
 host.run(n_work)
 result["work_iter"] = O.iter
 result["work"] = host.work.tolist()
+
+# ---- C: the host's kinetic energy from one bulk read of the states, against the body views'
+O.reset()
+_, scene = kicked_three_particle()
+sim_host = YadeSimHost(scene, shape="none")
+sim_host.advance(200, want_details=False)
+result["kinetic_arrays"] = sim_host.kinetic_energy()
+result["kinetic_views"] = views_kinetic_energy(sim_host.bodies())
 _common.write(result)
