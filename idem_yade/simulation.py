@@ -226,12 +226,6 @@ def _spot_points_on_grain(view, patches, nodes):
     return pts
 
 
-def _host_kinetic_energy(host):
-    """The grains' kinetic energy from the host (its arrays), or from its body views (a host without the call)."""
-    fn = getattr(host, "kinetic_energy", None)
-    return float(fn()) if fn is not None else views_kinetic_energy(host.bodies())
-
-
 def check_steps(value, name="n_steps"):
     """A number of steps as an int >= 0; ValueError naming ``name`` and the value otherwise (NaN, 1.5, -5, True)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer, float, np.floating)):
@@ -475,7 +469,7 @@ class Simulation:
                                            fines_mass=ev.fines_mass, min_fragment_volume=ev.min_fragment_volume,
                                            min_fragment_limit=ev.min_fragment_limit)
         if pending is not None:
-            pending["kinetic_after"] = _host_kinetic_energy(self.host)
+            pending["kinetic_after"] = self.host.kinetic_energy()
             pending["work_after"] = self.host.energy()
             self._pending = pending
         self.events.extend(new_events)
@@ -543,7 +537,7 @@ class Simulation:
         w0, w1 = p["work_after"], self.host.energy()
         d = {k: w1[k] - w0[k] for k in w1}
         friction = 0.0 if math.isnan(d["friction"]) else d["friction"]
-        motion = d["wall_work"] + d["gravity_work"] - (_host_kinetic_energy(self.host) - p["kinetic_after"]) \
+        motion = d["wall_work"] + d["gravity_work"] - (self.host.kinetic_energy() - p["kinetic_after"]) \
             - d["damping"] - friction
         elastic_after_replacement = elastic - motion
         released = p["elastic"] - elastic_after_replacement - p["fines_elastic"]
