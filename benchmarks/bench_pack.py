@@ -13,8 +13,12 @@ apart where their walls were (no overlap). Each step is a loading step: the top
 wall moves down at 0.5 m/s, dt = 1 ns, Table 1 contacts (per area).
 
 - **standalone**: :class:`idem_yade.mechanics.integrator.Engine`; **YADE-hosted**:
-  :class:`idem_yade.hosts.yade_host.YadeHost` (``host.run``, grains without shapes); both
-  timed in chunks of ``--steps`` steps alternating 1 and 2 threads
+  :class:`idem_yade.hosts.yade_host.YadeHost` (``host.run``, grains without shapes), in
+  its three ways: ``motion="newton"`` (YADE's NewtonIntegrator moves the grains from the
+  forces the host writes), ``motion="engine"`` (our integrator moves them; their states
+  go into YADE every step while the next contact kernel runs) and the same with
+  ``mirror_every=`` :data:`MIRROR_EVERY` (the states go into YADE every that many
+  steps); all timed in chunks of ``--steps`` steps alternating 1 and 2 threads
   (``numba.set_num_threads``) in one process, so the threads see the same machine load;
   the median chunk is reported.
 - **YADE native**: YADE's own level-set contact on the same grains (``LevelSet`` shapes
@@ -164,6 +168,9 @@ def standalone_host(n):
     return StandaloneHost(pack(n))
 
 
+#: The second ``mirror_every`` of the YADE host with ``motion="engine"`` (the first is 1).
+MIRROR_EVERY = 10
+
 #: Breakages timed by :func:`bench_breakage` for each of its two measures of the step after.
 BREAKAGE_PAIRS = 3
 
@@ -239,9 +246,13 @@ def bench_breakage(n, repeat, make_host=standalone_host):
 # YADE (this file run by yade -n -x)
 # ---------------------------------------------------------------------------------------
 
-def bench_yade_hosted(n, steps, repeat, threads):
+def bench_yade_hosted(n, steps, repeat, threads, motion="newton", mirror_every=1):
     """The YADE-hosted step and, in the same process, the standalone one, chunks alternating.
 
+    ``motion``: the host's (:class:`~idem_yade.hosts.yade_host.YadeHost`): ``"newton"``
+    (YADE's NewtonIntegrator moves the grains from the forces written) or ``"engine"``
+    (our integrator, the states written into YADE while the next kernel runs, every
+    ``mirror_every`` steps).
     Returns µs-per-step medians of both, the median of the per-chunk ratios, and the
     hosted step split into its parts (:class:`~idem_yade.hosts.yade_host.HostTimings`).
     """
@@ -253,7 +264,7 @@ def bench_yade_hosted(n, steps, repeat, threads):
 
     O.reset()
     scene = pack(n)
-    host, ids = YadeHost.from_scene(scene, shape="none")
+    host, ids = YadeHost.from_scene(scene, shape="none", motion=motion, mirror_every=mirror_every)
     host.install(collider=False)
     host.set_wall_velocity(ids[scene.top_wall], (0.0, 0.0, -0.5))
     sa_scene = pack(n)
@@ -282,7 +293,7 @@ def bench_yade_hosted(n, steps, repeat, threads):
                              (tm.total - tm.read - tm.contact - tm.write - tm.hooks) / tm.steps])
     numba.set_num_threads(max(threads))
     med = {k: float(np.median(v)) for k, v in times.items()}
-    return dict(n=n, per_step={str(t): med[("hosted", t)] for t in threads},
+    return dict(n=n, motion=motion, mirror_every=mirror_every, per_step={str(t): med[("hosted", t)] for t in threads},
                 standalone={str(t): med[("standalone", t)] for t in threads},
                 ratio={str(t): float(np.median(np.array(times[("hosted", t)]) / np.array(times[("standalone", t)])))
                        for t in threads},
@@ -358,6 +369,10 @@ def yade_main(args):
     for n in args.sizes:
         rows.append(dict(kind="hosted", **bench_yade_hosted(n, args.steps, args.repeat, args.threads)))
         print("YADEJSON " + json.dumps(rows[-1]), flush=True)
+        for every in (1, MIRROR_EVERY):
+            rows.append(dict(kind=f"hosted_engine{every}", **bench_yade_hosted(n, args.steps, args.repeat, args.threads,
+                                                                               motion="engine", mirror_every=every)))
+            print("YADEJSON " + json.dumps(rows[-1]), flush=True)
     for n in args.sizes:
         if n <= args.breakage_max:
             rows.append(dict(kind="breakage", **bench_breakage(n, args.repeat, yade_sim_host)))
@@ -409,19 +424,28 @@ def main(args):
     # hosted / standalone: the median of the per-chunk ratios of the YADE process, where
     # both engines ran alternately (the standalone column is this process's own run)
     head = f"{'grains':>7} {'nodes':>6} {'threads':>8} {'standalone µs':>14} {'(in YADE) µs':>13} {'YADE-hosted µs':>15} " \
+           f"{'hosted/sa':>10} {'engine motion µs':>17} {'hosted/sa':>10} {f'mirror /{MIRROR_EVERY} µs':>15} " \
            f"{'hosted/sa':>10} {'YADE native µs':>15} {'ours/native':>12}"
     print(head)
     print("-" * len(head))
     for n in args.sizes:
         nat = yd.get(("native", n))
         hosted = yd.get(("hosted", n), {})
+        eng = yd.get(("hosted_engine1", n), {})
+        eng_k = yd.get((f"hosted_engine{MIRROR_EVERY}", n), {})
         for t in args.threads:
             s = sa[n]["per_step"][str(t)]
             h = hosted.get("per_step", {}).get(str(t))
             s_in = hosted.get("standalone", {}).get(str(t), math.nan)
             ratio = hosted.get("ratio", {}).get(str(t), math.nan)
+            he = eng.get("per_step", {}).get(str(t))
+            ratio_e = eng.get("ratio", {}).get(str(t), math.nan)
+            hk = eng_k.get("per_step", {}).get(str(t))
+            ratio_k = eng_k.get("ratio", {}).get(str(t), math.nan)
             print(f"{n:>7} {sa[n]['nodes']:>6.0f} {t:>8} {s * us:>14,.0f} {s_in * us:>13,.0f} "
                   f"{(h * us if h else math.nan):>15,.0f} {ratio:>10.2f} "
+                  f"{(he * us if he else math.nan):>17,.0f} {ratio_e:>10.2f} "
+                  f"{(hk * us if hk else math.nan):>15,.0f} {ratio_k:>10.2f} "
                   f"{(nat['per_step'] * us if nat else math.nan):>15,.0f} "
                   f"{(min(s, h or math.inf) / nat['per_step'] if nat else math.nan):>12.3f}")
         if len(args.threads) > 1:

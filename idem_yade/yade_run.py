@@ -53,6 +53,9 @@ SCRIPT_OPTIONS = {
     "allow_large_dt": (False, "run even if dt is above the critical time step"),
     "allow_overlap": (False, "start even if grains overlap each other or the walls"),
     "shape": ("levelset", "grain shapes in YADE: 'levelset' (3D view) or 'none'"),
+    "motion": ("newton", "who moves the grains: 'newton' (YADE's NewtonIntegrator) or 'engine' (our integrator, "
+                         "the states written into YADE: faster for big packs)"),
+    "mirror_every": (1, "with motion=engine: steps between writes of the states into YADE's bodies"),
     "progress_seconds": (5.0, "seconds of wall time between progress lines"),
     "summary": ("", "JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
     "summary_every": (100, "steps between summary rows"),
@@ -164,6 +167,11 @@ def _check_options(o):
     o["progress_seconds"] = float(v)
     if o["shape"] not in ("levelset", "none"):
         raise ValueError(f"shape must be 'levelset' or 'none', got {o['shape']!r}")
+    if o["motion"] not in ("newton", "engine"):
+        raise ValueError(f"motion must be 'newton' or 'engine', got {o['motion']!r}")
+    o["mirror_every"] = _check_int("mirror_every", o["mirror_every"], 1)
+    if o["mirror_every"] > 1 and o["motion"] != "engine":
+        raise ValueError(f"mirror_every={o['mirror_every']} needs motion=engine")
     if o["view"] not in (*VIEW_DIRECTIONS, "free"):
         raise ValueError(f"view must be one of {[*VIEW_DIRECTIONS, 'free']}, got {o['view']!r}")
     for name in ("out", "summary", "snapshot"):
@@ -363,7 +371,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     scene = setup.build()
     params = ContactParams.from_material(scene.material, mu_wall=getattr(setup, "walls_mu", None))
     sim_host = YadeSimHost(scene, params=params, shape=opt["shape"], allow_overlap=opt["allow_overlap"],
-                           allow_large_dt=opt["allow_large_dt"])
+                           allow_large_dt=opt["allow_large_dt"], motion=opt["motion"],
+                           mirror_every=opt["mirror_every"])
     t_build = time.perf_counter() - t0
     print(f"[idem_yade] {experiment}: {len(scene.bodies)} grains, {len(scene.walls)} walls, dt = {setup.dt:.3g} s, "
           f"top wall {setup.top_velocity:g} m/s, {n_steps:,} steps to "
@@ -373,7 +382,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     run_info = dict(experiment=experiment, setup=_setup_fields(setup), engine="yade", out_dir=out,
                     n_steps=opt["max_steps"] if oedometer else n_steps,
                     vtk=True, checkpoint_every=opt["checkpoint_every"], checkpoint_seconds=opt["checkpoint_seconds"],
-                    keep_partial=opt["keep_partial"], engine_options=dict(shape=opt["shape"]))
+                    keep_partial=opt["keep_partial"], engine_options=dict(shape=opt["shape"], motion=opt["motion"],
+                                                                         mirror_every=opt["mirror_every"]))
     # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
     end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] is None and not oedometer else None
     sim = _sim.Simulation(sim_host, 0 if oedometer else n_steps, config=config, check_every=setup.check_every,

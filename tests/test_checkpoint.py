@@ -282,8 +282,10 @@ def test_standalone_host_state_round_trip_keeps_every_body_and_wall():
 
 @pytest.mark.yade
 @pytest.mark.skipif(YADE is None, reason="the yade executable is not installed (Debian package 'yade')")
-def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path):
-    extra = dict(shape="none", progress_seconds="0")
+@pytest.mark.parametrize("motion", ["newton", "engine"])
+def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path, motion):
+    """Either way of moving the grains in YADE (``motion=``): the resumed run is the uninterrupted one to round-off."""
+    extra = dict(shape="none", progress_seconds="0", motion=motion)
     whole = tmp_path / "whole"
     proc = _run_and_kill("yade", -1, whole, **extra)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]

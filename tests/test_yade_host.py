@@ -236,6 +236,69 @@ def test_yade_matches_standalone(tmp_path):
         np.testing.assert_array_equal([st[name] for st in y["states_orun"]], [st[name] for st in y["states"]])
 
 
+def _same_states(a, b):
+    """Two lists of state snapshots equal bit for bit (iterations, positions, orientations, velocities)."""
+    assert [st["iter"] for st in a] == [st["iter"] for st in b]
+    for name in ("pos", "quat", "vel", "angvel"):
+        np.testing.assert_array_equal([st[name] for st in a], [st[name] for st in b], err_msg=name)
+
+
+def test_engine_motion_is_the_standalone_engine_bit_for_bit(tmp_path):
+    """``motion="engine"``: our integrator moves the grains inside the YADE host (kicked scene, 3,000 steps).
+
+    The trajectory is the standalone engine's, bit for bit, however the host is run:
+    ``host.run`` in chunks (the kernel on its own thread while the states go to YADE, bulk
+    paths), ``O.run()`` through our PyRunner, ``host.run(1)`` step by step (per-body
+    paths), and with the states written to YADE only every 7 steps. After each chunk
+    YADE's bodies hold the host's states, angular momenta and wall forces exactly;
+    ``NewtonIntegrator`` is not in ``O.engines``; a velocity set from the script between
+    runs is taken up; bad options are refused with errors naming them.
+    """
+    n_steps, every = 3000, 100
+    y = case("motion", tmp_path, n_steps, every, timeout=300)
+    assert y["engines"] == ["ForceResetter", "PyRunner"]
+    a = y["states"]
+    assert [st["iter"] for st in a] == list(range(0, n_steps + 1, every))
+    for other in ("states_orun", "states_single", "states_mirror7", "states_standalone"):
+        _same_states(y[other], a)
+    moved = np.abs(np.array(a[-1]["pos"]) - np.array(a[0]["pos"])).max()
+    assert moved > 1e-5  # (10 µm: the grains did move and collide, not rest)
+    for key in ("yade", "yade_mirror7"):
+        snaps = y[key]
+        _same_states([dict(st, iter=st["iter"]) for st in snaps], a[1:])
+        for st in snaps:
+            assert st["angmom"] == st["host_angmom"]
+            assert st["wall_forces"] == st["host_wall_forces"]
+        assert any(np.abs(st["wall_forces"]).max() > 0.0 for st in snaps)  # walls in contact in some chunks
+        # O.time follows the steps integrated (dt 5 ns, fixed by the scene's upper bound here or smaller)
+        times = [st["time"] for st in snaps]
+        assert all(t1 > t0 for t0, t1 in zip(times, times[1:]))
+        assert times[-1] <= n_steps * 5e-9 * (1 + 1e-12)
+    # a velocity set from the script between runs: one step later it is that velocity (+ one step's change)
+    vx, vy, vz = y["kicked_vel_after"]
+    assert vz == pytest.approx(1.5, abs=1e-3) and abs(vx) < 1e-3 and abs(vy) < 1e-3
+    e = y["errors"]
+    assert "motion" in e["motion"] and "verlet" in e["motion"]
+    assert "mirror_every" in e["mirror_every"] and "0" in e["mirror_every"]
+    assert "motion='engine'" in e["mirror_newton"]
+    assert "collider" in e["collider"] and "NewtonIntegrator" in e["collider"]
+
+
+def test_engine_motion_breakage_run_is_the_standalone_run(tmp_path):
+    """Algorithm 1 with ``motion="engine"`` (three-particle scene, σ_B = 20 MPa, 10,000 steps, a grain splits):
+    the same events and the same final states, bit for bit, as the standalone host in the same process;
+    YADE's bodies hold them at the end (angular momenta included)."""
+    y = case("motion_breakage", tmp_path, 10000, timeout=300)
+    e, s = y["engine"], y["standalone"]
+    assert e["events"] and e["events"] == s["events"]
+    assert e["ids"] == s["ids"] and e["step"] == s["step"] == 10000
+    for name in ("pos", "quat", "vel", "angvel"):
+        assert e[name] == s[name], name
+    assert e["kinetic_energy"] == s["kinetic_energy"]
+    assert y["yade_pos"] == e["pos"]
+    assert all(np.isfinite(y["yade_angmom"]).ravel())
+
+
 # ---------------------------------------------------------------------------------------
 # the scripts
 # ---------------------------------------------------------------------------------------

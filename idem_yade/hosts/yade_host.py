@@ -22,7 +22,7 @@ YADE's conventions are converted here only:
   between its steps), so the same step function works from a ``PyRunner`` in
   ``O.engines`` (``O.run()``, the GUI) and from the faster Python loop
   :meth:`YadeHost.run`; ``O.forces.f(id)`` reads them as usual;
-- the states are read in one call for all grains (:func:`_bulk_state_reader`), so a
+- the states are read in one call for all grains (:func:`_bulk_state_call`), so a
   grain of the host must be erased through it (:meth:`YadeHost.remove`,
   :meth:`YadeHost.replace`), never with ``O.bodies.erase`` behind its back (YADE aborts
   on an erased id).
@@ -51,10 +51,13 @@ import itertools
 import logging
 import math
 import os
+import queue
 import struct
+import threading
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 import yade
@@ -64,7 +67,7 @@ from yade import Quaternion as _Quaternion, Vector3 as _Vector3, Vector3i as _Ve
 from ..particles import field as _field
 from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP, N_FPAR
 from ..mechanics.contact import ContactModel, ContactParams, ContactResult
-from ..mechanics.integrator import WORK_TERMS, step_work
+from ..mechanics.integrator import WORK_TERMS, _integrate_kernel, step_work
 from ..mechanics.timestep import DEFAULT_SAFETY, TimeStep
 from ..particles.frames import check_quat, quat_to_matrix
 from ..particles.particle import ImageParticle
@@ -102,26 +105,32 @@ _consume = collections.deque(maxlen=0).extend  # runs an iterator of calls (map)
 _compress = itertools.compress
 
 
-def _bulk_state_reader():
-    """YADE's one-call reader of many bodies' states, or None where this YADE has none.
+def _bulk_state_call(name):
+    """YADE's one-call reader or writer of many bodies' states, ``Subdomain.<name>``, or None where this YADE has none.
 
     ``Subdomain.getStateValuesFromIds(ids)`` (made for YADE's MPI parallelism; built into
     Debian's 2023.02a, it needs no MPI run and no subdomain in the scene) returns one flat
     list of floats, 13 per body of ``ids``: ``pos`` (3), ``vel`` (3), ``angVel`` (3), ``ori``
-    as (x, y, z, w): the C++ doubles, exactly. An erased id aborts the process (a failed
-    assertion in YADE), so only the host's own ids are ever passed.
+    as (x, y, z, w): the C++ doubles, exactly; ``setStateValuesFromIds(ids, values)``
+    writes such a list (``angMom`` is in neither). An erased id aborts the process (a
+    failed assertion in YADE), so only the host's own ids are ever passed.
     """
     sub = getattr(_yw, "Subdomain", None)
     if sub is None:
         return None
     try:
-        return sub().getStateValuesFromIds
+        return getattr(sub(), name)
     except Exception:  # pragma: no cover (a YADE build without it)
         return None
 
 
-#: ``ids -> [13 floats per body]``, one C++ call (:func:`_bulk_state_reader`); None → per-body reads
-_READ_STATES = _bulk_state_reader()
+#: ``ids -> [13 floats per body]``, one C++ call (:func:`_bulk_state_call`); None → per-body reads
+_READ_STATES = _bulk_state_call("getStateValuesFromIds")
+#: ``(ids, [13 floats per body])``, one C++ call; None → per-body writes
+_WRITE_STATES = _bulk_state_call("setStateValuesFromIds")
+
+#: :class:`YadeHost`'s ways of moving the grains
+MOTIONS = ("newton", "engine")
 
 
 def _check_particle(particle):
@@ -471,6 +480,57 @@ def _rows(values):
     return zip(*values.T.tolist())
 
 
+class _KernelThread:
+    """A thread that makes the contact kernel's calls, so that the calling thread can talk to YADE meanwhile.
+
+    ``launcher(work)`` gives the ``launch`` argument of ``ContactModel._run_kernel``:
+    the kernel (numba, ``nogil``) starts on this thread with the caller's numba thread
+    count, ``work()`` runs on the calling thread, and the launch returns once both are
+    done, raising what either raised. Only this thread calls numba's parallel kernels
+    while it works (the work-queue layer takes one caller at a time). ``close()`` ends it.
+    """
+
+    def __init__(self):
+        self._jobs = queue.SimpleQueue()
+        self._started = queue.SimpleQueue()
+        self._done = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._serve, name="idem_yade kernel", daemon=True)
+        self._thread.start()
+
+    def _serve(self):
+        jobs, started, done = self._jobs, self._started, self._done
+        while True:
+            job = jobs.get()
+            if job is None:
+                return
+            started.put(None)
+            kernel, args, threads = job
+            try:
+                if numba.get_num_threads() != threads:
+                    numba.set_num_threads(threads)
+                kernel(*args)
+            except BaseException as exc:  # re-raised in the calling thread
+                done.put(exc)
+            else:
+                done.put(None)
+
+    def launcher(self, work):
+        def launch(kernel, args):
+            self._jobs.put((kernel, args, numba.get_num_threads()))
+            self._started.get()  # (blocking here lets the kernel's thread take the GIL and start)
+            try:
+                work()
+            finally:
+                exc = self._done.get()
+            if exc is not None:
+                raise exc
+        return launch
+
+    def close(self):
+        self._jobs.put(None)
+        self._thread.join()
+
+
 @dataclass(frozen=True)
 class HostTimings:
     """Wall-clock split of the contact steps since :meth:`YadeHost.reset_timings` (s).
@@ -512,6 +572,27 @@ class YadeHost:
         ``NewtonIntegrator.gravity``, m/s².
     label : str or None
         Label of the ``PyRunner`` that runs :meth:`step`; None → a fresh one.
+    motion : {"newton", "engine"}, keyword-only
+        Who moves the grains and walls. ``"newton"`` (the default): YADE's
+        ``NewtonIntegrator``, from the permanent forces the host writes. ``"engine"``: the
+        standalone engine's integrator (:mod:`idem_yade.mechanics.integrator`, YADE's
+        ``NewtonIntegrator`` step re-implemented, the same damping and gravity) moves them
+        inside the host, which writes the new states into ``O.bodies`` every step in one
+        call (``Subdomain.setStateValuesFromIds``) and leaves ``NewtonIntegrator`` out of
+        ``O.engines``; in :meth:`run` that write and ``O.step()`` happen while the
+        contact kernel of the same state runs on another thread. The trajectory is the
+        standalone engine's (the same numba kernels), the step costs about what it costs
+        standalone. What differs for a script: the grains' own forces are not written
+        to ``O.forces`` (the walls' are), and YADE's ``state.angMom`` of the grains is
+        brought up to date at the end of every :meth:`run` (and by :meth:`sync_yade`), not
+        at every step. A grain's state changed from a script between runs is read back
+        at the start of the next :meth:`run` (:meth:`pull_states` does it at once).
+    mirror_every : int, keyword-only
+        Motion ``"engine"``: :meth:`run` writes the states into ``O.bodies`` only when
+        ``O.iter`` becomes a multiple of this (and at the end of the run, and before
+        the hooks); ``O.step()`` still runs every step. 1 (the default): every step.
+        More: a cheaper step (the write costs ≈ 0.7 µs a grain), YADE's view of the
+        bodies that many steps apart, as a recorder's would be.
 
     Usage (in a script run by ``yade``)::
 
@@ -535,10 +616,30 @@ class YadeHost:
         Result of the latest contact step.
     timestep : TimeStep
         The time-step rule; ``timestep.dt`` is the step of the current ``O.dt``.
+    pipeline_min_grains : int
+        Motion ``"engine"``: from this many grains on, :meth:`run` writes YADE's states
+        while the contact kernel runs on a second thread; below it a step is too short
+        for the hand-over between threads (≈ 0.1–0.4 ms here) to pay off.
     """
 
+    #: see the class docstring
+    pipeline_min_grains = 200
+
     def __init__(self, params=None, *, dt=1.0e-9, damping=0.2, gravity=_ZERO, label=None, dt_mode="adaptive",
-                 dt_safety=DEFAULT_SAFETY, allow_large_dt=False):
+                 dt_safety=DEFAULT_SAFETY, allow_large_dt=False, motion="newton", mirror_every=1):
+        if motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
+        if isinstance(mirror_every, bool) or not isinstance(mirror_every, int) or mirror_every < 1:
+            raise ValueError(f"mirror_every must be a whole number of steps >= 1, got {mirror_every!r}")
+        if mirror_every > 1 and motion != "engine":
+            raise ValueError(f"mirror_every={mirror_every} needs motion='engine' (with 'newton' YADE moves the grains)")
+        #: motion ``"engine"``: YADE's bodies get the host's states every this many steps (and at the end of a run)
+        self.mirror_every = mirror_every
+        #: who moves the bodies: ``"newton"`` (YADE's NewtonIntegrator) or ``"engine"`` (ours, mirrored into YADE)
+        self.motion = motion
+        self._engine_motion = motion == "engine"
+        self._mirror_pending = False  # engine motion: our arrays are a step ahead of O.bodies
+        self._yade_behind = False  # engine motion: O.bodies hold an earlier step's states (mirror_every > 1)
         self.params = ContactParams() if params is None else params
         if not isinstance(self.params, ContactParams):
             raise TypeError(f"params must be a ContactParams, got {type(self.params).__name__}")
@@ -668,7 +769,8 @@ class YadeHost:
         """After a replacement or removal: the pair list updated now, from the states the next step reads
         (YADE has not moved since), so that step costs about a normal one."""
         if self._states:
-            self._read_states()
+            if not self._engine_motion:  # (engine motion: the host's arrays are the states)
+                self._read_states()
             pos, quat, _, _ = self._views
             self.model.update_pairs(pos, quat, self._wall_pos)
 
@@ -695,7 +797,8 @@ class YadeHost:
         return i
 
     @classmethod
-    def from_scene(cls, scene, params=None, *, shape="levelset", label=None, allow_large_dt=False):
+    def from_scene(cls, scene, params=None, *, shape="levelset", label=None, allow_large_dt=False, motion="newton",
+                   mirror_every=1):
         """A host holding a copy of ``scene`` (an :class:`idem_yade.mechanics.scene.Scene`).
 
         Bodies and walls are appended to ``O.bodies`` in increasing scene id, so into an
@@ -710,7 +813,8 @@ class YadeHost:
         if params is None:
             params = ContactParams.from_material(scene.material)
         host = cls(params, dt=scene.dt, damping=scene.damping, gravity=scene.gravity, label=label,
-                   dt_mode=scene.dt_mode, dt_safety=scene.dt_safety, allow_large_dt=allow_large_dt)
+                   dt_mode=scene.dt_mode, dt_safety=scene.dt_safety, allow_large_dt=allow_large_dt, motion=motion,
+                   mirror_every=mirror_every)
         ids = {}
         for sid in sorted(set(scene.bodies) | set(scene.walls)):
             if sid in scene.walls:
@@ -729,6 +833,12 @@ class YadeHost:
         """Rebuild the cached row order, YADE state objects and wall arrays after any change."""
         if hasattr(self, "_work_arr"):  # the live work account survives the rebuild
             self._work.update(zip(self._wall_list, self._work_arr.tolist()))
+        if self._engine_motion and hasattr(self, "_angmom"):
+            # the grains that stay keep their angular momenta (YADE's are not written every step)
+            for i, L in zip(self._id_list, self._angmom.tolist()):
+                b = O.bodies[i]
+                if b is not None:
+                    b.state.angMom = tuple(L)
         self._ids = self.model.ids
         self._id_list = [int(i) for i in self._ids]
         self._states = [O.bodies[i].state for i in self._id_list]
@@ -748,6 +858,12 @@ class YadeHost:
         self.refresh_walls()  # (also the list of ids read each step, grains then moving walls)
         self._result = None
         self._fast_valid = False
+        if self._engine_motion:
+            self._angmom = np.zeros((nb, 3))
+            self._fixed = np.zeros(nb, dtype=np.bool_)
+            self._mirror_buf = np.zeros((nb, 13))
+            self._wall_f = np.zeros((len(self._wall_list), 3))
+            self.pull_states()
 
     def refresh_walls(self):
         """Re-read every wall's position and velocity from YADE.
@@ -828,6 +944,8 @@ class YadeHost:
         if not self._states:
             z = np.zeros((0, 3))
             return z, np.zeros((0, 4)), z.copy(), z.copy()
+        if self._engine_motion:
+            return tuple(a.copy() for a in self._views)
         if _READ_STATES is not None and len(self._states) >= _FEW:
             a = np.array(_READ_STATES(self._id_list), dtype=np.float64).reshape(-1, 13)
             return a[:, 0:3].copy(), a[:, [12, 9, 10, 11]], a[:, 3:6].copy(), a[:, 6:9].copy()
@@ -848,6 +966,11 @@ class YadeHost:
 
     def kinetic_energy(self):
         """Translational + rotational kinetic energy of the grains, J."""
+        if self._engine_motion:
+            if not self._id_list:
+                return 0.0
+            _, quat, vel, angvel = self._views
+            return _kinetic_energy(1.0 / self._inv_mass, self._inertia, quat, vel, angvel).total
         e = 0.0
         for i, s in zip(self._id_list, self._states):
             v = np.array(s.vel.__getinitargs__())
@@ -911,7 +1034,7 @@ class YadeHost:
 
         Strategy (speed): the states of all grains and the positions of the moving walls
         (the others' are constant, as every wall's velocity between
-        :meth:`refresh_walls`) come from YADE in one C++ call (:func:`_bulk_state_reader`),
+        :meth:`refresh_walls`) come from YADE in one C++ call (:func:`_bulk_state_call`),
         as one list of floats turned into an array by ``struct`` and copied into one flat
         buffer quantity by quantity (positions of all grains, then orientations, ...), so
         each quantity is a C-contiguous view. Forces go back as tuples (:func:`_rows`) to
@@ -922,7 +1045,15 @@ class YadeHost:
         would dominate).
         Without details, the contact kernel runs without building a ContactResult
         (:attr:`last` builds it when asked), as the standalone engine does.
+
+        With ``motion="engine"`` the step also integrates and writes the new states into
+        ``O.bodies`` (:meth:`_engine_step`); ``O.step()`` then only advances the time.
         """
+        if self._engine_motion:
+            self._engine_step(details, None)
+            if self._mirror_pending:
+                self._mirror_states()
+            return
         timing = self.timing
         if timing:
             t0 = time.perf_counter()
@@ -993,13 +1124,7 @@ class YadeHost:
         elif timing:
             t2 = t3 = time.perf_counter()
         if timing:
-            t4 = time.perf_counter()
-            c = self._t
-            c[0] += 1
-            c[1] += t2 - t1
-            c[2] += t3 - t2
-            c[3] += t4 - t3
-            c[4] += t1 - t0
+            self._count_times(t0, t1, t2, t3, time.perf_counter())
 
     def _read_states(self):
         """The grains' states into :attr:`_views` and the moving walls' positions into ``_wall_pos``, from YADE."""
@@ -1026,6 +1151,188 @@ class YadeHost:
             for r, s in self._moving:
                 wp[r] = s.pos.__getinitargs__()
 
+    # ------------------------------------------------------------------ engine motion
+    def pull_states(self):
+        """Motion ``"engine"``: read every grain's state (angular momentum included) and the walls' from YADE.
+
+        The host moves the grains itself and only writes YADE's states; call this after
+        changing a grain's ``state`` from a script in the middle of ``O.run()`` (before
+        each :meth:`run` the host reads back, by itself, the grains YADE holds otherwise).
+        With ``motion="newton"`` YADE's states are read every step and this does nothing.
+        """
+        if not self._engine_motion:
+            return
+        if self._states:
+            self._read_states()
+            self._angmom[...] = [s.angMom.__getinitargs__() for s in self._states]
+        self.refresh_walls()
+        self._mirror_pending = False
+
+    def _pull_changed(self):
+        """Before a run (engine motion): grains whose YADE state a script changed since the last write are read back."""
+        if not self._states:
+            return
+        pos, quat, vel, angvel = self._views
+        mine = np.concatenate((pos, vel, angvel, quat[:, 1:], quat[:, :1]), axis=1)
+        if _READ_STATES is not None:
+            yade_rows = np.array(_READ_STATES(self._id_list), dtype=np.float64).reshape(-1, 13)
+        else:
+            yade_rows = np.array([s.pos.__getinitargs__() + s.vel.__getinitargs__() + s.angVel.__getinitargs__()
+                                  + s.ori.__getinitargs__() for s in self._states], dtype=np.float64)
+        changed = np.flatnonzero(np.any(yade_rows != mine, axis=1))
+        for r in changed.tolist():
+            st = self._states[r]
+            g = yade_rows[r]
+            pos[r], vel[r], angvel[r] = g[0:3], g[3:6], g[6:9]
+            quat[r, 0], quat[r, 1:] = g[12], g[9:12]
+            self._angmom[r] = st.angMom.__getinitargs__()
+
+    def sync_yade(self):
+        """Motion ``"engine"``: write the grains' angular momenta into YADE's states (the rest is written every step).
+
+        Done at the end of every :meth:`run` and before a change of bodies; call it
+        before reading ``state.angMom`` in the middle of ``O.run()``, or saving with
+        ``O.save`` then. Nothing to do with ``motion="newton"``.
+        """
+        if not self._engine_motion:
+            return
+        if self._mirror_pending:
+            raise RuntimeError("sync_yade() in the middle of a step")  # pragma: no cover (not reachable from the API)
+        if self._yade_behind:
+            self._mirror_states()
+        for st, L in zip(self._states, _rows(self._angmom)):
+            st.angMom = L
+
+    def _mirror_states(self):
+        """Engine motion: the grains' states (one call), the moving walls' positions and velocities and the walls'
+        forces into YADE, and ``O.dt`` = the step the states were integrated with."""
+        nb = len(self._states)
+        if nb:
+            pos, quat, vel, angvel = self._views
+            b = self._mirror_buf
+            b[:, 0:3] = pos
+            b[:, 3:6] = vel
+            b[:, 6:9] = angvel
+            b[:, 9:12] = quat[:, 1:]
+            b[:, 12] = quat[:, 0]
+            if _WRITE_STATES is not None and nb >= _FEW:
+                _WRITE_STATES(self._id_list, b.ravel().tolist())
+            else:
+                for st, row in zip(self._states, b.tolist()):
+                    st.pos = row[0:3]
+                    st.vel = row[3:6]
+                    st.angVel = row[6:9]
+                    st.ori = _Quaternion(row[12], row[9], row[10], row[11])
+        if self._moving:
+            wp, wv = self._wall_pos, self._wall_vel
+            for r, st in self._moving:
+                st.pos = tuple(wp[r].tolist())
+                st.vel = tuple(wv[r].tolist())
+        if self._wall_list:
+            _write(O.forces.setPermF, self._wall_list, self._wall_f, self._wall_f_written)
+        if O.dt != self._dt_set:
+            O.dt = self._dt_set
+        self._mirror_pending = False
+        self._yade_behind = False
+
+    def _mirror_step(self, force=False):
+        """Engine motion, in :meth:`run`: the pending states into YADE (if the iteration they are of is a multiple of
+        :attr:`mirror_every`, or ``force``), then ``O.step()`` (YADE's iteration and time)."""
+        k = self.mirror_every
+        if force or k == 1 or (O.iter + 1 + self.iter_offset) % k == 0:
+            self._mirror_states()
+        else:
+            if O.dt != self._dt_set:
+                O.dt = self._dt_set
+            self._mirror_pending = False
+            self._yade_behind = True
+        O.step()
+
+    def _engine_step(self, details, pipe):
+        """Engine motion: [due hooks], the contact step of the host's states, then their integration (a step ahead
+        of YADE until :meth:`_mirror_states`).
+
+        ``pipe`` (:class:`_KernelThread`, in :meth:`run`): the contact kernel runs on it while
+        this thread writes the previous step's states into YADE and calls ``O.step()``;
+        None: those happen first (a step with details, a hook, the first step, ``O.run()``).
+        The order of the standalone engine's step (:meth:`idem_yade.mechanics.integrator.Engine.step`):
+        contacts, the step from the critical one, integration, then the walls (servo,
+        work, motion).
+        """
+        timing = self.timing
+        if timing:
+            t0 = time.perf_counter()
+        it = O.iter + self.iter_offset + (1 if self._mirror_pending else 0)
+        if self._hooks:
+            if (self._mirror_pending and it != self._hooks_ran_at and it != 0
+                    and any(it % every == 0 for every, _ in self._hooks)):
+                self._mirror_step(force=True)  # the hooks see YADE at this step
+            self._run_hooks(it)
+            details = details or any((it + 1) % every == 0 for every in self._detail_hooks)
+        if timing:
+            t1 = time.perf_counter()
+        m = self.model
+        pos, quat, vel, angvel = self._views
+        wp, wv = self._wall_pos, self._wall_vel
+        wpk = wp if wp.shape[0] else m._F64_0x3
+        wvk = wv if wv.shape[0] else m._F64_0x3
+        dt_in = self._dt_set  # the step that brought the bodies here (the springs' increment)
+        if self._states:
+            fast = not details and self._fast and not m._dirty
+            if not (fast and pipe is not None) and self._mirror_pending:
+                self._mirror_step()
+            if timing:
+                t2 = time.perf_counter()
+            if not fast:
+                self._result = m.compute(self._ids, pos, quat, vel, angvel, wp, wv, dt_in, want_details=details)
+                self._fast_valid = False
+                force, torque, wall_force = self._result.force, self._result.torque, self._result.wall_force
+                if self._fast:
+                    self._fast = all(hasattr(m, a) for a in _FAST_ATTRS)
+            else:
+                m._run_kernel(pos, quat, vel, angvel, wpk, wvk, dt_in, True, False,
+                              launch=pipe.launcher(self._mirror_step) if self._mirror_pending else None)
+                self._result = None
+                self._fast_valid = True
+                force, torque, wall_force = m._force, m._torque, m._wall_force
+            dt = self._next_dt(m._fpar.item(F_DT_CRIT))
+            self.friction += m._fpar.item(F_DISSIPATION)
+            _integrate_kernel(pos, quat, vel, angvel, self._angmom, self._inv_mass, self._inertia, self._fixed,
+                              force, torque, self.gravity, self.damping, dt, wall_force if wp.shape[0] else wpk,
+                              wvk, self.work)
+            if timing:
+                t3 = time.perf_counter()
+        else:
+            if self._mirror_pending:
+                self._mirror_step()
+            dt = self._dt_set
+            wall_force = np.zeros_like(wp)
+            if timing:
+                t2 = t3 = time.perf_counter()
+        if self._moving:
+            fpar = m._fpar  # each wall's contact stiffness in fpar[N_FPAR:]
+            for r, servo, n, st in self._servo_rows:
+                wv[r] = servo_speed(-float(wall_force[r] @ n), servo.force, float(fpar[N_FPAR + r]), dt,
+                                    servo.max_speed, servo.gain) * n
+            # work of the walls on the grains: force at x_n times the move to x_n+1
+            self._work_arr -= dt * np.einsum("ij,ij->i", wall_force, wv)
+            wp += wv * dt
+        if wp.shape[0]:
+            self._wall_f[...] = wall_force
+        self._dt_set = dt
+        self._mirror_pending = True
+        if timing:
+            self._count_times(t0, t1, t2, t3, time.perf_counter())
+
+    def _count_times(self, t0, t1, t2, t3, t4):
+        """Add one step's parts to :meth:`timings`: hooks t0–t1, read t1–t2, contact t2–t3, write t3–t4."""
+        c = self._t
+        c[0] += 1
+        c[1] += t2 - t1
+        c[2] += t3 - t2
+        c[3] += t4 - t3
+        c[4] += t1 - t0
+
     def timings(self):
         """:class:`HostTimings` of the steps since :meth:`reset_timings`, while :attr:`timing` was on."""
         return HostTimings(*self._t)
@@ -1034,7 +1341,7 @@ class YadeHost:
         self._t = [0, 0.0, 0.0, 0.0, 0.0, 0.0]
 
     # ------------------------------------------------------------------ engines and runs
-    def install(self, extra_engines=(), *, collider=True):
+    def install(self, extra_engines=(), *, collider=None):
         """Set ``O.dt`` and ``O.engines``; returns the engine list.
 
         A fixed ``dt`` above the stable step of the grains (``dt_safety`` × the bound
@@ -1043,14 +1350,23 @@ class YadeHost:
         (ValueError with both numbers), before the first step, unless ``allow_large_dt``.
 
         ``O.engines`` = ForceResetter, [InsertionSortCollider], our PyRunner,
-        NewtonIntegrator, then ``extra_engines``. The ``PyRunner`` (``iterPeriod=1,
+        NewtonIntegrator (not with ``motion="engine"``: the host moves the bodies), then
+        ``extra_engines``. The ``PyRunner`` (``iterPeriod=1,
         initRun=True``, label :attr:`label`) calls :meth:`step` through a name in
         ``__main__``; ``NewtonIntegrator`` gets the damping and gravity (label
         ``label + "Newton"``). The collider (``collider=True``) only gives the bodies
         bounds, for the 3D view and YADE's tools: with ``mask = 0`` it makes no
         interaction, and with a Verlet distance of 5 % of the smallest grain's bounding
-        radius it seldom runs (its cost was not measurable, docs/yade.md).
+        radius it seldom runs (its cost was not measurable, docs/yade.md). ``collider=None``:
+        a collider with ``motion="newton"``, none with ``"engine"`` (YADE's collider needs
+        ``NewtonIntegrator`` in ``O.engines`` for its Verlet distance; without a collider
+        the bodies have no bounds, which the 3D view does not need).
         """
+        if collider is None:
+            collider = not self._engine_motion
+        elif collider and self._engine_motion:
+            raise ValueError("collider=True needs motion='newton': YADE's collider looks for NewtonIntegrator "
+                             "in O.engines, which motion='engine' leaves out")
         setattr(__main__, self.label, self.step)
         self._engine = _yw.PyRunner(iterPeriod=1, initRun=True, command=f"{self.label}()", label=self.label)
         self._newton = _yw.NewtonIntegrator(damping=self.damping, gravity=_Vector3(*self.gravity.tolist()),
@@ -1065,7 +1381,10 @@ class YadeHost:
         self.timestep.check_start(dt_c, what=f"the {len(self.particles)} grains", allow=self.allow_large_dt)
         O.dt = self.timestep.dt
         self._dt_set = O.dt
-        O.engines = engines + [self._engine, self._newton] + list(extra_engines)
+        if self._engine_motion:
+            self._newton = None
+            self.pull_states()
+        O.engines = engines + [self._engine] + ([] if self._newton is None else [self._newton]) + list(extra_engines)
         return O.engines
 
     def request_stop(self):
@@ -1085,6 +1404,8 @@ class YadeHost:
         if self._engine is None:
             raise RuntimeError("call install() before run()")
         n_steps = int(n_steps)
+        if self._engine_motion:
+            return self._run_engine(n_steps, want_details)
         self._stop = False
         self._engine.dead = True
         step = self.step
@@ -1099,6 +1420,39 @@ class YadeHost:
                 done += 1
         finally:
             self._engine.dead = False
+        if self._hooks and not self._stop:
+            self._run_hooks(O.iter + self.iter_offset)
+        if self.timing:
+            self._t[5] += time.perf_counter() - t_start
+        return done
+
+
+    def _run_engine(self, n_steps, want_details):
+        """:meth:`run` with ``motion="engine"``: each step's contact kernel runs on a second thread while this one
+        writes the previous step's states into YADE and calls ``O.step()``; the last states are written at the end,
+        with the angular momenta. The same trajectory as :meth:`step` from ``O.run()``, bit for bit."""
+        self._stop = False
+        self._engine.dead = True
+        self._pull_changed()
+        pipe = (_KernelThread() if n_steps > 1 and len(self._states) >= self.pipeline_min_grains and self._fast
+                else None)
+        done = 0
+        t_start = time.perf_counter()
+        try:
+            last = n_steps - 1
+            step = self._engine_step
+            while done < n_steps and not self._stop:
+                step(want_details and done == last, pipe)
+                done += 1
+            if self._mirror_pending:
+                self._mirror_step(force=True)
+            elif self._yade_behind:
+                self._mirror_states()
+        finally:
+            self._engine.dead = False
+            if pipe is not None:
+                pipe.close()
+        self.sync_yade()
         if self._hooks and not self._stop:
             self._run_hooks(O.iter + self.iter_offset)
         if self.timing:
@@ -1138,13 +1492,20 @@ class YadeSimHost(HostBase):
     allow_large_dt : bool
         Run a fixed ``scene.dt`` above the stable step instead of refusing it
         (:meth:`YadeHost.install`).
+    motion : {"newton", "engine"}
+        Who moves the grains (:class:`YadeHost`): YADE's ``NewtonIntegrator``, or the
+        standalone engine's integrator inside the host, mirrored into YADE.
+    mirror_every : int
+        Motion ``"engine"``: the states go into ``O.bodies`` every this many steps and at
+        the end of every :meth:`advance` (:class:`YadeHost`).
     """
 
     def __init__(self, scene, *, params=None, shape="levelset", top_wall=None, bottom_wall=None, allow_overlap=False,
-                 overlap_tolerance=None, allow_large_dt=False):
+                 overlap_tolerance=None, allow_large_dt=False, motion="newton", mirror_every=1):
         if len(O.bodies):
             raise ValueError(f"YadeSimHost needs an empty O.bodies (it holds {len(O.bodies)}): call O.reset() first")
-        self.host, self.ids = YadeHost.from_scene(scene, params, shape=shape, allow_large_dt=allow_large_dt)
+        self.host, self.ids = YadeHost.from_scene(scene, params, shape=shape, allow_large_dt=allow_large_dt,
+                                                  motion=motion, mirror_every=mirror_every)
         self.shape = shape
         self.host.install()
         top, bottom = scene.loading_walls()  # the scene's named walls, else the legacy order
@@ -1175,6 +1536,7 @@ class YadeSimHost(HostBase):
         the contact model's order; ``next_id`` is the id ``O.bodies`` gives next.
         """
         h = self.host
+        h.sync_yade()
         bodies = []
         for i, s in zip(h._id_list, h._states):
             bodies.append(dict(id=i, particle=h.particles[i], pos=np.array(s.pos.__getinitargs__()),
@@ -1194,7 +1556,7 @@ class YadeSimHost(HostBase):
             "work": h.work.copy(), "friction": float(h.friction),
             # the walls' controls and work (an oedometer's servo and its work account)
             "servos": dict(h._servos), "wall_work": h.wall_work(),
-            "model": h.model.get_state(),
+            "model": h.model.get_state(), "motion": h.motion, "mirror_every": h.mirror_every,
         }
 
     @classmethod
@@ -1208,7 +1570,8 @@ class YadeSimHost(HostBase):
         self = object.__new__(cls)
         ts = state["timestep"]
         h = YadeHost(state["params"], dt=state["dt_max"], damping=state["damping"], gravity=state["gravity"],
-                     dt_mode=ts.mode, dt_safety=ts.safety, allow_large_dt=True)  # dt was checked at the start
+                     dt_mode=ts.mode, dt_safety=ts.safety, allow_large_dt=True,  # dt was checked at the start
+                     motion=state.get("motion", "newton"), mirror_every=state.get("mirror_every", 1))
         walls = {w["id"]: w for w in state["walls"]}
         bodies = {b["id"]: b for b in state["bodies"]}
         for i in range(int(state["next_id"])):

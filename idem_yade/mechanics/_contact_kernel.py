@@ -653,7 +653,7 @@ def _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_in
     fpar[F_DT_CRIT] = dtc
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                     pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
                     ref_pos, ref_quat, ref_wall, fpar, ipar,
@@ -682,6 +682,8 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     does the whole pair, so a pair's sums do not depend on who computes them. The rows are
     then added to the bodies and walls one after the other, in pair order, and the records
     compacted in pair order: the two kernels give identical results, for any thread count.
+    Both release the GIL (``nogil``), so a host may run Python beside them (the YADE
+    host's mirrored motion, :class:`idem_yade.hosts.yade_host.YadeHost`).
     """
     kn = fpar[F_KN]
     ks = fpar[F_KS]
@@ -709,7 +711,7 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
             want_rec)
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, nogil=True)
 def _contact_kernel_parallel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                              pairs, hist, stamp, pos, quat, vel, angvel, wall_pos, wall_vel,
                              ref_pos, ref_quat, ref_wall, fpar, ipar,

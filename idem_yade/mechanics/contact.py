@@ -1322,7 +1322,13 @@ class ContactModel:
             raise ValueError(f"unknown body id {int(ids[np.argmax(bad)])}")
         return slots
 
-    def _run_kernel(self, pos, quat, vel, angvel, wall_pos, wall_vel, dt, update, want_rec):
+    def _run_kernel(self, pos, quat, vel, angvel, wall_pos, wall_vel, dt, update, want_rec, launch=None):
+        """The contact step on the packed arrays (the kernel's buffers hold the results).
+
+        ``launch(kernel, args)``, if given, makes the first kernel call instead of a plain
+        ``kernel(*args)`` (the YADE host runs it on another thread while it writes to
+        YADE); it must return once the call is done and raise what the call raised.
+        """
         if self._dirty:
             self._repack()
         elif self._pending is not None:
@@ -1345,14 +1351,18 @@ class ContactModel:
             # both kernels give identical results; threads only pay off with many pairs
             kernel = (_contact_kernel_parallel if self._pairs.shape[0] >= self.parallel_pairs
                       and numba.get_num_threads() > 1 else _contact_kernel)
-            kernel(self._bint, self._bflt, self._axes, self._nodes, self._cl, self._cl_node,
-                   self._pool, self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel,
-                   angvel, wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
-                   self._ref_quat if self._pairs_valid else quat,
-                   self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
-                   self._rot, self._force, self._torque, self._wall_force, self._bout,
-                   self._rec_int, self._rec_flt, self._info, self._travel, self._recheck, self._pout,
-                   self._recheck_cl)
+            args = (self._bint, self._bflt, self._axes, self._nodes, self._cl, self._cl_node,
+                    self._pool, self._wall_normal, self._pairs, self._histbuf, self._stamp, pos, quat, vel,
+                    angvel, wall_pos, wall_vel, self._ref_pos if self._pairs_valid else pos,
+                    self._ref_quat if self._pairs_valid else quat,
+                    self._ref_wall if self._pairs_valid else wall_pos, fpar, ipar,
+                    self._rot, self._force, self._torque, self._wall_force, self._bout,
+                    self._rec_int, self._rec_flt, self._info, self._travel, self._recheck, self._pout,
+                    self._recheck_cl)
+            if launch is not None and attempt == 0:
+                launch(kernel, args)
+            else:
+                kernel(*args)
             status = self._info[0]
             if status == _REBUILD:
                 self._save_history()
