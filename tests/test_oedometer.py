@@ -516,6 +516,47 @@ def test_the_yade_script_compresses_the_same_pack(graded_pack, tmp_path):
         assert "yade" in f.attrs["params"]
 
 
+def test_the_yade_script_with_engine_motion_is_the_standalone_run(graded_pack, tmp_path):
+    """``oedometer.py motion=engine mirror_every=5`` (our integrator moves the grains inside YADE) on the 27-grain
+    pack, with breakage, and the standalone engine on the same pack: the same time series, bit for bit
+    (the oedometer table, the grains, the walls), but for the run's own labels."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "tools"))
+    try:
+        import compare_runs
+    finally:
+        sys.path.remove(str(root / "tools"))
+    setup, _, path = graded_pack
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("DISPLAY", None)
+    args = ["n_grains=27", "grain_voxels=10", "uniformity=1.15", f"pack_file={path}", "target_strain=0.002",
+            "output_every=250", "check_every=250", "strength=20e6", "min_fragment_voxels=8", "vtk_every=100000"]
+    proc = subprocess.run(
+        ["yade", "-n", "-x", str(root / "yade_scripts" / "oedometer.py"), *args, "motion=engine", "mirror_every=5",
+         "shape=none", f"out={tmp_path / 'y'}"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    proc = subprocess.run(
+        [sys.executable, "-m", "idem_yade", "run", "oedometer", "--out", str(tmp_path / "s"),
+         *[a for kv in args for a in ("--param", *kv.split("=", 1))]],
+        cwd=root, env=env, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    t, _ = rp.load_oedometer(tmp_path / "y")
+    assert t["axial_strain"][-1] == pytest.approx(0.002, abs=1e-5) and t["sigma_v"].max() > 10 * 20e3
+    from idem_yade.results.analysis import load_events
+
+    assert load_events(tmp_path / "y")["step"].size >= 1  # grains broke in the run compared
+    diffs, n = compare_runs.compare(tmp_path / "y", tmp_path / "s")
+    assert n > 60 and diffs == [], diffs
+
+
 def test_bilinear_yield_finds_the_corner_of_two_straight_branches():
     # a log-linear curve that changes slope at 10 MPa, and one that turns vertical there (a
     # crushing pack's envelope): the corner at 10 MPa within round-off, with the slopes

@@ -3,7 +3,11 @@
 Contract: this is the only module of ``idem_yade`` that imports ``yade``; it can only be
 imported inside the ``yade`` executable (YADE 2023.02a, Debian). YADE owns the bodies,
 the time integration (``NewtonIntegrator``, with its local damping), the walls' motion,
-the GUI and its tools; :mod:`idem_yade.mechanics.contact` computes every contact. Units are SI;
+the GUI and its tools; :mod:`idem_yade.mechanics.contact` computes every contact. With
+``YadeHost(motion="engine")`` the host moves the grains and walls itself instead (the
+standalone engine's integrator, :mod:`idem_yade.mechanics.integrator`) and writes their
+states into ``O.bodies``: the standalone engine's trajectory and speed in YADE's loop
+(:class:`YadeHost`, docs/yade.md). Units are SI;
 YADE's conventions are converted here only:
 
 - a grain is an **aspherical** body whose state is the world placement of its
