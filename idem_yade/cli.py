@@ -147,7 +147,12 @@ def _cmd_run(args):
     if args.engine == "yade":
         if args.allow_overlap:
             return _usage_error("run", "--allow-overlap is for the standalone engine")
-        return run_yade(setup, out, n_steps=args.steps, **opts)
+        extra = [f"--{name}={value}" for name, value in (("motion", args.motion), ("mirror_every", args.mirror_every))
+                 if value is not None]
+        return run_yade(setup, out, n_steps=args.steps, extra=extra, **opts)
+    if args.motion is not None or args.mirror_every is not None:
+        return _usage_error("run", "--motion and --mirror-every are for --engine yade (the standalone engine moves "
+                                   "its grains itself)")
     if setup.name == "oedometer":
         print(f"idem-yade run oedometer (standalone engine): {setup.n_grains} grains ({setup.source}), porosity "
               f"{setup.porosity:g}, {setup.loading} control, σ_B = {setup.strength / 1e6:g} MPa → {out}", flush=True)
@@ -292,6 +297,11 @@ def _run_flags(p):
                    help="with --overwrite: replace the old run also when the new one stops early")
     p.add_argument("--allow-large-dt", action="store_true", help="run even if dt is above the critical time step")
     p.add_argument("--allow-overlap", action="store_true", help="start even if grains overlap (standalone engine)")
+    p.add_argument("--motion", choices=("newton", "engine"), default=None,
+                   help="with --engine yade: who moves the grains, YADE's NewtonIntegrator (newton, the default) or "
+                        "our integrator with the states written into YADE (engine: the standalone engine's speed)")
+    p.add_argument("--mirror-every", type=_count("--mirror-every", 1), default=None, metavar="STEPS",
+                   help="with --engine yade --motion engine: steps between writes of the states into YADE")
     p.add_argument("--checkpoint-every", type=_count("--checkpoint-every", 1), default=None, metavar="STEPS",
                    help="write DIR/checkpoint.h5 every STEPS steps (also at Ctrl-C, SIGTERM and the end)")
     p.add_argument("--checkpoint-seconds", type=_seconds, default=600.0, metavar="S",

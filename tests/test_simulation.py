@@ -277,19 +277,30 @@ def test_orientation_study_on_a_local_dask_cluster(tmp_path):
 
 @pytest.mark.yade
 @pytest.mark.skipif(shutil.which("yade") is None, reason="yade is not installed (apt-get install yade)")
-def test_cli_run_with_the_yade_engine(tmp_path):
+@pytest.mark.parametrize("motion", [[], ["--motion", "engine", "--mirror-every", "10"]])
+def test_cli_run_with_the_yade_engine(tmp_path, motion):
     out = tmp_path / "cli_yade"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     env.pop("DISPLAY", None)
     proc = subprocess.run(
         ["/usr/bin/python3", "-m", "idem_yade", "run", "single-sphere", "--engine", "yade", "--out", str(out),
-         "--steps", "1000", "--param", "grain_voxels", "16", "--param", "vtk_every", "500"],
+         "--steps", "1000", "--param", "grain_voxels", "16", "--param", "vtk_every", "500", *motion],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     ts = analysis.load_timeseries(out)
     assert ts["step"][-1] == 1000
     assert analysis.load_params(out)["engine"] == "yade"
+    if motion:  # the options reach the script
+        assert "--motion=engine --mirror_every=10" in proc.stdout
+
+
+def test_cli_motion_options_need_the_yade_engine(tmp_path, capsys):
+    from idem_yade.cli import main
+
+    assert main(["run", "single-sphere", "--motion", "engine", "--out", str(tmp_path / "x"), "--steps", "10"]) == 2
+    assert "--motion and --mirror-every are for --engine yade" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_the_voxel_floor_is_reported_when_it_binds(caplog):
