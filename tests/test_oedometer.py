@@ -8,6 +8,7 @@ breakage. Tolerances are stated where they are used.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -672,3 +673,79 @@ def test_a_yade_hosted_oedometer_killed_after_a_checkpoint_resumes_to_round_off(
     assert "resuming" in proc.stdout and "stage 1 of 2" in proc.stdout
     diffs, n = compare_runs.compare(tmp_path / "whole", tmp_path / "killed", rtol=1e-12)
     assert n > 60 and diffs == []
+
+
+# ---------------------------------------------------------------------------------------
+# the packing's own checkpoints
+# ---------------------------------------------------------------------------------------
+
+SMALL_PACK = dict(n_grains=8, grain_voxels=10, uniformity=1.15, porosity=0.45, packing_friction=0.3,
+                  porosity_tolerance=0.05, min_fragment_voxels=8)
+
+
+@pytest.fixture(scope="module")
+def small_pack():
+    """8 graded grains packed in one go, without checkpoints."""
+    return OedometerSetup(**SMALL_PACK).build()
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("phase", ["expand", "rest", "unload"])
+def test_an_interrupted_packing_resumes_bit_for_bit(small_pack, tmp_path, monkeypatch, phase):
+    """A packing with ``pack_file`` writes its progress to ``<pack_file>.partial.h5``; stopped right after a
+    checkpoint in the growth of the grains, in their settling at full size or in the unloading to the real
+    law, and built again, it resumes there: the same pack, bit for bit, as one packed in one go (grains,
+    walls, the report's porosity and steps); the partial file is gone once the pack is saved."""
+    from idem_yade.experiments import packing
+
+    monkeypatch.setattr(packing, "CHECKPOINT_SECONDS", 0.0)  # a checkpoint after every chunk
+    seen = []
+
+    def stop(v):
+        seen.append(v["phase"])
+        if seen.count(phase) == 2:
+            raise _Stop(v["steps"])
+
+    monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", stop)
+    setup = OedometerSetup(**SMALL_PACK, pack_file=str(tmp_path / "pack.h5"))
+    with pytest.raises(_Stop) as stopped:
+        setup.build()
+    steps_at_stop = stopped.value.args[0]
+    partial = Path(setup.packing_checkpoint())
+    assert partial.is_file() and not (tmp_path / "pack.h5").exists()
+    after = []
+    monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", lambda v: after.append(v["steps"]))
+    scene = setup.build()
+    assert after and after[0] >= steps_at_stop > 0  # it went on from the checkpoint, not from the start
+    assert not partial.exists() and (tmp_path / "pack.h5").is_file()
+    a, b = small_pack, scene
+    assert list(a.bodies) == list(b.bodies) and list(a.walls) == list(b.walls)
+    for x, y in zip(a.bodies.values(), b.bodies.values()):
+        for name in ("pos", "quat", "vel", "angvel"):
+            np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
+        assert x.particle.voxel_size == y.particle.voxel_size
+    for x, y in zip(a.walls.values(), b.walls.values()):
+        np.testing.assert_array_equal(x.point, y.point)
+    ra, rb = a.info["packing"], b.info["packing"]
+    assert (ra.porosity, ra.steps, ra.coordination_number) == (rb.porosity, rb.steps, rb.coordination_number)
+
+
+def test_a_packing_checkpoint_of_other_grains_is_refused(tmp_path, monkeypatch):
+    from idem_yade.experiments import packing
+
+    monkeypatch.setattr(packing, "CHECKPOINT_SECONDS", 0.0)
+
+    def stop(v):
+        raise _Stop()
+
+    monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", stop)
+    setup = OedometerSetup(**SMALL_PACK, pack_file=str(tmp_path / "pack.h5"))
+    with pytest.raises(_Stop):
+        setup.build()
+    monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", None)
+    other = OedometerSetup(**dict(SMALL_PACK, porosity=0.47), pack_file=str(tmp_path / "pack.h5"))
+    with pytest.raises(ValueError, match="checkpoint of another packing"):
+        other.build()

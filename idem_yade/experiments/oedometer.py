@@ -411,7 +411,9 @@ class OedometerSetup(_Common):
         """The packed sample: a :class:`Scene` of grains at rest in the box (``scene.info["packing"]``).
 
         With ``pack_file`` set, an existing file is loaded instead of packing (and a new
-        pack is saved to it). ``particles`` (a list of ImageParticle) replaces the
+        pack is saved to it), and the packing of graded grains writes its progress to
+        :meth:`packing_checkpoint` as it goes: a packing interrupted (Ctrl-C, a crash)
+        resumes from there when built again with the same parameters. ``particles`` (a list of ImageParticle) replaces the
         generated grains of a grading.
         """
         if self.pack_file and Path(self.pack_file).is_file():
@@ -436,10 +438,14 @@ class OedometerSetup(_Common):
                 packing_damping=self.packing_damping, growth_speed=self.growth_speed,
                 seating_stress=self.seating_stress, seating_speed=self.seating_speed, walls_mu=self.walls_mu,
                 porosity_tolerance=self.porosity_tolerance,
-                metas=metas)
+                metas=metas, checkpoint=self.packing_checkpoint())
         if self.pack_file:
             save_pack(self.pack_file, scene)
         return scene
+
+    def packing_checkpoint(self):
+        """Where the packing writes its progress: ``<pack_file>.partial.h5`` (None without ``pack_file``)."""
+        return f"{self.pack_file}.partial.h5" if self.pack_file else None
 
     def _image_scene(self):
         placed = particles_from_labels(self.labels if not self.label_dataset else _read_labels(self),

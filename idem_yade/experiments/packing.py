@@ -267,34 +267,42 @@ def pack_state(engine, solid_volume):
     return _Box(engine).state(solid_volume)
 
 
-def _settle(box, solid_volume, stress, max_speed, max_steps, chunk, *, sides, tol=0.05, dn=2.0e-4):
+def _new_settle():
+    """A settling's progress (:func:`_settle`): steps done, chunks at rest in a row, the last porosity, the state now."""
+    return {"done": 0, "calm": 0, "last": math.inf, "n": math.nan, "now": math.nan}
+
+
+def _settle(box, solid_volume, stress, max_speed, max_steps, chunk, *, sides, tol=0.05, dn=2.0e-4, st=None,
+            tick=None):
     """Servo the box's walls to ``stress`` (Pa) and run until the pack is at rest under it.
 
     At rest: over three chunks in a row the top wall's stress is within ``tol`` of the
     target and the porosity changes by less than ``dn``. The servos' forces follow the
-    walls' areas every chunk. Returns ``(steps, porosity)``.
+    walls' areas every chunk. ``st`` (:func:`_new_settle`, updated in place) is where a
+    settling resumes from; ``tick()`` is called after every chunk (a checkpoint may be
+    written). Returns ``(steps, porosity)``.
     """
     engine = box.engine
-    done = 0
-    calm = 0
-    last = math.inf
-    n = now = math.nan
-    while done < max_steps:
+    st = _new_settle() if st is None else st
+    while st["done"] < max_steps:
         box.servo(stress, max_speed, sides=sides)
         engine.step(chunk - 1)
         engine.step(1, want_details=True)
-        done += chunk
+        st["done"] += chunk
         n, _, now, *_ = box.state(solid_volume)
-        log.debug("settling: %d steps, porosity %.5f, top stress %.4g Pa (target %.4g), Z %.2f", done, n, now, stress,
-                  engine.last_contacts.coordination_number())
-        calm = calm + 1 if abs(now - stress) <= tol * stress and abs(n - last) < dn else 0
-        last = n
-        if calm >= 3:
+        st["n"], st["now"] = n, now
+        log.debug("settling: %d steps, porosity %.5f, top stress %.4g Pa (target %.4g), Z %.2f", st["done"], n, now,
+                  stress, engine.last_contacts.coordination_number())
+        st["calm"] = st["calm"] + 1 if abs(now - stress) <= tol * stress and abs(n - st["last"]) < dn else 0
+        st["last"] = n
+        if st["calm"] >= 3:
             break
+        if tick is not None:
+            tick()
     else:
         log.warning("the pack did not come to rest under %.3g Pa within %d steps (top stress %.3g Pa)", stress,
-                    max_steps, now)
-    return done, n
+                    max_steps, st["now"])
+    return st["done"], st["n"]
 
 
 def _material_params(material, *, stiffness=1.0, friction=None, walls_mu=None):
@@ -306,43 +314,138 @@ def _material_params(material, *, stiffness=1.0, friction=None, walls_mu=None):
     return dataclasses.replace(p, **kw)
 
 
-def _to_real_law(engine, v_s, *, material, gravity, dt, damping, ps, seating_stress, seating_speed, walls_mu,
-                 budget, chunk, sides):
-    """Phases 3 and 4 of :func:`pack_box` from a soft engine at rest under the seating stress.
+#: Called with the packing's progress after each checkpoint it writes (tests stop a packing there).
+_AFTER_CHECKPOINT = None
 
-    Returns ``(box of the real engine, steps)``.
+#: Wall-clock seconds between a packing's checkpoints (:func:`pack_box`'s default; one of 125
+#: grains, their fields included, is 60 MB and takes about 4 s to write here: 3 % of the time).
+CHECKPOINT_SECONDS = 120.0
+
+
+class _Progress:
+    """A packing's progress (``vars``: its phase, stage, counters) and its checkpoint file.
+
+    ``tick(host)`` writes the host's whole state (:meth:`StandaloneHost.get_state
+    <idem_yade.hosts.standalone.StandaloneHost.get_state>`, the particles' fields
+    included: the grown grains' fields are scaled, not rebuilt from their masks) and
+    ``vars`` to ``path`` atomically, at most every ``seconds`` of wall time; ``load()``
+    gives the saved ``(host state, vars)`` if the file exists and belongs to this packing
+    (``key``, the packing's inputs), and refuses one of another packing, naming it;
+    ``done()`` removes it.
     """
-    scene = engine.scene
-    box_ = _Box(engine)
-    # 3. unload slowly (geometrically, over 20 chunks) to the scaled loads: the soft
-    #    overlaps become those of the real contacts under the real loads
-    engine.sync()
-    for k in range(1, 21):
-        scene.gravity = np.array([0.0, 0.0, -float(gravity) * ps ** (k / 20.0)])
-        engine.sync_from_scene()
-        box_.servo(seating_stress * ps ** (k / 20.0), seating_speed, sides=sides)
-        engine.step(chunk - 1)
-        engine.step(1, want_details=True)
-        log.debug("unloading: porosity %.5f, top stress %.4g Pa, Z %.2f, max overlap %.3g",
-                  *np.array(box_.state(v_s))[[0, 2, 3, 5]])
+
+    def __init__(self, path, seconds, key):
+        from pathlib import Path
+
+        self.path = None if path is None else Path(path)
+        self.seconds = float(seconds)
+        if not (math.isfinite(self.seconds) and self.seconds >= 0.0):
+            raise ValueError(f"checkpoint_seconds must be a finite time >= 0 s, got {seconds!r}")
+        self.key = key
+        self.vars = {}
+        self._last = _time.perf_counter()
+
+    def load(self):
+        from ..results.checkpoint import read_checkpoint
+
+        if self.path is None or not self.path.is_file():
+            return None
+        state = read_checkpoint(self.path)
+        saved = (state.get("packing") or {}).get("key")
+        if saved is None or not _same_key(saved, self.key):
+            raise ValueError(f"{self.path} is the checkpoint of another packing (other grains or parameters): "
+                             "delete it to pack these grains from the start")
+        return state["host"], dict(state["packing"]["vars"])
+
+    def tick(self, host):
+        if self.path is None or _time.perf_counter() - self._last < self.seconds:
+            return
+        from ..results.checkpoint import write_checkpoint
+
+        write_checkpoint(self.path, {"packing": {"key": self.key, "vars": dict(self.vars)}, "host": host.get_state()},
+                         fields=True)
+        self._last = _time.perf_counter()
+        log.info("packing checkpoint: %s, %s", self.vars.get("phase"), self.path)
+        if _AFTER_CHECKPOINT is not None:
+            _AFTER_CHECKPOINT(dict(self.vars))
+
+    def done(self):
+        if self.path is not None and self.path.is_file():
+            self.path.unlink()
+
+
+def _same_key(a, b):
+    if set(a) != set(b):
+        return False
+    return all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
+
+
+def _soft_host(scene, params, **kw):
+    from ..hosts.standalone import StandaloneHost
+
+    return StandaloneHost(scene, params=params, **kw)
+
+
+def _to_real_law(run, v_s, *, material, gravity, dt, damping, ps, seating_stress, seating_speed, walls_mu,
+                 budget, chunk, sides):
+    """Phases 3 and 4 of :func:`pack_box` from a soft host at rest under the seating stress (``run``: a
+    :class:`_Packing`, which holds the host, the progress and its checkpoint). Returns the box of the real engine."""
+    v = run.vars
+    scene = run.host.scene
+    if v["phase"] == "unload":
+        # 3. unload slowly (geometrically, over 20 chunks) to the scaled loads: the soft
+        #    overlaps become those of the real contacts under the real loads
+        engine = run.host.engine
+        box_ = _Box(engine)
         engine.sync()
-    steps = 20 * chunk
-    # 4. the real law; the side walls stand still (the oedometer's ring)
-    scene.dt = float(dt)
-    scene.damping = float(damping)
-    scene.gravity = np.array([0.0, 0.0, -float(gravity)])
-    # the overlaps left are those of the real contacts under the real loads (phase 3)
-    engine = Engine(scene, params=_material_params(material, walls_mu=walls_mu), allow_overlap=True,
-                    overlap_tolerance=math.inf)
-    box_ = _Box(engine)
-    more, _ = _settle(box_, v_s, seating_stress, seating_speed, budget, chunk, sides=False)
-    return box_, steps + more
+        while v["k"] <= 20:
+            k = v["k"]
+            scene.gravity = np.array([0.0, 0.0, -float(gravity) * ps ** (k / 20.0)])
+            engine.sync_from_scene()
+            box_.servo(seating_stress * ps ** (k / 20.0), seating_speed, sides=sides)
+            engine.step(chunk - 1)
+            engine.step(1, want_details=True)
+            log.debug("unloading: porosity %.5f, top stress %.4g Pa, Z %.2f, max overlap %.3g",
+                      *np.array(box_.state(v_s))[[0, 2, 3, 5]])
+            engine.sync()
+            v["k"] = k + 1
+            v["steps"] += chunk
+            run.tick()
+        v["phase"], v["settle"] = "real", None
+    if v["phase"] == "real":
+        if v["settle"] is None:
+            # 4. the real law; the side walls stand still (the oedometer's ring)
+            scene.dt = float(dt)
+            scene.damping = float(damping)
+            scene.gravity = np.array([0.0, 0.0, -float(gravity)])
+            # the overlaps left are those of the real contacts under the real loads (phase 3)
+            run.host = _soft_host(scene, _material_params(material, walls_mu=walls_mu), allow_overlap=True,
+                                  overlap_tolerance=math.inf)
+            v["settle"] = _new_settle()
+        more, _ = _settle(_Box(run.host.engine), v_s, seating_stress, seating_speed, budget, chunk, sides=False,
+                          st=v["settle"], tick=run.tick)
+        v["steps"] += more
+        v["phase"], v["settle"] = "report", None
+    return _Box(run.host.engine)
+
+
+class _Packing:
+    """The host a packing runs on (it changes between phases), its progress and the checkpoint of both."""
+
+    def __init__(self, host, vars, progress):
+        self.host = host
+        self.vars = vars
+        self.progress = progress
+        progress.vars = vars
+
+    def tick(self):
+        self.progress.tick(self.host)
 
 
 def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81, dt=1.0e-9, damping=0.5,
              dt_mode="adaptive", dt_safety=0.7, seed=0, packing_stiffness=0.01, packing_friction=None, packing_damping=0.7, growth_speed=0.5,
              seating_stress=20.0e3, seating_speed=0.5, walls_mu=None, porosity_tolerance=0.01,
-             max_steps=2_000_000, metas=None):
+             max_steps=2_000_000, metas=None, checkpoint=None, checkpoint_seconds=None):
     """Pack full-size particles into a box to a target porosity by radius expansion.
 
     Parameters
@@ -388,6 +491,15 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
         Bound on the packing's steps.
     metas : sequence of dict or None
         Metadata of each body (``original``, ``strength``, ...).
+    checkpoint : path or None
+        A file the packing's progress is written to (an HDF5 checkpoint, at most every
+        ``checkpoint_seconds``, and after the phases); a packing started again with the
+        same grains and parameters and an existing ``checkpoint`` resumes from it, bit for
+        bit, instead of from the start (one of another packing is refused). Removed once
+        the pack is done.
+    checkpoint_seconds : float or None
+        Wall-clock seconds between checkpoints (0: after every chunk of steps); None:
+        :data:`CHECKPOINT_SECONDS`.
 
     Returns
     -------
@@ -414,6 +526,7 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
        stand still (the oedometer's rigid ring), the top wall rests on the pack at the
        seating stress until it is at rest.
     """
+    from ..hosts.standalone import StandaloneHost
     from ..mechanics.contact import critical_timestep
 
     t_start = _time.perf_counter()
@@ -446,35 +559,54 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
     if s0 < 0.25:
         log.warning("the largest grain is %.1f cells across: the lattice starts at %.2f of full size "
                     "(a wide grading packs slowly this way)", 2 * radius.max() / cell, s0)
-    rng = np.random.default_rng(seed)
-    cells = rng.permutation(nx * ny * nz)[:n]
-    ci = np.stack(np.unravel_index(cells, (nx, ny, nz)), axis=1)
-    # Strategy: centres at the cell centres (cells stretched to fill the box), jittered
-    # within what each cell leaves free around the shrunk grain
-    size = np.array([lx / nx, ly / ny, height / nz])
-    slack = np.maximum(0.5 * size[None, :] - s0 * radius[:, None], 0.0)
-    pos = (ci + 0.5) * size + rng.uniform(-0.9, 0.9, (n, 3)) * slack
-    metas = [dict(m) for m in metas] if metas is not None else [{"parent": -1, "generation": 0, "original": k}
-                                                                 for k in range(n)]
     soft = _material_params(material, stiffness=ps, friction=mu)
-    small = [scaled_particle(p, s0) for p in particles]
-    scene = Scene(material=material, gravity=(0.0, 0.0, -float(gravity)),
-                  dt=min(critical_timestep(small, soft.kn, soft.ks), 50.0 * dt), damping=packing_damping,
-                  dt_mode=dt_mode, dt_safety=dt_safety)
-    bodies = [scene.add_body(p, pos[k], matrix_to_quat(r), meta=metas[k])
-              for k, (p, r) in enumerate(zip(small, rotations))]
-    _box_walls(scene, lx, ly, height)
-    engine = Engine(scene, params=soft)  # refuses overlapping starts (it cannot happen on the lattice)
-    box_ = _Box(engine)
-    steps = 0
+    # what makes a checkpoint this packing's: the grains and every parameter of the packing
+    key = dict(volumes=np.array([p.volume for p in particles]), rotations=rotations,
+               numbers=np.array([lx, ly, porosity, gravity, dt, damping, dt_safety, seed, ps, mu, packing_damping,
+                                 growth_speed, seating_stress, seating_speed, -1.0 if walls_mu is None else walls_mu,
+                                 porosity_tolerance, max_steps, material.mu, material.kn, material.ks,
+                                 material.density], dtype=np.float64), dt_mode=str(dt_mode))
+    progress = _Progress(checkpoint, CHECKPOINT_SECONDS if checkpoint_seconds is None else checkpoint_seconds, key)
+    saved = progress.load()
+    if saved is None:
+        rng = np.random.default_rng(seed)
+        cells = rng.permutation(nx * ny * nz)[:n]
+        ci = np.stack(np.unravel_index(cells, (nx, ny, nz)), axis=1)
+        # Strategy: centres at the cell centres (cells stretched to fill the box), jittered
+        # within what each cell leaves free around the shrunk grain
+        size = np.array([lx / nx, ly / ny, height / nz])
+        slack = np.maximum(0.5 * size[None, :] - s0 * radius[:, None], 0.0)
+        pos = (ci + 0.5) * size + rng.uniform(-0.9, 0.9, (n, 3)) * slack
+        metas = [dict(m) for m in metas] if metas is not None else [{"parent": -1, "generation": 0, "original": k}
+                                                                     for k in range(n)]
+        small = [scaled_particle(p, s0) for p in particles]
+        scene = Scene(material=material, gravity=(0.0, 0.0, -float(gravity)),
+                      dt=min(critical_timestep(small, soft.kn, soft.ks), 50.0 * dt), damping=packing_damping,
+                      dt_mode=dt_mode, dt_safety=dt_safety)
+        for k, (p, r) in enumerate(zip(small, rotations)):
+            scene.add_body(p, pos[k], matrix_to_quat(r), meta=metas[k])
+        _box_walls(scene, lx, ly, height)
+        host = _soft_host(scene, soft)  # refuses overlapping starts (it cannot happen on the lattice)
+        vars_ = dict(phase="expand", stage=0, jammed_at=None, steps=0, mu=mu, n_now=math.nan, k=1, settle=None)
+    else:
+        host = StandaloneHost.from_state(saved[0])
+        vars_ = saved[1]
+        log.info("packing resumed from %s: phase %s, %d steps done", checkpoint, vars_["phase"], vars_["steps"])
+    run = _Packing(host, vars_, progress)
+    v = run.vars
+    scene = host.scene
+    bodies = list(scene.bodies.values())
     chunk = 500
     budget = max(10 * chunk, max_steps // 8)  # steps allowed to each settling
     # 1. expansion: surface growth of at most a quarter voxel per stage, at about growth_speed
     h_min = min(p.voxel_size for p in particles)
     r_mean = float(np.mean(radius))
     n_stages = max(4, int(math.ceil((1.0 - s0) * r_mean / (0.25 * h_min))))
-    jammed_at = None
-    for s in np.linspace(s0, 1.0, n_stages + 1)[1:]:
+    stages = np.linspace(s0, 1.0, n_stages + 1)[1:]
+    while v["phase"] == "expand" and v["stage"] < len(stages):
+        s = stages[v["stage"]]
+        engine = run.host.engine
+        box_ = _Box(engine)
         engine.sync()
         last = s == 1.0
         for b, p in zip(bodies, particles):
@@ -483,36 +615,50 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
         # the time step grows with the grains (dt_c ~ s^1.5): keep it at the critical one
         scene.dt = min(critical_timestep([b.particle for b in bodies], soft.kn, soft.ks), 50.0 * dt)
         m = max(20, int(math.ceil((1.0 - s0) / n_stages * r_mean / (growth_speed * scene.dt))))
-        if jammed_at is not None:
+        if v["jammed_at"] is not None:
             # the pack's sides grow by a grain's growth per layer: the walls must keep up
             box_.servo(seating_stress, max(seating_speed, 2.0 * growth_speed * max(nx, ny, nz)), sides=True)
         engine.step(m)
-        steps += m
+        v["steps"] += m
         # jammed: the walls' mean stress passes the seating stress (one grain poking a wall is not)
-        if jammed_at is None and np.mean([box_.stress(w) for w in [box_.top] + box_.x + box_.y]) > seating_stress:
-            jammed_at = float(s)
-        if steps > max_steps:
+        if v["jammed_at"] is None and np.mean([box_.stress(w) for w in [box_.top] + box_.x + box_.y]) > seating_stress:
+            v["jammed_at"] = float(s)
+        if v["steps"] > max_steps:
             raise ValueError(f"packing needs more than max_steps = {max_steps:,} steps; raise growth_speed or max_steps")
-    log.debug("expanded in %d steps at mu = %.3g (jammed at scale %s)", steps, mu, jammed_at)
+        v["stage"] += 1
+        run.tick()
+    if v["phase"] == "expand":
+        log.debug("expanded in %d steps at mu = %.3g (jammed at scale %s)", v["steps"], v["mu"], v["jammed_at"])
+        v["phase"], v["settle"] = "rest", _new_settle()
     # 2. at rest under the seating stress; friction control towards the target
-    more, n_now = _settle(box_, v_s, seating_stress, seating_speed, budget, chunk, sides=True)
-    steps += more
-    log.debug("at rest at mu = %.3g after %d more steps: porosity %.4f", mu, more, n_now)
-    while n_now > porosity + porosity_tolerance and mu > 0.0 and steps < max_steps:
-        mu = 0.6 * mu if mu > 0.05 else 0.0
-        engine.sync()
-        engine = Engine(scene, params=_material_params(material, stiffness=ps, friction=mu), allow_overlap=True,
-                        overlap_tolerance=math.inf)
-        box_ = _Box(engine)
-        more, n_now = _settle(box_, v_s, seating_stress, seating_speed, budget, chunk, sides=True)
-        steps += more
-        log.debug("friction %.3g: porosity %.4f after %d more steps", mu, n_now, more)
+    if v["phase"] == "rest":
+        more, v["n_now"] = _settle(_Box(run.host.engine), v_s, seating_stress, seating_speed, budget, chunk,
+                                   sides=True, st=v["settle"], tick=run.tick)
+        v["steps"] += more
+        log.debug("at rest at mu = %.3g after %d more steps: porosity %.4f", v["mu"], more, v["n_now"])
+        v["phase"], v["settle"] = "friction", None
+    while v["phase"] == "friction":
+        if v["settle"] is None:
+            if not (v["n_now"] > porosity + porosity_tolerance and v["mu"] > 0.0 and v["steps"] < max_steps):
+                v["phase"], v["k"] = "unload", 1
+                break
+            v["mu"] = 0.6 * v["mu"] if v["mu"] > 0.05 else 0.0
+            run.host.engine.sync()
+            run.host = _soft_host(scene, _material_params(material, stiffness=ps, friction=v["mu"]), allow_overlap=True,
+                                  overlap_tolerance=math.inf)
+            v["settle"] = _new_settle()
+        more, v["n_now"] = _settle(_Box(run.host.engine), v_s, seating_stress, seating_speed, budget, chunk,
+                                   sides=True, st=v["settle"], tick=run.tick)
+        v["steps"] += more
+        v["settle"] = None
+        log.debug("friction %.3g: porosity %.4f after %d more steps", v["mu"], v["n_now"], more)
     # 3.-4. unload to the scaled loads, then the real law
-    box_, more = _to_real_law(engine, v_s, material=material, gravity=gravity, dt=dt, damping=damping, ps=ps,
-                              seating_stress=seating_stress, seating_speed=seating_speed, walls_mu=walls_mu,
-                              budget=budget, chunk=chunk, sides=True)
-    steps += more
-    report = _report(box_, "radius_expansion", porosity, v_s, s0, steps, seating_stress, t_start, friction=mu)
+    box_ = _to_real_law(run, v_s, material=material, gravity=gravity, dt=dt, damping=damping, ps=ps,
+                        seating_stress=seating_stress, seating_speed=seating_speed, walls_mu=walls_mu,
+                        budget=budget, chunk=chunk, sides=True)
+    report = _report(box_, "radius_expansion", porosity, v_s, s0, v["steps"], seating_stress, t_start,
+                     friction=v["mu"])
+    progress.done()
     if abs(report.porosity - porosity) > porosity_tolerance:
         log.warning("packing reached porosity %.3f, not the %.3f asked for: %s", report.porosity, porosity,
                     "the grains jam above it even without friction" if report.porosity > porosity
@@ -545,15 +691,16 @@ def settle_box(scene, *, seating_stress=20.0e3, seating_speed=0.5, packing_stiff
     soft = _material_params(material, stiffness=ps)
     scene.dt = min(critical_timestep([b.particle for b in scene.bodies.values()], soft.kn, soft.ks), 50.0 * dt)
     scene.damping = float(packing_damping)
-    engine = Engine(scene, params=soft)
     chunk = 500
     budget = max(10 * chunk, max_steps // 4)
-    steps, _ = _settle(_Box(engine), v_s, seating_stress, seating_speed, budget, chunk, sides=False)
-    box_, more = _to_real_law(engine, v_s, material=material, gravity=gravity, dt=dt, damping=damping, ps=ps,
-                              seating_stress=seating_stress, seating_speed=seating_speed, walls_mu=walls_mu,
-                              budget=budget, chunk=chunk, sides=False)
-    return _report(box_, "settling", None, v_s, 1.0, steps + more, seating_stress, t_start, friction=material.mu)
-
+    run = _Packing(_soft_host(scene, soft), dict(phase="unload", k=1, steps=0, settle=None),
+                   _Progress(None, 0.0, None))
+    steps, _ = _settle(_Box(run.host.engine), v_s, seating_stress, seating_speed, budget, chunk, sides=False)
+    box_ = _to_real_law(run, v_s, material=material, gravity=gravity, dt=dt, damping=damping, ps=ps,
+                        seating_stress=seating_stress, seating_speed=seating_speed, walls_mu=walls_mu,
+                        budget=budget, chunk=chunk, sides=False)
+    return _report(box_, "settling", None, v_s, 1.0, steps + run.vars["steps"], seating_stress, t_start,
+                   friction=material.mu)
 
 def _report(box_, method, target, v_s, s0, steps, seating_stress, t_start, *, friction):
     engine = box_.engine

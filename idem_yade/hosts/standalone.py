@@ -57,7 +57,8 @@ class StandaloneHost(HostBase):
             "initial": dict(self._initial), "params": eng.params,
             "scene": {"gravity": sc.gravity.copy(), "damping": float(sc.damping), "material": sc.material,
                       "dt_mode": sc.dt_mode, "dt_safety": float(sc.dt_safety),
-                      "next_id": int(sc._next_id), "retired": set(sc._retired)},
+                      "next_id": int(sc._next_id), "retired": set(sc._retired),
+                      "named_walls": (sc.top_wall, sc.bottom_wall)},
             "engine": engine_state,
         }
 
@@ -85,6 +86,8 @@ class StandaloneHost(HostBase):
         scene.step = int(state["step"])
         scene._next_id = int(sc["next_id"])
         scene._retired = set(sc["retired"])
+        top, bottom = sc.get("named_walls", (None, None))  # (checkpoints from before the scene kept them: none)
+        scene.set_loading_walls(top=top, bottom=bottom)
         # the run's start-up checks (overlaps, dt) are not repeated mid-run; the state sets allow_large_dt back
         host = cls(scene, top_wall=state["top_wall"], bottom_wall=state["bottom_wall"], params=state["params"],
                    allow_large_dt=True, allow_overlap=True, overlap_tolerance=math.inf)
