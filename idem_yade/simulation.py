@@ -806,6 +806,22 @@ def _setup_fields(setup):
     return {f.name: getattr(setup, f.name) for f in dataclasses.fields(setup) if f.name != "name"}
 
 
+def build_scene(setup):
+    """``setup.build()``, an oedometer's packing keeping its progress in a file as it goes.
+
+    With ``pack_file`` set, the packing of an :class:`~idem_yade.experiments.oedometer.OedometerSetup`
+    writes its progress to ``setup.packing_checkpoint()``
+    (:class:`~idem_yade.results.checkpoint.ProgressFile`): an interrupted packing resumes
+    from there when the same run is started again.
+    """
+    path = setup.packing_checkpoint() if hasattr(setup, "packing_checkpoint") else None
+    if not path:
+        return setup.build()
+    from .results.checkpoint import ProgressFile
+
+    return setup.build(progress=ProgressFile(path))
+
+
 def _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint):
     from .results.checkpoint import Checkpointer
 
@@ -984,7 +1000,7 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint)
     setup.check_memory()
     check_output_dir(out_dir, overwrite)
-    scene = setup.build() if scene is None else scene
+    scene = build_scene(setup) if scene is None else scene
     host = StandaloneHost(scene, **engine_kwargs)
     run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
                     n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,

@@ -368,7 +368,7 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
                           every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint)
     # 2. the grains in YADE (overlaps, time step)
     t0 = time.perf_counter()
-    scene = setup.build()
+    scene = _sim.build_scene(setup)
     params = ContactParams.from_material(scene.material, mu_wall=getattr(setup, "walls_mu", None))
     sim_host = YadeSimHost(scene, params=params, shape=opt["shape"], allow_overlap=opt["allow_overlap"],
                            allow_large_dt=opt["allow_large_dt"], motion=opt["motion"],

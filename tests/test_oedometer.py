@@ -695,7 +695,8 @@ class _Stop(Exception):
 
 @pytest.mark.parametrize("phase", ["expand", "rest", "unload"])
 def test_an_interrupted_packing_resumes_bit_for_bit(small_pack, tmp_path, monkeypatch, phase):
-    """A packing with ``pack_file`` writes its progress to ``<pack_file>.partial.h5``; stopped right after a
+    """A run's packing with ``pack_file`` (``build_scene``) writes its progress to ``<pack_file>.partial.h5``;
+    stopped right after a
     checkpoint in the growth of the grains, in their settling at full size or in the unloading to the real
     law, and built again, it resumes there: the same pack, bit for bit, as one packed in one go (grains,
     walls, the report's porosity and steps); the partial file is gone once the pack is saved."""
@@ -710,15 +711,17 @@ def test_an_interrupted_packing_resumes_bit_for_bit(small_pack, tmp_path, monkey
             raise _Stop(v["steps"])
 
     monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", stop)
+    from idem_yade.simulation import build_scene
+
     setup = OedometerSetup(**SMALL_PACK, pack_file=str(tmp_path / "pack.h5"))
     with pytest.raises(_Stop) as stopped:
-        setup.build()
+        build_scene(setup)
     steps_at_stop = stopped.value.args[0]
     partial = Path(setup.packing_checkpoint())
     assert partial.is_file() and not (tmp_path / "pack.h5").exists()
     after = []
     monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", lambda v: after.append(v["steps"]))
-    scene = setup.build()
+    scene = build_scene(setup)
     assert after and after[0] >= steps_at_stop > 0  # it went on from the checkpoint, not from the start
     assert not partial.exists() and (tmp_path / "pack.h5").is_file()
     a, b = small_pack, scene
@@ -735,6 +738,7 @@ def test_an_interrupted_packing_resumes_bit_for_bit(small_pack, tmp_path, monkey
 
 def test_a_packing_checkpoint_of_other_grains_is_refused(tmp_path, monkeypatch):
     from idem_yade.experiments import packing
+    from idem_yade.simulation import build_scene
 
     monkeypatch.setattr(packing, "CHECKPOINT_SECONDS", 0.0)
 
@@ -744,8 +748,8 @@ def test_a_packing_checkpoint_of_other_grains_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", stop)
     setup = OedometerSetup(**SMALL_PACK, pack_file=str(tmp_path / "pack.h5"))
     with pytest.raises(_Stop):
-        setup.build()
+        build_scene(setup)
     monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", None)
     other = OedometerSetup(**dict(SMALL_PACK, porosity=0.47), pack_file=str(tmp_path / "pack.h5"))
-    with pytest.raises(ValueError, match="checkpoint of another packing"):
-        other.build()
+    with pytest.raises(ValueError, match="pack.h5.partial.h5 is the checkpoint of another packing"):
+        build_scene(other)

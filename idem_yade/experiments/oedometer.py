@@ -407,13 +407,16 @@ class OedometerSetup(_Common):
         return w, w
 
     # ------------------------------------------------------------------ scene
-    def build(self, *, particles=None):
+    def build(self, *, particles=None, progress=None):
         """The packed sample: a :class:`Scene` of grains at rest in the box (``scene.info["packing"]``).
 
         With ``pack_file`` set, an existing file is loaded instead of packing (and a new
-        pack is saved to it), and the packing of graded grains writes its progress to
-        :meth:`packing_checkpoint` as it goes: a packing interrupted (Ctrl-C, a crash)
-        resumes from there when built again with the same parameters. ``particles`` (a list of ImageParticle) replaces the
+        pack is saved to it). ``progress``: where the packing of graded grains keeps its
+        progress as it goes (:func:`~idem_yade.experiments.packing.pack_box`'s
+        ``checkpoint``; the runs give it a
+        :class:`~idem_yade.results.checkpoint.ProgressFile` at :meth:`packing_checkpoint`),
+        so that a packing interrupted (Ctrl-C, a crash) resumes from there when built
+        again with the same parameters. ``particles`` (a list of ImageParticle) replaces the
         generated grains of a grading.
         """
         if self.pack_file and Path(self.pack_file).is_file():
@@ -438,13 +441,13 @@ class OedometerSetup(_Common):
                 packing_damping=self.packing_damping, growth_speed=self.growth_speed,
                 seating_stress=self.seating_stress, seating_speed=self.seating_speed, walls_mu=self.walls_mu,
                 porosity_tolerance=self.porosity_tolerance,
-                metas=metas, checkpoint=self.packing_checkpoint())
+                metas=metas, checkpoint=progress)
         if self.pack_file:
             save_pack(self.pack_file, scene)
         return scene
 
     def packing_checkpoint(self):
-        """Where the packing writes its progress: ``<pack_file>.partial.h5`` (None without ``pack_file``)."""
+        """Where the runs keep the packing's progress: ``<pack_file>.partial.h5`` (None without ``pack_file``)."""
         return f"{self.pack_file}.partial.h5" if self.pack_file else None
 
     def _image_scene(self):

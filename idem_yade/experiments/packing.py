@@ -323,21 +323,21 @@ CHECKPOINT_SECONDS = 120.0
 
 
 class _Progress:
-    """A packing's progress (``vars``: its phase, stage, counters) and its checkpoint file.
+    """A packing's progress (``vars``: its phase, stage, counters) and where it is kept.
 
-    ``tick(host)`` writes the host's whole state (:meth:`StandaloneHost.get_state
-    <idem_yade.hosts.standalone.StandaloneHost.get_state>`, the particles' fields
-    included: the grown grains' fields are scaled, not rebuilt from their masks) and
-    ``vars`` to ``path`` atomically, at most every ``seconds`` of wall time; ``load()``
-    gives the saved ``(host state, vars)`` if the file exists and belongs to this packing
-    (``key``, the packing's inputs), and refuses one of another packing, naming it;
-    ``done()`` removes it.
+    ``store`` (None: nowhere) keeps one state: ``store.read()`` gives it back or None,
+    ``store.write(state)`` replaces it (atomically), ``store.remove()`` deletes it, and
+    ``str(store)`` names it (:class:`idem_yade.results.checkpoint.ProgressFile` is one, an
+    HDF5 file). ``tick(engine)`` writes the scene and the engine's state
+    (:meth:`Scene.get_state <idem_yade.mechanics.scene.Scene.get_state>`,
+    :meth:`Engine.get_state <idem_yade.mechanics.integrator.Engine.get_state>`) and
+    ``vars``, at most every ``seconds`` of wall time; ``load()`` gives the saved
+    ``(engine, vars)`` back if the store holds this packing's (``key``, its inputs), and
+    refuses another packing's, naming the store; ``done()`` removes it.
     """
 
-    def __init__(self, path, seconds, key):
-        from pathlib import Path
-
-        self.path = None if path is None else Path(path)
+    def __init__(self, store, seconds, key):
+        self.store = store
         self.seconds = float(seconds)
         if not (math.isfinite(self.seconds) and self.seconds >= 0.0):
             raise ValueError(f"checkpoint_seconds must be a finite time >= 0 s, got {seconds!r}")
@@ -346,32 +346,35 @@ class _Progress:
         self._last = _time.perf_counter()
 
     def load(self):
-        from ..results.checkpoint import read_checkpoint
-
-        if self.path is None or not self.path.is_file():
+        state = None if self.store is None else self.store.read()
+        if state is None:
             return None
-        state = read_checkpoint(self.path)
         saved = (state.get("packing") or {}).get("key")
         if saved is None or not _same_key(saved, self.key):
-            raise ValueError(f"{self.path} is the checkpoint of another packing (other grains or parameters): "
+            raise ValueError(f"{self.store} is the checkpoint of another packing (other grains or parameters): "
                              "delete it to pack these grains from the start")
-        return state["host"], dict(state["packing"]["vars"])
+        scene = Scene.from_state(state["scene"])
+        # (no start-up checks: they ran at the start of the packing)
+        engine = Engine(scene, params=state["params"], allow_large_dt=True, allow_overlap=True,
+                        overlap_tolerance=math.inf)
+        engine.set_state(state["engine"])
+        return engine, dict(state["packing"]["vars"])
 
-    def tick(self, host):
-        if self.path is None or _time.perf_counter() - self._last < self.seconds:
+    def tick(self, engine):
+        if self.store is None or _time.perf_counter() - self._last < self.seconds:
             return
-        from ..results.checkpoint import write_checkpoint
-
-        write_checkpoint(self.path, {"packing": {"key": self.key, "vars": dict(self.vars)}, "host": host.get_state()},
-                         fields=True)
+        engine_state = engine.get_state()  # (packs bodies changed in the scene first)
+        engine.sync()
+        self.store.write({"packing": {"key": self.key, "vars": dict(self.vars)}, "scene": engine.scene.get_state(),
+                          "params": engine.params, "engine": engine_state})
         self._last = _time.perf_counter()
-        log.info("packing checkpoint: %s, %s", self.vars.get("phase"), self.path)
+        log.info("packing checkpoint: %s, %s", self.vars.get("phase"), self.store)
         if _AFTER_CHECKPOINT is not None:
             _AFTER_CHECKPOINT(dict(self.vars))
 
     def done(self):
-        if self.path is not None and self.path.is_file():
-            self.path.unlink()
+        if self.store is not None:
+            self.store.remove()
 
 
 def _same_key(a, b):
@@ -380,22 +383,16 @@ def _same_key(a, b):
     return all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
 
 
-def _soft_host(scene, params, **kw):
-    from ..hosts.standalone import StandaloneHost
-
-    return StandaloneHost(scene, params=params, **kw)
-
-
 def _to_real_law(run, v_s, *, material, gravity, dt, damping, ps, seating_stress, seating_speed, walls_mu,
                  budget, chunk, sides):
     """Phases 3 and 4 of :func:`pack_box` from a soft host at rest under the seating stress (``run``: a
-    :class:`_Packing`, which holds the host, the progress and its checkpoint). Returns the box of the real engine."""
+    :class:`_Packing`, which holds the engine, the progress and its checkpoint). Returns the box of the real engine."""
     v = run.vars
-    scene = run.host.scene
+    scene = run.engine.scene
     if v["phase"] == "unload":
         # 3. unload slowly (geometrically, over 20 chunks) to the scaled loads: the soft
         #    overlaps become those of the real contacts under the real loads
-        engine = run.host.engine
+        engine = run.engine
         box_ = _Box(engine)
         engine.sync()
         while v["k"] <= 20:
@@ -419,27 +416,27 @@ def _to_real_law(run, v_s, *, material, gravity, dt, damping, ps, seating_stress
             scene.damping = float(damping)
             scene.gravity = np.array([0.0, 0.0, -float(gravity)])
             # the overlaps left are those of the real contacts under the real loads (phase 3)
-            run.host = _soft_host(scene, _material_params(material, walls_mu=walls_mu), allow_overlap=True,
-                                  overlap_tolerance=math.inf)
+            run.engine = Engine(scene, params=_material_params(material, walls_mu=walls_mu), allow_overlap=True,
+                                overlap_tolerance=math.inf)
             v["settle"] = _new_settle()
-        more, _ = _settle(_Box(run.host.engine), v_s, seating_stress, seating_speed, budget, chunk, sides=False,
+        more, _ = _settle(_Box(run.engine), v_s, seating_stress, seating_speed, budget, chunk, sides=False,
                           st=v["settle"], tick=run.tick)
         v["steps"] += more
         v["phase"], v["settle"] = "report", None
-    return _Box(run.host.engine)
+    return _Box(run.engine)
 
 
 class _Packing:
-    """The host a packing runs on (it changes between phases), its progress and the checkpoint of both."""
+    """The engine a packing runs on (a new one for each contact law), its progress and the checkpoint of both."""
 
-    def __init__(self, host, vars, progress):
-        self.host = host
+    def __init__(self, engine, vars, progress):
+        self.engine = engine
         self.vars = vars
         self.progress = progress
         progress.vars = vars
 
     def tick(self):
-        self.progress.tick(self.host)
+        self.progress.tick(self.engine)
 
 
 def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81, dt=1.0e-9, damping=0.5,
@@ -491,12 +488,13 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
         Bound on the packing's steps.
     metas : sequence of dict or None
         Metadata of each body (``original``, ``strength``, ...).
-    checkpoint : path or None
-        A file the packing's progress is written to (an HDF5 checkpoint, at most every
-        ``checkpoint_seconds``, and after the phases); a packing started again with the
-        same grains and parameters and an existing ``checkpoint`` resumes from it, bit for
-        bit, instead of from the start (one of another packing is refused). Removed once
-        the pack is done.
+    checkpoint : store or None
+        Where the packing keeps its progress (:class:`_Progress`'s ``store``, e.g.
+        :class:`idem_yade.results.checkpoint.ProgressFile`), written at most every
+        ``checkpoint_seconds``: a packing started again with the same grains and
+        parameters and a store that holds a progress resumes from it, bit for bit,
+        instead of from the start (another packing's is refused). Removed once the pack
+        is done.
     checkpoint_seconds : float or None
         Wall-clock seconds between checkpoints (0: after every chunk of steps); None:
         :data:`CHECKPOINT_SECONDS`.
@@ -526,7 +524,6 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
        stand still (the oedometer's rigid ring), the top wall rests on the pack at the
        seating stress until it is at rest.
     """
-    from ..hosts.standalone import StandaloneHost
     from ..mechanics.contact import critical_timestep
 
     t_start = _time.perf_counter()
@@ -586,15 +583,14 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
         for k, (p, r) in enumerate(zip(small, rotations)):
             scene.add_body(p, pos[k], matrix_to_quat(r), meta=metas[k])
         _box_walls(scene, lx, ly, height)
-        host = _soft_host(scene, soft)  # refuses overlapping starts (it cannot happen on the lattice)
+        engine = Engine(scene, params=soft)  # refuses overlapping starts (it cannot happen on the lattice)
         vars_ = dict(phase="expand", stage=0, jammed_at=None, steps=0, mu=mu, n_now=math.nan, k=1, settle=None)
     else:
-        host = StandaloneHost.from_state(saved[0])
-        vars_ = saved[1]
+        engine, vars_ = saved
         log.info("packing resumed from %s: phase %s, %d steps done", checkpoint, vars_["phase"], vars_["steps"])
-    run = _Packing(host, vars_, progress)
+    run = _Packing(engine, vars_, progress)
     v = run.vars
-    scene = host.scene
+    scene = engine.scene
     bodies = list(scene.bodies.values())
     chunk = 500
     budget = max(10 * chunk, max_steps // 8)  # steps allowed to each settling
@@ -605,7 +601,7 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
     stages = np.linspace(s0, 1.0, n_stages + 1)[1:]
     while v["phase"] == "expand" and v["stage"] < len(stages):
         s = stages[v["stage"]]
-        engine = run.host.engine
+        engine = run.engine
         box_ = _Box(engine)
         engine.sync()
         last = s == 1.0
@@ -632,7 +628,7 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
         v["phase"], v["settle"] = "rest", _new_settle()
     # 2. at rest under the seating stress; friction control towards the target
     if v["phase"] == "rest":
-        more, v["n_now"] = _settle(_Box(run.host.engine), v_s, seating_stress, seating_speed, budget, chunk,
+        more, v["n_now"] = _settle(_Box(run.engine), v_s, seating_stress, seating_speed, budget, chunk,
                                    sides=True, st=v["settle"], tick=run.tick)
         v["steps"] += more
         log.debug("at rest at mu = %.3g after %d more steps: porosity %.4f", v["mu"], more, v["n_now"])
@@ -643,11 +639,11 @@ def pack_box(particles, rotations, *, box, porosity, material=None, gravity=9.81
                 v["phase"], v["k"] = "unload", 1
                 break
             v["mu"] = 0.6 * v["mu"] if v["mu"] > 0.05 else 0.0
-            run.host.engine.sync()
-            run.host = _soft_host(scene, _material_params(material, stiffness=ps, friction=v["mu"]), allow_overlap=True,
-                                  overlap_tolerance=math.inf)
+            run.engine.sync()
+            run.engine = Engine(scene, params=_material_params(material, stiffness=ps, friction=v["mu"]),
+                                allow_overlap=True, overlap_tolerance=math.inf)
             v["settle"] = _new_settle()
-        more, v["n_now"] = _settle(_Box(run.host.engine), v_s, seating_stress, seating_speed, budget, chunk,
+        more, v["n_now"] = _settle(_Box(run.engine), v_s, seating_stress, seating_speed, budget, chunk,
                                    sides=True, st=v["settle"], tick=run.tick)
         v["steps"] += more
         v["settle"] = None
@@ -693,9 +689,9 @@ def settle_box(scene, *, seating_stress=20.0e3, seating_speed=0.5, packing_stiff
     scene.damping = float(packing_damping)
     chunk = 500
     budget = max(10 * chunk, max_steps // 4)
-    run = _Packing(_soft_host(scene, soft), dict(phase="unload", k=1, steps=0, settle=None),
+    run = _Packing(Engine(scene, params=soft), dict(phase="unload", k=1, steps=0, settle=None),
                    _Progress(None, 0.0, None))
-    steps, _ = _settle(_Box(run.host.engine), v_s, seating_stress, seating_speed, budget, chunk, sides=False)
+    steps, _ = _settle(_Box(run.engine), v_s, seating_stress, seating_speed, budget, chunk, sides=False)
     box_ = _to_real_law(run, v_s, material=material, gravity=gravity, dt=dt, damping=damping, ps=ps,
                         seating_stress=seating_stress, seating_speed=seating_speed, walls_mu=walls_mu,
                         budget=budget, chunk=chunk, sides=False)

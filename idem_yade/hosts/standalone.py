@@ -44,50 +44,16 @@ class StandaloneHost(HostBase):
         eng = self.engine
         engine_state = eng.get_state()  # packs bodies added since the last step first
         eng.sync()
-        sc = self.scene
-        bodies = [dict(id=b.id, particle=b.particle, pos=b.pos.copy(), quat=b.quat.copy(), vel=b.vel.copy(),
-                       angvel=b.angvel.copy(), angmom=None if b.angmom is None else b.angmom.copy(),
-                       force=b.force.copy(), torque=b.torque.copy(), fixed=bool(b.fixed), meta=dict(b.meta))
-                  for b in sc.bodies.values()]
-        walls = [dict(id=w.id, point=w.point.copy(), normal=w.normal.copy(), velocity=w.velocity.copy(),
-                      initial_point=w.initial_point.copy()) for w in sc.walls.values()]
-        return {
-            "kind": "standalone", "step": int(sc.step), "time": float(sc.time), "dt": float(sc.dt),
-            "bodies": bodies, "walls": walls, "top_wall": self.top_wall, "bottom_wall": self.bottom_wall,
-            "initial": dict(self._initial), "params": eng.params,
-            "scene": {"gravity": sc.gravity.copy(), "damping": float(sc.damping), "material": sc.material,
-                      "dt_mode": sc.dt_mode, "dt_safety": float(sc.dt_safety),
-                      "next_id": int(sc._next_id), "retired": set(sc._retired),
-                      "named_walls": (sc.top_wall, sc.bottom_wall)},
-            "engine": engine_state,
-        }
+        return {"kind": "standalone", **self.scene.get_state(), "top_wall": self.top_wall,
+                "bottom_wall": self.bottom_wall, "initial": dict(self._initial), "params": eng.params,
+                "engine": engine_state}
 
     @classmethod
     def from_state(cls, state):
         """The host of :meth:`get_state`'s state, continuing bit for bit (no start-up checks: they ran at the start)."""
         if state.get("kind") != "standalone":
             raise ValueError(f"this checkpoint's host is {state.get('kind')!r}, not the standalone engine")
-        sc = state["scene"]
-        scene = Scene(material=sc["material"], gravity=sc["gravity"], dt=state["dt"], damping=sc["damping"],
-                      dt_mode=sc["dt_mode"], dt_safety=sc["dt_safety"])
-        for w in state["walls"]:
-            wall = scene.add_wall(w["point"], w["normal"], w["velocity"], id=w["id"])
-            wall.normal = np.array(w["normal"], dtype=np.float64)
-            wall.initial_point = np.array(w["initial_point"], dtype=np.float64)
-        for b in state["bodies"]:
-            body = scene.add_body(b["particle"], b["pos"], b["quat"], b["vel"], b["angvel"], id=b["id"],
-                                  force=b["force"], torque=b["torque"], fixed=b["fixed"], meta=b["meta"])
-            body.quat = np.array(b["quat"], dtype=np.float64)  # as saved, not normalised again
-            body.angmom = None if b["angmom"] is None else np.array(b["angmom"], dtype=np.float64)
-        # bodies and walls in the saved order (ids were drawn from one counter, in that order)
-        scene.bodies = {b["id"]: scene.bodies[b["id"]] for b in state["bodies"]}
-        scene.walls = {w["id"]: scene.walls[w["id"]] for w in state["walls"]}
-        scene.time = float(state["time"])
-        scene.step = int(state["step"])
-        scene._next_id = int(sc["next_id"])
-        scene._retired = set(sc["retired"])
-        top, bottom = sc.get("named_walls", (None, None))  # (checkpoints from before the scene kept them: none)
-        scene.set_loading_walls(top=top, bottom=bottom)
+        scene = Scene.from_state(state)
         # the run's start-up checks (overlaps, dt) are not repeated mid-run; the state sets allow_large_dt back
         host = cls(scene, top_wall=state["top_wall"], bottom_wall=state["bottom_wall"], params=state["params"],
                    allow_large_dt=True, allow_overlap=True, overlap_tolerance=math.inf)

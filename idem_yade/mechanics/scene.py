@@ -306,6 +306,56 @@ class Scene:
         self.bottom_wall = None
         self.info = {}
 
+    # ------------------------------------------------------------------ state (checkpoints)
+    def get_state(self):
+        """The scene as plain values (copies), for a checkpoint: bodies and walls in order, time, step, rules.
+
+        Bodies: particle, pose, velocities, angular momentum, external force and torque,
+        fixed flag and meta; walls: point, normal, velocity, initial point; the time,
+        step, time step (the upper bound or fixed step, with its mode and safety
+        fraction), damping, gravity, material, id counter, retired ids and named walls.
+        An engine's live arrays are in its own state: sync them into the scene first.
+        """
+        bodies = [dict(id=b.id, particle=b.particle, pos=b.pos.copy(), quat=b.quat.copy(), vel=b.vel.copy(),
+                       angvel=b.angvel.copy(), angmom=None if b.angmom is None else b.angmom.copy(),
+                       force=b.force.copy(), torque=b.torque.copy(), fixed=bool(b.fixed), meta=dict(b.meta))
+                  for b in self.bodies.values()]
+        walls = [dict(id=w.id, point=w.point.copy(), normal=w.normal.copy(), velocity=w.velocity.copy(),
+                      initial_point=w.initial_point.copy()) for w in self.walls.values()]
+        return {
+            "step": int(self.step), "time": float(self.time), "dt": float(self.dt), "bodies": bodies, "walls": walls,
+            "scene": {"gravity": self.gravity.copy(), "damping": float(self.damping), "material": self.material,
+                      "dt_mode": self.dt_mode, "dt_safety": float(self.dt_safety),
+                      "next_id": int(self._next_id), "retired": set(self._retired),
+                      "named_walls": (self.top_wall, self.bottom_wall)},
+        }
+
+    @classmethod
+    def from_state(cls, state):
+        """The scene of :meth:`get_state`'s values, bit for bit (the same ids, order, poses and counters)."""
+        sc = state["scene"]
+        scene = cls(material=sc["material"], gravity=sc["gravity"], dt=state["dt"], damping=sc["damping"],
+                    dt_mode=sc["dt_mode"], dt_safety=sc["dt_safety"])
+        for w in state["walls"]:
+            wall = scene.add_wall(w["point"], w["normal"], w["velocity"], id=w["id"])
+            wall.normal = np.array(w["normal"], dtype=np.float64)
+            wall.initial_point = np.array(w["initial_point"], dtype=np.float64)
+        for b in state["bodies"]:
+            body = scene.add_body(b["particle"], b["pos"], b["quat"], b["vel"], b["angvel"], id=b["id"],
+                                  force=b["force"], torque=b["torque"], fixed=b["fixed"], meta=b["meta"])
+            body.quat = np.array(b["quat"], dtype=np.float64)  # as saved, not normalised again
+            body.angmom = None if b["angmom"] is None else np.array(b["angmom"], dtype=np.float64)
+        # bodies and walls in the saved order (ids were drawn from one counter, in that order)
+        scene.bodies = {b["id"]: scene.bodies[b["id"]] for b in state["bodies"]}
+        scene.walls = {w["id"]: scene.walls[w["id"]] for w in state["walls"]}
+        scene.time = float(state["time"])
+        scene.step = int(state["step"])
+        scene._next_id = int(sc["next_id"])
+        scene._retired = set(sc["retired"])
+        top, bottom = sc.get("named_walls", (None, None))  # (checkpoints from before the scene kept them: none)
+        scene.set_loading_walls(top=top, bottom=bottom)
+        return scene
+
     # ------------------------------------------------------------------ ids
     def _new_id(self, id):
         if id is None:

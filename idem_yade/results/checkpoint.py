@@ -106,6 +106,7 @@ __all__ = [
     "FORMAT_VERSION",
     "CHECKPOINT_NAME",
     "Checkpointer",
+    "ProgressFile",
     "RunInterrupted",
     "write_checkpoint",
     "read_checkpoint",
@@ -417,6 +418,31 @@ def read_checkpoint(path):
             return {k: _get(v) for k, v in f.items()}
         except (KeyError, OSError) as exc:
             raise ValueError(f"checkpoint {path} is damaged: {exc}") from None
+
+
+class ProgressFile:
+    """A work's progress kept in one checkpoint file (``read()``, ``write(state)``, ``remove()``), e.g. a packing's.
+
+    ``write`` is atomic (:func:`write_checkpoint`, the particles' fields included, so
+    grains whose fields were computed rather than built from their masks come back bit
+    for bit); ``read`` gives None when the file does not exist, and a damaged one is an
+    error naming it.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    def __str__(self):
+        return str(self.path)
+
+    def read(self):
+        return read_checkpoint(self.path) if self.path.is_file() else None
+
+    def write(self, state):
+        write_checkpoint(self.path, state, fields=True)
+
+    def remove(self):
+        self.path.unlink(missing_ok=True)
 
 
 def find_checkpoint(out_dir):
