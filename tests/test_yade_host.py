@@ -265,7 +265,7 @@ def test_engine_motion_is_the_standalone_engine_bit_for_bit(tmp_path):
     assert moved > 1e-5  # (10 µm: the grains did move and collide, not rest)
     for key in ("yade", "yade_mirror7"):
         snaps = y[key]
-        _same_states([dict(st, iter=st["iter"]) for st in snaps], a[1:])
+        _same_states(snaps, a[1:])
         for st in snaps:
             assert st["angmom"] == st["host_angmom"]
             assert st["wall_forces"] == st["host_wall_forces"]

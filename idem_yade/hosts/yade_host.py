@@ -1450,8 +1450,6 @@ class YadeHost:
                 done += 1
             if self._mirror_pending:
                 self._mirror_step(force=True)
-            elif self._yade_behind:
-                self._mirror_states()
         finally:
             self._engine.dead = False
             if pipe is not None:
