@@ -47,7 +47,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from idem_yade import simulation as sim  # noqa: E402
+from idem_yade import runner as sim  # noqa: E402
 from idem_yade.experiments.setups import SingleSphereSetup  # noqa: E402
 from idem_yade.hosts.standalone import StandaloneHost  # noqa: E402
 from idem_yade.particles import grains  # noqa: E402

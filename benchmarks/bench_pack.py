@@ -183,7 +183,7 @@ def bench_breakage(n, repeat, make_host=standalone_host):
     """
     import numba
 
-    from idem_yade.simulation import Simulation, breakage_config
+    from idem_yade.runner import Simulation, breakage_config
 
     numba.set_num_threads(1)
     host = make_host(n)

@@ -25,7 +25,7 @@ sys.path.insert(0, ROOT)
 def run_standalone(params, out):
     from idem_yade.results.analysis import load_timeseries
     from idem_yade.experiments.setups import setup_from_dict
-    from idem_yade.simulation import run_standalone as run
+    from idem_yade.runner import run_standalone as run
 
     setup = setup_from_dict("three-particle", params)
     t0 = time.perf_counter()

@@ -9,7 +9,7 @@ The package follows the data's way (DESIGN.md §2), one subpackage per stage:
 - :mod:`idem_yade.experiments` — the paper's set-ups and the oedometer (a crushable pack);
 - :mod:`idem_yade.hosts` — the standalone engine and YADE, as hosts of Algorithm 1;
 - :mod:`idem_yade.results` — HDF5 time series, VTK, analysis, plots;
-- :mod:`idem_yade.simulation` (Algorithm 1, :func:`run` and :func:`resume`), :mod:`idem_yade.ensemble`
+- :mod:`idem_yade.runner` (Algorithm 1, :func:`run` and :func:`resume`), :mod:`idem_yade.ensemble`
   (Dask), :mod:`idem_yade.cli` (the ``idem-yade`` command).
 
 Units are SI throughout; quaternions are (w, x, y, z), body → world.
@@ -20,7 +20,7 @@ __version__ = "0.1.0"
 from .breakage import BreakageConfig, BreakResult, break_particle
 from .experiments import OedometerSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict
 from .particles import ImageParticle, angular_grain, ellipsoid, load_mask, save_mask, sphere
-from .simulation import Simulation, resume, run
+from .runner import Simulation, resume, run
 
 __all__ = [
     "ImageParticle",

@@ -32,7 +32,7 @@ class _Parser(argparse.ArgumentParser):
 def _steps(text):
     """``--steps``: a whole number of steps >= 0 (0 runs none)."""
     from .experiments.setups import convert_param
-    from .simulation import check_steps
+    from .runner.loop import check_steps
 
     try:
         return check_steps(convert_param("--steps", text, 0), "--steps")
@@ -139,7 +139,7 @@ def _run_options(args):
 
 def _cmd_run(args):
     from .experiments.setups import setup_from_dict
-    from .simulation import run_standalone, run_yade
+    from .runner.assembly import run_standalone, run_yade
 
     out = args.out if args.out is not None else _default_out(args.scene)
     setup = setup_from_dict(args.scene, _params(args.param))
@@ -183,7 +183,7 @@ def _finished(sim, out):
 
 
 def _cmd_resume(args):
-    from .simulation import resume
+    from .runner.assembly import resume
 
     print(f"idem-yade resume {args.out_dir}", flush=True)
     result = resume(args.out_dir, keep_partial=True if args.keep_partial else None)

@@ -20,7 +20,7 @@ def run_member(scene, params, out_dir, n_steps=None, overwrite=False):
     """Run one member (in a worker process); returns ``(out_dir, n_breakages)``."""
     from .experiments.setups import setup_from_dict
     from .results.plots import plot_all
-    from .simulation import run_standalone
+    from .runner.assembly import run_standalone
 
     setup = setup_from_dict(scene, params)
     sim = run_standalone(setup, out_dir, overwrite=overwrite, progress=False, n_steps=n_steps)

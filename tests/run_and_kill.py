@@ -42,7 +42,7 @@ def on_progress(info):
 
 if engine == "standalone":
     from idem_yade.experiments.setups import setup_from_dict
-    from idem_yade.simulation import run_standalone
+    from idem_yade.runner import run_standalone
 
     n_steps = int(args.pop("max_steps"))
     every = int(args.pop("checkpoint_every"))
@@ -51,8 +51,8 @@ if engine == "standalone":
     run_standalone(setup, out, n_steps=n_steps, checkpoint_every=every, on_checkpoint=on_checkpoint,
                    progress=on_progress, progress_seconds=0.0, overwrite=overwrite)
 else:
-    import idem_yade.simulation as _sim
-    from idem_yade.yade_run import run_script
+    import idem_yade.runner.assembly as _sim
+    from idem_yade.runner.yade_script import run_script
 
     experiment = args.pop("experiment")
     if late:  # the scripts print progress; the kill rides on the same report

@@ -123,7 +123,7 @@ def breakage_run(out):
     24,000 steps of 1 ns, a VTK frame every 4,000 steps and one after the first breakage.
     """
     from idem_yade.experiments.setups import ThreeParticleSetup
-    from idem_yade.simulation import run_standalone
+    from idem_yade.runner import run_standalone
 
     setup = ThreeParticleSetup(grain_voxels=16, strength=20e6, top_velocity=5.0, output_every=500,
                                vtk_every=4000, check_every=100)

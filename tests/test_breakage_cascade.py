@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from idem_yade import simulation as sim
+from idem_yade import runner as sim
 from idem_yade.breakage import breaker as bk
 from idem_yade.breakage import fracture as fr
 from idem_yade.breakage import fragment as fg

@@ -26,7 +26,7 @@ from idem_yade.particles import grains
 from idem_yade.particles.particle import ImageParticle
 from idem_yade.results import analysis
 from idem_yade.results import checkpoint as ck
-from idem_yade.simulation import Simulation, breakage_config, run_standalone
+from idem_yade.runner import Simulation, breakage_config, run_standalone
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
@@ -302,3 +302,22 @@ def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path, motio
     assert n > 60 and {name for name, _ in diffs} <= {"series/time", "events/time"}, diffs
     assert compare_runs.compare(whole, out, rtol=1e-12)[0] == []
     assert analysis.load_events(out)["step"].tolist() == [10000]
+
+
+def test_a_checkpoint_written_before_the_modules_moved_still_reads(tmp_path):
+    # issue 25 moved idem_yade.simulation to idem_yade.runner.loop: a checkpoint that names
+    # a class by its old module reads as the same class
+    from idem_yade.runner.loop import Fines
+
+    path = tmp_path / "old.h5"
+    ck.write_checkpoint(path, {"fines": Fines()})
+    with h5py.File(path, "r+") as f:
+        (name,) = [n for n in _groups_with_class(f) if f[n].attrs["class"].endswith(":Fines")]
+        f[name].attrs["class"] = "idem_yade.simulation:Fines"
+    assert isinstance(ck.read_checkpoint(path)["fines"], Fines)
+
+
+def _groups_with_class(f):
+    found = []
+    f.visititems(lambda n, o: found.append(n) if "class" in o.attrs else None)
+    return found

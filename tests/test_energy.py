@@ -103,7 +103,7 @@ def test_energy_account_sums_and_residual():
 def crushed(tmp_path_factory):
     """The single sphere at 24 voxels, 60,000 steps (0.12 mm): splits, chips and comminutions."""
     from idem_yade.experiments.setups import SingleSphereSetup
-    from idem_yade.simulation import run_standalone
+    from idem_yade.runner import run_standalone
 
     out = tmp_path_factory.mktemp("crushed") / "run"
     setup = SingleSphereSetup(grain_voxels=24, output_every=500, vtk_every=10**9)
@@ -178,7 +178,7 @@ def test_the_energy_account_closes_where_a_fragment_lands_in_an_unseen_overlap(t
     code = (
         "import sys, numpy as np\n"
         "from idem_yade.experiments.setups import SingleSphereSetup\n"
-        "from idem_yade.simulation import run_standalone\n"
+        "from idem_yade.runner import run_standalone\n"
         "from idem_yade.results import analysis\n"
         "setup = SingleSphereSetup(grain_voxels=24, output_every=500, vtk_every=10**9)\n"
         "run_standalone(setup, sys.argv[1], progress=False, n_steps=60000, vtk=False)\n"

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from idem_yade.results import analysis
-from idem_yade.simulation import breakage_config, run_standalone
+from idem_yade.runner import breakage_config, run_standalone
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ROOT / "tests" / "yade_cases"

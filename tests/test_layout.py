@@ -20,8 +20,12 @@ import pytest
 import idem_yade
 
 PKG = Path(idem_yade.__file__).parent
-#: modules that import ``yade`` and so only import inside the yade executable
-YADE_ONLY = {"idem_yade.hosts.yade_host", "idem_yade.yade_run"}
+#: modules that import ``yade`` and so only import inside the yade executable: the YADE
+#: host (its front and its private rooms) and the YADE scripts' driver of the run package
+YADE_ONLY = {"idem_yade.hosts.yade_host", "idem_yade.hosts._yade_bodies", "idem_yade.hosts._yade_loop",
+             "idem_yade.runner.yade_script"}
+#: DESIGN.md §2: no module holds more than about 1,000 lines
+MAX_LINES = 1000
 
 
 def _module_name(path):
@@ -132,21 +136,27 @@ def test_only_the_yade_modules_import_yade():
         assert uses == (name in YADE_ONLY), name
 
 
-@pytest.mark.parametrize("name", ["particles", "mechanics", "breakage", "experiments", "hosts", "results"])
+@pytest.mark.parametrize("name", ["particles", "mechanics", "breakage", "experiments", "hosts", "results", "runner"])
 def test_each_stage_states_its_contract_and_exports(name):
     mod = importlib.import_module(f"idem_yade.{name}")
     assert "Contract:" in (mod.__doc__ or "")
     assert mod.__all__ and all(hasattr(mod, n) for n in mod.__all__)
 
 
+#: the loading programmes (experiments.loading) measure the pack with results' measures
+#: (analysis, pack); no other set-up module reaches results
+PROGRAMMES = {"idem_yade.experiments.loading"}
+
+
 def test_stages_depend_only_downstream():
     # DESIGN.md §2: particles depends on no other stage; mechanics and breakage only on
-    # particles; results never on a host or the loop
+    # particles; experiments never on a host, the run package or (but for the loading
+    # programmes' measures) results; results never on a host or the loop
     graph = import_graph()
     allowed = {
         "particles": {"particles"},
         "mechanics": {"particles", "mechanics"},
-        "breakage": {"particles", "breakage", "results"},  # results only in breakage.__main__ (the demo)
+        "breakage": {"particles", "breakage"},
         "experiments": {"particles", "mechanics", "breakage", "experiments"},
         "results": {"particles", "breakage", "results"},
     }
@@ -156,9 +166,37 @@ def test_stages_depend_only_downstream():
             continue
         for t in targets:
             stage = t.split(".")[1] if t.count(".") else "idem_yade"
-            if mod == "idem_yade.breakage.__main__":
-                continue
-            assert stage in allowed[parts[1]] - ({"results"} if parts[1] == "breakage" else set()), f"{mod} imports {t}"
+            ok = allowed[parts[1]] | ({"results"} if mod in PROGRAMMES else set())
+            assert stage in ok, f"{mod} imports {t}"
+
+
+def test_breakage_never_reaches_up_into_results():
+    # the fracture demo lives with the figures (results.fracture_demo) and the CLI
+    # (idem-yade demo); no arrow back up from breakage
+    graph = import_graph()
+    bad = sorted(f"{m} → {t}" for m, ts in graph.items() if m.startswith("idem_yade.breakage")
+                 for t in ts if t.startswith("idem_yade.results"))
+    assert not bad, bad
+    assert not (PKG / "breakage" / "__main__.py").exists()
+
+
+def test_no_module_exceeds_a_thousand_lines():
+    # DESIGN.md §2: a room that grows past about 1,000 lines is two rooms
+    long = {name: n for name, path in _modules().items() if (n := len(path.read_text().splitlines())) > MAX_LINES}
+    assert not long, long
+
+
+def test_the_run_package_is_one_room_and_the_programmes_are_experiments():
+    # DESIGN.md §2: one run package (Algorithm 1 and the assembly of a run), the loading
+    # programmes in experiments, nothing left at the old top-level paths
+    mods = _modules()
+    assert {"idem_yade.runner", "idem_yade.runner.loop", "idem_yade.runner.assembly",
+            "idem_yade.runner.yade_script", "idem_yade.experiments.loading"} <= set(mods)
+    assert not {"idem_yade.simulation", "idem_yade.yade_run", "idem_yade.loading"} & set(mods)
+    graph = import_graph()
+    assert not any(t.startswith(("idem_yade.hosts", "idem_yade.runner")) for m, ts in graph.items()
+                   if m.startswith("idem_yade.experiments") for t in ts)
+    assert idem_yade.run is idem_yade.runner.run and idem_yade.Simulation is idem_yade.runner.Simulation
 
 
 def test_top_level_front_door():
@@ -221,7 +259,7 @@ def test_demo_entry_points_write_the_figure(tmp_path):
     assert cli.main(["demo", str(png), "--size", "24"]) == 0
     assert png.stat().st_size > 10_000
     png2 = tmp_path / "demo_m.png"
-    out = subprocess.run([sys.executable, "-m", "idem_yade.breakage", "--demo", str(png2), "--size", "24"],
+    out = subprocess.run([sys.executable, "-m", "idem_yade.results.fracture_demo", "--demo", str(png2), "--size", "24"],
                          capture_output=True, text=True, cwd=PKG.parent, timeout=300)
     assert out.returncode == 0, out.stderr
     assert png2.stat().st_size > 10_000

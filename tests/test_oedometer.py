@@ -24,7 +24,7 @@ from idem_yade.particles.labels import label_masks, load_labels, particles_from_
 from idem_yade.particles.particle import ImageParticle
 from idem_yade.results import pack as rp
 from idem_yade.results.analysis import load_grains
-from idem_yade.simulation import run_oedometer
+from idem_yade.runner import run_oedometer
 
 #: the short graded pack: 27 grains of ~10 voxels (~90 surface nodes), a weak material so
 #: that grains break within a fraction of a percent of strain
@@ -273,7 +273,7 @@ def test_grains_and_fines_are_the_initial_mass_exactly(graded_run):
 
 
 def test_the_oedometer_table_is_in_the_time_series(graded_run):
-    from idem_yade.loading import GRADING_SIZES, OEDOMETER_COLUMNS
+    from idem_yade.experiments.loading import GRADING_SIZES, OEDOMETER_COLUMNS
 
     setup, run, out = graded_run
     with h5py.File(out / "timeseries.h5", "r") as f:
@@ -439,7 +439,7 @@ def test_all_grains_stresses_at_once_match_each_grains_own(graded_pack):
 def test_two_grains_broken_at_one_check_update_the_contacts_incrementally(graded_pack):
     # two breakages at one check: the pair list is updated around the fragments instead of
     # rebuilt, and the run goes on as with a rebuild: the same forces, histories included
-    from idem_yade.simulation import Simulation, breakage_config
+    from idem_yade.runner import Simulation, breakage_config
 
     setup, _, path = graded_pack
     forces = {}
@@ -598,7 +598,7 @@ def test_an_oedometer_killed_after_a_checkpoint_resumes_bit_for_bit(graded_pack,
     import sys
     from pathlib import Path
 
-    from idem_yade.simulation import resume
+    from idem_yade.runner import resume
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
     import compare_runs
@@ -711,7 +711,7 @@ def test_an_interrupted_packing_resumes_bit_for_bit(small_pack, tmp_path, monkey
             raise _Stop(v["steps"])
 
     monkeypatch.setattr(packing, "_AFTER_CHECKPOINT", stop)
-    from idem_yade.simulation import build_scene
+    from idem_yade.runner import build_scene
 
     setup = OedometerSetup(**SMALL_PACK, pack_file=str(tmp_path / "pack.h5"))
     with pytest.raises(_Stop) as stopped:
@@ -738,7 +738,7 @@ def test_an_interrupted_packing_resumes_bit_for_bit(small_pack, tmp_path, monkey
 
 def test_a_packing_checkpoint_of_other_grains_is_refused(tmp_path, monkeypatch):
     from idem_yade.experiments import packing
-    from idem_yade.simulation import build_scene
+    from idem_yade.runner import build_scene
 
     monkeypatch.setattr(packing, "CHECKPOINT_SECONDS", 0.0)
 

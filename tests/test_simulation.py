@@ -20,7 +20,7 @@ import pytest
 from idem_yade.results import analysis
 from idem_yade.experiments.setups import SingleSphereSetup, ThreeParticleSetup, setup_from_dict
 from idem_yade.hosts.standalone import StandaloneHost
-from idem_yade.simulation import Simulation, breakage_config, run_standalone
+from idem_yade.runner import Simulation, breakage_config, run_standalone
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -310,7 +310,7 @@ def test_the_voxel_floor_is_reported_when_it_binds(caplog):
     assert breakage_config(setup).min_fragment_voxels == 400
     host = StandaloneHost(setup.build())
     sim = Simulation(host, 30000, config=breakage_config(setup), check_every=200, output_every=1000)
-    with caplog.at_level("WARNING", logger="idem_yade.simulation"):
+    with caplog.at_level("WARNING", logger="idem_yade.runner.loop"):
         sim.run()
     (ev,) = sim.events
     assert ev.mechanism == "comminution" and ev.min_fragment_limit == "voxels" and sim.unresolved == {0}
@@ -353,7 +353,7 @@ def test_a_concave_spot_s_point_is_moved_onto_the_grain():
 
     from idem_yade.particles import grains
     from idem_yade.particles.particle import ImageParticle
-    from idem_yade.simulation import _spot_points_on_grain
+    from idem_yade.runner.loop import _spot_points_on_grain
 
     h = 1e-5
     p = ImageParticle.from_mask(grains.sphere(20), h, density=2650.0)

@@ -643,7 +643,7 @@ def test_the_time_step_in_force_is_in_the_time_series(chip, tmp_path):
 
     from idem_yade.hosts.standalone import StandaloneHost
     from idem_yade.results.output import Recorder
-    from idem_yade.simulation import Simulation
+    from idem_yade.runner import Simulation
 
     scene = Scene(material=Material(mu=0.4), dt=5e-8, damping=0.0)
     z_lo, z_hi = chip.nodes[:, 2].min(), chip.nodes[:, 2].max()
@@ -851,7 +851,7 @@ def test_a_run_reaches_its_end_time_when_the_step_comes_down(chip):
     at the bound, many more at the adaptive step; the run goes on until 3 µs (the experiments
     pass the top wall's travel time, so it travels its whole target displacement)."""
     from idem_yade.hosts.standalone import StandaloneHost
-    from idem_yade.simulation import Simulation
+    from idem_yade.runner import Simulation
 
     scene = Scene(material=Material(mu=0.4), dt=5e-8, damping=0.0)
     z_lo, z_hi = chip.nodes[:, 2].min(), chip.nodes[:, 2].max()

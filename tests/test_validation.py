@@ -28,7 +28,7 @@ from idem_yade.particles import grains
 from idem_yade.particles.frames import quat_to_matrix
 from idem_yade.particles.particle import ImageParticle
 from idem_yade.results import analysis
-from idem_yade.simulation import run_standalone
+from idem_yade.runner import run_standalone
 
 ROOT = Path(__file__).resolve().parents[1]
 YADE = shutil.which("yade")

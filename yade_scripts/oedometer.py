@@ -19,7 +19,7 @@ Run it:
     yade-batch table.txt yade_scripts/oedometer.py                   # one run per table line
 
 Parameters: the fields of ``idem_yade.experiments.oedometer.OedometerSetup`` and the
-script options of ``idem_yade.yade_run.SCRIPT_OPTIONS`` (``--help`` lists them all).
+script options of ``idem_yade.runner.yade_script.SCRIPT_OPTIONS`` (``--help`` lists them all).
 Outputs: ``out/oedometer/timeseries.h5`` (with the ``oedometer`` table: void ratio,
 vertical stress, B_r, grading, coordination number, inertial number), ``vtk/`` and
 ``plots/`` (among them the compression curve e–log σ_v and the gradings).
@@ -33,6 +33,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.yade_run import run_script  # noqa: E402
+from idem_yade.runner.yade_script import run_script  # noqa: E402
 
 simulation = run_script("oedometer", sys.argv[1:])

@@ -12,7 +12,7 @@ Run it:
     yade-batch table.txt yade_scripts/three_particle.py          # one run per table line
 
 Parameters (``name=value`` arguments, or columns of a yade-batch table; see
-``idem_yade.experiments.setups.ThreeParticleSetup`` and ``idem_yade.yade_run.SCRIPT_OPTIONS``):
+``idem_yade.experiments.setups.ThreeParticleSetup`` and ``idem_yade.runner.yade_script.SCRIPT_OPTIONS``):
 strength, density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt, dt_mode,
 dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
 node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_voxels,
@@ -33,6 +33,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.yade_run import run_script  # noqa: E402
+from idem_yade.runner.yade_script import run_script  # noqa: E402
 
 simulation = run_script("three_particle", sys.argv[1:])

@@ -23,7 +23,7 @@ Modules, in the order of the method:
   26-connected labelling, the minimum fragment and the fines, new particles.
 - :mod:`~idem_yade.breakage.breaker` — :func:`break_particle`, the front door.
 
-``python3 -m idem_yade.breakage --demo out.png`` draws the method on one grain
+``idem-yade demo out.png`` draws the method on one grain
 (:mod:`idem_yade.results.fracture_demo`).
 """
 

@@ -116,7 +116,7 @@ class BreakageConfig:
         to :data:`CASCADE_DEPTH` generations — a crack that branches, so that one
         failure can give three pieces or more. False: one generation per call (the
         pieces wait for the next check). The engines turn it on
-        (:func:`idem_yade.simulation.breakage_config`).
+        (:func:`idem_yade.runner.loop.breakage_config`).
     random_strength : bool
         If True, :meth:`initial_strengths` draws σ_B per grain from a Weibull
         distribution of scale ``strength`` and modulus ``weibull_m``; off by default.

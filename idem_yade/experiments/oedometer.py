@@ -7,7 +7,7 @@ walls (the oedometer's ring), a base named ``bottom`` and a loading wall named `
 resting on the grains under a small seating stress — and describes the loading as a
 sequence of :class:`Stage` (strain control: the top wall at a constant speed; stress
 control: a servo to a target vertical stress; unloading). The loading itself runs in
-:mod:`idem_yade.loading` over either host. Nothing here integrates the loading.
+:mod:`idem_yade.experiments.loading` over either host. Nothing here integrates the loading.
 
 The grains come from one of three sources (``source``):
 

@@ -4,7 +4,7 @@ Contract: a host moves the bodies and computes their contacts; it implements the
 :class:`~idem_yade.hosts.base.Host` protocol (advance n steps, the bodies' states and
 particles, the walls, the contacts of the last step, replace a broken body by its
 fragments, a snapshot), in the world frame and SI units, so that
-:class:`idem_yade.simulation.Simulation` drives both the same way. Both hosts call the
+:class:`idem_yade.runner.loop.Simulation` drives both the same way. Both hosts call the
 same contact code (:mod:`idem_yade.mechanics.contact`).
 
 - :mod:`~idem_yade.hosts.base` — the protocol, the body view, the snapshot.

@@ -2,7 +2,7 @@
 
 Contract: :class:`StandaloneHost` wraps an :class:`~idem_yade.mechanics.integrator.Engine`
 and its :class:`~idem_yade.mechanics.scene.Scene` (world frame, SI) in the host protocol
-of :mod:`idem_yade.hosts.base`, so :class:`idem_yade.simulation.Simulation` drives it
+of :mod:`idem_yade.hosts.base`, so :class:`idem_yade.runner.loop.Simulation` drives it
 exactly as it drives YADE.
 """
 

@@ -2,7 +2,7 @@
 
 Contract: :func:`write_checkpoint` stores a *state* — a nested dict of plain values,
 numpy arrays and :class:`~idem_yade.particles.particle.ImageParticle` objects, as
-:meth:`idem_yade.simulation.Simulation.get_state` builds it — atomically (a temporary
+:meth:`idem_yade.runner.loop.Simulation.get_state` builds it — atomically (a temporary
 file beside the target, then a rename), and :func:`read_checkpoint` gives it back, so a
 resumed run continues bit for bit as if it had not stopped (in YADE the time column
 to round-off: ``O.time`` cannot be set, so it is kept as an offset). A
@@ -21,7 +21,7 @@ Root attributes
     ``vtk``, ``checkpoint_every`` (steps), ``checkpoint_seconds``, ``engine_options``
     (e.g. ``allow_large_dt``), ``keep_partial``.
 ``simulation`` (group)
-    The loop of :class:`~idem_yade.simulation.Simulation`: ``start_step``,
+    The loop of :class:`~idem_yade.runner.loop.Simulation`: ``start_step``,
     ``end_step``, ``check_every``, ``output_every``, ``n_events`` (breakages so far),
     ``unresolved`` (ids of grains too small to split), ``top_start`` ((3,) m),
     ``config`` (the :class:`~idem_yade.breakage.breaker.BreakageConfig` fields, or
@@ -58,7 +58,7 @@ Root attributes
 ``random`` (group)
     ``numpy_global`` (the legacy ``numpy.random`` state) and ``generators`` (the
     ``bit_generator.state`` of every generator registered in
-    :attr:`~idem_yade.simulation.Simulation.rngs`).
+    :attr:`~idem_yade.runner.loop.Simulation.rngs`).
 ``fines`` (group)
     The fines record of the run (mass lost below the resolution in comminution), or
     ``none`` while the run keeps none: the slot exists so that it is saved with the rest.
@@ -245,13 +245,17 @@ def _attributes(obj):
     return out if out or hasattr(type(obj), "__slots__") else None
 
 
+#: modules that moved (issue 25), so that a checkpoint written before the move still reads
+_MOVED_MODULES = {"idem_yade.simulation": "idem_yade.runner.loop", "idem_yade.loading": "idem_yade.experiments.loading"}
+
+
 def _class(node):
     path = node.attrs["class"]
     path = path.decode() if isinstance(path, bytes) else path
     module, _, qual = path.partition(":")
     if not module.startswith("idem_yade."):
         raise ValueError(f"checkpoint names a class outside idem_yade ({path!r}) at {node.name}")
-    cls = importlib.import_module(module)
+    cls = importlib.import_module(_MOVED_MODULES.get(module, module))
     for part in qual.split("."):
         cls = getattr(cls, part)
     return cls

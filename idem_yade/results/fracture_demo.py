@@ -6,7 +6,7 @@ every resolution: voxel size = 0.75 mm / ``size``) under three oblique loads wit
 :func:`demo_figure` draws the Boussinesq stress on a log colour scale, the paths, the
 sheets and the fragments of both on sections through the grain, so the figure shows
 what the stress adds to the geodesic, and writes a PNG. ``idem-yade demo out.png`` and
-``python3 -m idem_yade.breakage --demo out.png`` call it.
+``python3 -m idem_yade.results.fracture_demo --demo out.png`` call it.
 """
 
 from __future__ import annotations
@@ -314,10 +314,10 @@ def _caption(p, res, uni, h):
 
 
 def main(argv=None):
-    """``python3 -m idem_yade.breakage --demo out.png [--size N] [--seed S]``; returns the exit code."""
+    """``python3 -m idem_yade.results.fracture_demo --demo out.png [--size N] [--seed S]``; returns the exit code."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python3 -m idem_yade.breakage", description=main.__doc__)
+    ap = argparse.ArgumentParser(prog="python3 -m idem_yade.results.fracture_demo", description=main.__doc__)
     ap.add_argument("--demo", metavar="OUT.png", required=True, help="write the demo picture here")
     ap.add_argument("--size", type=int, default=48, help="grain diameter in voxels (default 48)")
     ap.add_argument("--seed", type=int, default=3, help="seed of the angular grain (default 3)")
@@ -325,3 +325,9 @@ def main(argv=None):
     demo_figure(args.demo, size=args.size, seed=args.seed)
     print(f"wrote {args.demo}")
     return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -13,7 +13,7 @@ Contract: pure functions over numpy arrays in SI units; nothing here runs a simu
   lines that fit it best in the e–log σ plane meet (an objective stand-in for
   Casagrande's construction);
 - :func:`load_oedometer`: the ``oedometer`` table of a run (see
-  :data:`idem_yade.loading.OEDOMETER_COLUMNS`).
+  :data:`idem_yade.experiments.loading.OEDOMETER_COLUMNS`).
 """
 
 from __future__ import annotations
@@ -178,7 +178,7 @@ def load_oedometer(out_dir):
     """The ``oedometer`` table of a run as a dict of arrays, with its attributes.
 
     Returns ``(table, attrs)``: ``table`` maps the columns of
-    :data:`idem_yade.loading.OEDOMETER_COLUMNS` to arrays (one row per series row);
+    :data:`idem_yade.experiments.loading.OEDOMETER_COLUMNS` to arrays (one row per series row);
     ``attrs`` holds ``grading_sizes`` (m), ``area`` (m²), ``initial_height`` (m),
     ``solid_volume`` (m³), ``stage_ends`` (row indices) and ``stage_labels``.
     Raises KeyError when the run has no ``oedometer`` table.

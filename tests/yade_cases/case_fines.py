@@ -1,7 +1,7 @@
 """A grain below the minimum fragment, trapped between the plates above its strength, comminuted in YADE.
 
 The trapped-grain set-up of tests/test_fines.py, hosted by YADE through
-:class:`idem_yade.simulation.Simulation` with a Recorder: the grain must be erased from
+:class:`idem_yade.runner.Simulation` with a Recorder: the grain must be erased from
 ``O.bodies`` (``replace`` with no fragment), its mass go to the fines, and the work sums
 of the host match the standalone engine's.
 
@@ -21,7 +21,7 @@ import _common  # noqa: E402
 
 from yade import O  # noqa: E402
 
-from idem_yade import simulation as sim_mod  # noqa: E402
+from idem_yade import runner as sim_mod  # noqa: E402
 from idem_yade.hosts.yade_host import YadeSimHost  # noqa: E402
 from idem_yade.results.output import Recorder  # noqa: E402
 

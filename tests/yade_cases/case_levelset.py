@@ -20,7 +20,7 @@ import math  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from idem_yade.hosts import yade_host as yh  # noqa: E402
+from idem_yade.hosts import _yade_bodies, yade_host as yh  # noqa: E402
 from idem_yade.particles import grains  # noqa: E402
 from idem_yade.particles.particle import ImageParticle  # noqa: E402
 from idem_yade.results.fracture_demo import demo_breakage  # noqa: E402
@@ -50,7 +50,7 @@ for name, p in pieces:
     vol, centre, inertia, ratio = yh.levelset_mass_properties(np.array(ls.distField), spacing)
     # the former construction: the smoothed field D resampled at the voxel spacing
     extent = np.abs(p.voxel_centres("body")).max(axis=0) + 0.5 * math.sqrt(3.0) * p.voxel_size
-    phi_smooth, _ = yh._resample_minus_d(p, p.field, p.field_origin, p.voxel_size, p.voxel_size, extent, 2.0)
+    phi_smooth, _ = _yade_bodies._resample_minus_d(p, p.field, p.field_origin, p.voxel_size, p.voxel_size, extent, 2.0)
     smooth = yh.levelset_mass_properties(phi_smooth, p.voxel_size)
     rows.append(dict(
         name=name, n_voxels=int(p.n_voxels), voxel_size=p.voxel_size, spacing=spacing, volume=p.volume,

@@ -25,11 +25,11 @@ import yade  # noqa: E402
 from yade import O  # noqa: E402
 
 from _scenes import kicked_three_particle  # noqa: E402
-from idem_yade.hosts import yade_host  # noqa: E402
+from idem_yade.hosts import _yade_loop  # noqa: E402
 from idem_yade.hosts.yade_host import YadeHost  # noqa: E402
 
 n_steps, every = (int(a) for a in sys.argv[2:4]) if len(sys.argv) > 3 else (3000, 100)
-FEW = yade_host._FEW
+FEW = _yade_loop._FEW
 
 
 def build(mirror_every=1):
@@ -70,7 +70,7 @@ def run_chunks(host, rows):
 
 result = {}
 # ---- A: host.run in chunks, bulk paths
-yade_host._FEW = 1
+_yade_loop._FEW = 1
 host, rows, wrows_a = build()
 result["engines"] = [type(e).__name__ for e in O.engines]
 result["states"], result["yade"] = run_chunks(host, rows)
@@ -86,7 +86,7 @@ O.run(n_steps, True)
 result["states_orun"] = states_b
 
 # ---- C: one step at a time, per-body paths
-yade_host._FEW = FEW
+_yade_loop._FEW = FEW
 O.reset()
 host, rows_c, _ = build()
 states_c = [snapshot(host, rows_c)]

@@ -16,7 +16,7 @@ import _common  # noqa: E402
 
 from yade import O  # noqa: E402
 
-from idem_yade import simulation as sim_mod  # noqa: E402
+from idem_yade import runner as sim_mod  # noqa: E402
 from idem_yade.experiments.setups import ThreeParticleSetup  # noqa: E402
 from idem_yade.hosts.standalone import StandaloneHost  # noqa: E402
 from idem_yade.hosts.yade_host import YadeSimHost  # noqa: E402

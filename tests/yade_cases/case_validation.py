@@ -2,9 +2,9 @@
 
 Run: yade -n -x tests/yade_cases/case_validation.py OUT.json PREVIOUS_RUN_DIR
 
-- ``params``: the error of :func:`idem_yade.yade_run.script_params` for bad arguments
+- ``params``: the error of :func:`idem_yade.runner.yade_script.script_params` for bad arguments
   (None when accepted);
-- ``run``: the error of :func:`idem_yade.yade_run.run_script` with ``overwrite=1`` into
+- ``run``: the error of :func:`idem_yade.runner.yade_script.run_script` with ``overwrite=1`` into
   PREVIOUS_RUN_DIR (a finished run) for arguments that are refused before the outputs;
 - ``overlap``: the messages of the standalone engine and of :class:`YadeSimHost` for the
   same overlapping scenes (a grain in a wall, a grain in a grain).
@@ -23,7 +23,7 @@ from idem_yade.experiments import setups  # noqa: E402
 from idem_yade.experiments.setups import SingleSphereSetup, ThreeParticleSetup  # noqa: E402
 from idem_yade.hosts.standalone import StandaloneHost  # noqa: E402
 from idem_yade.hosts.yade_host import YadeSimHost  # noqa: E402
-from idem_yade.yade_run import run_script, script_params  # noqa: E402
+from idem_yade.runner.yade_script import run_script, script_params  # noqa: E402
 
 previous = sys.argv[2]
 PARAMS = {

@@ -5,7 +5,7 @@ Contract: imported only inside the ``yade`` executable (it imports ``yade``, as
 line (and a ``yade-batch`` table line) into an experiment setup and script options;
 :func:`run_script` builds the scene, copies it into YADE
 (:class:`~idem_yade.hosts.yade_host.YadeSimHost`) and runs
-:class:`idem_yade.simulation.Simulation`, with outputs, progress lines and, with the
+:class:`idem_yade.runner.loop.Simulation`, with outputs, progress lines and, with the
 GUI, YADE's 3D view. This is what every script in ``yade_scripts/`` calls.
 
 As in the standalone engine, every parameter and option is checked, the grains built
@@ -29,10 +29,11 @@ import numpy as np
 
 import yade
 
-from . import simulation as _sim
-from .hosts.yade_host import O, YadeSimHost
-from .mechanics.contact import ContactParams
-from .particles.frames import quat_to_matrix
+from . import assembly as _run
+from . import loop as _loop
+from ..hosts.yade_host import O, YadeSimHost
+from ..mechanics.contact import ContactParams
+from ..particles.frames import quat_to_matrix
 
 __all__ = ["script_params", "run_script", "open_view", "hide_facing_walls", "save_view", "SCRIPT_OPTIONS",
            "VIEW_DIRECTIONS"]
@@ -125,7 +126,7 @@ def script_params(experiment, argv=()):
     """
     import dataclasses
 
-    from .experiments.setups import _SETUPS, convert_param, setup_from_dict
+    from ..experiments.setups import _SETUPS, convert_param, setup_from_dict
 
     try:
         cls = _SETUPS[experiment]
@@ -147,12 +148,12 @@ def script_params(experiment, argv=()):
 
 def _check_options(o):
     """Every script option checked (ValueError naming it and its value)."""
-    from .experiments.setups import _check_bool, _check_int
+    from ..experiments.setups import _check_bool, _check_int
 
     for name in ("overwrite", "keep_partial", "resume", "allow_large_dt", "allow_overlap"):
         o[name] = _check_bool(name, o[name])
     if o["max_steps"] is not None:
-        o["max_steps"] = _sim.check_steps(o["max_steps"], "max_steps")
+        o["max_steps"] = _loop.check_steps(o["max_steps"], "max_steps")
     if o["checkpoint_every"] is not None:
         o["checkpoint_every"] = _check_int("checkpoint_every", o["checkpoint_every"], 1)
     o["summary_every"] = _check_int("summary_every", o["summary_every"], 1)
@@ -335,7 +336,7 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     Reads the parameters (:func:`script_params`) and checks them all, builds the scene
     (:mod:`idem_yade.experiments.setups`), copies it into YADE (:class:`YadeSimHost`,
     which refuses overlapping grains and a time step above the critical one), and only
-    then opens the outputs and runs :class:`idem_yade.simulation.Simulation` to the
+    then opens the outputs and runs :class:`idem_yade.runner.loop.Simulation` to the
     target displacement (or ``max_steps`` steps), with breakage if the setup's
     ``breakage`` is on, printing progress lines (step, time, top-wall displacement and
     force, grains, steps/s). With ``resume=1`` it continues the run in ``out`` from its
@@ -348,8 +349,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     (SIGTERM) after writing a checkpoint.
     ``on_checkpoint(step, path)`` is called after each checkpoint.
     """
-    from .results.checkpoint import Checkpointer
-    from .results.output import CHECKPOINT_NAME, Recorder, check_output_dir
+    from ..results.checkpoint import Checkpointer
+    from ..results.output import CHECKPOINT_NAME, Recorder, check_output_dir
 
     setup, opt = script_params(experiment, argv)
     opt["out"] = str(opt["out"] or "").format(experiment=experiment)
@@ -358,17 +359,17 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
         return _resume_script(experiment, setup, opt, on_checkpoint)
     # 1. every check that needs no grain
     n_steps = setup.n_steps if opt["max_steps"] is None else opt["max_steps"]
-    config = _sim.breakage_config(setup) if setup.breakage else None
+    config = _loop.breakage_config(setup) if setup.breakage else None
     setup.check_memory()
     ck = None
-    oedometer = setup.name == "oedometer"  # its programme writes the checkpoints (idem_yade.loading)
+    oedometer = setup.name == "oedometer"  # its programme writes the checkpoints (idem_yade.experiments.loading)
     if out:
         check_output_dir(out, opt["overwrite"])
         ck = Checkpointer(CHECKPOINT_NAME, every_steps=opt["checkpoint_every"],
                           every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint)
     # 2. the grains in YADE (overlaps, time step)
     t0 = time.perf_counter()
-    scene = _sim.build_scene(setup)
+    scene = _run.build_scene(setup)
     params = ContactParams.from_material(scene.material, mu_wall=getattr(setup, "walls_mu", None))
     sim_host = YadeSimHost(scene, params=params, shape=opt["shape"], allow_overlap=opt["allow_overlap"],
                            allow_large_dt=opt["allow_large_dt"], motion=opt["motion"],
@@ -386,7 +387,7 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
                                                                          mirror_every=opt["mirror_every"]))
     # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
     end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] is None and not oedometer else None
-    sim = _sim.Simulation(sim_host, 0 if oedometer else n_steps, config=config, check_every=setup.check_every,
+    sim = _loop.Simulation(sim_host, 0 if oedometer else n_steps, config=config, check_every=setup.check_every,
                           output_every=setup.output_every, progress=_progress(sim_host),
                           progress_seconds=opt["progress_seconds"], checkpointer=None if oedometer else ck,
                           run_info=run_info, end_time=end_time)
@@ -395,8 +396,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     # 3. only now the outputs
     programme = None
     if oedometer:
-        # the oedometer's stages over the same Algorithm-1 loop (idem_yade.loading)
-        from .loading import OedometerRun
+        # the oedometer's stages over the same Algorithm-1 loop (idem_yade.experiments.loading)
+        from ..experiments.loading import OedometerRun
 
         rep = scene.info.get("packing")
         if rep is not None:
@@ -404,9 +405,9 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
         programme = OedometerRun(sim, setup, max_steps=opt["max_steps"])
     recorder = None
     if out:
-        params = _sim.run_params(setup, "yade")
+        params = _run.run_params(setup, "yade")
         if oedometer:
-            from .loading import oedometer_params
+            from ..experiments.loading import oedometer_params
 
             params = oedometer_params(setup, scene, params)
         recorder = Recorder(out, params=params, overwrite=opt["overwrite"],
@@ -424,17 +425,17 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
 
 def _resume_script(experiment, setup, opt, on_checkpoint):
     """``resume=1``: the run of ``opt["out"]`` from its last checkpoint, in this (empty) YADE."""
-    from .results.checkpoint import Checkpointer
-    from .results.output import CHECKPOINT_NAME, Recorder
+    from ..results.checkpoint import Checkpointer
+    from ..results.output import CHECKPOINT_NAME, Recorder
 
     out = opt["out"]
-    state, folder = _sim.read_resume_state(out)
+    state, folder = _run.read_resume_state(out)
     run = state["run"]
     if run.get("engine") != "yade":
         raise ValueError(f"the run in {out} ran in the {run.get('engine')!r} engine; resume it with idem-yade resume")
     if run.get("experiment") != experiment:
         raise ValueError(f"the run in {out} is a {run.get('experiment')!r} run, not {experiment!r}")
-    from .experiments.setups import setup_from_dict
+    from ..experiments.setups import setup_from_dict
 
     default = setup_from_dict(experiment, {})
     saved = run["setup"]
@@ -455,14 +456,14 @@ def _resume_script(experiment, setup, opt, on_checkpoint):
                       every_seconds=run.get("checkpoint_seconds"), on_write=on_checkpoint)
     recorder = Recorder.resume(folder, state["recorder"], target=out, keep_partial=keep)
     oedometer = experiment == "oedometer"
-    sim = _sim.Simulation.from_state(sim_host, state, recorder=None if oedometer else recorder,
+    sim = _loop.Simulation.from_state(sim_host, state, recorder=None if oedometer else recorder,
                                      progress=_progress(sim_host), progress_seconds=opt["progress_seconds"],
                                      checkpointer=None if oedometer else ck)
     if summary is not None:
         sim.parts["summary"] = summary
     programme = None
     if oedometer:  # the loading programme goes on in the stage it stopped in, and writes the checkpoints
-        from .loading import OedometerRun
+        from ..experiments.loading import OedometerRun
 
         programme = OedometerRun.from_state(sim, setup, state["parts"]["oedometer"], max_steps=run.get("n_steps"))
         programme.attach(recorder)
@@ -490,7 +491,7 @@ class _Grains:
 
 def _progress(sim_host):
     def progress(info):
-        _sim.print_progress(dict(info, top_displacement=sim_host.top_displacement()))
+        _run.print_progress(dict(info, top_displacement=sim_host.top_displacement()))
 
     return progress
 
@@ -498,10 +499,10 @@ def _progress(sim_host):
 def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, *, programme=None):
     """Run the simulation (in a thread with the GUI, with the 3D view of ``box``), close the outputs, plot, summarise.
 
-    ``programme`` (an :class:`idem_yade.loading.OedometerRun`) runs the loading stages
+    ``programme`` (an :class:`idem_yade.experiments.loading.OedometerRun`) runs the loading stages
     over ``sim`` instead of ``sim.run()``.
     """
-    from .results.checkpoint import RunInterrupted
+    from ..results.checkpoint import RunInterrupted
 
     def finish():
         t1 = time.perf_counter()
@@ -527,7 +528,7 @@ def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, 
         print(f"[idem_yade] time split: contact+integration {t['contact']:.2f} s, breakage {t['breakage']:.2f} s, "
               f"output {t['output']:.2f} s", flush=True)
         if opt["out"]:
-            from .results.plots import plot_all
+            from ..results.plots import plot_all
 
             paths = plot_all(opt["out"])
             print(f"[idem_yade] {len(paths)} figures in {os.path.join(opt['out'], 'plots')}", flush=True)

@@ -5,7 +5,7 @@ Contract: :class:`OedometerRun` drives a packed sample (an
 engine or in YADE) through the setup's :class:`~idem_yade.experiments.oedometer.Stage`
 sequence. Each stage sets the top wall's control through the host's public calls
 (``set_wall_velocity`` for strain control, ``set_wall_target`` for a servo to a vertical
-stress) and runs Algorithm 1 (a :class:`idem_yade.simulation.Simulation` it is given:
+stress) and runs Algorithm 1 (a :class:`idem_yade.runner.loop.Simulation` it is given:
 advance, record, check breakage, replace) one output interval at a time, until the stage's end (a strain
 reached, a stress held, a stress fallen to on unloading) or its step budget. Besides the
 run's ``series``, every output row writes one row of the ``oedometer`` table of the same
@@ -22,8 +22,8 @@ import time as _time
 
 import numpy as np
 
-from .results import analysis as _an
-from .results import pack as _pack
+from ..results import analysis as _an
+from ..results import pack as _pack
 
 __all__ = ["OedometerRun", "OEDOMETER_COLUMNS", "GRADING_SIZES", "oedometer_params"]
 
@@ -257,7 +257,7 @@ class OedometerRun:
                                  for k, a in zip(side, self._side_area)])) if side else math.nan
         speed = float(s.wall_vel[t] @ s.wall_normal[t])
         rate = speed / height
-        from .mechanics.contact import coordination_number
+        from ..mechanics.contact import coordination_number
 
         z = coordination_number(s.contact_pairs, s.contact_wall, s.n_grains)
         zm = coordination_number(s.contact_pairs, s.contact_wall, s.n_grains, mechanical=True)
@@ -321,7 +321,7 @@ class OedometerRun:
         return float(self.host.dt)
 
     def _progress_info(self, stage, done, elapsed):
-        """The dict of :func:`idem_yade.simulation.print_progress`, for the programme so far."""
+        """The dict of :func:`idem_yade.runner.assembly.print_progress`, for the programme so far."""
         steps = self.host.step - self._start
         rate = steps / elapsed if elapsed > 0 else math.nan
         left = math.nan
@@ -386,7 +386,7 @@ class OedometerRun:
                 if ck is not None and ck.due(self.host.step):
                     self._write_checkpoint()
                     if ck.requested is not None:
-                        from .results.checkpoint import RunInterrupted
+                        from ..results.checkpoint import RunInterrupted
 
                         raise RunInterrupted(ck.requested, self.host.step, ck.path)
                 n = self._chunk(stage, done)
