@@ -1,4 +1,4 @@
-"""Sphinx configuration of idem_yade's API reference (built by tests/test_docs.py with -W)."""
+"""Sphinx configuration of idem_yade's docs and API reference (built by tests/test_docs.py with -W)."""
 
 import os
 import sys
@@ -10,7 +10,9 @@ author = "idem_yade developers"
 copyright = "2026, idem_yade developers"
 release = "0.1.0"
 
-extensions = ["sphinx.ext.autodoc", "sphinx.ext.autosummary", "sphinx.ext.mathjax", "numpydoc"]
+extensions = ["sphinx.ext.autodoc", "sphinx.ext.autosummary", "sphinx.ext.mathjax", "numpydoc", "myst_parser"]
+# the Markdown pages (method, validation, ...; MyST: Debian's python3-myst-parser)
+source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 # YADE is importable only inside the yade executable: document its modules from a stub
 autodoc_mock_imports = ["yade"]
 autodoc_default_options = {"members": True, "show-inheritance": False}
@@ -19,7 +21,7 @@ autosummary_generate = False
 numpydoc_show_class_members = False
 numpydoc_class_members_toctree = False
 numpydoc_xref_param_type = False
-exclude_patterns = ["_build", "yade.md", "figures"]
+exclude_patterns = ["_build", "figures"]
 html_theme = "alabaster"
 html_static_path = []
 suppress_warnings = []
