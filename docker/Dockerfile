@@ -18,10 +18,11 @@ COPY tools/setup.sh tools/setup.sh
 RUN bash tools/setup.sh && rm -rf /var/lib/apt/lists/*
 
 COPY . .
-# the repo installed for Debian's python3 (the interpreter YADE runs), without pip
-# fetching anything: every dependency is already there from Debian
-RUN python3 -m pip install --no-deps --no-build-isolation --break-system-packages . \
-    && python3 -c "import idem_yade; print('idem_yade', idem_yade.__version__)"
+# the repo installed for Debian's python3 (the interpreter YADE runs) by the same script as
+# on a bare machine: editable, from /opt/idem_yade, without pip fetching anything (every
+# dependency is already there from Debian)
+RUN bash tools/setup.sh \
+    && cd / && python3 -c "import idem_yade; print('idem_yade', idem_yade.__version__)" && idem-yade --help >/dev/null
 
 WORKDIR /work
 CMD ["bash", "/opt/idem_yade/tools/run_main.sh", "--out", "/work/out/three_particle"]

@@ -18,3 +18,21 @@ if ((${#missing[@]})); then
 else
     echo "[setup] all ${#pkgs[@]} Debian packages present"
 fi
+
+# idem_yade itself, in editable mode for /usr/bin/python3 (the interpreter YADE runs), so
+# that `import idem_yade` and the `idem-yade` command work from any folder and follow this
+# checkout. No download: every dependency is a Debian package above (--no-deps), and
+# Debian's setuptools builds it (--no-build-isolation). Skipped when already done.
+py=/usr/bin/python3
+installed="$(cd / && "$py" -c 'import idem_yade, os; print(os.path.dirname(os.path.dirname(os.path.realpath(idem_yade.__file__))))' 2>/dev/null || true)"
+if [ ! -f "$here/pyproject.toml" ]; then
+    :  # only the package list is here yet (docker/Dockerfile's first layer): nothing to install
+elif [ "$installed" = "$(realpath "$here")" ] && command -v idem-yade >/dev/null; then
+    echo "[setup] idem_yade installed (editable) from $here"
+else
+    pipflags=(--no-deps --no-build-isolation --break-system-packages --quiet --disable-pip-version-check)
+    if [ "$(id -u)" != 0 ]; then pipflags+=(--user); fi
+    echo "[setup] installing idem_yade (editable) from $here for $py"
+    "$py" -m pip install "${pipflags[@]}" -e "$here"
+    (cd / && "$py" -c 'import idem_yade') || { echo "[setup] error: import idem_yade fails after the install" >&2; exit 1; }
+fi
