@@ -18,7 +18,7 @@ Units are SI throughout; quaternions are (w, x, y, z), body → world.
 __version__ = "0.1.0"
 
 from .breakage import BreakageConfig, BreakResult, break_particle
-from .experiments import OedometerSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict
+from .experiments import OedometerSetup, PlatesSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict
 from .particles import ImageParticle, angular_grain, ellipsoid, load_mask, save_mask, sphere
 from .runner import Simulation, resume, run
 
@@ -34,6 +34,7 @@ __all__ = [
     "BreakResult",
     "ThreeParticleSetup",
     "SingleSphereSetup",
+    "PlatesSetup",
     "OedometerSetup",
     "setup_from_dict",
     "run",

@@ -8,6 +8,7 @@ placed without overlap in the world frame. :func:`setup_from_dict` builds one by
 from text values (command line, ``yade-batch`` tables) and names any bad parameter.
 
 Modules: :mod:`~idem_yade.experiments.setups` (the paper's set-ups),
+:mod:`~idem_yade.experiments.plates` (your own grain image between plates),
 :mod:`~idem_yade.experiments.oedometer` (a crushable pack in an oedometer, from a grading
 or a labelled CT image) and :mod:`~idem_yade.experiments.packing` (packing grains into a
 box without overlaps to a stated porosity).
@@ -15,7 +16,8 @@ box without overlaps to a stated porosity).
 
 from .oedometer import OedometerSetup, Stage
 from .packing import PackingReport, pack_box, settle_box
+from .plates import PlatesSetup
 from .setups import SingleSphereSetup, ThreeParticleSetup, convert_param, place_on_top, setup_from_dict
 
-__all__ = ["ThreeParticleSetup", "SingleSphereSetup", "OedometerSetup", "Stage", "PackingReport", "pack_box",
+__all__ = ["ThreeParticleSetup", "SingleSphereSetup", "PlatesSetup", "OedometerSetup", "Stage", "PackingReport", "pack_box",
            "settle_box", "setup_from_dict", "convert_param", "place_on_top"]

@@ -220,46 +220,46 @@ class OedometerSetup(_Common):
     """
 
     name: str = "oedometer"
-    source: str = "grading"  # "grading", "copies" or "image"
-    n_grains: int = 125
-    d50: float = 0.75e-3  # m, median size by mass
-    uniformity: float = 1.5  # C_u = d60 / d10
-    sieve_sizes: tuple = ()  # m, increasing (overrides d50/uniformity)
-    sieve_passing: tuple = ()  # % by mass passing each sieve
-    angularity: float = 0.6
-    elongation: float = 1.25
-    grain_seed: int = 1
-    orientation_seed: int = 0
-    grain_voxels: int = 20  # voxels across a grain of size d50
-    node_spacing: float = 75.0e-6  # m, surface-node spacing: 2 voxels at d50 / 20, about 400 nodes a grain
-    grain_image: str = ""  # one grain image (.npy/.tif/.h5) for source="copies"
-    labels: str = ""  # labelled image for source="image"
-    label_dataset: str = ""  # its HDF5 dataset, if several
-    label_erode: int = 0  # voxels of erosion of each label (separates touching labels)
-    image_voxel_size: float = 0.0  # m, voxel size of grain_image / labels
-    porosity: float = 0.42  # target porosity of the packing
-    porosity_tolerance: float = 0.01  # the packing lowers its friction until within this of the target
-    box_width: float = 0.0  # m, side of the square section; 0: from the aspect ratio
-    aspect: float = 1.0  # height / width of the packed sample when box_width is 0
-    packing_friction: float = 0.2  # friction at the start of the packing (lowered to reach the porosity)
-    packing_stiffness: float = 0.01  # node stiffness of the packing as a fraction of kn
-    packing_damping: float = 0.7
-    growth_speed: float = 0.5  # m/s, surface growth speed of the radius expansion
-    seating_stress: float = 20.0e3  # Pa, the top wall's stress at the end of the packing
-    seating_speed: float = 0.5  # m/s, the most a wall moves at while seating
-    pack_file: str = ""  # .h5: load the packed sample from it if it exists, else pack and save it
-    loading: str = "strain"  # "strain" or "stress"
-    target_strain: float = 0.05  # strain control: axial strain at the end of the compression
-    unload: bool = False  # strain control: then move the top wall back until unload_stress
-    unload_stress: float = 20.0e3  # Pa
-    stress_stages: tuple = (0.5e6, 1.0e6, 2.0e6, 4.0e6, 8.0e6, 2.0e6, 0.5e6)  # Pa, stress control
-    stage_tolerance: float = 0.02  # stress control: relative tolerance on the target
-    stage_steps: int = 400_000  # stress control: most steps per stage
-    random_strength: bool = True  # Weibull strengths (scale strength, modulus weibull_modulus)
-    record_shapes: bool = False  # shape descriptors of every new grain in the outputs (slow with many fragments)
-    output_every: int = 1000
-    vtk_every: int = 20000
-    check_every: int = 500
+    source: str = "grading"  # —: where the grains come from: grading, copies or image
+    n_grains: int = 125  # —: number of grains (grading, copies)
+    d50: float = 0.75e-3  # m: median grain size by mass
+    uniformity: float = 1.5  # —: C_u = d60 / d10 of the log-normal grading
+    sieve_sizes: tuple = ()  # m: sieve sizes, increasing (overrides d50 and uniformity)
+    sieve_passing: tuple = ()  # %: percentage by mass passing each sieve
+    angularity: float = 0.6  # —: angularity of the generated grains, 0 (rounded) to 1 (angular)
+    elongation: float = 1.25  # —: elongation of the generated grains, longest / shortest axis (>= 1)
+    grain_seed: int = 1  # —: seed of the grains' shapes and sizes
+    orientation_seed: int = 0  # —: seed of the grains' orientations and of the packing
+    grain_voxels: int = 20  # voxels: across a grain of size d50
+    node_spacing: float = 75.0e-6  # m: surface-node spacing: 2 voxels at d50 / 20, about 400 nodes a grain
+    grain_image: str = ""  # path: one grain image (.npy/.tif/.h5) for source=copies
+    labels: str = ""  # path: labelled image (.npy/.tif/.h5; 0 = pores) for source=image
+    label_dataset: str = ""  # —: its HDF5 dataset, if the file holds several
+    label_erode: int = 0  # voxels: erosion of each label (separates touching labels)
+    image_voxel_size: float = 0.0  # m: voxel size of grain_image / labels
+    porosity: float = 0.42  # —: target porosity of the packing
+    porosity_tolerance: float = 0.01  # —: the packing lowers its friction until within this of the target porosity
+    box_width: float = 0.0  # m: side of the square section; 0: from the aspect ratio
+    aspect: float = 1.0  # —: height / width of the packed sample when box_width is 0
+    packing_friction: float = 0.2  # —: friction at the start of the packing (lowered to reach the porosity)
+    packing_stiffness: float = 0.01  # —: node stiffness of the packing, a fraction of kn
+    packing_damping: float = 0.7  # —: local damping during the packing
+    growth_speed: float = 0.5  # m/s: surface growth speed of the radius expansion
+    seating_stress: float = 20.0e3  # Pa: the top wall's stress at the end of the packing
+    seating_speed: float = 0.5  # m/s: the most a wall moves at while seating
+    pack_file: str = ""  # path: .h5 packed sample: loaded if it exists, else packed and saved to it
+    loading: str = "strain"  # —: strain or stress control
+    target_strain: float = 0.05  # —: strain control: axial strain at the end of the compression
+    unload: bool = False  # —: strain control: then move the top wall back until unload_stress
+    unload_stress: float = 20.0e3  # Pa: strain control: the stress at which the unloading ends
+    stress_stages: tuple = (0.5e6, 1.0e6, 2.0e6, 4.0e6, 8.0e6, 2.0e6, 0.5e6)  # Pa: stress control: stage targets
+    stage_tolerance: float = 0.02  # —: stress control: relative tolerance on each target
+    stage_steps: int = 400_000  # steps: stress control: the most per stage
+    random_strength: bool = True  # —: Weibull strengths (scale strength, modulus weibull_modulus)
+    record_shapes: bool = False  # —: shape descriptors of every new grain in the outputs (slow with many fragments)
+    output_every: int = 1000  # steps: between time-series rows
+    vtk_every: int = 20000  # steps: between VTK snapshots
+    check_every: int = 500  # steps: between breakage checks
 
     def __post_init__(self):
         super().__post_init__()

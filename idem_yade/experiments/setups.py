@@ -147,32 +147,32 @@ def available_memory(*, proc="/proc", cgroup="/sys/fs/cgroup"):
 class _Common:
     """Parameters shared by the experiments (paper Table 1 defaults, SI units)."""
 
-    strength: float = 100.0e6  # σ_B, Pa (45 MPa for the validation against Cil & Alshibli)
-    density: float = 2650.0  # kg/m³
-    kn: float = 7.0e6  # N/m: K of a node of the reference area (stiffness="per_area") or of every node ("per_node")
-    ks: float = 7.0e6  # N/m, the same way
-    mu: float = 0.4
-    walls_mu: float | None = None  # friction on walls (None: same as grains), both engines
-    stiffness: str = "per_area"  # "per_area": the law does not depend on the node spacing; "per_node": the paper's
-    weibull_modulus: float = 3.0
-    dt: float = 1.0e-9  # s: the upper bound of the step (dt_mode="adaptive") or the step ("fixed")
-    dt_mode: str = "adaptive"  # "adaptive": lowered when the contacts need it; "fixed": refused if above stable
-    dt_safety: float = 0.7  # the fraction of the critical step of the bodies in contact never exceeded
-    damping: float = 0.5  # local damping (YADE formula); 0.5: quasi-static practice, see README
-    gravity: float = 9.81  # m/s², acting along -z
-    top_velocity: float = 2.0  # m/s, top wall moving down
-    target_displacement: float = 0.4e-3  # m
-    grain_voxels: int = 48  # voxels across a grain's volume-equivalent diameter
-    node_spacing: float = 31.25e-6  # m, surface-node spacing (the reference sampling); at least one voxel
-    breakage: bool = True
-    min_fragment_fraction: float = 0.005  # minimum fragment, fraction of the original grain's volume (0.5 %)
-    min_fragment_size: float | None = None  # minimum fragment as a volume-equivalent diameter, m (overrides the fraction)
-    min_fragment_voxels: int = 64  # voxel floor: pieces of fewer voxels are not resolved, whatever the minimum
-    random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength, m)
-    strength_seed: int = 0  # seed of those draws
-    check_every: int = 200  # steps between breakage checks
-    output_every: int = 1000  # steps between time-series rows
-    vtk_every: int = 10000  # steps between VTK snapshots
+    strength: float = 100.0e6  # Pa: σ_B, strength of the original grains (Table 1; 45 MPa validates on Cil & Alshibli)
+    density: float = 2650.0  # kg/m³: solid density of the grains
+    kn: float = 7.0e6  # N/m: normal stiffness K of a node of the reference area (per_area) or of each node
+    ks: float = 7.0e6  # N/m: shear stiffness of a node, the same way as kn
+    mu: float = 0.4  # —: friction coefficient between grains
+    walls_mu: float | None = None  # —: friction coefficient on the walls (none: the grains' mu), both engines
+    stiffness: str = "per_area"  # —: per_area (the law does not depend on the node spacing) or per_node (the paper's)
+    weibull_modulus: float = 3.0  # —: Weibull modulus m of the strengths and of their size effect (Eq. 16)
+    dt: float = 1.0e-9  # s: the upper bound of the time step (dt_mode=adaptive) or the step (fixed)
+    dt_mode: str = "adaptive"  # —: adaptive (lowered when the contacts need it) or fixed (refused above stable)
+    dt_safety: float = 0.7  # —: the fraction of the critical step of the bodies in contact never exceeded
+    damping: float = 0.5  # —: local damping (YADE's formula); 0.5 is quasi-static practice
+    gravity: float = 9.81  # m/s²: gravitational acceleration, along -z
+    top_velocity: float = 2.0  # m/s: speed of the top wall moving down
+    target_displacement: float = 0.4e-3  # m: travel of the top wall at the end of the run
+    grain_voxels: int = 48  # voxels: across a grain's volume-equivalent diameter (the image resolution)
+    node_spacing: float = 31.25e-6  # m: surface-node spacing (the reference sampling); at least one voxel
+    breakage: bool = True  # —: break grains (1) or only compress them (0)
+    min_fragment_fraction: float = 0.005  # —: minimum fragment, a fraction of the original grain's volume
+    min_fragment_size: float | None = None  # m: minimum fragment as a volume-equivalent diameter (none: the fraction)
+    min_fragment_voxels: int = 64  # voxels: floor of the minimum fragment (smaller pieces are not resolved)
+    random_strength: bool = False  # —: draw each original grain's σ_B from Weibull(strength, weibull_modulus)
+    strength_seed: int = 0  # —: seed of those draws
+    check_every: int = 200  # steps: between breakage checks
+    output_every: int = 1000  # steps: between time-series rows
+    vtk_every: int = 10000  # steps: between VTK snapshots
 
     def _set(self, name, value):
         object.__setattr__(self, name, value)
@@ -360,15 +360,15 @@ class ThreeParticleSetup(_Common):
     """Three angular grains under 1-D compression in a 1 × 1 × 2.5 mm box (paper Figs. 10–21)."""
 
     name: str = "three_particle"
-    box: tuple = (1.0e-3, 1.0e-3, 2.5e-3)  # m
-    n_grains: int = 3
-    diameter: float = 0.75e-3  # m, volume-equivalent, mean of the grains
-    diameter_spread: float = 0.05  # relative spread of the grains' diameters
-    angularity: float = 0.6
-    elongation: float = 1.25
-    grain_seed: int = 1  # shapes
-    orientation: str = "resting"  # "resting", "random" or "aligned" (see orientations())
-    orientation_seed: int = 0
+    box: tuple = (1.0e-3, 1.0e-3, 2.5e-3)  # m: inner sides x, y, z of the box
+    n_grains: int = 3  # —: number of grains stacked in the box
+    diameter: float = 0.75e-3  # m: volume-equivalent diameter (the grains' mean)
+    diameter_spread: float = 0.05  # —: relative spread of the grains' diameters
+    angularity: float = 0.6  # —: angularity of the generated grains, 0 (rounded) to 1 (angular)
+    elongation: float = 1.25  # —: elongation of the generated grains, longest / shortest axis (>= 1)
+    grain_seed: int = 1  # —: seed of the grains' shapes
+    orientation: str = "resting"  # —: initial orientations: resting, random or aligned (see orientations())
+    orientation_seed: int = 0  # —: seed of the initial orientations
 
     def __post_init__(self):
         super().__post_init__()
@@ -507,8 +507,8 @@ class SingleSphereSetup(_Common):
     """One sphere crushed between two plates (paper Figs. 8–9)."""
 
     name: str = "single_sphere"
-    diameter: float = 0.75e-3  # m
-    strength: float = 45.0e6  # Pa, the validation strength
+    diameter: float = 0.75e-3  # m: volume-equivalent diameter of the sphere
+    strength: float = 45.0e6  # Pa: σ_B of the sphere (the validation strength, 45 MPa)
 
     def __post_init__(self):
         super().__post_init__()
