@@ -17,7 +17,7 @@ import re
 import sys
 from pathlib import Path
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "parameter_help"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -121,7 +121,40 @@ def _cmd_plot(args):
 # run and sweep
 # ---------------------------------------------------------------------------
 
-_SCRIPTS = {"three-particle": "three_particle.py", "single-sphere": "single_sphere.py", "oedometer": "oedometer.py"}
+_SCRIPTS = {"three-particle": "three_particle.py", "single-sphere": "single_sphere.py", "plates": "plates.py",
+            "oedometer": "oedometer.py"}
+
+
+class _RunHelp(argparse.Action):
+    """``run [EXPERIMENT] --help``: the options, then every parameter of EXPERIMENT with its default, unit and meaning.
+
+    The parameters come from the set-up dataclass's field comments
+    (:func:`idem_yade.experiments.params.parameter_table`), the one source of their docs.
+    """
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.print_help()
+        scene = getattr(namespace, "scene", None)
+        print()
+        if scene is None:
+            print(f"The parameters of an experiment, with their defaults and units: idem-yade run EXPERIMENT --help "
+                  f"(EXPERIMENT one of {', '.join(_SCRIPTS)}).")
+        else:
+            print(parameter_help(scene))
+        parser.exit()
+
+
+def parameter_help(scene):
+    """The text of ``idem-yade run SCENE --help``'s parameter list (``--param NAME VALUE``)."""
+    from .experiments.params import parameter_table
+    from .experiments.setups import _SETUPS
+
+    cls = _SETUPS[scene]
+    lines = [f"parameters of {scene} ({cls.__name__}), given as --param NAME VALUE; SI units, '—' dimensionless:"]
+    return "\n".join(lines + parameter_table(cls))
 
 
 def _params(pairs):
@@ -242,16 +275,21 @@ def build_parser():
                    help="also plot the shape distributions over all given runs (Figs. 22-23) to PNG")
     p.set_defaults(func=_cmd_plot)
 
-    r = sub.add_parser("run", help="run an experiment (the paper's, or an oedometer) and plot it",
-                       description="Run the three-particle compression, the single-sphere crushing or the "
-                                   "oedometric compression of a crushable pack (standalone engine, or YADE with "
-                                   "--engine yade), then write the figures.")
-    r.add_argument("scene", choices=tuple(_SCRIPTS))
+    r = sub.add_parser("run", help="run an experiment (the paper's, your grain between plates, an oedometer) and "
+                                   "plot it", add_help=False,
+                       description="Run the three-particle compression, the single-sphere crushing, the crushing "
+                                   "of your own grain image between plates or the oedometric compression of a "
+                                   "crushable pack (standalone engine, or YADE with --engine yade), then write the "
+                                   "figures. 'idem-yade run EXPERIMENT --help' lists its parameters.")
+    r.add_argument("-h", "--help", action=_RunHelp,
+                   help="show this help and, after EXPERIMENT, its parameters with their defaults and units")
+    r.add_argument("scene", choices=tuple(_SCRIPTS), metavar="EXPERIMENT",
+                   help=f"one of {', '.join(_SCRIPTS)}")
     r.add_argument("--out", type=Path, default=None, metavar="DIR", help="output directory (default out/<scene>)")
     r.add_argument("--engine", choices=("standalone", "yade"), default="standalone")
     r.add_argument("--param", nargs=2, action="append", default=[], metavar=("NAME", "VALUE"),
                    help="override a parameter, e.g. --param strength 45e6 --param grain_voxels 32 "
-                        "(or --param strength=45e6)")
+                        "(or --param strength=45e6); run EXPERIMENT --help lists them")
     r.add_argument("--steps", type=_steps, default=None,
                    help="steps to run (0: none; default: to the target displacement)")
     _run_flags(r)

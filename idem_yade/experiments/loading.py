@@ -25,7 +25,7 @@ import numpy as np
 from ..results import analysis as _an
 from ..results import pack as _pack
 
-__all__ = ["OedometerRun", "OEDOMETER_COLUMNS", "GRADING_SIZES", "oedometer_params"]
+__all__ = ["OedometerRun", "OEDOMETER_COLUMNS", "OEDOMETER_UNITS", "GRADING_SIZES", "oedometer_params"]
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,16 @@ OEDOMETER_COLUMNS = {
     "grading": "cumulative mass fraction finer than each of the GRADING_SIZES (attribute), (S,)",
 }
 
+#: The ``units`` attribute of each column of the ``oedometer`` table ("1": dimensionless, "—": an index or count).
+OEDOMETER_UNITS = {
+    "step": "—", "time": "s", "stage": "—", "height": "m", "axial_strain": "1", "sigma_v": "Pa", "sigma_bottom": "Pa",
+    "sigma_h": "Pa", "void_ratio": "1", "porosity": "1", "coordination_number": "1",
+    "mechanical_coordination_number": "1", "top_velocity": "m/s", "strain_rate": "1/s", "inertial_number": "1",
+    "kinetic_energy": "J", "wall_work": "J", "kinetic_to_work": "1", "grain_count": "—", "broken": "—",
+    "mass_grains": "kg", "mass_fines": "kg", "mass_initial": "kg", "relative_breakage": "1", "d10": "m",
+    "d50": "m", "d60": "m", "grading": "1",
+}
+
 #: Number of sizes the grading curve is recorded at (log-spaced from the smallest
 #: resolvable fragment to the largest initial grain; stored as the ``sizes`` attribute).
 GRADING_SIZES = 48
@@ -78,7 +88,7 @@ class _Recorder:
         before = self.recorder.last_row_step
         wrote = self.recorder.record(snapshot, particles, **kw)
         if self.recorder.last_row_step != before:
-            self.recorder.record_extra("oedometer", self.run.measure(snapshot))
+            self.recorder.record_extra("oedometer", self.run.measure(snapshot), units=OEDOMETER_UNITS)
         return wrote
 
     def record_event(self, *a, **kw):

@@ -18,7 +18,7 @@ import io
 import textwrap
 import tokenize
 
-__all__ = ["ParamDoc", "field_docs", "parameter_table", "format_default"]
+__all__ = ["ParamDoc", "field_docs", "parameter_table", "format_default", "format_rows", "split_doc"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +68,7 @@ def _class_comments(cls):
     return out
 
 
-def _split(comment):
+def split_doc(comment):
     """``"unit: meaning"`` → ``(unit, meaning)``; without a colon the whole is the meaning, no unit."""
     unit, sep, meaning = comment.partition(":")
     if not sep or not unit.strip() or len(unit) > 24:
@@ -88,7 +88,7 @@ def _docs(cls):
         if f.name == "name":
             continue
         text, owner = found.get(f.name, ("", ""))
-        unit, meaning = _split(text)
+        unit, meaning = split_doc(text)
         default = f.default if f.default is not dataclasses.MISSING else (
             f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
         out[f.name] = ParamDoc(f.name, default, unit, meaning, owner)
@@ -122,22 +122,26 @@ def format_default(value):
     return str(value)
 
 
-def parameter_table(setup, *, width=100, indent=2):
-    """The parameters of a set-up as text lines: name, default, unit and meaning, wrapped to ``width``."""
-    docs = field_docs(setup)
-    name_w = max(len(n) for n in docs) + 2
-    default_w = min(max(len(format_default(d.default)) for d in docs.values()), 14) + 2
-    unit_w = min(max(len(d.unit) for d in docs.values()), 10) + 2
-    head = " " * indent + f"{'NAME':<{name_w}}{'DEFAULT':<{default_w}}{'UNIT':<{unit_w}}MEANING"
-    lines = [head]
+def format_rows(rows, *, width=100, indent=2):
+    """``(name, default text, unit, meaning)`` rows as aligned text lines, the meanings wrapped to ``width``."""
+    rows = list(rows)
+    name_w = max(len(r[0]) for r in rows) + 2
+    default_w = min(max(len(r[1]) for r in rows), 14) + 2
+    unit_w = min(max(len(r[2]) for r in rows), 10) + 2
     lead = indent + name_w + default_w + unit_w
-    for d in docs.values():
-        default = format_default(d.default)
-        first = " " * indent + f"{d.name:<{name_w}}{default:<{default_w}}{d.unit or '?':<{unit_w}}"
+    lines = [" " * indent + f"{'NAME':<{name_w}}{'DEFAULT':<{default_w}}{'UNIT':<{unit_w}}MEANING"]
+    for name, default, unit, meaning in rows:
+        first = " " * indent + f"{name:<{name_w}}{default:<{default_w}}{unit or '?':<{unit_w}}"
         if len(first) > lead:  # a long default or unit: the meaning goes under it
             lines.append(first.rstrip())
             first = " " * lead
-        wrapped = textwrap.wrap(d.meaning or "(undocumented)", max(width - lead, 30)) or [""]
+        wrapped = textwrap.wrap(meaning or "(undocumented)", max(width - lead, 30)) or [""]
         lines.append(first + wrapped[0])
         lines += [" " * lead + w for w in wrapped[1:]]
     return lines
+
+
+def parameter_table(setup, *, width=100, indent=2):
+    """The parameters of a set-up as text lines: name, default, unit and meaning, wrapped to ``width``."""
+    rows = [(d.name, format_default(d.default), d.unit, d.meaning) for d in field_docs(setup).values()]
+    return format_rows(rows, width=width, indent=indent)

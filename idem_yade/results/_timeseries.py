@@ -289,10 +289,19 @@ class Snapshot:
 # ---------------------------------------------------------------------------
 
 class _Table:
-    """A group of equal-length resizable datasets, appended to row blocks at a time."""
+    """A group of equal-length resizable datasets, appended to row blocks at a time.
 
-    def __init__(self, group, columns, chunk):
+    ``units`` (``{column: unit}``; default :data:`UNITS` of the group's name) becomes each
+    dataset's ``units`` attribute; a column without one is refused (ValueError).
+    """
+
+    def __init__(self, group, columns, chunk, units=None):
         import h5py
+
+        units = UNITS.get(group.name.strip("/"), {}) if units is None else units
+        missing = sorted(set(columns) - set(units))
+        if missing:
+            raise ValueError(f"table {group.name}: no units for columns {missing}")
 
         self.group = group
         self.n = 0
@@ -313,8 +322,9 @@ class _Table:
                 kw["fillvalue"] = -1
             elif dt.kind == "f":
                 kw["fillvalue"] = np.nan
-            group.create_dataset(name, shape=(0,) + trail, maxshape=(None,) + trail, dtype=dt,
-                                 chunks=(chunk,) + trail, **kw)
+            d = group.create_dataset(name, shape=(0,) + trail, maxshape=(None,) + trail, dtype=dt,
+                                     chunks=(chunk,) + trail, **kw)
+            d.attrs["units"] = units[name]
             self.columns[name] = (dtype, trail)
 
     @classmethod
@@ -403,6 +413,44 @@ _SHAPE_COLUMNS = dict(
     **{k: ("f8", ()) for k in SHAPE_FIELDS},
     principal_axes=("f8", (3,)), box_sides=("f8", (3,)), equivalent_diameter=("f8", ()),
 )
+
+
+#: The ``units`` attribute of every dataset of ``timeseries.h5``, by table and column
+#: (SI; "1" for a dimensionless number, "—" for an id, a count, a flag or text). A
+#: column of ``energy_*`` is in J. A table that is not listed (an experiment's own, see
+#: :meth:`Recorder.record_extra`) gives its units when it is made.
+UNITS = {
+    "series": {
+        "step": "—", "time": "s", "top_displacement": "m", "top_force": "N", "bottom_force": "N",
+        "top_force_vec": "N", "bottom_force_vec": "N", "wall_pos": "m", "wall_force": "N", "grain_count": "—",
+        "mass_total": "kg", "mass_fraction_min": "1", "mass_fraction_mean": "1", "mass_fraction_max": "1",
+        "mass_share_min": "1", "mass_share_mean": "1", "mass_share_max": "1", "mean_displacement": "m",
+        "original_displacement": "m", "kinetic_energy": "J", "kinetic_energy_translational": "J",
+        "kinetic_energy_rotational": "J", "euler": "rad", "largest_id": "—", "largest_quat": "1",
+        "largest_mass_fraction": "1", "mean_contact_force": "N", "max_contact_force": "N", "n_contacts": "—",
+        "n_wall_contacts": "—", "grain_offset": "—", "contact_offset": "—", "contact_count": "—",
+        "fines_mass": "kg", "fines_volume": "m³", "fines_momentum": "kg·m/s", "fines_mass_original": "kg",
+        "mass_balance": "1", "grading_passing": "1", "relative_breakage": "1", "dt": "s", "dt_min": "s",
+        "dt_max": "s", "energy_residual": "J",
+        **{f"energy_{name}": "J" for name in _an.ENERGY_TERMS},
+    },
+    "grains": {
+        "step": "—", "id": "—", "original_id": "—", "parent_id": "—", "generation": "—", "mass": "kg",
+        "mass_fraction": "1", "pos": "m", "quat": "1", "vel": "m/s", "angvel": "rad/s", "strength": "Pa",
+    },
+    "contacts": {"step": "—", "pair": "—", "wall": "—", "force": "N", "point": "m"},
+    "events": {
+        "step": "—", "time": "s", "parent": "—", "n_fragments": "—", "fragments": "—", "masses": "kg",
+        "sigma_v": "Pa", "sigma_T": "Pa", "n_couples": "—", "mechanism": "—", "fines_mass": "kg",
+        "min_fragment_volume": "m³", "min_fragment_limit": "—",
+    },
+    "shapes": {
+        "id": "—", "step": "—", "original_id": "—", "parent_id": "—", "generation": "—", "mass": "kg",
+        "volume": "m³", "surface_area": "m²", "sphericity": "1", "elongation": "1", "roughness": "1/m",
+        "aspect_ratio": "1", "elongation_li": "1", "flatness": "1", "convexity": "1", "hull_area_ratio": "1",
+        "principal_axes": "m", "box_sides": "m", "equivalent_diameter": "m",
+    },
+}
 
 
 def _series_columns(n_orig, n_wall):

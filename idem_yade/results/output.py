@@ -84,7 +84,9 @@ checkpoint) for ``idem-yade resume <out>``.
     fragment's triangles on fracture faces: more than a voxel inside its original
     grain, whose grid frame every fragment shares), ``velocity``,
     ``angular_velocity``; point data: ``velocity`` (rigid-body velocity of the
-    vertex). ``grains.pvd`` (rewritten atomically after each frame) lists the frames
+    vertex). The FieldData of each frame holds the units of these fields (and of the
+    points, m), one array per field named ``"<field> [<unit>]"`` (:data:`VTK_UNITS`).
+    ``grains.pvd`` (rewritten atomically after each frame) lists the frames
     with ``timestep`` = time in s. Besides every ``vtk_every`` steps, a frame is
     written at the first record after the first breakage event, so that the first
     fracture is in the series (the renderings of :mod:`idem_yade.results.render` show it).
@@ -105,10 +107,10 @@ import numpy as np
 from . import analysis as _an
 from .analysis import SHAPE_FIELDS, TIMESERIES_NAME
 from ._timeseries import (_CONTACT_COLUMNS, _EVENT_COLUMNS, _GRAIN_COLUMNS, _SHAPE_COLUMNS, CHECKPOINT_NAME,
-                          EULER_CONVENTION, FORMAT_VERSION, N_SIEVES, PARAM_KEYS, Snapshot, _json_default,
-                          _series_columns, _Table)
+                          EULER_CONVENTION, FORMAT_VERSION, N_SIEVES, PARAM_KEYS, UNITS, Snapshot,
+                          _json_default, _series_columns, _Table)
 
-__all__ = ["Snapshot", "Recorder", "FORMAT_VERSION", "EULER_CONVENTION", "PARAM_KEYS", "CHECKPOINT_NAME",
+__all__ = ["Snapshot", "Recorder", "FORMAT_VERSION", "EULER_CONVENTION", "PARAM_KEYS", "CHECKPOINT_NAME", "UNITS",
            "staging_dir", "check_output_dir"]
 
 log = logging.getLogger(__name__)
@@ -145,6 +147,32 @@ def _wall_quad(point, normal, box):
         a.min() * u + b.min() * v, a.max() * u + b.min() * v,
         a.max() * u + b.max() * v, a.min() * u + b.max() * v,
     ])
+
+
+#: Units of the VTK frames' data (points, point and cell data), by field name; written into
+#: each ``.vtu``'s FieldData (:func:`_add_units`). "—" for ids, flags and kinds.
+VTK_UNITS = {"points": "m", "velocity": "m/s", "angular_velocity": "rad/s", "body_id": "—", "parent_id": "—",
+             "generation": "—", "original_id": "—", "kind": "—", "fracture": "—"}
+
+
+def _add_units(path, names):
+    """Put the units of ``names`` into the FieldData of the ``.vtu`` at ``path``.
+
+    One UInt8 array per field, named ``"<field> [<unit>]"`` (what ParaView's Information
+    panel lists) and holding the unit's UTF-8 bytes (what a program reads:
+    ``bytes(mesh.field_data["velocity [m/s]"]).decode()``). Numeric arrays, so that
+    every VTK reader (meshio included) reads the file as before.
+    """
+    arrays = []
+    for name in ("points", *names):
+        unit = VTK_UNITS[name]
+        data = " ".join(str(b) for b in unit.encode("utf-8"))
+        arrays.append(f'<DataArray type="UInt8" Name={quoteattr(f"{name} [{unit}]")} NumberOfTuples='
+                      f'"{len(unit.encode("utf-8"))}" format="ascii">{data}</DataArray>')
+    text = path.read_text(encoding="utf-8")
+    tag = "<UnstructuredGrid>"
+    k = text.index(tag) + len(tag)
+    path.write_text(text[:k] + "<FieldData>" + "".join(arrays) + "</FieldData>" + text[k:], encoding="utf-8")
 
 
 def _write_pvd(path, frames):
@@ -527,14 +555,16 @@ class Recorder:
         """Step of the last ``series`` row written (None before the first)."""
         return self._last_h5
 
-    def record_extra(self, group, row):
+    def record_extra(self, group, row, *, units=None):
         """Append one row to an experiment's own table ``group`` of the time series and flush.
 
         ``row`` maps column names to scalars or fixed-shape arrays; the table is made at
         the first call with those columns (float64 for floats, int64 for integers, the
         trailing shape of each value) and every later row must have the same columns. An
         experiment uses it for what only it measures (e.g. the oedometer's void ratio),
-        one row per ``series`` row, with the same ``step``.
+        one row per ``series`` row, with the same ``step``. ``units`` (``{column: unit}``,
+        given with the first row) become the datasets' ``units`` attributes; a column
+        without one gets ``"?"`` and a warning.
         """
         self._check_open()
         tables = self.__dict__.setdefault("_extra", {})
@@ -547,7 +577,12 @@ class Recorder:
                 a = np.asarray(v)
                 kind = "i8" if np.issubdtype(a.dtype, np.integer) or a.dtype == bool else "f8"
                 cols[name] = (kind, a.shape)
-            table = tables[group] = _Table(self._file.create_group(group), cols, 256)
+            units = dict(units or {})
+            missing = sorted(set(cols) - set(units))
+            if missing:
+                log.warning("record_extra: table %r has no units for %s", group, missing)
+            units.update({name: "?" for name in missing})
+            table = tables[group] = _Table(self._file.create_group(group), cols, 256, units=units)
         elif set(row) != set(table.columns):
             raise KeyError(f"record_extra: {group!r} has columns {sorted(table.columns)}, got {sorted(row)}")
         table.append({k: [v] for k, v in row.items()})
@@ -917,6 +952,7 @@ class Recorder:
         name = f"grains_{len(self._frames):06d}.vtu"
         tmp = vtk_dir / (name + ".tmp")
         meshio.write(tmp, mesh, file_format="vtu", binary=True)
+        _add_units(tmp, dict.fromkeys([*mesh.point_data, *blocks[0]]))
         os.replace(tmp, vtk_dir / name)
         self._frames.append((s.time, name))
         _write_pvd(vtk_dir / "grains.pvd", self._frames)

@@ -281,7 +281,8 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     return run
 
 #: The YADE script of each experiment, in ``yade_scripts/``.
-YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py", "oedometer": "oedometer.py"}
+YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py", "plates": "plates.py",
+                "oedometer": "oedometer.py"}
 
 
 def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_partial=False, allow_large_dt=False,
@@ -335,47 +336,70 @@ def _yade_script(experiment):
     return yade, Path(__file__).resolve().parents[2] / "yade_scripts" / YADE_SCRIPTS[experiment]
 
 
-def resume(out_dir, *, progress=True, keep_partial=None):
+def _plot(out_dir, plots):
+    if plots:
+        from ..results.plots import plot_all
+
+        paths = plot_all(out_dir)
+        log.info("%d figures in %s", len(paths), Path(out_dir) / "plots")
+
+
+def resume(out_dir, *, progress=True, keep_partial=None, plots=True):
     """Continue the run of ``out_dir`` from its last checkpoint, in the engine it ran in.
 
-    Standalone: returns the :class:`Simulation` (:func:`resume_standalone`); YADE: runs
-    the experiment's script with ``resume=1`` and returns its exit code.
+    Standalone: returns the :class:`Simulation` (:func:`resume_standalone`; an
+    oedometer's loading programme, which holds it as ``.sim``); YADE: runs the
+    experiment's script with ``resume=1`` and returns its exit code. ``plots``: write the
+    figures into ``out_dir/plots/`` at the end, as the ``idem-yade`` command does.
     """
     state, _ = read_resume_state(out_dir)
     engine = state["run"].get("engine")
     if engine == "standalone":
-        return resume_standalone(out_dir, progress=progress, keep_partial=keep_partial)
+        result = resume_standalone(out_dir, progress=progress, keep_partial=keep_partial)
+        _plot(out_dir, plots)
+        return result
     if engine == "yade":
         yade, script = _yade_script(state["run"]["experiment"])
         shape = (state["run"].get("engine_options") or {}).get("shape", "levelset")
         cmd = [yade, "-n", "-x", str(script), f"--out={out_dir}", "--resume=1", f"--shape={shape}"]
         if keep_partial is not None:
             cmd.append(f"--keep_partial={int(bool(keep_partial))}")
+        if not plots:
+            cmd.append("--plots=0")
         return _call_yade(cmd)
     raise ValueError(f"the checkpoint of {out_dir} names an unknown engine {engine!r}")
 
 
-def run(setup, out_dir, *, engine="standalone", overwrite=False, n_steps=None, progress=True, **options):
-    """Run an experiment setup and write ``out_dir`` (``timeseries.h5``, ``vtk/``); the one front door.
+def run(setup, out_dir, *, engine="standalone", overwrite=False, n_steps=None, progress=True, plots=True, **options):
+    """Run an experiment setup and write ``out_dir`` (``timeseries.h5``, ``vtk/``, ``plots/``); the one front door.
 
     Parameters
     ----------
-    setup : ThreeParticleSetup or SingleSphereSetup
+    setup : ThreeParticleSetup, SingleSphereSetup, PlatesSetup or OedometerSetup
         The experiment (:mod:`idem_yade.experiments`).
     out_dir : str or Path
         The output folder; it must not exist unless ``overwrite``.
     engine : {"standalone", "yade"}
-        ``"standalone"`` runs here and returns the :class:`Simulation`; ``"yade"`` runs
-        the experiment's script in the ``yade`` executable and returns its exit code.
+        ``"standalone"`` runs here and returns the :class:`Simulation` (an oedometer: its
+        :class:`~idem_yade.experiments.loading.OedometerRun`); ``"yade"`` runs the
+        experiment's script in the ``yade`` executable and returns its exit code.
     n_steps : int or None
         Stop after this many steps (a short run; 0 runs none); None: the setup's full run.
+    plots : bool
+        Write the figures into ``out_dir/plots/*.png`` at the end, as the ``idem-yade``
+        command does (:func:`idem_yade.results.plot_all`); False: none (draw them later
+        with ``plot_all(out_dir)``).
     **options
         ``keep_partial``, ``checkpoint_every``, ``checkpoint_seconds`` (both engines),
         ``allow_large_dt`` (both), and the engine's own (:func:`run_standalone`,
         :func:`run_yade`).
     """
     if engine == "standalone":
-        return run_standalone(setup, out_dir, overwrite=overwrite, progress=progress, n_steps=n_steps, **options)
+        result = run_standalone(setup, out_dir, overwrite=overwrite, progress=progress, n_steps=n_steps, **options)
+        _plot(out_dir, plots)
+        return result
     if engine == "yade":
+        if not plots:
+            options["extra"] = [*options.get("extra", ()), "--plots=0"]
         return run_yade(setup, out_dir, overwrite=overwrite, n_steps=n_steps, **options)
     raise ValueError(f"engine must be 'standalone' or 'yade', got {engine!r}")

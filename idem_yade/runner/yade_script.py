@@ -41,27 +41,28 @@ __all__ = ["script_params", "run_script", "open_view", "hide_facing_walls", "sav
 log = logging.getLogger(__name__)
 
 #: Options of the scripts in yade_scripts/ besides the experiment's own parameters
-#: (name: (default, meaning)); all can be given as ``name=value`` arguments or as columns
+#: (name: (default, "unit: meaning")); all can be given as ``name=value`` arguments or as columns
 #: of a ``yade-batch`` table.
 SCRIPT_OPTIONS = {
-    "out": ("out/{experiment}", "output directory (timeseries.h5, vtk/, plots/); empty: no outputs"),
-    "overwrite": (False, "replace an existing output directory (once the new run is complete)"),
-    "keep_partial": (False, "with overwrite: replace the old run also when the new one stops early"),
-    "resume": (False, "continue the run in out from its last checkpoint"),
-    "max_steps": (None, "steps to run (none: to the target displacement; 0: none); alias steps"),
-    "checkpoint_every": (None, "steps between checkpoints (none: by time only)"),
-    "checkpoint_seconds": (600.0, "wall-clock seconds between checkpoints (none: by steps only)"),
-    "allow_large_dt": (False, "run even if dt is above the critical time step"),
-    "allow_overlap": (False, "start even if grains overlap each other or the walls"),
-    "shape": ("levelset", "grain shapes in YADE: 'levelset' (3D view) or 'none'"),
-    "motion": ("newton", "who moves the grains: 'newton' (YADE's NewtonIntegrator) or 'engine' (our integrator, "
+    "out": ("out/{experiment}", "path: output directory (timeseries.h5, vtk/, plots/); empty: no outputs"),
+    "overwrite": (False, "—: replace an existing output directory (once the new run is complete)"),
+    "keep_partial": (False, "—: with overwrite: replace the old run also when the new one stops early"),
+    "resume": (False, "—: continue the run in out from its last checkpoint"),
+    "max_steps": (None, "steps: to run (none: to the target displacement; 0: none); alias steps"),
+    "checkpoint_every": (None, "steps: between checkpoints (none: by time only)"),
+    "checkpoint_seconds": (600.0, "s: wall-clock time between checkpoints (none: by steps only)"),
+    "allow_large_dt": (False, "—: run even if dt is above the critical time step"),
+    "allow_overlap": (False, "—: start even if grains overlap each other or the walls"),
+    "shape": ("levelset", "—: grain shapes in YADE: levelset (3D view) or none"),
+    "motion": ("newton", "—: who moves the grains: newton (YADE's NewtonIntegrator) or engine (our integrator, "
                          "the states written into YADE: faster for big packs)"),
-    "mirror_every": (1, "with motion=engine: steps between writes of the states into YADE's bodies"),
-    "progress_seconds": (5.0, "seconds of wall time between progress lines"),
-    "summary": ("", "JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
-    "summary_every": (100, "steps between summary rows"),
-    "view": ("xz", "YADE's 3D view: 'xz' (side view along +y, Fig. 14), 'yz' (along -x, Fig. 13) or 'free'"),
-    "snapshot": ("", "with the GUI: save the 3D view as this image file at the end of the run"),
+    "mirror_every": (1, "steps: with motion=engine, between writes of the states into YADE's bodies"),
+    "progress_seconds": (5.0, "s: wall time between progress lines"),
+    "summary": ("", "path: JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
+    "summary_every": (100, "steps: between summary rows"),
+    "view": ("xz", "—: YADE's 3D view: xz (side view along +y, Fig. 14), yz (along -x, Fig. 13) or free"),
+    "snapshot": ("", "path: with the GUI, save the 3D view as this image file at the end of the run"),
+    "plots": (True, "—: write the figures into out/plots/ at the end of the run"),
 }
 
 #: Types of the options whose default does not say it (None defaults).
@@ -105,11 +106,20 @@ def _parse_args(argv, experiment, defaults):
 
 
 def _usage(experiment, defaults):
-    lines = [f"parameters of {experiment} (name=value or --name value; also columns of a yade-batch table):"]
-    for key in defaults:
-        meaning = SCRIPT_OPTIONS[key][1] if key in SCRIPT_OPTIONS else "see idem_yade.experiments.setups"
-        lines.append(f"  {key:<22} {defaults[key]!r:<14} {meaning}")
-    return "\n".join(lines)
+    """The ``--help`` text: every parameter and option with its default, unit and meaning.
+
+    The experiment's parameters are documented by its set-up dataclass's field comments
+    (:func:`idem_yade.experiments.params.field_docs`), the options by :data:`SCRIPT_OPTIONS`.
+    """
+    from ..experiments.params import field_docs, format_default, format_rows, split_doc
+    from ..experiments.setups import _SETUPS
+
+    docs = {k: (d.unit, d.meaning) for k, d in field_docs(_SETUPS[experiment]).items()}
+    docs.update({k: split_doc(v[1]) for k, v in SCRIPT_OPTIONS.items()})
+    rows = [(key, format_default(defaults[key]), *docs.get(key, ("", ""))) for key in defaults]
+    head = (f"parameters of {experiment} (name=value or --name value; also columns of a yade-batch table; "
+            "SI units, '—' dimensionless):")
+    return "\n".join([head] + format_rows(rows))
 
 
 def script_params(experiment, argv=()):
@@ -150,7 +160,7 @@ def _check_options(o):
     """Every script option checked (ValueError naming it and its value)."""
     from ..experiments.setups import _check_bool, _check_int
 
-    for name in ("overwrite", "keep_partial", "resume", "allow_large_dt", "allow_overlap"):
+    for name in ("overwrite", "keep_partial", "resume", "allow_large_dt", "allow_overlap", "plots"):
         o[name] = _check_bool(name, o[name])
     if o["max_steps"] is not None:
         o["max_steps"] = _loop.check_steps(o["max_steps"], "max_steps")
@@ -527,7 +537,7 @@ def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, 
         t = sim.timings
         print(f"[idem_yade] time split: contact+integration {t['contact']:.2f} s, breakage {t['breakage']:.2f} s, "
               f"output {t['output']:.2f} s", flush=True)
-        if opt["out"]:
+        if opt["out"] and opt["plots"]:
             from ..results.plots import plot_all
 
             paths = plot_all(opt["out"])
