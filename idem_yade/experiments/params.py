@@ -131,11 +131,13 @@ def format_rows(rows, *, width=100, indent=2):
     lead = indent + name_w + default_w + unit_w
     lines = [" " * indent + f"{'NAME':<{name_w}}{'DEFAULT':<{default_w}}{'UNIT':<{unit_w}}MEANING"]
     for name, default, unit, meaning in rows:
-        first = " " * indent + f"{name:<{name_w}}{default:<{default_w}}{unit or '?':<{unit_w}}"
+        first = " " * indent + (name + " ").ljust(name_w) + (default + " ").ljust(default_w) + \
+            ((unit or "?") + " ").ljust(unit_w)
         if len(first) > lead:  # a long default or unit: the meaning goes under it
             lines.append(first.rstrip())
             first = " " * lead
-        wrapped = textwrap.wrap(meaning or "(undocumented)", max(width - lead, 30)) or [""]
+        wrapped = textwrap.wrap(meaning or "(undocumented)", max(width - lead, 30), break_long_words=False,
+                                break_on_hyphens=False) or [""]
         lines.append(first + wrapped[0])
         lines += [" " * lead + w for w in wrapped[1:]]
     return lines
