@@ -163,12 +163,19 @@ def _add_units(path, names):
     ``bytes(mesh.field_data["velocity [m/s]"]).decode()``). Numeric arrays, so that
     every VTK reader (meshio included) reads the file as before.
     """
+    import base64
+    import zlib
+
     arrays = []
     for name in ("points", *names):
         unit = VTK_UNITS[name]
-        data = " ".join(str(b) for b in unit.encode("utf-8"))
+        raw = unit.encode("utf-8")
+        # the file's own encoding (meshio's): binary, one zlib block behind a UInt32 header
+        packed = zlib.compress(raw)
+        header = np.array([1, 32768, len(raw), len(packed)], dtype=np.uint32).tobytes()  # native, as the file says
+        data = base64.b64encode(header).decode() + base64.b64encode(packed).decode()
         arrays.append(f'<DataArray type="UInt8" Name={quoteattr(f"{name} [{unit}]")} NumberOfTuples='
-                      f'"{len(unit.encode("utf-8"))}" format="ascii">{data}</DataArray>')
+                      f'"{len(raw)}" format="binary">{data}</DataArray>')
     text = path.read_text(encoding="utf-8")
     tag = "<UnstructuredGrid>"
     k = text.index(tag) + len(tag)
