@@ -10,14 +10,10 @@ Run it:
     yade -n -x yade_scripts/single_sphere.py grain_voxels=24 max_steps=20000
     yade-batch table.txt yade_scripts/single_sphere.py
 
-Parameters (``name=value`` arguments, or columns of a yade-batch table; see
-``idem_yade.experiments.setups.SingleSphereSetup`` and ``idem_yade.runner.yade_script.SCRIPT_OPTIONS``):
-strength (45 MPa), density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt,
-dt_mode, dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
-node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_voxels,
-check_every, output_every, vtk_every, diameter; out, overwrite,
-keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, allow_large_dt,
-allow_overlap, shape, progress_seconds, summary, summary_every.
+Parameters: ``name=value`` arguments, or columns of a yade-batch table.
+``yade -n -x yade_scripts/single_sphere.py --help`` lists every one with its default, unit and
+meaning: the fields of ``idem_yade.experiments.setups.SingleSphereSetup`` (documented by their
+comments) and the script options of ``idem_yade.runner.yade_script.SCRIPT_OPTIONS``.
 """
 
 import os
