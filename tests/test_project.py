@@ -64,3 +64,18 @@ def test_package_importable_from_repo_root_by_debian_python():
     )
     assert res.returncode == 0, res.stderr
     assert sys.version_info[:2] == (3, 11)
+
+
+def test_after_setup_the_package_and_the_command_work_from_any_folder(tmp_path):
+    """setup.sh installs idem_yade (editable) for /usr/bin/python3: import and ``idem-yade`` from elsewhere."""
+    res = subprocess.run(["bash", str(ROOT / "tools" / "setup.sh")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "idem_yade install" in res.stdout and res.stderr == ""  # quiet: no pip chatter
+    res = subprocess.run(["/usr/bin/python3", "-c", "import idem_yade, os; print(os.path.realpath(idem_yade.__file__))"],
+                         cwd=tmp_path, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == str((ROOT / "idem_yade" / "__init__.py").resolve())  # this checkout (editable)
+    res = subprocess.run(["idem-yade", "run", "plates", "--help"], cwd=tmp_path, capture_output=True, text=True)
+    assert res.returncode == 0 and "grain_image" in res.stdout and "voxel_size" in res.stdout, res.stderr
+    again = subprocess.run(["bash", str(ROOT / "tools" / "setup.sh")], capture_output=True, text=True)
+    assert "idem_yade installed (editable)" in again.stdout  # the second time: nothing to do

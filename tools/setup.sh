@@ -24,13 +24,15 @@ fi
 # checkout. No download: every dependency is a Debian package above (--no-deps), and
 # Debian's setuptools builds it (--no-build-isolation). Skipped when already done.
 py=/usr/bin/python3
-installed="$(cd / && "$py" -c 'import idem_yade, os; print(os.path.dirname(os.path.dirname(os.path.realpath(idem_yade.__file__))))' 2>/dev/null || true)"
+# where /usr/bin/python3 finds the package from outside the checkout (found, not imported: quick)
+installed="$(cd / && "$py" -c 'import importlib.util as u, os; s = u.find_spec("idem_yade"); print(os.path.dirname(os.path.dirname(os.path.realpath(s.origin))))' 2>/dev/null || true)"
 if [ ! -f "$here/pyproject.toml" ]; then
     :  # only the package list is here yet (docker/Dockerfile's first layer): nothing to install
 elif [ "$installed" = "$(realpath "$here")" ] && command -v idem-yade >/dev/null; then
     echo "[setup] idem_yade installed (editable) from $here"
 else
-    pipflags=(--no-deps --no-build-isolation --break-system-packages --quiet --disable-pip-version-check)
+    pipflags=(--no-deps --no-build-isolation --break-system-packages --quiet --disable-pip-version-check
+              --root-user-action=ignore)
     if [ "$(id -u)" != 0 ]; then pipflags+=(--user); fi
     echo "[setup] installing idem_yade (editable) from $here for $py"
     "$py" -m pip install "${pipflags[@]}" -e "$here"
