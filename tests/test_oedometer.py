@@ -281,6 +281,10 @@ def test_the_oedometer_table_is_in_the_time_series(graded_run):
         assert np.array_equal(f["oedometer"]["step"][()], f["series"]["step"][()])
         assert f["oedometer"]["grading"].shape == (f["series"]["step"].shape[0], GRADING_SIZES)
         assert f.attrs["oedometer_grading_sizes"].shape == (GRADING_SIZES,)
+        # every column has its units (issue 25)
+        from idem_yade.experiments.loading import OEDOMETER_UNITS
+
+        assert {k: f["oedometer"][k].attrs["units"] for k in f["oedometer"]} == OEDOMETER_UNITS
 
 
 def test_stress_control_servo_holds_each_stage_then_unloads(graded_pack, tmp_path):
