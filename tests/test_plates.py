@@ -196,3 +196,28 @@ def test_the_yade_script_runs_your_grain(grain_file, tmp_path):
     assert not (out / "plots").exists()  # plots=0
     with h5py.File(out / "timeseries.h5", "r") as f:
         assert f["series/top_displacement"].attrs["units"] == "m"
+
+
+@pytest.mark.yade
+@pytest.mark.skipif(YADE is None, reason="the yade executable is not installed (Debian package 'yade')")
+def test_a_yade_run_of_your_grain_killed_after_a_checkpoint_resumes(grain_file, tmp_path):
+    """``idem-yade resume`` of a YADE-hosted plates run: the script goes on from the checkpoint without the
+    grain_image on its command line (the run's own set-up), and refuses a changed parameter."""
+    out = tmp_path / "killed"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("PYTHONPATH", None)
+    args = dict(experiment="plates", grain_image=grain_file, voxel_size=repr(VOXEL), strength="5e6",
+                output_every="250", vtk_every="1000", max_steps="1500", checkpoint_every="500", shape="none", plots="0")
+    proc = subprocess.run([YADE, "-n", "-x", str(ROOT / "tests" / "run_and_kill.py"), "yade", "1000", str(out),
+                           *(f"{k}={v}" for k, v in args.items())], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == -9, proc.stdout[-3000:] + proc.stderr[-3000:]
+    changed = subprocess.run([YADE, "-n", "-x", str(ROOT / "yade_scripts" / "plates.py"), f"out={out}", "resume=1",
+                              "strength=6e6"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert changed.returncode != 0 and "strength=6000000.0" in changed.stdout + changed.stderr
+    proc = subprocess.run([sys.executable, "-m", "idem_yade", "resume", str(out)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "at step 1,000" in proc.stdout
+    steps = analysis.load_timeseries(out)["step"]
+    assert steps[-1] == 1500 and np.all(np.diff(steps) == 250)

@@ -132,7 +132,8 @@ def script_params(experiment, argv=()):
     the list and exits).
 
     Returns ``(setup, options)``; ValueError names an unknown parameter and lists the
-    known ones.
+    known ones. With ``resume=1`` the setup is None (the run's own comes from its
+    checkpoint) and ``options["setup_given"]`` holds the set-up parameters given.
     """
     import dataclasses
 
@@ -151,9 +152,14 @@ def script_params(experiment, argv=()):
     values = {k: getattr(table, k) for k in defaults}
     for key, value in _parse_args(argv, experiment, defaults):
         values[key] = value
-    setup = setup_from_dict(experiment, {k: values[k] for k in fields})
-    options = {k: convert_param(k, values[k], SCRIPT_OPTIONS[k][0], kind=_OPTION_KINDS.get(k)) for k in SCRIPT_OPTIONS}
-    return setup, _check_options(options)
+    options = _check_options({k: convert_param(k, values[k], SCRIPT_OPTIONS[k][0], kind=_OPTION_KINDS.get(k))
+                              for k in SCRIPT_OPTIONS})
+    if options["resume"]:
+        # the run goes on with its own set-up, from its checkpoint (one that needs an input file, as
+        # plates' grain_image, has no default to build): only what is given here is checked against it
+        options["setup_given"] = {k: values[k] for k in fields if values[k] is not fields[k] and values[k] != fields[k]}
+        return None, options
+    return setup_from_dict(experiment, {k: values[k] for k in fields}), options
 
 
 def _check_options(o):
@@ -445,12 +451,18 @@ def _resume_script(experiment, setup, opt, on_checkpoint):
         raise ValueError(f"the run in {out} ran in the {run.get('engine')!r} engine; resume it with idem-yade resume")
     if run.get("experiment") != experiment:
         raise ValueError(f"the run in {out} is a {run.get('experiment')!r} run, not {experiment!r}")
-    from ..experiments.setups import setup_from_dict
+    import dataclasses
 
-    default = setup_from_dict(experiment, {})
+    from ..experiments.setups import _SETUPS, convert_param, setup_from_dict
+
+    defaults = {f.name: f.default for f in dataclasses.fields(_SETUPS[experiment])}
     saved = run["setup"]
-    changed = [f"{k}={v!r}" for k, v in _setup_fields(setup).items()
-               if v != getattr(default, k) and (tuple(saved[k]) if isinstance(v, tuple) else saved[k]) != v]
+
+    def same(a, b):
+        return (tuple(a) if isinstance(a, (list, tuple)) else a) == (tuple(b) if isinstance(b, (list, tuple)) else b)
+
+    given = {k: convert_param(k, v, defaults[k]) for k, v in (opt.get("setup_given") or {}).items()}
+    changed = [f"{k}={v!r}" for k, v in given.items() if not same(v, saved.get(k))]
     if changed:
         raise ValueError(f"resume=1 continues the run in {out} with its own parameters; these differ from it: "
                          f"{', '.join(changed)}")
