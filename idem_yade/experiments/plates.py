@@ -29,7 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..particles import grains
-from .setups import _SETUPS, SingleSphereSetup, _number
+from ..particles.particle import as_binary_mask
+from .setups import _SETUPS, SingleSphereSetup, _number, _particle
 
 __all__ = ["PlatesSetup", "MIN_GRAIN_VOXELS"]
 
@@ -96,8 +97,6 @@ class PlatesSetup(SingleSphereSetup):
     # ------------------------------------------------------------------ the image
     def _read_mask(self):
         """The grain as a bool mask at the image's resolution (the largest solid, cropped)."""
-        from ..particles.particle import as_binary_mask
-
         mask = grains.load_mask(self.grain_image, dataset=self.image_dataset or None, threshold=self.image_threshold)
         mask = as_binary_mask(mask, largest_component=True, name=f"grain_image {self.grain_image!r}")
         nz = np.nonzero(mask)
@@ -115,8 +114,6 @@ class PlatesSetup(SingleSphereSetup):
             from scipy import ndimage
 
             mask = ndimage.zoom(mask.astype(np.float32), self._zoom, order=1) > 0.5
-            from ..particles.particle import as_binary_mask
-
             mask = as_binary_mask(mask, largest_component=True, name=f"grain_image {self.grain_image!r} resampled")
             log.info("grain image %s resampled by %.3g to %s voxels", self.grain_image, self._zoom, mask.shape)
         return mask, self.grain_voxel_size
@@ -133,8 +130,6 @@ class PlatesSetup(SingleSphereSetup):
         if particles is None:
             self.check_memory()
             mask, h = self.grain_mask()
-            from .setups import _particle
-
             particles = [_particle(mask, h, self)]
         return super().build(particles=particles)
 
