@@ -22,7 +22,7 @@ happens in a warm-up run first).
 Then, for the demo grain (``idem_yade.results.fracture_demo``, 48 voxels, three loads),
 what the cost does, for the stress cost and the uniform one: the cost contrast (the
 fraction of the grain's voxels with C > 0.9 in each couple's cost; the linear inversion
-of DESIGN.md §5's first reading beside it) and each sheet's rms distance from its
+of docs/design.md §5's first reading beside it) and each sheet's rms distance from its
 best-fit plane, in voxels.
 """
 

@@ -1,4 +1,4 @@
-"""Node-query throughput of the trilinear value + gradient kernel (DESIGN.md §3).
+"""Node-query throughput of the trilinear value + gradient kernel (docs/design.md §3).
 
 Run: /usr/bin/python3 benchmarks/bench_field.py [--grain-voxels 64] [--queries 2000000]
 

@@ -1,6 +1,6 @@
 """idem_yade: graph-based 3D breakage of image-based particles for YADE.
 
-The package follows the data's way (DESIGN.md §2), one subpackage per stage:
+The package follows the data's way (docs/design.md §2), one subpackage per stage:
 
 - :mod:`idem_yade.particles` — voxel masks → signed distance field → :class:`ImageParticle`;
 - :mod:`idem_yade.mechanics` — scene, node-to-surface contacts, Newton–Euler motion;

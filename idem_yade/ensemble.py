@@ -1,4 +1,4 @@
-"""Ensembles of independent runs (orientations, seeds, strengths) on Dask (DESIGN.md §8).
+"""Ensembles of independent runs (orientations, seeds, strengths) on Dask (docs/design.md §8).
 
 Contract: each member is one standalone simulation written to its own output folder;
 members run in parallel on a ``dask.distributed`` cluster — a local one by default, or

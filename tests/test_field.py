@@ -1,4 +1,4 @@
-"""Signed distance field and trilinear interpolation (DESIGN.md §3)."""
+"""Signed distance field and trilinear interpolation (docs/design.md §3)."""
 
 import numpy as np
 import pytest

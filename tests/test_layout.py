@@ -1,4 +1,4 @@
-"""The package's layout (DESIGN.md §2): every module imports, no import circle, one front door.
+"""The package's layout (docs/design.md §2): every module imports, no import circle, one front door.
 
 The import graph is read from the source (every ``import`` and ``from … import``, at
 module level and inside functions), so a circle is found even where a lazy import would
@@ -24,7 +24,7 @@ PKG = Path(idem_yade.__file__).parent
 #: host (its front and its private rooms) and the YADE scripts' driver of the run package
 YADE_ONLY = {"idem_yade.hosts.yade_host", "idem_yade.hosts._yade_bodies", "idem_yade.hosts._yade_loop",
              "idem_yade.runner.yade_script"}
-#: DESIGN.md §2: no module holds more than about 1,000 lines
+#: docs/design.md §2: no module holds more than about 1,000 lines
 MAX_LINES = 1000
 
 
@@ -149,7 +149,7 @@ PROGRAMMES = {"idem_yade.experiments.loading"}
 
 
 def test_stages_depend_only_downstream():
-    # DESIGN.md §2: particles depends on no other stage; mechanics and breakage only on
+    # docs/design.md §2: particles depends on no other stage; mechanics and breakage only on
     # particles; experiments never on a host, the run package or (but for the loading
     # programmes' measures) results; results never on a host or the loop
     graph = import_graph()
@@ -181,13 +181,13 @@ def test_breakage_never_reaches_up_into_results():
 
 
 def test_no_module_exceeds_a_thousand_lines():
-    # DESIGN.md §2: a room that grows past about 1,000 lines is two rooms
+    # docs/design.md §2: a room that grows past about 1,000 lines is two rooms
     long = {name: n for name, path in _modules().items() if (n := len(path.read_text().splitlines())) > MAX_LINES}
     assert not long, long
 
 
 def test_the_run_package_is_one_room_and_the_programmes_are_experiments():
-    # DESIGN.md §2: one run package (Algorithm 1 and the assembly of a run), the loading
+    # docs/design.md §2: one run package (Algorithm 1 and the assembly of a run), the loading
     # programmes in experiments, nothing left at the old top-level paths
     mods = _modules()
     assert {"idem_yade.runner", "idem_yade.runner.loop", "idem_yade.runner.assembly",

@@ -1,4 +1,4 @@
-"""Oedometric compression of a crushable pack, hosted by YADE (DESIGN.md §6, issue 15).
+"""Oedometric compression of a crushable pack, hosted by YADE (docs/design.md §6, issue 15).
 
 A pack of angular grains — from a grading (``source=grading``: ``n_grains``, ``d50``,
 ``uniformity`` or ``sieve_sizes``/``sieve_passing``), copies of one grain image

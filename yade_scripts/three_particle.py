@@ -1,6 +1,6 @@
 """Three angular grains compressed in a 1 × 1 × 2.5 mm box, hosted by YADE (paper Figs. 10–21).
 
-The paper's set-up (DESIGN.md §6, Table 1): three angular grains of mean diameter
+The paper's set-up (docs/design.md §6, Table 1): three angular grains of mean diameter
 0.75 mm stacked in the box, the bottom wall fixed, the top wall moving down at a constant
 speed until it has travelled 0.4 mm. YADE holds the bodies and integrates their motion;
 idem_yade computes the node contacts (and, with ``breakage=1``, breaks the grains).

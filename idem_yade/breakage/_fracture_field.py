@@ -314,7 +314,7 @@ S_FLOOR = 1e-6
 
 
 def stress_cost(stress, *, epsilon=1e-3, percentiles=(1.0, 99.0), s_range=None):
-    """Inverted stress on a logarithmic scale (DESIGN.md §5).
+    """Inverted stress on a logarithmic scale (docs/design.md §5).
 
     ``C = ε + (ln S_hi − ln S′)/(ln S_hi − ln S_lo)`` with ``S′ = clip(S, S_lo, S_hi)``,
     S_lo and S_hi the given percentiles of S over the grain's voxels (S_lo at least

@@ -7,7 +7,7 @@ the fragments (new particles placed in the world), the sheets and paths, the str
 and the mechanism. It never changes its inputs. :func:`check_criterion` is the cheap
 part alone (stress and criterion), for the engines to call on every check interval.
 
-The stages and how each is read are in DESIGN.md §5; the algorithms live in
+The stages and how each is read are in docs/design.md §5; the algorithms live in
 :mod:`idem_yade.breakage.stress`, :mod:`idem_yade.breakage.fracture` and :mod:`idem_yade.breakage.fragment`.
 """
 
@@ -274,7 +274,7 @@ class BreakResult:
         return np.asarray(points_grid, dtype=np.float64) @ self.grid_rotation.T + self.grid_translation
 
     def event(self, *, step, time, parent, fragment_ids=()):
-        """The breakage event record of DESIGN.md §5 as a plain dict (for the output layer).
+        """The breakage event record of docs/design.md §5 as a plain dict (for the output layer).
 
         Keys: step, time, parent, fragments (ids given by the engine), masses (kg),
         sigma_v, sigma_T, strength (Pa), couples, mechanism, broken, reason, fines_mass

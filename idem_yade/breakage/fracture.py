@@ -6,7 +6,7 @@ of its mask). Voxel indices appear only where the algorithm is a voxel-graph one
 (:func:`shortest_path`, :attr:`Path.voxels`) and say which grid they index. Every
 parameter that sets a length is in metres, so the same grain under the same loads gives
 the same fracture at any resolution; voxels enter only as resolvability floors. Nothing
-here changes a particle. DESIGN.md §5 fixes how each step of the method is read:
+here changes a particle. docs/design.md §5 fixes how each step of the method is read:
 
 1. :func:`couple_contacts` — the strongest contact paired with every other one whose
    force is at least a fraction of it.
@@ -485,7 +485,7 @@ def fracture_sheet(
 ):
     """Extend a path into a sheet that separates the grain (Eq. 14, "3D minimum error cut").
 
-    Construction (DESIGN.md §5):
+    Construction (docs/design.md §5):
 
     - Frame: e1 along the spine's first → last point; e3 ⟂ e1 is the normal, among
       ``n_angles`` angles ``(k + ½) π / n_angles`` about e1, of the plane through the

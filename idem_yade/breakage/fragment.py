@@ -68,7 +68,7 @@ MINIMUM_LIMITS = ("fraction", "size", "voxels")
 
 @dataclass(frozen=True)
 class MinimumFragment:
-    """The smallest piece a breakage of one grain may leave (DESIGN.md §5, minimum size).
+    """The smallest piece a breakage of one grain may leave (docs/design.md §5, minimum size).
 
     Attributes
     ----------
@@ -490,7 +490,7 @@ def merge_small(labels, min_voxels):
 
 
 def mechanism(masses, parent_mass, *, fines_mass=0.0):
-    """Name the breakage mechanism (DESIGN.md §5).
+    """Name the breakage mechanism (docs/design.md §5).
 
     ``"fragmentation"``: three or more pieces; ``"chipping"``: two pieces, one lighter
     than :data:`CHIP_FRACTION` of the parent, or one piece and fines (a chip below the

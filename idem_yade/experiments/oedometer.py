@@ -1,4 +1,4 @@
-"""The oedometer: 1-D compression of a crushable pack, from a grading or from a labelled CT image (DESIGN.md §6).
+"""The oedometer: 1-D compression of a crushable pack, from a grading or from a labelled CT image (docs/design.md §6).
 
 Contract: :class:`OedometerSetup` is a frozen dataclass of physical parameters in SI units
 (Table 1 defaults for the material) that builds a packed

@@ -1,4 +1,4 @@
-"""The paper's experiments as host-independent scenes (DESIGN.md §6, paper §3).
+"""The paper's experiments as host-independent scenes (docs/design.md §6, paper §3).
 
 Contract: a frozen ``*Setup`` holds every parameter of one experiment in SI units (with
 Table 1 defaults) and builds a :class:`~idem_yade.mechanics.scene.Scene` that the standalone
@@ -275,7 +275,7 @@ class _Common:
         """An :class:`ImageParticle` of ``mask`` at ``voxel_size`` (m) with this set-up's density and node spacing.
 
         The node spacing is a length (``node_spacing``, m), so that refining the image does
-        not change how finely the nodes sample a contact (DESIGN.md §2); it is never finer
+        not change how finely the nodes sample a contact (docs/design.md §2); it is never finer
         than one voxel (the marching-cubes vertices are about a voxel apart), and that floor
         is logged when it binds.
         """

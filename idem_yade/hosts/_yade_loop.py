@@ -619,7 +619,7 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
-            # the step NewtonIntegrator takes next (DESIGN.md §4), from this step's contacts
+            # the step NewtonIntegrator takes next (docs/design.md §4), from this step's contacts
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
             if dt != self._dt_set:
                 O.dt = dt

@@ -13,7 +13,7 @@ YADE's conventions are converted here only:
 - a grain is an **aspherical** body whose state is the world placement of its
   :class:`~idem_yade.particles.particle.ImageParticle` (``state.pos`` = centroid,
   ``state.ori`` = body → world, ``state.inertia`` = principal moments, and
-  ``state.angMom`` set with ``state.angVel``, which YADE needs, DESIGN.md §9);
+  ``state.angMom`` set with ``state.angVel``, which YADE needs, docs/design.md §9);
 - its shape is a :class:`yade.wrapper.LevelSet` made from ``-D`` (YADE's fields are
   negative inside) resampled on a grid centred on the centroid and aligned with the
   principal axes, with our surface nodes: it is for the 3D view only;

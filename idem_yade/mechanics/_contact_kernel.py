@@ -180,7 +180,7 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, cbase, bint, bflt, axes, nodes, c
 
     Each node's stiffness is ``K · w_n / 2``: its weight ``w_n`` (its share of the
     surface over the reference area, or 1 per node), halved because the pair is seen
-    from both sides (DESIGN.md §4).
+    from both sides (docs/design.md §4).
 
     Temporal culling (``cull``): ``travel`` bounds how far any node of j has moved in
     i's frame since the pair list was built. A node found outside i at depth -d, when

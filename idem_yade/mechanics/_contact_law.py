@@ -144,7 +144,7 @@ class NodeForces:
 @dataclass(frozen=True)
 class ContactPatches:
     """The contacts of one body: one patch per touching body or wall, or per connected
-    spot of contact (DESIGN.md §4–5; see :meth:`ContactResult.patches`).
+    spot of contact (docs/design.md §4–5; see :meth:`ContactResult.patches`).
 
     Attributes
     ----------
@@ -452,7 +452,7 @@ class ContactResult:
 
 
 def node_areas(particle):
-    """Each surface node's share of the grain's surface area, m² (DESIGN.md §4).
+    """Each surface node's share of the grain's surface area, m² (docs/design.md §4).
 
     The surface is the full-resolution marching-cubes surface of the particle's smoothed
     field (:meth:`~idem_yade.particles.particle.ImageParticle.surface_mesh`); each

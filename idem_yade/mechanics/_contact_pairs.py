@@ -367,7 +367,7 @@ class _PairLists:
     def _apply_pending(self, pos, quat, wall_pos):
         """Bring the pair list up to date after bodies were replaced or removed, without rebuilding it.
 
-        Strategy (incremental updates, DESIGN.md §8): the pairs of the bodies that stay
+        Strategy (incremental updates, docs/design.md §8): the pairs of the bodies that stay
         keep their rows, slabs, histories and culling state (their slots are renumbered);
         the removed bodies' rows go (their slabs are left as holes until the next full
         rebuild); the new bodies' pairs are searched around them only, with twice the skin

@@ -7,7 +7,7 @@ on each body, the force received by each wall and, on request, the node forces a
 contact patches that breakage needs. Units are SI; everything returned is in the
 world frame.
 
-The law (DESIGN.md §4), for a node ``p`` of body ``j`` and the field ``D_i`` of body
+The law (docs/design.md §4), for a node ``p`` of body ``j`` and the field ``D_i`` of body
 ``i`` (``D > 0`` inside):
 
 - overlap ``δ = D_i(p) > 0``; contact normal ``n = -∇D_i/|∇D_i|`` (outward of ``i``, Eq. 1);
@@ -54,7 +54,7 @@ A fragment (:meth:`ContactModel.replace_body`) inherits the tangential histories
 parent's nodes it keeps, and its share of the histories of the neighbours' nodes that
 touched the parent where the fragment now is.
 
-Time step (DESIGN.md §4): every step also gives each body's summed node stiffness
+Time step (docs/design.md §4): every step also gives each body's summed node stiffness
 ``k_b = Σ max(k_n, k_s)`` over the springs acting on it, and the critical step
 ``dt_c = min_b sqrt(m_b* / k_b)`` of the bodies in contact, with
 ``m_b* = (1/m_b + R_b²/I_min,b)⁻¹`` the smallest effective mass of a spring at the

@@ -1,4 +1,4 @@
-"""The time-step rule of both hosts: never above a safety fraction of the critical step of the bodies in contact (DESIGN.md §4).
+"""The time-step rule of both hosts: never above a safety fraction of the critical step of the bodies in contact (docs/design.md §4).
 
 Contract: a :class:`TimeStep` holds the rule — a mode, the step ``dt`` the user gave, a
 safety fraction — and turns the critical step that each contact computation reports

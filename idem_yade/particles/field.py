@@ -41,7 +41,7 @@ def _check_voxel_size(voxel_size):
 
 
 def signed_distance(mask, voxel_size, *, pad=3):
-    """Signed Euclidean distance of a binary mask, positive inside (DESIGN.md §3, step 2).
+    """Signed Euclidean distance of a binary mask, positive inside (docs/design.md §3, step 2).
 
     ``D = EDT(inside) - EDT(outside)`` with a half-voxel correction, so that the zero
     level lies on the voxel faces between inside and outside voxels:
@@ -85,7 +85,7 @@ def signed_distance(mask, voxel_size, *, pad=3):
 def smooth(field, sigma, *, curvature_correction=False, voxel_size=None):
     """Gaussian smoothing of a field; ``sigma`` in voxels (0 returns a copy).
 
-    The smoothed field is what contacts and surface nodes read (DESIGN.md §3, step 3).
+    The smoothed field is what contacts and surface nodes read (docs/design.md §3, step 3).
 
     Smoothing a distance field moves its zero level towards the concave side by about
     ``sigma²`` times the mean curvature: a sphere of radius R voxels shrinks by

@@ -2,7 +2,7 @@
 
 Generators build masks in voxel units (a grain is ``diameter_vox`` voxels across); loaders
 read segmented images from ``.npy``, ``.tif``/``.tiff`` and ``.h5``/``.hdf5`` files. Array
-axis ``a`` of a mask is grid axis ``a`` of DESIGN.md §3: index ``(i, j, k)`` is the voxel
+axis ``a`` of a mask is grid axis ``a`` of docs/design.md §3: index ``(i, j, k)`` is the voxel
 whose centre is at ``origin + voxel_size * (i, j, k)``; the physical voxel size is given
 later, when a mask becomes a particle.
 """

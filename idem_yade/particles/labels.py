@@ -7,7 +7,7 @@ from ``.npy``, ``.tif``/``.tiff`` or ``.h5``/``.hdf5``; :func:`label_masks` cuts
 one cropped boolean mask per label with the index of the crop in the image; and
 :func:`particles_from_labels` turns each into an
 :class:`~idem_yade.particles.particle.ImageParticle` placed where it was imaged. The image
-frame is the grid frame of DESIGN.md §3: voxel ``(i, j, k)`` has its centre at
+frame is the grid frame of docs/design.md §3: voxel ``(i, j, k)`` has its centre at
 ``voxel_size * (i, j, k)`` (m), axis 0 = x, 1 = y, 2 = z (z up, the loading axis of an
 oedometer). A grain's world position is its centroid in that frame and its orientation
 its principal axes (body → image).

@@ -115,7 +115,7 @@ def _thin(points, spacing):
 
 
 class ImageParticle:
-    """A rigid grain defined by a voxel image (DESIGN.md §3).
+    """A rigid grain defined by a voxel image (docs/design.md §3).
 
     Build one with :meth:`from_mask`. Attributes (read-only numpy arrays, SI units):
 
@@ -193,7 +193,7 @@ class ImageParticle:
         density : float, keyword-only
             kg/m³.
         smoothing : float
-            Gaussian sigma of the field smoothing, in voxels (DESIGN.md §3 step 3). A grain
+            Gaussian sigma of the field smoothing, in voxels (docs/design.md §3 step 3). A grain
             too thin for it (a small fragment) is smoothed less: ``smoothing`` on the
             particle is the sigma used.
         curvature_correction : bool
@@ -273,7 +273,7 @@ class ImageParticle:
         if self.bounded:
             self.field = self._within(parent)
 
-        # mass properties from the voxels (DESIGN.md §3 step 4)
+        # mass properties from the voxels (docs/design.md §3 step 4)
         idx = np.argwhere(self.mask).astype(np.float64)
         pts = self.field_origin + h * idx
         n = idx.shape[0]
@@ -288,7 +288,7 @@ class ImageParticle:
         self.inertia, self.axes = _principal_frame(tensor)
         self.equivalent_diameter = (6.0 * self.volume / math.pi) ** (1.0 / 3.0)
 
-        # surface nodes on D = 0 (DESIGN.md §3 step 5)
+        # surface nodes on D = 0 (docs/design.md §3 step 5)
         verts = self._surface_vertices()
         self.bounding_radius = float(np.sqrt(np.max(np.sum((verts - c) ** 2, axis=1))))
         nodes_grid = verts[_thin(verts, spacing)]

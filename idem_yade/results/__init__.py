@@ -1,4 +1,4 @@
-"""Results: what a run writes and how to read and look at it (DESIGN.md §7).
+"""Results: what a run writes and how to read and look at it (docs/design.md §7).
 
 Contract: a :class:`Recorder` takes snapshots (world frame, SI) and writes
 ``<out>/timeseries.h5`` (one row per output step, per-grain state, contacts, shapes,

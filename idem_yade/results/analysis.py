@@ -845,7 +845,7 @@ ENERGY_TERMS = ("wall_work", "gravity_work", "elastic", "kinetic", "damping", "f
 
 @dataclass(frozen=True)
 class EnergyAccount:
-    """The energy account of a run at one step (DESIGN.md §7), J.
+    """The energy account of a run at one step (docs/design.md §7), J.
 
     ``wall_work + gravity_work = elastic + kinetic + damping + friction + fines +
     breakage + residual``: the residual is what the other terms miss.

@@ -1,4 +1,4 @@
-"""Checkpoints: the whole state of a run in one HDF5 file, from which it resumes exactly (DESIGN.md §7).
+"""Checkpoints: the whole state of a run in one HDF5 file, from which it resumes exactly (docs/design.md §7).
 
 Contract: :func:`write_checkpoint` stores a *state* — a nested dict of plain values,
 numpy arrays and :class:`~idem_yade.particles.particle.ImageParticle` objects, as

@@ -4,7 +4,7 @@ Contract: an engine (standalone or YADE-hosted) builds a :class:`Snapshot` of pl
 numpy arrays in SI units, world frame, and hands it with its ``{id: ImageParticle}``
 to a :class:`Recorder`; it records breakage events with
 :meth:`Recorder.record_event`. Nothing here knows which engine ran. The files
-(DESIGN.md §7):
+(docs/design.md §7):
 
 ``<out>/timeseries.h5``
     Root attributes: ``params`` (the run parameters, JSON), ``format``,
@@ -229,7 +229,7 @@ def check_output_dir(out_dir, overwrite):
 # ---------------------------------------------------------------------------
 
 class Recorder:
-    """Write a run's time series, events and VTK frames as it goes (DESIGN.md §7).
+    """Write a run's time series, events and VTK frames as it goes (docs/design.md §7).
 
     Parameters
     ----------
@@ -597,7 +597,7 @@ class Recorder:
 
     def record_event(self, step, time, parent, fragments, masses, sigma_v, sigma_T, mechanism, *, n_couples=0,
                      fines_mass=0.0, min_fragment_volume=math.nan, min_fragment_limit=""):
-        """Append a breakage event (DESIGN.md §5) to the ``events`` table and flush.
+        """Append a breakage event (docs/design.md §5) to the ``events`` table and flush.
 
         Parameters
         ----------

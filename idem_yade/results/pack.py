@@ -1,4 +1,4 @@
-"""What the crushable-sand community reads off an oedometer test of a pack (DESIGN.md §6).
+"""What the crushable-sand community reads off an oedometer test of a pack (docs/design.md §6).
 
 Contract: pure functions over numpy arrays in SI units; nothing here runs a simulation.
 

@@ -1,4 +1,4 @@
-"""Algorithm 1 around any host: step, check breakage, replace broken grains, record (DESIGN.md §5–7).
+"""Algorithm 1 around any host: step, check breakage, replace broken grains, record (docs/design.md §5–7).
 
 Contract: :class:`Simulation` drives a *host* — the standalone engine
 (:class:`~idem_yade.hosts.standalone.StandaloneHost`) or YADE (:class:`idem_yade.hosts.yade_host.YadeSimHost`) — through
@@ -8,7 +8,7 @@ by their fragments (carrying strength, parent and generation forward), and repor
 progress. A host implements the small :class:`~idem_yade.hosts.base.Host` protocol; everything else here is
 shared, so the two engines break grains and write outputs identically.
 
-Past the first fracture (DESIGN.md §5, §7): a failing grain that cannot be cut into two
+Past the first fracture (docs/design.md §5, §7): a failing grain that cannot be cut into two
 pieces above the minimum fragment is comminuted — the host erases it and its mass,
 volume, momentum and energy go to the :class:`Fines` record; every output row holds the
 grains' and the fines' mass (together the initial mass), the grain sizes for the grading
@@ -128,7 +128,7 @@ class Fines:
 
 
 def node_elastic_energy(nodes, stiffness_ratio):
-    """Elastic energy of each node spring, J: ``½ F_n δ + ½ |F_t|² / K_t`` (DESIGN.md §4).
+    """Elastic energy of each node spring, J: ``½ F_n δ + ½ |F_t|² / K_t`` (docs/design.md §4).
 
     The node's normal stiffness is ``K = F_n / δ`` whatever rule set it (per node, or by
     node area), and the tangential one ``K_t = (ks / kn) K``, so the energy follows from
@@ -398,7 +398,7 @@ class Simulation:
                                         strength=strength, config=self.config)
             if not check.failed:
                 continue
-            # one load per connected spot of contact, with its patch radius (DESIGN.md §5)
+            # one load per connected spot of contact, with its patch radius (docs/design.md §5)
             patches = contacts.patches(view.id, link_distance=spot_link_distance(view.particle.node_spacing))
             res = _bk.break_particle(
                 view.particle, pos=view.pos, rot=quat_to_matrix(view.quat), vel=view.vel, angvel=view.angvel,
