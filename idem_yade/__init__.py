@@ -13,9 +13,17 @@ The package follows the data's way (DESIGN.md §2), one subpackage per stage:
   (Dask), :mod:`idem_yade.cli` (the ``idem-yade`` command).
 
 Units are SI throughout; quaternions are (w, x, y, z), body → world.
+
+Importing the package sets BLAS to one thread (:mod:`idem_yade._blas`): results are then
+the same on any number of CPUs. ``IDEM_YADE_BLAS_THREADS=keep`` leaves it alone.
 """
 
 __version__ = "0.1.0"
+
+from . import _blas
+
+_blas.pin()  # before any particle is built: its principal frame (a 3×3 eigh) follows BLAS's threads
+
 
 from .breakage import BreakageConfig, BreakResult, break_particle
 from .experiments import OedometerSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict

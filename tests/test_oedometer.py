@@ -255,9 +255,12 @@ def test_compression_to_the_target_strain_with_breakage(graded_run):
     ke = np.array([r["kinetic_energy"] for r in rows])
     work = np.array([r["wall_work"] for r in rows])
     assert np.allclose(kw[work > 0], ke[work > 0] / work[work > 0], rtol=1e-12)
-    # before any breakage the grains cannot move with more energy than the walls put in
-    before = (steps < first) & (work > 0)
-    assert before.sum() >= 2 and np.all(kw[before] < 1.0)
+    # before any breakage the grains cannot move with more energy than the walls put in.
+    # The rows up to the first breakage's step are before it (a check step's row is
+    # recorded before the check); there is at least one loaded one on any trajectory: the
+    # first check's (check_every = output_every), with the pack under the top wall from step 1
+    before = (steps <= first) & (work > 0)
+    assert before.sum() >= 1 and np.all(kw[before] < 1.0)
 
 
 def test_grains_and_fines_are_the_initial_mass_exactly(graded_run):
@@ -297,11 +300,19 @@ def test_stress_control_servo_holds_each_stage_then_unloads(graded_pack, tmp_pat
         assert rows[end]["step"] - rows[run.stage_ends[k - 1] if k else 0]["step"] < stage.max_steps
     strain = [rows[end]["axial_strain"] for end in run.stage_ends]
     assert strain[1] > strain[0] > 0.0  # loading compresses
-    # unloading: the servo first moves the top wall back (away from the grains), and the
-    # stress comes down to within 10 % of the target (27 grains, three across, creep a
-    # little under it, held by the walls' friction)
-    first_unload = run.stage_ends[1] + 1
-    assert rows[first_unload]["top_velocity"] < 0.0
+    # unloading: the servo moves the top wall back (away from the grains: less strain at
+    # the end than at the peak), and the stress comes down to within 10 % of the target
+    # (27 grains, three across, creep a little under it, held by the walls' friction).
+    # Each unloading row's wall speed has the sign of the stress error (the servo law:
+    # into the grains below the target, out above it) -- whichever row comes first: the
+    # stress may already be at the target one output interval into the stage
+    assert strain[2] < strain[1]
+    unload = rows[run.stage_ends[1] + 1: run.stage_ends[2] + 1]
+    assert unload
+    for r in unload:
+        err = 0.3e6 - r["sigma_v"]
+        if abs(err) > 1e-9 * 0.3e6:
+            assert np.sign(r["top_velocity"]) == np.sign(err), (r["step"], r["sigma_v"], r["top_velocity"])
     assert rows[run.stage_ends[2]]["sigma_v"] == pytest.approx(0.3e6, rel=0.1)
     assert s.stages()[2].label.startswith("unloading")
 
@@ -393,6 +404,8 @@ def test_the_series_are_the_same_on_one_and_two_threads(graded_pack, tmp_path, m
     monkeypatch.setattr(contact, "PARALLEL_PAIRS", 0)
     setup, _, path = graded_pack
     s = OedometerSetup(**dict(GRADED, target_strain=0.0012, top_velocity=4.0, strength=10e6))
+    # two numba threads even on one CPU: tests/conftest.py makes numba's pool at least two large
+    assert numba.config.NUMBA_NUM_THREADS >= 2, "numba's pool has one thread: set NUMBA_NUM_THREADS=2"
     before = numba.get_num_threads()
     out = {}
     try:

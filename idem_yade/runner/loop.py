@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import _blas
 from ..breakage import breaker as _bk
 from ..hosts.base import views_kinetic_energy
 from ..mechanics.contact import spot_link_distance
@@ -575,7 +576,8 @@ class Simulation:
         :class:`~idem_yade.results.checkpoint.RunInterrupted`.
         """
         ck = self.checkpointer
-        with ck.signals() if ck is not None else contextlib.nullcontext():
+        # BLAS on one thread (idem_yade._blas): the same trajectory on any number of CPUs
+        with ck.signals() if ck is not None else contextlib.nullcontext(), _blas.one_thread():
             return self._run()
 
     def run_for(self, n):
