@@ -59,6 +59,8 @@ def main(argv=None):
     host = StandaloneHost(setup.build())
     host.set_wall_velocity(host.top_wall, (0.0, 0.0, -2.0))
     sim = Simulation(host, 0, config=breakage_config(setup, strength=1e12))
+    for v in host.bodies():
+        v.meta["strength"] = 1e12  # (each grain's own strength, the host's meta dict): nothing breaks
     mask = sphere(20)
 
     def step():
