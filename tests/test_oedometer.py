@@ -585,15 +585,16 @@ def test_bilinear_yield_finds_the_corner_of_two_straight_branches():
 
 
 def test_readme_ct_image_example_runs(tmp_path, monkeypatch):
-    # the README's worked example of the CT-image path, as written (a README that lies is a bug)
+    # the docs' worked example of the CT-image path (docs/oedometer.md, once the README's),
+    # as written (docs that lie are a bug)
     import re
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    code = re.search(r"### Your own CT image\n.*?```python\n(.*?)```", text, re.S).group(1)
+    text = (Path(__file__).resolve().parents[1] / "docs" / "oedometer.md").read_text()
+    code = re.search(r"## Your own CT image\n.*?```python\n(.*?)```", text, re.S).group(1)
     monkeypatch.chdir(tmp_path)
     env = {}
-    exec(compile(code, "README.md", "exec"), env)  # noqa: S102 - our own README
+    exec(compile(code, "docs/oedometer.md", "exec"), env)  # noqa: S102 - our own docs
     run = env["run"]
     assert run.packing.method == "settling" and run.packing.n_grains == 8
     assert run.rows[-1]["axial_strain"] == pytest.approx(0.002, abs=1e-5)
