@@ -232,6 +232,7 @@ def build_parser():
     parser = _Parser(
         prog="idem-yade",
         description="Graph-based 3D breakage of image-based particles (Amir Hosseini & Tahmasebi) for YADE.",
+        epilog="--debug (anywhere on the line): log at INFO level and show the full traceback of an error.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
 
@@ -312,14 +313,31 @@ def main(argv=None):
     """Entry point of ``idem-yade`` and ``python3 -m idem_yade``; returns the exit code."""
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
     args = parser.parse_args(_split_params(argv))
+    rc = _main(args, debug)
+    from .results._oserrors import exit_now, hdf5_abandoned
+
+    if hdf5_abandoned():  # a file whose write failed: HDF5 would crash at exit
+        exit_now(rc)
+    return rc
+
+
+def _main(args, debug):
+    if debug:
+        import logging
+
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+        return args.func(args)
     try:
         return args.func(args)
     except NotImplementedError as exc:
         print(f"idem-yade {args.command}: {exc}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, FileExistsError, ValueError, MemoryError) as exc:
-        print(f"idem-yade {args.command}: error: {_with_hints(str(exc))}", file=sys.stderr)
+    except (OSError, ValueError, MemoryError) as exc:  # FileNotFoundError, FileExistsError, a failed write, ...
+        print(f"idem-yade {args.command}: error: {_with_hints(str(exc))} (--debug shows the traceback)",
+              file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:
         from .results.checkpoint import RunInterrupted

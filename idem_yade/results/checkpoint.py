@@ -99,6 +99,7 @@ import numpy as np
 
 from ..particles import field as _field
 from ..particles.particle import ImageParticle
+from ._oserrors import WriteError, abandon, install_quiet_hook, write_error
 from .output import staging_dir
 
 __all__ = [
@@ -384,7 +385,12 @@ def write_checkpoint(path, state, *, fields=False):
 
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
+    install_quiet_hook()
+    try:
+        f = h5py.File(tmp, "w")
+    except OSError as exc:
+        raise (write_error(exc, tmp) or exc) from None
+    try:
         f.attrs["format"] = FORMAT
         f.attrs["format_version"] = FORMAT_VERSION
         host = state.get("host") or {}
@@ -395,6 +401,18 @@ def write_checkpoint(path, state, *, fields=False):
             _put(f, key, value, fields=fields)
         f.flush()
         os.fsync(f.id.get_vfd_handle())
+        f.close()
+    except BaseException as exc:
+        err = write_error(exc, tmp) if isinstance(exc, (OSError, RuntimeError)) else None
+        if err is not None:
+            abandon(f)  # HDF5 cannot close a file whose write failed: never touch it again
+        else:
+            with contextlib.suppress(Exception):
+                f.close()
+        tmp.unlink(missing_ok=True)
+        if err is None:
+            raise
+        raise WriteError(path, f"{err.reason} (the previous checkpoint, if any, is kept)", err.errno) from None
     os.replace(tmp, path)
     return path
 

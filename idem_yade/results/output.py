@@ -92,6 +92,7 @@ checkpoint) for ``idem-yade resume <out>``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -103,13 +104,14 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from . import analysis as _an
+from ._oserrors import WriteError, abandon, install_quiet_hook, require_writable, write_error
 from .analysis import SHAPE_FIELDS, TIMESERIES_NAME
 from ._timeseries import (_CONTACT_COLUMNS, _EVENT_COLUMNS, _GRAIN_COLUMNS, _SHAPE_COLUMNS, CHECKPOINT_NAME,
                           EULER_CONVENTION, FORMAT_VERSION, N_SIEVES, PARAM_KEYS, Snapshot, _json_default,
                           _series_columns, _Table)
 
 __all__ = ["Snapshot", "Recorder", "FORMAT_VERSION", "EULER_CONVENTION", "PARAM_KEYS", "CHECKPOINT_NAME",
-           "staging_dir", "check_output_dir"]
+           "staging_dir", "check_output_dir", "WriteError"]
 
 log = logging.getLogger(__name__)
 
@@ -174,8 +176,11 @@ def check_output_dir(out_dir, overwrite):
     """Check that a run may write ``out_dir``, touching nothing; returns whether it replaces an earlier run.
 
     Raises FileExistsError for a path that is a file, or a non-empty folder without
-    ``overwrite``; True means a non-empty folder that the run will replace (through
-    :func:`staging_dir`).
+    ``overwrite``; :class:`~idem_yade.results._oserrors.WriteError` (an OSError naming
+    the folder) where no file can be created: the folder, its nearest existing parent
+    if it does not exist yet, and for an overwrite the parent that holds the staging
+    folder (a temporary file is created and removed there). True means a non-empty
+    folder that the run will replace (through :func:`staging_dir`).
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -185,7 +190,10 @@ def check_output_dir(out_dir, overwrite):
             raise FileExistsError(
                 f"output directory {out} exists and is not empty; choose another one or pass overwrite=True"
             )
+        require_writable(out)
+        require_writable(out.resolve().parent)
         return True
+    require_writable(out)
     return False
 
 
@@ -256,6 +264,7 @@ class Recorder:
         self._staged = self.out_dir != self.target
 
         self.h5_path = self.out_dir / TIMESERIES_NAME
+        install_quiet_hook()  # h5py's reports of a failed write are one WriteError, not hundreds of lines
         self._file = h5py.File(self.h5_path, "w")
         f = self._file
         f.attrs["format"] = "idem_yade.timeseries"
@@ -283,6 +292,8 @@ class Recorder:
         self._vtk_after_break = False  # a VTK frame is due after the first breakage event
         self._frames = []
         self._closed = False
+        self._h5_failed = self._write_failed = False  # a write failed (the file is abandoned if it was HDF5's)
+        self.outcome = ""  # what close() did with the outputs, in words
 
     # ------------------------------------------------------------------ setup
     @staticmethod
@@ -317,7 +328,28 @@ class Recorder:
         else:
             status = "failed"
         self.close(status)
+        if isinstance(exc, WriteError) and not exc.outcome:
+            exc.outcome = self.outcome
         return False
+
+    @contextlib.contextmanager
+    def _writing(self, path, *, hdf5):
+        """Turn an OSError of the writes inside into a one-line :class:`WriteError` naming ``path``.
+
+        A failed HDF5 write leaves the file in a state HDF5 can neither flush nor close:
+        the recorder then never touches it again (:func:`~idem_yade.results._oserrors.abandon`).
+        """
+        try:
+            yield
+        except (OSError, RuntimeError) as exc:
+            err = write_error(exc, path)
+            if err is None:
+                raise
+            if hdf5 or self._h5_failed:
+                self._h5_failed = True
+                abandon(self, exc)  # exc: its traceback holds h5py objects of the file too
+            self._write_failed = True
+            raise err from None
 
     def close(self, status="complete"):
         """Flush and close the time series (idempotent).
@@ -333,21 +365,43 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
-        self._file.flush()
-        self._file.close()
+        error = None
+        if not self._h5_failed:
+            try:
+                self._file.flush()
+                self._file.close()
+            except (OSError, RuntimeError) as exc:
+                error = write_error(exc, self.h5_path)
+                if error is None:
+                    raise
+                self._h5_failed = self._write_failed = True
+                abandon(self)
+                status = "failed"
+        # after a failed write the error message carries the outcome (one line); else it is logged
+        say = log.info if self._write_failed else log.warning
         if not self._staged:
-            return
-        if status == "complete" or self.keep_partial:
+            ck = self.out_dir / CHECKPOINT_NAME
+            self.outcome = (f"the outputs written so far are in {self.out_dir}"
+                            + (f", its last checkpoint in {ck} (idem-yade resume {self.target})" if ck.is_file()
+                               else "") if status != "complete" else "")
+        elif status == "complete" or self.keep_partial:
             self._swap()
+            self.outcome = "" if status == "complete" else f"the {status} run replaced the previous one in " \
+                                                            f"{self.target} (keep_partial)"
             if status != "complete":
-                log.warning("the %s run replaced the previous one in %s (keep_partial)", status, self.target)
+                say("%s", self.outcome)
         elif status == "interrupted" and (self.out_dir / CHECKPOINT_NAME).is_file():
-            log.warning("the previous run in %s is unchanged; the interrupted run is kept in %s "
-                        "(idem-yade resume %s continues it and then replaces the previous run)",
-                        self.target, self.out_dir, self.target)
+            self.outcome = (f"the previous run in {self.target} is unchanged; the interrupted run is kept in "
+                            f"{self.out_dir} (idem-yade resume {self.target} continues it and then replaces the "
+                            "previous run)")
+            say("%s", self.outcome)
         else:
             shutil.rmtree(self.out_dir, ignore_errors=True)
-            log.warning("the %s overwrite was discarded; the previous run in %s is unchanged", status, self.target)
+            self.outcome = f"the {status} overwrite was discarded; the previous run in {self.target} is unchanged"
+            say("%s", self.outcome)
+        if error is not None:
+            error.outcome = self.outcome
+            raise error
 
     def _swap(self):
         """Move the staged run into :attr:`target`, replacing the old run's own files (one rename each)."""
@@ -377,7 +431,7 @@ class Recorder:
     # ------------------------------------------------------------------ checkpoints
     #: Attributes that are not the recorder's state (files, caches, where it writes).
     _NOT_STATE = frozenset({"_file", "_meshes", "out_dir", "target", "h5_path", "_closed", "_staged",
-                            "keep_partial", "params", "_extra"})
+                            "keep_partial", "params", "_extra", "_h5_failed", "_write_failed", "outcome"})
 
     def get_state(self):
         """The recorder's state for a checkpoint (flushes the file first).
@@ -391,7 +445,8 @@ class Recorder:
         import copy
 
         self._check_open()
-        self._file.flush()
+        with self._writing(self.h5_path, hdf5=True):
+            self._file.flush()
         tables, attrs = {}, {}
         for k, v in vars(self).items():
             if k in self._NOT_STATE:
@@ -452,6 +507,8 @@ class Recorder:
             setattr(self, k, v)
         self._meshes = {}
         self._closed = False
+        self._h5_failed = self._write_failed = False
+        self.outcome = ""
         f.flush()
         vtk_dir = self.out_dir / "vtk"
         if vtk_dir.is_dir():
@@ -514,10 +571,12 @@ class Recorder:
         if do_h5 or do_vtk:
             self._prune(s)
         if do_h5:
-            self._write_h5(s, particles, descriptors)
+            with self._writing(self.h5_path, hdf5=True):
+                self._write_h5(s, particles, descriptors)
             self._last_h5 = s.step
         if do_vtk:
-            self._write_vtk(s, particles)
+            with self._writing(self.out_dir / "vtk", hdf5=False):
+                self._write_vtk(s, particles)
             self._last_vtk = s.step
             self._vtk_after_break = False
         return bool(do_h5 or do_vtk)
@@ -550,8 +609,9 @@ class Recorder:
             table = tables[group] = _Table(self._file.create_group(group), cols, 256)
         elif set(row) != set(table.columns):
             raise KeyError(f"record_extra: {group!r} has columns {sorted(table.columns)}, got {sorted(row)}")
-        table.append({k: [v] for k, v in row.items()})
-        self._file.flush()
+        with self._writing(self.h5_path, hdf5=True):
+            table.append({k: [v] for k, v in row.items()})
+            self._file.flush()
 
     def record_event(self, step, time, parent, fragments, masses, sigma_v, sigma_T, mechanism, *, n_couples=0,
                      fines_mass=0.0, min_fragment_volume=math.nan, min_fragment_limit=""):
@@ -585,12 +645,16 @@ class Recorder:
             raise TypeError(f"record_event: mechanism must be a str, got {mechanism!r}")
         if self.vtk_every is not None and self._events.n == 0:
             self._vtk_after_break = True  # the first fracture gets a VTK frame at the next record
-        self._events.append({
+        with self._writing(self.h5_path, hdf5=True):
+            self._append_event({
             "step": [int(step)], "time": [float(time)], "parent": [int(parent)], "n_fragments": [frag.size],
             "fragments": [frag], "masses": [m], "sigma_v": [float(sigma_v)], "sigma_T": [float(sigma_T)],
             "n_couples": [int(n_couples)], "mechanism": [mechanism], "fines_mass": [fines_mass],
             "min_fragment_volume": [float(min_fragment_volume)], "min_fragment_limit": [str(min_fragment_limit)],
-        })
+            })
+
+    def _append_event(self, row):
+        self._events.append(row)
         self._file.flush()
 
     # ------------------------------------------------------------------ internals
