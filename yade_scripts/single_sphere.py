@@ -28,6 +28,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.runner.yade_script import run_script  # noqa: E402
+from idem_yade.runner.yade_script import main  # noqa: E402
 
-simulation = run_script("single_sphere", sys.argv[1:])
+simulation = main("single_sphere", sys.argv[1:])

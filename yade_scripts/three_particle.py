@@ -33,6 +33,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.runner.yade_script import run_script  # noqa: E402
+from idem_yade.runner.yade_script import main  # noqa: E402
 
-simulation = run_script("three_particle", sys.argv[1:])
+simulation = main("three_particle", sys.argv[1:])

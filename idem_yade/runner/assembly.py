@@ -13,6 +13,7 @@ same ``timeseries.h5``: the series is the one an uninterrupted run writes, bit f
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -315,15 +316,48 @@ def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_pa
 
 
 def _call_yade(cmd):
+    """Run the YADE child ``cmd``; return its exit code, forwarding SIGINT and SIGTERM to it.
+
+    The child runs in its own process group, so that a Ctrl-C at the terminal reaches it
+    once, through this wrapper (a second one stops it at once, as in YADE itself). On
+    SIGINT/SIGTERM the child writes its checkpoint and exits 130/143, and that is the
+    code returned; a child ended by a signal gives 128 + the signal's number. The child
+    is asked (``PR_SET_PDEATHSIG``, Linux) to get SIGTERM if the wrapper dies first, and
+    one still running when this returns for any other reason is killed: no orphan.
+    """
+    import signal
     import subprocess
+    import threading
 
     print("running:", " ".join(cmd), flush=True)
-    proc = subprocess.Popen(cmd)
+    proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=_term_with_parent)
+
+    def forward(signum, frame):
+        log.info("forwarding %s to YADE (pid %d)", signal.Signals(signum).name, proc.pid)
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signum)
+
+    main = threading.current_thread() is threading.main_thread()
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
     try:
-        return proc.wait()
-    except KeyboardInterrupt:
-        # Ctrl-C reaches YADE too (same process group): it checkpoints and exits 130
-        return proc.wait()
+        code = proc.wait()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if proc.poll() is None:  # an exception here (not a signal: those are forwarded)
+            proc.kill()
+            proc.wait()
+    return 128 - code if code < 0 else code
+
+
+def _term_with_parent():
+    """In the child, before exec: SIGTERM when the parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``; else nothing)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, 15)  # PR_SET_PDEATHSIG = 1, SIGTERM = 15
+    except (OSError, AttributeError):
+        pass
 
 
 def _yade_script(experiment):

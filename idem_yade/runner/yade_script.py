@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import os
+import re
 import sys
 import time
 
@@ -35,7 +36,7 @@ from ..hosts.yade_host import O, YadeSimHost
 from ..mechanics.contact import ContactParams
 from ..particles.frames import quat_to_matrix
 
-__all__ = ["script_params", "run_script", "open_view", "hide_facing_walls", "save_view", "SCRIPT_OPTIONS",
+__all__ = ["main", "script_params", "run_script", "open_view", "hide_facing_walls", "save_view", "SCRIPT_OPTIONS",
            "VIEW_DIRECTIONS"]
 
 log = logging.getLogger(__name__)
@@ -322,6 +323,61 @@ def save_view(view, path, *, timeout=30.0):
         time.sleep(0.1)
     log.warning("the 3D view was not saved to %s within %.0f s", path, timeout)
     return False
+
+
+def main(experiment, argv=()):
+    """What the scripts in ``yade_scripts/`` call: :func:`run_script`, an error reported in one line.
+
+    An error (bad input, an unwritable folder, a full disk) is printed as one line on
+    stderr, its advice in the scripts' form (``overwrite=1``), and the script exits with
+    code 1; the full traceback goes to ``<out>/idem_yade_error.log`` (or, where that
+    folder cannot be written, to the same name in the system's temporary folder), and
+    ``debug=1`` (or ``--debug``) raises it as it is instead.
+    """
+    argv = [str(a) for a in argv]
+    debug = any(a.lstrip("-") in ("debug", "debug=1", "debug=true", "debug=True") for a in argv)
+    argv = [a for a in argv if not a.lstrip("-").startswith("debug")]
+    if debug:
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+        return run_script(experiment, argv)
+    try:
+        return run_script(experiment, argv)
+    except (SystemExit, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - every error becomes one line; the traceback goes to a file
+        from ..results._oserrors import exit_now, hdf5_abandoned
+
+        where = _error_log(experiment, argv)
+        text = re.sub(r"\b(\w+)=True\b", r"\1=1", str(exc))  # advice in the scripts' form
+        print(f"[idem_yade] {experiment}: error: {text} (traceback in {where}; debug=1 raises it)",
+              file=sys.stderr, flush=True)
+        if hdf5_abandoned():  # a file whose write failed: HDF5 would crash at exit
+            exit_now(1)
+        sys.exit(1)
+
+
+def _error_log(experiment, argv):
+    """Write the current exception's traceback to ``<out>/idem_yade_error.log`` (or the temp folder); its path."""
+    import tempfile
+    import traceback
+
+    out = f"out/{experiment}"
+    for a in argv:
+        key, sep, value = a.lstrip("-").partition("=")
+        if sep and key == "out":
+            out = value
+    for folder in (out, tempfile.gettempdir()):
+        path = os.path.join(folder, "idem_yade_error.log") if os.path.isdir(folder) else None
+        if path is None:
+            continue
+        try:
+            with open(path, "w", encoding="utf-8") as fh:
+                fh.write(f"yade_scripts/{experiment}.py {' '.join(argv)}\n")
+                traceback.print_exc(file=fh)
+            return path
+        except OSError:
+            continue
+    return "(no writable folder for the log)"
 
 
 def _setup_fields(setup):
