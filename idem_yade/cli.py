@@ -70,6 +70,7 @@ _HINTS = (
     ("allow_overlap=True", "--allow-overlap"),
     ("overwrite=True", "--overwrite"),
     ("keep_partial=True", "--keep-partial"),
+    ("allow_fast_wall=True", "--allow-fast-wall"),
 )
 
 
@@ -134,7 +135,8 @@ def _default_out(scene):
 
 def _run_options(args):
     return dict(overwrite=args.overwrite, keep_partial=args.keep_partial, allow_large_dt=args.allow_large_dt,
-                checkpoint_every=args.checkpoint_every, checkpoint_seconds=args.checkpoint_seconds)
+                checkpoint_every=args.checkpoint_every, checkpoint_seconds=args.checkpoint_seconds,
+                allow_fast_wall=args.allow_fast_wall)
 
 
 def _cmd_run(args):
@@ -298,6 +300,8 @@ def _run_flags(p):
                    help="with --overwrite: replace the old run also when the new one stops early")
     p.add_argument("--allow-large-dt", action="store_true", help="run even if dt is above the critical time step")
     p.add_argument("--allow-overlap", action="store_true", help="start even if grains overlap (standalone engine)")
+    p.add_argument("--allow-fast-wall", action="store_true",
+                   help="run even if the top wall moves more than 0.05 of the smallest grain in one step")
     p.add_argument("--motion", choices=("newton", "engine"), default=None,
                    help="with --engine yade: who moves the grains, YADE's NewtonIntegrator (newton, the default) or "
                         "our integrator with the states written into YADE (engine: the standalone engine's speed)")

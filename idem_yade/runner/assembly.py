@@ -22,6 +22,7 @@ from pathlib import Path
 
 from ..hosts.standalone import StandaloneHost
 from .loop import Simulation, breakage_config, check_steps
+from .sanity import check_loading
 
 __all__ = [
     "print_progress",
@@ -102,7 +103,7 @@ def _progress_fn(progress):
 
 def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
                    n_steps=None, vtk=True, checkpoint_every=None, checkpoint_seconds=600.0, on_checkpoint=None,
-                   **engine_kwargs):
+                   allow_fast_wall=False, **engine_kwargs):
     """Run an experiment setup with the standalone engine; write ``out_dir``; return the Simulation.
 
     Every parameter and input is checked first — the step count, the breakage
@@ -128,6 +129,10 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
         :class:`~idem_yade.results.checkpoint.RunInterrupted` is raised) and at the end.
     on_checkpoint : callable(step, path) or None
         Called after each checkpoint.
+    allow_fast_wall : bool
+        Run even if the loading wall moves more than a twentieth of the smallest grain in
+        one step (:func:`idem_yade.runner.sanity.check_loading`, which also refuses a
+        travel beyond the walls' gap and warns about a run longer than a day).
     **engine_kwargs
         For :class:`~idem_yade.mechanics.integrator.Engine` (``allow_large_dt``,
         ``allow_overlap``, ``params``, ...).
@@ -138,7 +143,7 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
         return run_oedometer(setup, out_dir, overwrite=overwrite, keep_partial=keep_partial, progress=progress,
                              progress_seconds=progress_seconds, n_steps=n_steps, vtk=vtk,
                              checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
-                             on_checkpoint=on_checkpoint, **engine_kwargs)
+                             on_checkpoint=on_checkpoint, allow_fast_wall=allow_fast_wall, **engine_kwargs)
     # 1. every check that needs no grain
     n = setup.n_steps if n_steps is None else check_steps(n_steps, "n_steps")
     config = breakage_config(setup) if setup.breakage else None
@@ -148,6 +153,7 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
     check_output_dir(out_dir, overwrite)
     # 2. the grains, the engine (overlaps, time step) and the loop
     scene = setup.build()
+    check_loading(setup, scene, n_steps, allow_fast_wall=allow_fast_wall)
     host = StandaloneHost(scene, **engine_kwargs)
     run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
                     n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
@@ -237,7 +243,7 @@ def _resume_oedometer(host, state, rec, ck, progress_fn, progress_seconds, out_d
 
 def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
                   n_steps=None, vtk=True, scene=None, checkpoint_every=None, checkpoint_seconds=600.0,
-                  on_checkpoint=None, **engine_kwargs):
+                  on_checkpoint=None, allow_fast_wall=False, **engine_kwargs):
     """Pack (or load) an oedometer sample and run its loading programme in the standalone engine; write ``out_dir``.
 
     ``setup`` is an :class:`~idem_yade.experiments.oedometer.OedometerSetup`; ``scene`` (a
@@ -261,6 +267,7 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     setup.check_memory()
     check_output_dir(out_dir, overwrite)
     scene = build_scene(setup) if scene is None else scene
+    check_loading(setup, scene, n, allow_fast_wall=allow_fast_wall)
     host = StandaloneHost(scene, **engine_kwargs)
     run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
                     n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
@@ -286,7 +293,7 @@ YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_
 
 
 def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_partial=False, allow_large_dt=False,
-             checkpoint_every=None, checkpoint_seconds=None):
+             checkpoint_every=None, checkpoint_seconds=None, allow_fast_wall=False):
     """Run an experiment setup in YADE (``yade -n -x yade_scripts/<experiment>.py``); return its exit code.
 
     Every parameter of ``setup`` that differs from its class's default is passed as
@@ -297,7 +304,8 @@ def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_pa
     """
     yade, script = _yade_script(setup.name)
     cmd = [yade, "-n", "-x", str(script), f"--out={out_dir}"]
-    for flag, on in (("overwrite", overwrite), ("keep_partial", keep_partial), ("allow_large_dt", allow_large_dt)):
+    for flag, on in (("overwrite", overwrite), ("keep_partial", keep_partial), ("allow_large_dt", allow_large_dt),
+                     ("allow_fast_wall", allow_fast_wall)):
         if on:
             cmd.append(f"--{flag}=1")
     if n_steps is not None:

@@ -54,6 +54,7 @@ SCRIPT_OPTIONS = {
     "checkpoint_seconds": (600.0, "wall-clock seconds between checkpoints (none: by steps only)"),
     "allow_large_dt": (False, "run even if dt is above the critical time step"),
     "allow_overlap": (False, "start even if grains overlap each other or the walls"),
+    "allow_fast_wall": (False, "run even if the top wall moves more than 0.05 of the smallest grain in one step"),
     "shape": ("levelset", "grain shapes in YADE: 'levelset' (3D view) or 'none'"),
     "motion": ("newton", "who moves the grains: 'newton' (YADE's NewtonIntegrator) or 'engine' (our integrator, "
                          "the states written into YADE: faster for big packs)"),
@@ -151,7 +152,7 @@ def _check_options(o):
     """Every script option checked (ValueError naming it and its value)."""
     from ..experiments.setups import _check_bool, _check_int
 
-    for name in ("overwrite", "keep_partial", "resume", "allow_large_dt", "allow_overlap"):
+    for name in ("overwrite", "keep_partial", "resume", "allow_large_dt", "allow_overlap", "allow_fast_wall"):
         o[name] = _check_bool(name, o[name])
     if o["max_steps"] is not None:
         o["max_steps"] = _loop.check_steps(o["max_steps"], "max_steps")
@@ -426,6 +427,9 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     # 2. the grains in YADE (overlaps, time step)
     t0 = time.perf_counter()
     scene = _run.build_scene(setup)
+    from .sanity import check_loading
+
+    check_loading(setup, scene, opt["max_steps"], allow_fast_wall=opt["allow_fast_wall"])
     params = ContactParams.from_material(scene.material, mu_wall=getattr(setup, "walls_mu", None))
     sim_host = YadeSimHost(scene, params=params, shape=opt["shape"], allow_overlap=opt["allow_overlap"],
                            allow_large_dt=opt["allow_large_dt"], motion=opt["motion"],
