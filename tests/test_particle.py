@@ -166,10 +166,10 @@ def test_several_components_refused_or_largest_kept():
     p = ImageParticle.from_mask(mask, H, density=RHO, largest_component=True)
     assert p.n_voxels == 7**3
     # diagonal contact is 26-connected: one solid
-    diag = np.zeros((6, 6, 6), bool)
-    diag[1:3, 1:3, 1:3] = True
-    diag[3:5, 3:5, 3:5] = True
-    assert ImageParticle.from_mask(diag, H, density=RHO).n_voxels == 16
+    diag = np.zeros((8, 8, 8), bool)
+    diag[1:4, 1:4, 1:4] = True
+    diag[4:7, 4:7, 4:7] = True
+    assert ImageParticle.from_mask(diag, H, density=RHO).n_voxels == 54
 
 
 def test_arrays_are_read_only(sphere):
@@ -181,7 +181,7 @@ def test_arrays_are_read_only(sphere):
 @pytest.mark.parametrize("shape", [(1, 1, 1), (2, 1, 1), (10, 10, 1)])
 def test_tiny_and_thin_grains_keep_a_surface(shape):
     """Fragments can be a few voxels: the smoothing is capped so the surface survives."""
-    p = ImageParticle.from_mask(np.ones(shape, bool), H, density=RHO)
+    p = ImageParticle.from_mask(np.ones(shape, bool), H, density=RHO, min_voxels_across=0)  # as a fragment
     assert p.n_voxels == np.prod(shape)
     assert p.n_nodes >= 4
     assert p.smoothing < 2.0

@@ -168,7 +168,8 @@ def label_masks(labels, *, min_voxels=1, largest_component=False, erode=0):
     labels : (n0, n1, n2) int array
         0 background, ``k >= 1`` grain ``k``.
     min_voxels : int
-        Labels with fewer voxels are left out (logged): specks of a segmentation.
+        Labels with fewer voxels are left out: specks of a segmentation. One WARNING
+        log line gives their count and ids (with their voxel counts).
     largest_component : bool
         A label made of several 26-connected pieces is refused (ValueError naming it)
         unless True, in which case its largest piece is kept.
@@ -190,7 +191,7 @@ def label_masks(labels, *, min_voxels=1, largest_component=False, erode=0):
         raise ValueError(f"min_voxels must be >= 1, got {min_voxels!r}")
     if erode < 0:
         raise ValueError(f"erode must be >= 0 voxels, got {erode!r}")
-    out = []
+    out, dropped = [], []
     for k, box in enumerate(ndimage.find_objects(lab), start=1):
         if box is None:
             continue
@@ -200,7 +201,7 @@ def label_masks(labels, *, min_voxels=1, largest_component=False, erode=0):
             m = ndimage.binary_erosion(np.pad(m, 1), structure=_STRUCT26, iterations=erode)[1:-1, 1:-1, 1:-1]
         n = int(np.count_nonzero(m))
         if n < min_voxels:
-            log.info("label %d has %d voxels (< min_voxels = %d): left out", k, n, min_voxels)
+            dropped.append((k, n))
             continue
         m = as_binary_mask(m, largest_component=largest_component, name=f"label {k}")
         nz = np.nonzero(m)
@@ -208,6 +209,10 @@ def label_masks(labels, *, min_voxels=1, largest_component=False, erode=0):
         b = np.array([v.max() for v in nz]) + 1
         m = np.ascontiguousarray(m[a[0]:b[0], a[1]:b[1], a[2]:b[2]])
         out.append(LabelledGrain(k, m, lo + a, int(np.count_nonzero(m))))
+    if dropped:
+        shown = ", ".join(f"{k} ({n} voxels)" for k, n in dropped[:20]) + (", ..." if len(dropped) > 20 else "")
+        log.warning("%d labels of the image have fewer than min_voxels = %d voxels and are left out: %s",
+                    len(dropped), min_voxels, shown)
     if not out:
         raise ValueError(f"no label of the image has at least min_voxels = {min_voxels} voxels")
     return out
@@ -244,6 +249,9 @@ def particles_from_labels(labels, voxel_size, *, density, min_voxels=64, largest
         raise ValueError(f"voxel_size must be a finite positive length in m, got {voxel_size!r}")
     placed = []
     for g in label_masks(labels, min_voxels=min_voxels, largest_component=largest_component, erode=erode):
-        p = ImageParticle.from_mask(g.mask, h, density=density, origin=h * g.offset, **particle_options)
+        try:
+            p = ImageParticle.from_mask(g.mask, h, density=density, origin=h * g.offset, **particle_options)
+        except ValueError as exc:
+            raise ValueError(f"label {g.label}: {exc}") from None
         placed.append(PlacedParticle(g.label, p, np.array(p.centroid, dtype=np.float64), np.array(p.axes)))
     return placed

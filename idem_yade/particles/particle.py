@@ -24,7 +24,7 @@ from skimage import measure
 
 from . import field as _field
 
-__all__ = ["ImageParticle", "as_binary_mask"]
+__all__ = ["ImageParticle", "as_binary_mask", "voxels_across", "MIN_VOXELS_ACROSS"]
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,31 @@ def as_binary_mask(mask, *, largest_component=False, name="mask"):
         sizes[0] = 0
         m = labels == int(np.argmax(sizes))
     return m
+
+
+#: Fewest voxels across its thinnest direction (:func:`voxels_across`) an imaged grain may
+#: have. Below it the signed-distance field has no inside deeper than a voxel (the
+#: smoothing of one voxel then erases it) and the surface holds a handful of nodes: a
+#: 1-voxel grain is one node. The generated grains keep their short axis at 3 voxels or
+#: more (:func:`idem_yade.particles.grains.angular_grain`), the same floor.
+MIN_VOXELS_ACROSS = 3
+
+
+def voxels_across(mask):
+    """Voxels across a grain in its thinnest direction: the extent of its voxel centres, plus one.
+
+    The extent is the smallest along the grain's principal axes and the grid's axes.
+
+    ``mask`` is a 3-D bool array. A single voxel is 1 across, a 20 × 20 × 3 plate 3, a
+    ball of diameter d voxels about d (whatever its orientation in the grid).
+    """
+    idx = np.argwhere(np.asarray(mask, dtype=bool)).astype(np.float64)
+    if idx.shape[0] < 2:
+        return float(idx.shape[0])
+    r = idx - idx.mean(axis=0)
+    _, vecs = np.linalg.eigh(r.T @ r)
+    # the grid's axes too: a cube's principal axes are any three (its inertia is isotropic)
+    return float(min(np.ptp(r @ vecs, axis=0).min(), np.ptp(r, axis=0).min())) + 1.0
 
 
 def _positive(name, value, *, allow_none=False):
@@ -180,6 +205,7 @@ class ImageParticle:
         largest_component=False,
         origin=(0.0, 0.0, 0.0),
         parent=None,
+        min_voxels_across=None,
     ):
         """Build a particle from a binary voxel image.
 
@@ -187,7 +213,9 @@ class ImageParticle:
         ----------
         mask : (nx, ny, nz) array of bool or 0/1
             The grain, True inside; one 26-connected solid. It may touch the border
-            (it is padded).
+            (it is padded). A grain (not a fragment) of fewer than
+            :data:`MIN_VOXELS_ACROSS` voxels across its thinnest direction
+            (:func:`voxels_across`) is refused (ValueError with its size).
         voxel_size : float
             Voxel edge, m.
         density : float, keyword-only
@@ -223,6 +251,10 @@ class ImageParticle:
             spacings, as at the rim of a fracture face). A fragment then touches its
             neighbours with the nodes its parent did, so breaking a loaded grain puts
             no new springs, and no energy, into its contacts.
+        min_voxels_across : float or None
+            Refuse a grain of fewer voxels across (:func:`voxels_across`); None:
+            :data:`MIN_VOXELS_ACROSS` for a grain, no floor for a fragment (``parent``
+            given: its size is the breakage's minimum fragment).
         """
         h = _positive("voxel_size", voxel_size)
         rho = _positive("density", density)
@@ -244,6 +276,15 @@ class ImageParticle:
         lo = np.array([a.min() for a in nz])
         hi = np.array([a.max() for a in nz]) + 1
         m = m[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+        floor = (MIN_VOXELS_ACROSS if parent is None else 0) if min_voxels_across is None else float(min_voxels_across)
+        if floor > 0:
+            across = voxels_across(m)
+            if across < floor:
+                raise ValueError(
+                    f"grain too small to resolve: {across:.3g} voxels across its thinnest direction "
+                    f"({int(m.sum())} voxels, {across * h:.3g} m at a voxel of {h:.3g} m); a grain needs at least "
+                    f"{floor:g} voxels across for a surface of nodes and a field with an inside: "
+                    "image it finer, or leave it out (particles_from_labels' min_voxels)")
         pad = max(3, int(math.ceil(3.0 * sigma)) + 2)
 
         self = object.__new__(cls)
