@@ -57,6 +57,10 @@ MOTIONS = ("newton", "engine")
 # =======================================================================================
 
 
+#: Motion ``"engine"``: give YADE's bodies their bounds (a ``BoundDispatcher`` in ``O.engines``); a benchmark
+#: switch (benchmarks/bench_engine_bounds.py measures what it costs).
+_BOUNDS = True
+
 #: Below this many rows, states are read body by body and forces written in a plain loop:
 #: for a few bodies numpy's fixed costs (a few µs a call) exceed the per-body ones.
 _FEW = 32
@@ -213,6 +217,7 @@ class YadeHost:
         #: added to ``O.iter`` for the step count of a resumed run (``O.iter`` cannot be set)
         self.iter_offset = 0
         self._engine = None
+        self._bounds = None  # engine motion: the BoundDispatcher that gives YADE's bodies their bounds
         self._newton = None
         self._servos = {}  # wall id -> WallServo
         self._work = {}  # wall id -> J
@@ -913,6 +918,11 @@ class YadeHost:
             skin = 0.05 * min(radii) if radii else 1e-6
             engines.append(_yw.InsertionSortCollider([_yw.Bo1_LevelSet_Aabb(), _yw.Bo1_Wall_Aabb()],
                                                      verletDist=skin, label=self.label + "Collider"))
+        elif self._engine_motion and _BOUNDS:
+            # no collider (it needs NewtonIntegrator): a bound dispatcher alone gives the bodies their Aabb
+            # (Body.bound) from the states we write, for the 3D view and YADE's tools; after our PyRunner
+            self._bounds = _yw.BoundDispatcher([_yw.Bo1_LevelSet_Aabb(), _yw.Bo1_Wall_Aabb()],
+                                               label=self.label + "Bounds")
         dt_c = self.model.critical_timestep()
         self.timestep.check_start(dt_c, what=f"the {len(self.particles)} grains", allow=self.allow_large_dt)
         O.dt = self.timestep.dt
@@ -920,7 +930,9 @@ class YadeHost:
         if self._engine_motion:
             self._newton = None
             self.pull_states()
-        O.engines = engines + [self._engine] + ([] if self._newton is None else [self._newton]) + list(extra_engines)
+        bounds = [self._bounds] if self._engine_motion and self._bounds is not None else []
+        O.engines = (engines + [self._engine] + bounds + ([] if self._newton is None else [self._newton])
+                     + list(extra_engines))
         return O.engines
 
     def request_stop(self):

@@ -67,15 +67,30 @@ def _setup_fields(setup):
     return {f.name: getattr(setup, f.name) for f in dataclasses.fields(setup) if f.name != "name"}
 
 
-def build_scene(setup):
+def packing_progress_path(out_dir):
+    """Where a run into ``out_dir`` without ``pack_file`` keeps its packing's progress: ``.<name>.packing.h5`` beside it."""
+    out = Path(out_dir)
+    return out.parent / f".{out.name}.packing.h5"
+
+
+def build_scene(setup, out_dir=None):
     """``setup.build()``, an oedometer's packing keeping its progress in a file as it goes.
 
-    With ``pack_file`` set, the packing of an :class:`~idem_yade.experiments.oedometer.OedometerSetup`
-    writes its progress to ``setup.packing_checkpoint()``
-    (:class:`~idem_yade.results.checkpoint.ProgressFile`): an interrupted packing resumes
-    from there when the same run is started again.
+    The packing of an :class:`~idem_yade.experiments.oedometer.OedometerSetup` writes
+    its progress (:class:`~idem_yade.results.checkpoint.ProgressFile`) to
+    ``setup.packing_checkpoint()`` (``<pack_file>.partial.h5``) with ``pack_file`` set,
+    else, for a run with an output folder ``out_dir``, to
+    :func:`packing_progress_path` (``.<name>.packing.h5`` beside it: the folder itself
+    is written only once every check has passed). An interrupted packing resumes from
+    there when the same run is started again; the file is removed once the pack is
+    complete.
     """
-    path = setup.packing_checkpoint() if hasattr(setup, "packing_checkpoint") else None
+    if not hasattr(setup, "packing_checkpoint"):
+        return setup.build()
+    path = setup.packing_checkpoint()
+    if not path and out_dir:
+        path = packing_progress_path(out_dir)
+        path.parent.mkdir(parents=True, exist_ok=True)
     if not path:
         return setup.build()
     from ..results.checkpoint import ProgressFile
@@ -253,8 +268,8 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     (:data:`idem_yade.experiments.loading.OEDOMETER_COLUMNS`). Checkpoints (``checkpoint_every`` steps,
     ``checkpoint_seconds`` of wall time, SIGINT/SIGTERM, the end) are written between
     output intervals of the loading, as :func:`run_standalone` writes them, and
-    :func:`resume` goes on from the last one (the packing is not checkpointed:
-    ``pack_file`` keeps it). Returns the :class:`~idem_yade.experiments.loading.OedometerRun`
+    :func:`resume` goes on from the last one (the packing keeps its own progress, see
+    :func:`build_scene`: start the same run again). Returns the :class:`~idem_yade.experiments.loading.OedometerRun`
     (``.rows``, ``.sim.events``, ``.packing``).
     """
     from ..experiments.loading import OedometerRun, oedometer_params
@@ -266,7 +281,7 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint)
     setup.check_memory()
     check_output_dir(out_dir, overwrite)
-    scene = build_scene(setup) if scene is None else scene
+    scene = build_scene(setup, out_dir) if scene is None else scene
     check_loading(setup, scene, n, allow_fast_wall=allow_fast_wall)
     host = StandaloneHost(scene, **engine_kwargs)
     run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),

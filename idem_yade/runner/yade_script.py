@@ -426,7 +426,7 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
                           every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint)
     # 2. the grains in YADE (overlaps, time step)
     t0 = time.perf_counter()
-    scene = _run.build_scene(setup)
+    scene = _run.build_scene(setup, out or None)
     from .sanity import check_loading
 
     check_loading(setup, scene, opt["max_steps"], allow_fast_wall=opt["allow_fast_wall"])
