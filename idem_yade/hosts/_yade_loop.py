@@ -57,9 +57,8 @@ MOTIONS = ("newton", "engine")
 # =======================================================================================
 
 
-#: Motion ``"engine"``: give YADE's bodies their bounds (a ``BoundDispatcher`` in ``O.engines``); a benchmark
-#: switch (benchmarks/bench_engine_bounds.py measures what it costs).
-_BOUNDS = True
+#: Motion "engine": a BoundDispatcher gives the bodies their bounds every _BOUNDS_EVERY iterations (False: none)
+_BOUNDS, _BOUNDS_EVERY = True, 10
 
 #: Below this many rows, states are read body by body and forces written in a plain loop:
 #: for a few bodies numpy's fixed costs (a few µs a call) exceed the per-body ones.
@@ -773,6 +772,8 @@ class YadeHost:
             _write(O.forces.setPermF, self._wall_list, self._wall_f, self._wall_f_written)
         if O.dt != self._dt_set:
             O.dt = self._dt_set
+        if self._bounds is not None and O.iter % _BOUNDS_EVERY == 0:
+            self._bounds()
         self._mirror_pending = False
         self._yade_behind = False
 
@@ -890,18 +891,14 @@ class YadeHost:
         <idem_yade.mechanics.contact.ContactModel.critical_timestep>`) is refused here
         (ValueError with both numbers), before the first step, unless ``allow_large_dt``.
 
-        ``O.engines`` = ForceResetter, [InsertionSortCollider], our PyRunner,
-        NewtonIntegrator (not with ``motion="engine"``: the host moves the bodies), then
-        ``extra_engines``. The ``PyRunner`` (``iterPeriod=1,
-        initRun=True``, label :attr:`label`) calls :meth:`step` through a name in
-        ``__main__``; ``NewtonIntegrator`` gets the damping and gravity (label
-        ``label + "Newton"``). The collider (``collider=True``) only gives the bodies
-        bounds, for the 3D view and YADE's tools: with ``mask = 0`` it makes no
-        interaction, and with a Verlet distance of 5 % of the smallest grain's bounding
-        radius it seldom runs (its cost was not measurable, docs/yade.md). ``collider=None``:
-        a collider with ``motion="newton"``, none with ``"engine"`` (YADE's collider needs
-        ``NewtonIntegrator`` in ``O.engines`` for its Verlet distance; without a collider
-        the bodies have no bounds, which the 3D view does not need).
+        ``O.engines`` = ForceResetter, [InsertionSortCollider], our PyRunner (``iterPeriod=1,
+        initRun=True``, label :attr:`label`: :meth:`step` through a name in ``__main__``),
+        NewtonIntegrator (damping, gravity, label ``label + "Newton"``; not with
+        ``motion="engine"``: the host moves the bodies), then ``extra_engines``. The bodies
+        get bounds (the 3D view, YADE's tools) from the collider (``collider=True``, the
+        default with ``"newton"``; ``mask = 0``: no interaction; Verlet distance 5 % of the
+        smallest bounding radius: seldom runs, docs/yade.md), or with ``"engine"`` (no
+        collider: it needs NewtonIntegrator) from a BoundDispatcher called every 10 iterations.
         """
         if collider is None:
             collider = not self._engine_motion
@@ -918,11 +915,8 @@ class YadeHost:
             skin = 0.05 * min(radii) if radii else 1e-6
             engines.append(_yw.InsertionSortCollider([_yw.Bo1_LevelSet_Aabb(), _yw.Bo1_Wall_Aabb()],
                                                      verletDist=skin, label=self.label + "Collider"))
-        elif self._engine_motion and _BOUNDS:
-            # no collider (it needs NewtonIntegrator): a bound dispatcher alone gives the bodies their Aabb
-            # (Body.bound) from the states we write, for the 3D view and YADE's tools; after our PyRunner
-            self._bounds = _yw.BoundDispatcher([_yw.Bo1_LevelSet_Aabb(), _yw.Bo1_Wall_Aabb()],
-                                               label=self.label + "Bounds")
+        elif self._engine_motion and _BOUNDS:  # no collider (it needs NewtonIntegrator): bounds all the same
+            self._bounds = _yw.BoundDispatcher([_yw.Bo1_LevelSet_Aabb(), _yw.Bo1_Wall_Aabb()])
         dt_c = self.model.critical_timestep()
         self.timestep.check_start(dt_c, what=f"the {len(self.particles)} grains", allow=self.allow_large_dt)
         O.dt = self.timestep.dt
@@ -930,9 +924,9 @@ class YadeHost:
         if self._engine_motion:
             self._newton = None
             self.pull_states()
-        bounds = [self._bounds] if self._engine_motion and self._bounds is not None else []
-        O.engines = (engines + [self._engine] + bounds + ([] if self._newton is None else [self._newton])
-                     + list(extra_engines))
+        O.engines = engines + [self._engine] + ([] if self._newton is None else [self._newton]) + list(extra_engines)
+        if self._bounds is not None:
+            self._bounds()
         return O.engines
 
     def request_stop(self):
@@ -974,7 +968,6 @@ class YadeHost:
             self._t[5] += time.perf_counter() - t_start
         return done
 
-
     def _run_engine(self, n_steps, want_details):
         """:meth:`run` with ``motion="engine"``: each step's contact kernel runs on a second thread while this one
         writes the previous step's states into YADE and calls ``O.step()``; the last states are written at the end,
@@ -1004,6 +997,3 @@ class YadeHost:
         if self.timing:
             self._t[5] += time.perf_counter() - t_start
         return done
-
-
-# =======================================================================================
