@@ -186,22 +186,46 @@ def test_a_file_size_limit_mid_overwrite_gives_one_line_no_segfault_and_keeps_th
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]  # ... and the old folder is as it was
 
 
+#: the CLI in a process that gets a 400 kB file-size limit right after its first checkpoint
+_LIMIT_AFTER_CHECKPOINT = """
+import resource, signal, sys
+from idem_yade.results import checkpoint as ck
+first = ck.Checkpointer.write
+def write(self, state, step):
+    path = first(self, state, step)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
+    return path
+ck.Checkpointer.write = write
+from idem_yade import cli
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
 @pytest.mark.slow
-def test_a_file_size_limit_mid_run_keeps_the_last_checkpoint(tmp_path):
+def test_a_file_size_limit_mid_run_keeps_the_last_checkpoint_and_the_run_resumes(tmp_path):
     import h5py
 
+    from idem_yade.results import analysis
+
     out = tmp_path / "tp"
-    # checkpoints (about 0.7 MB) fit under the limit; the time series grows past it
-    proc = _run_limited(["run", "three-particle", "--out", out, "--steps", "3000", "--checkpoint-every", "100",
-                         *SMALL, "--param", "output_every", "20", "--param", "vtk_every", "100000"],
-                        1_000_000, tmp_path)
+    args = ["run", "three-particle", "--out", out, "--steps", "3000", "--checkpoint-every", "500", *SMALL,
+            "--param", "output_every", "20", "--param", "vtk_every", "100000"]
+    proc = subprocess.run([sys.executable, "-c", _LIMIT_AFTER_CHECKPOINT, *map(str, args)], cwd=ROOT, env=_env(),
+                          capture_output=True, text=True, timeout=900)
     assert proc.returncode == 1, proc.stderr[-3000:]
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"idem-yade run: error: cannot write {out}"), proc.stderr[-3000:]
-    assert "its last checkpoint in" in err[0]
+    assert "File too large" in err[0] and f"its last checkpoint in {out / 'checkpoint.h5'}" in err[0]
     with h5py.File(out / "checkpoint.h5", "r") as f:
-        assert int(f.attrs["step"]) > 0
+        step = int(f.attrs["step"])
+    assert 0 < step < 3000
     assert not list(out.glob("*.tmp"))  # no half-written checkpoint left
+    # with the limit gone, the run resumes from that checkpoint to its end
+    proc = subprocess.run([sys.executable, "-m", "idem_yade", "resume", str(out)], cwd=ROOT, env=_env(),
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert analysis.load_timeseries(out)["step"][-1] == 3000
 
 
 # ---------------------------------------------------------------------------------------
