@@ -17,6 +17,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -353,7 +354,8 @@ def _call_yade(cmd):
     import threading
 
     print("running:", " ".join(cmd), flush=True)
-    proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=_term_with_parent)
+    env = dict(os.environ, IDEM_YADE_CLI="1")  # the script's advice then names the command-line flags too
+    proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=_term_with_parent, env=env)
 
     def forward(signum, frame):
         log.info("forwarding %s to YADE (pid %d)", signal.Signals(signum).name, proc.pid)

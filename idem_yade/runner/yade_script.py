@@ -349,7 +349,12 @@ def main(experiment, argv=()):
         from ..results._oserrors import exit_now, hdf5_abandoned
 
         where = _error_log(experiment, argv)
-        text = re.sub(r"\b(\w+)=True\b", r"\1=1", str(exc))  # advice in the scripts' form
+        text = str(exc)
+        if os.environ.get("IDEM_YADE_CLI"):  # started by idem-yade run/resume: advice in its form too
+            from ..cli import _with_hints
+
+            text = _with_hints(text)
+        text = re.sub(r"\b(\w+)=True\b", r"\1=1", text)  # advice in the scripts' form
         print(f"[idem_yade] {experiment}: error: {text} (traceback in {where}; debug=1 raises it)",
               file=sys.stderr, flush=True)
         if hdf5_abandoned():  # a file whose write failed: HDF5 would crash at exit
