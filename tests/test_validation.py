@@ -458,7 +458,7 @@ def test_standalone_interrupt_writes_a_checkpoint_and_exits_with_the_signals_cod
     out = tmp_path / "run"
     rc, _, err = _interrupt_when_checkpointed(
         [sys.executable, "-m", "idem_yade", "run", "single-sphere", "--out", str(out), "--steps", "5000000",
-         "--checkpoint-every", "200", *SMALL], out, sig)
+         "--param", "top_velocity", "0.01", "--checkpoint-every", "200", *SMALL], out, sig)  # 0.05 mm: in the gap
     assert rc == code, err[-2000:]
     assert f"idem-yade resume {out}" in err
     with h5py.File(out / "checkpoint.h5", "r") as f:
@@ -472,7 +472,8 @@ def test_yade_sigint_exits_130_after_a_checkpoint(tmp_path):
     out = tmp_path / "run"
     rc, stdout, err = _interrupt_when_checkpointed(
         [YADE, "-n", "-x", str(ROOT / "yade_scripts" / "single_sphere.py"), f"out={out}", "grain_voxels=12",
-         "max_steps=5000000", "checkpoint_every=200", "shape=none", "output_every=200", "vtk_every=400"],
+         "max_steps=5000000", "top_velocity=0.01", "checkpoint_every=200", "shape=none", "output_every=200",
+         "vtk_every=400"],
         out, signal.SIGINT)
     assert rc == 130, stdout[-2000:] + err[-2000:]
     assert "resume=1" in err
