@@ -392,3 +392,40 @@ def test_yade_script_errors_are_one_line_with_the_traceback_in_a_log(tmp_path):
         assert "Traceback" not in proc.stderr and "overwrite=True" not in proc.stderr
         log_path = mine[0].split("(traceback in ")[1].split(";")[0]
         assert "Traceback (most recent call last)" in Path(log_path).read_text()
+
+
+_BOUNDS_CHILD = """
+import json, sys
+sys.path.insert(0, {root!r})
+from idem_yade.runner.yade_script import main
+main("three_particle", ["grain_voxels=16", "max_steps=40", "motion=engine", "out=", "progress_seconds=1000"])
+from yade import O
+rows = []
+for b in O.bodies:
+    if b.bound is None:
+        rows.append(dict(id=b.id, bound=None))
+    else:
+        rows.append(dict(id=b.id, wall=b.shape.__class__.__name__ == "Wall", pos=list(b.state.pos),
+                         lo=list(b.bound.min), hi=list(b.bound.max)))
+json.dump(dict(iter=O.iter, rows=rows), open({out!r}, "w"))
+"""
+
+
+@pytest.mark.yade
+@needs_yade
+def test_engine_motion_gives_yade_its_bounds(tmp_path):
+    import json
+
+    out = tmp_path / "bounds.json"
+    script = tmp_path / "child.py"
+    script.write_text(_BOUNDS_CHILD.format(root=str(ROOT), out=str(out)))
+    proc = subprocess.run([YADE, "-n", "-x", str(script)], cwd=tmp_path, env=_env(), capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0 and out.exists(), proc.stdout[-2000:] + proc.stderr[-2000:]
+    r = json.loads(out.read_text())
+    grains = [row for row in r["rows"] if not row.get("wall")]
+    assert len(grains) == 3 and all(row.get("lo") is not None for row in r["rows"])  # grains and walls
+    for row in grains:  # each grain's box holds its centre, and is about a grain (0.75 mm) wide
+        lo, hi, pos = (np.array(row[k]) for k in ("lo", "hi", "pos"))
+        assert np.all(lo < pos) and np.all(pos < hi)
+        assert np.all((hi - lo > 0.3e-3) & (hi - lo < 2.0e-3))
