@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from idem_yade import cli
-from idem_yade.experiments.setups import SingleSphereSetup, ThreeParticleSetup
+from idem_yade.experiments.setups import ThreeParticleSetup
 from idem_yade.particles import grains
 from idem_yade.particles.labels import label_masks
 from idem_yade.particles.particle import MIN_VOXELS_ACROSS, ImageParticle, voxels_across

@@ -17,7 +17,8 @@ dt_mode, dt_safety, damping, gravity, top_velocity, target_displacement, grain_v
 node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_voxels,
 check_every, output_every, vtk_every, diameter; out, overwrite,
 keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, allow_large_dt,
-allow_overlap, shape, progress_seconds, summary, summary_every.
+allow_overlap, allow_fast_wall, shape, progress_seconds, summary, summary_every; debug=1 raises an
+error with its traceback (otherwise one line, the traceback in <out>/idem_yade_error.log).
 """
 
 import os

@@ -19,7 +19,8 @@ node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_v
 check_every, output_every, vtk_every, box, n_grains, diameter,
 diameter_spread, angularity, elongation, grain_seed, orientation_seed; out, overwrite,
 keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, allow_large_dt,
-allow_overlap, shape, progress_seconds, summary, summary_every.
+allow_overlap, allow_fast_wall, shape, progress_seconds, summary, summary_every; debug=1 raises an
+error with its traceback (otherwise one line, the traceback in <out>/idem_yade_error.log).
 
 Progress lines give the step, time, top-wall displacement and force, grain count and
 steps per second; the run stops at the target displacement.
