@@ -70,6 +70,7 @@ _HINTS = (
     ("allow_overlap=True", "--allow-overlap"),
     ("overwrite=True", "--overwrite"),
     ("keep_partial=True", "--keep-partial"),
+    ("allow_fast_wall=True", "--allow-fast-wall"),
 )
 
 
@@ -134,7 +135,8 @@ def _default_out(scene):
 
 def _run_options(args):
     return dict(overwrite=args.overwrite, keep_partial=args.keep_partial, allow_large_dt=args.allow_large_dt,
-                checkpoint_every=args.checkpoint_every, checkpoint_seconds=args.checkpoint_seconds)
+                checkpoint_every=args.checkpoint_every, checkpoint_seconds=args.checkpoint_seconds,
+                allow_fast_wall=args.allow_fast_wall)
 
 
 def _cmd_run(args):
@@ -232,6 +234,7 @@ def build_parser():
     parser = _Parser(
         prog="idem-yade",
         description="Graph-based 3D breakage of image-based particles (Amir Hosseini & Tahmasebi) for YADE.",
+        epilog="--debug (anywhere on the line): log at INFO level and show the full traceback of an error.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
 
@@ -297,6 +300,8 @@ def _run_flags(p):
                    help="with --overwrite: replace the old run also when the new one stops early")
     p.add_argument("--allow-large-dt", action="store_true", help="run even if dt is above the critical time step")
     p.add_argument("--allow-overlap", action="store_true", help="start even if grains overlap (standalone engine)")
+    p.add_argument("--allow-fast-wall", action="store_true",
+                   help="run even if the top wall moves more than 0.05 of the smallest grain in one step")
     p.add_argument("--motion", choices=("newton", "engine"), default=None,
                    help="with --engine yade: who moves the grains, YADE's NewtonIntegrator (newton, the default) or "
                         "our integrator with the states written into YADE (engine: the standalone engine's speed)")
@@ -312,14 +317,31 @@ def main(argv=None):
     """Entry point of ``idem-yade`` and ``python3 -m idem_yade``; returns the exit code."""
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
     args = parser.parse_args(_split_params(argv))
+    rc = _main(args, debug)
+    from .results._oserrors import exit_now, hdf5_abandoned
+
+    if hdf5_abandoned():  # a file whose write failed: HDF5 would crash at exit
+        exit_now(rc)
+    return rc
+
+
+def _main(args, debug):
+    if debug:
+        import logging
+
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+        return args.func(args)
     try:
         return args.func(args)
     except NotImplementedError as exc:
         print(f"idem-yade {args.command}: {exc}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, FileExistsError, ValueError, MemoryError) as exc:
-        print(f"idem-yade {args.command}: error: {_with_hints(str(exc))}", file=sys.stderr)
+    except (OSError, ValueError, MemoryError) as exc:  # FileNotFoundError, FileExistsError, a failed write, ...
+        print(f"idem-yade {args.command}: error: {_with_hints(str(exc))} (--debug shows the traceback)",
+              file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:
         from .results.checkpoint import RunInterrupted

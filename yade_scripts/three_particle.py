@@ -19,7 +19,8 @@ node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_v
 check_every, output_every, vtk_every, box, n_grains, diameter,
 diameter_spread, angularity, elongation, grain_seed, orientation_seed; out, overwrite,
 keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, allow_large_dt,
-allow_overlap, shape, progress_seconds, summary, summary_every.
+allow_overlap, allow_fast_wall, shape, progress_seconds, summary, summary_every; debug=1 raises an
+error with its traceback (otherwise one line, the traceback in <out>/idem_yade_error.log).
 
 Progress lines give the step, time, top-wall displacement and force, grain count and
 steps per second; the run stops at the target displacement.
@@ -33,6 +34,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.runner.yade_script import run_script  # noqa: E402
+from idem_yade.runner.yade_script import main  # noqa: E402
 
-simulation = run_script("three_particle", sys.argv[1:])
+simulation = main("three_particle", sys.argv[1:])

@@ -13,14 +13,17 @@ same ``timeseries.h5``: the series is the one an uninterrupted run writes, bit f
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
+import os
 import sys
 from pathlib import Path
 
 from ..hosts.standalone import StandaloneHost
 from .loop import Simulation, breakage_config, check_steps
+from .sanity import check_loading
 
 __all__ = [
     "print_progress",
@@ -65,15 +68,30 @@ def _setup_fields(setup):
     return {f.name: getattr(setup, f.name) for f in dataclasses.fields(setup) if f.name != "name"}
 
 
-def build_scene(setup):
+def packing_progress_path(out_dir):
+    """Where a run into ``out_dir`` without ``pack_file`` keeps its packing's progress: ``.<name>.packing.h5`` beside it."""
+    out = Path(out_dir)
+    return out.parent / f".{out.name}.packing.h5"
+
+
+def build_scene(setup, out_dir=None):
     """``setup.build()``, an oedometer's packing keeping its progress in a file as it goes.
 
-    With ``pack_file`` set, the packing of an :class:`~idem_yade.experiments.oedometer.OedometerSetup`
-    writes its progress to ``setup.packing_checkpoint()``
-    (:class:`~idem_yade.results.checkpoint.ProgressFile`): an interrupted packing resumes
-    from there when the same run is started again.
+    The packing of an :class:`~idem_yade.experiments.oedometer.OedometerSetup` writes
+    its progress (:class:`~idem_yade.results.checkpoint.ProgressFile`) to
+    ``setup.packing_checkpoint()`` (``<pack_file>.partial.h5``) with ``pack_file`` set,
+    else, for a run with an output folder ``out_dir``, to
+    :func:`packing_progress_path` (``.<name>.packing.h5`` beside it: the folder itself
+    is written only once every check has passed). An interrupted packing resumes from
+    there when the same run is started again; the file is removed once the pack is
+    complete.
     """
-    path = setup.packing_checkpoint() if hasattr(setup, "packing_checkpoint") else None
+    if not hasattr(setup, "packing_checkpoint"):
+        return setup.build()
+    path = setup.packing_checkpoint()
+    if not path and out_dir:
+        path = packing_progress_path(out_dir)
+        path.parent.mkdir(parents=True, exist_ok=True)
     if not path:
         return setup.build()
     from ..results.checkpoint import ProgressFile
@@ -101,7 +119,7 @@ def _progress_fn(progress):
 
 def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
                    n_steps=None, vtk=True, checkpoint_every=None, checkpoint_seconds=600.0, on_checkpoint=None,
-                   **engine_kwargs):
+                   allow_fast_wall=False, **engine_kwargs):
     """Run an experiment setup with the standalone engine; write ``out_dir``; return the Simulation.
 
     Every parameter and input is checked first — the step count, the breakage
@@ -127,6 +145,10 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
         :class:`~idem_yade.results.checkpoint.RunInterrupted` is raised) and at the end.
     on_checkpoint : callable(step, path) or None
         Called after each checkpoint.
+    allow_fast_wall : bool
+        Run even if the loading wall moves more than a twentieth of the smallest grain in
+        one step (:func:`idem_yade.runner.sanity.check_loading`, which also refuses a
+        travel beyond the walls' gap and warns about a run longer than a day).
     **engine_kwargs
         For :class:`~idem_yade.mechanics.integrator.Engine` (``allow_large_dt``,
         ``allow_overlap``, ``params``, ...).
@@ -137,7 +159,7 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
         return run_oedometer(setup, out_dir, overwrite=overwrite, keep_partial=keep_partial, progress=progress,
                              progress_seconds=progress_seconds, n_steps=n_steps, vtk=vtk,
                              checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
-                             on_checkpoint=on_checkpoint, **engine_kwargs)
+                             on_checkpoint=on_checkpoint, allow_fast_wall=allow_fast_wall, **engine_kwargs)
     # 1. every check that needs no grain
     n = setup.n_steps if n_steps is None else check_steps(n_steps, "n_steps")
     config = breakage_config(setup) if setup.breakage else None
@@ -147,6 +169,7 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
     check_output_dir(out_dir, overwrite)
     # 2. the grains, the engine (overlaps, time step) and the loop
     scene = setup.build()
+    check_loading(setup, scene, n_steps, allow_fast_wall=allow_fast_wall)
     host = StandaloneHost(scene, **engine_kwargs)
     run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
                     n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
@@ -236,7 +259,7 @@ def _resume_oedometer(host, state, rec, ck, progress_fn, progress_seconds, out_d
 
 def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
                   n_steps=None, vtk=True, scene=None, checkpoint_every=None, checkpoint_seconds=600.0,
-                  on_checkpoint=None, **engine_kwargs):
+                  on_checkpoint=None, allow_fast_wall=False, **engine_kwargs):
     """Pack (or load) an oedometer sample and run its loading programme in the standalone engine; write ``out_dir``.
 
     ``setup`` is an :class:`~idem_yade.experiments.oedometer.OedometerSetup`; ``scene`` (a
@@ -246,8 +269,8 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     (:data:`idem_yade.experiments.loading.OEDOMETER_COLUMNS`). Checkpoints (``checkpoint_every`` steps,
     ``checkpoint_seconds`` of wall time, SIGINT/SIGTERM, the end) are written between
     output intervals of the loading, as :func:`run_standalone` writes them, and
-    :func:`resume` goes on from the last one (the packing is not checkpointed:
-    ``pack_file`` keeps it). Returns the :class:`~idem_yade.experiments.loading.OedometerRun`
+    :func:`resume` goes on from the last one (the packing keeps its own progress, see
+    :func:`build_scene`: start the same run again). Returns the :class:`~idem_yade.experiments.loading.OedometerRun`
     (``.rows``, ``.sim.events``, ``.packing``).
     """
     from ..experiments.loading import OedometerRun, oedometer_params
@@ -259,7 +282,8 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint)
     setup.check_memory()
     check_output_dir(out_dir, overwrite)
-    scene = build_scene(setup) if scene is None else scene
+    scene = build_scene(setup, out_dir) if scene is None else scene
+    check_loading(setup, scene, n, allow_fast_wall=allow_fast_wall)
     host = StandaloneHost(scene, **engine_kwargs)
     run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
                     n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
@@ -285,7 +309,7 @@ YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_
 
 
 def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_partial=False, allow_large_dt=False,
-             checkpoint_every=None, checkpoint_seconds=None):
+             checkpoint_every=None, checkpoint_seconds=None, allow_fast_wall=False):
     """Run an experiment setup in YADE (``yade -n -x yade_scripts/<experiment>.py``); return its exit code.
 
     Every parameter of ``setup`` that differs from its class's default is passed as
@@ -296,7 +320,8 @@ def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_pa
     """
     yade, script = _yade_script(setup.name)
     cmd = [yade, "-n", "-x", str(script), f"--out={out_dir}"]
-    for flag, on in (("overwrite", overwrite), ("keep_partial", keep_partial), ("allow_large_dt", allow_large_dt)):
+    for flag, on in (("overwrite", overwrite), ("keep_partial", keep_partial), ("allow_large_dt", allow_large_dt),
+                     ("allow_fast_wall", allow_fast_wall)):
         if on:
             cmd.append(f"--{flag}=1")
     if n_steps is not None:
@@ -315,15 +340,49 @@ def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_pa
 
 
 def _call_yade(cmd):
+    """Run the YADE child ``cmd``; return its exit code, forwarding SIGINT and SIGTERM to it.
+
+    The child runs in its own process group, so that a Ctrl-C at the terminal reaches it
+    once, through this wrapper (a second one stops it at once, as in YADE itself). On
+    SIGINT/SIGTERM the child writes its checkpoint and exits 130/143, and that is the
+    code returned; a child ended by a signal gives 128 + the signal's number. The child
+    is asked (``PR_SET_PDEATHSIG``, Linux) to get SIGTERM if the wrapper dies first, and
+    one still running when this returns for any other reason is killed: no orphan.
+    """
+    import signal
     import subprocess
+    import threading
 
     print("running:", " ".join(cmd), flush=True)
-    proc = subprocess.Popen(cmd)
+    env = dict(os.environ, IDEM_YADE_CLI="1")  # the script's advice then names the command-line flags too
+    proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=_term_with_parent, env=env)
+
+    def forward(signum, frame):
+        log.info("forwarding %s to YADE (pid %d)", signal.Signals(signum).name, proc.pid)
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signum)
+
+    main = threading.current_thread() is threading.main_thread()
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
     try:
-        return proc.wait()
-    except KeyboardInterrupt:
-        # Ctrl-C reaches YADE too (same process group): it checkpoints and exits 130
-        return proc.wait()
+        code = proc.wait()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if proc.poll() is None:  # an exception here (not a signal: those are forwarded)
+            proc.kill()
+            proc.wait()
+    return 128 - code if code < 0 else code
+
+
+def _term_with_parent():
+    """In the child, before exec: SIGTERM when the parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``; else nothing)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, 15)  # PR_SET_PDEATHSIG = 1, SIGTERM = 15
+    except (OSError, AttributeError):
+        pass
 
 
 def _yade_script(experiment):
