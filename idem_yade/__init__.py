@@ -26,7 +26,7 @@ _blas.pin()  # before any particle is built: its principal frame (a 3×3 eigh) f
 
 
 from .breakage import BreakageConfig, BreakResult, break_particle
-from .experiments import OedometerSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict
+from .experiments import OedometerSetup, PlatesSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict
 from .particles import ImageParticle, angular_grain, ellipsoid, load_mask, save_mask, sphere
 from .runner import Simulation, resume, run
 
@@ -42,6 +42,7 @@ __all__ = [
     "BreakResult",
     "ThreeParticleSetup",
     "SingleSphereSetup",
+    "PlatesSetup",
     "OedometerSetup",
     "setup_from_dict",
     "run",

@@ -42,28 +42,29 @@ __all__ = ["main", "script_params", "run_script", "open_view", "hide_facing_wall
 log = logging.getLogger(__name__)
 
 #: Options of the scripts in yade_scripts/ besides the experiment's own parameters
-#: (name: (default, meaning)); all can be given as ``name=value`` arguments or as columns
+#: (name: (default, "unit: meaning")); all can be given as ``name=value`` arguments or as columns
 #: of a ``yade-batch`` table.
 SCRIPT_OPTIONS = {
-    "out": ("out/{experiment}", "output directory (timeseries.h5, vtk/, plots/); empty: no outputs"),
-    "overwrite": (False, "replace an existing output directory (once the new run is complete)"),
-    "keep_partial": (False, "with overwrite: replace the old run also when the new one stops early"),
-    "resume": (False, "continue the run in out from its last checkpoint"),
-    "max_steps": (None, "steps to run (none: to the target displacement; 0: none); alias steps"),
-    "checkpoint_every": (None, "steps between checkpoints (none: by time only)"),
-    "checkpoint_seconds": (600.0, "wall-clock seconds between checkpoints (none: by steps only)"),
-    "allow_large_dt": (False, "run even if dt is above the critical time step"),
-    "allow_overlap": (False, "start even if grains overlap each other or the walls"),
-    "allow_fast_wall": (False, "run even if the top wall moves more than 0.05 of the smallest grain in one step"),
-    "shape": ("levelset", "grain shapes in YADE: 'levelset' (3D view) or 'none'"),
-    "motion": ("newton", "who moves the grains: 'newton' (YADE's NewtonIntegrator) or 'engine' (our integrator, "
+    "out": ("out/{experiment}", "path: output directory (timeseries.h5, vtk/, plots/); empty: no outputs"),
+    "overwrite": (False, "—: replace an existing output directory (once the new run is complete)"),
+    "keep_partial": (False, "—: with overwrite: replace the old run also when the new one stops early"),
+    "resume": (False, "—: continue the run in out from its last checkpoint"),
+    "max_steps": (None, "steps: to run (none: to the target displacement; 0: none); alias steps"),
+    "checkpoint_every": (None, "steps: between checkpoints (none: by time only)"),
+    "checkpoint_seconds": (600.0, "s: wall-clock time between checkpoints (none: by steps only)"),
+    "allow_large_dt": (False, "—: run even if dt is above the critical time step"),
+    "allow_overlap": (False, "—: start even if grains overlap each other or the walls"),
+    "allow_fast_wall": (False, "—: run even if the top wall moves more than 0.05 of the smallest grain in one step"),
+    "shape": ("levelset", "—: grain shapes in YADE: levelset (3D view) or none"),
+    "motion": ("newton", "—: who moves the grains: newton (YADE's NewtonIntegrator) or engine (our integrator, "
                          "the states written into YADE: faster for big packs)"),
-    "mirror_every": (1, "with motion=engine: steps between writes of the states into YADE's bodies"),
-    "progress_seconds": (5.0, "seconds of wall time between progress lines"),
-    "summary": ("", "JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
-    "summary_every": (100, "steps between summary rows"),
-    "view": ("xz", "YADE's 3D view: 'xz' (side view along +y, Fig. 14), 'yz' (along -x, Fig. 13) or 'free'"),
-    "snapshot": ("", "with the GUI: save the 3D view as this image file at the end of the run"),
+    "mirror_every": (1, "steps: with motion=engine, between writes of the states into YADE's bodies"),
+    "progress_seconds": (5.0, "s: wall time between progress lines"),
+    "summary": ("", "path: JSON file of rows (step, time, wall displacement and forces, kinetic energy, extents)"),
+    "summary_every": (100, "steps: between summary rows"),
+    "view": ("xz", "—: YADE's 3D view: xz (side view along +y, Fig. 14), yz (along -x, Fig. 13) or free"),
+    "snapshot": ("", "path: with the GUI, save the 3D view as this image file at the end of the run"),
+    "plots": (True, "—: write the figures into out/plots/ at the end of the run"),
 }
 
 #: Types of the options whose default does not say it (None defaults).
@@ -107,11 +108,20 @@ def _parse_args(argv, experiment, defaults):
 
 
 def _usage(experiment, defaults):
-    lines = [f"parameters of {experiment} (name=value or --name value; also columns of a yade-batch table):"]
-    for key in defaults:
-        meaning = SCRIPT_OPTIONS[key][1] if key in SCRIPT_OPTIONS else "see idem_yade.experiments.setups"
-        lines.append(f"  {key:<22} {defaults[key]!r:<14} {meaning}")
-    return "\n".join(lines)
+    """The ``--help`` text: every parameter and option with its default, unit and meaning.
+
+    The experiment's parameters are documented by its set-up dataclass's field comments
+    (:func:`idem_yade.experiments.params.field_docs`), the options by :data:`SCRIPT_OPTIONS`.
+    """
+    from ..experiments.params import field_docs, format_default, format_rows, split_doc
+    from ..experiments.setups import _SETUPS
+
+    docs = {k: (d.unit, d.meaning) for k, d in field_docs(_SETUPS[experiment]).items()}
+    docs.update({k: split_doc(v[1]) for k, v in SCRIPT_OPTIONS.items()})
+    rows = [(key, format_default(defaults[key]), *docs.get(key, ("", ""))) for key in defaults]
+    head = (f"parameters of {experiment} (name=value or --name value; also columns of a yade-batch table; "
+            "SI units, '—' dimensionless):")
+    return "\n".join([head] + format_rows(rows))
 
 
 def script_params(experiment, argv=()):
@@ -124,7 +134,8 @@ def script_params(experiment, argv=()):
     the list and exits).
 
     Returns ``(setup, options)``; ValueError names an unknown parameter and lists the
-    known ones.
+    known ones. With ``resume=1`` the setup is None (the run's own comes from its
+    checkpoint) and ``options["setup_given"]`` holds the set-up parameters given.
     """
     import dataclasses
 
@@ -143,16 +154,21 @@ def script_params(experiment, argv=()):
     values = {k: getattr(table, k) for k in defaults}
     for key, value in _parse_args(argv, experiment, defaults):
         values[key] = value
-    setup = setup_from_dict(experiment, {k: values[k] for k in fields})
-    options = {k: convert_param(k, values[k], SCRIPT_OPTIONS[k][0], kind=_OPTION_KINDS.get(k)) for k in SCRIPT_OPTIONS}
-    return setup, _check_options(options)
+    options = _check_options({k: convert_param(k, values[k], SCRIPT_OPTIONS[k][0], kind=_OPTION_KINDS.get(k))
+                              for k in SCRIPT_OPTIONS})
+    if options["resume"]:
+        # the run goes on with its own set-up, from its checkpoint (one that needs an input file, as
+        # plates' grain_image, has no default to build): only what is given here is checked against it
+        options["setup_given"] = {k: values[k] for k in fields if values[k] is not fields[k] and values[k] != fields[k]}
+        return None, options
+    return setup_from_dict(experiment, {k: values[k] for k in fields}), options
 
 
 def _check_options(o):
     """Every script option checked (ValueError naming it and its value)."""
     from ..experiments.setups import _check_bool, _check_int
 
-    for name in ("overwrite", "keep_partial", "resume", "allow_large_dt", "allow_overlap", "allow_fast_wall"):
+    for name in ("overwrite", "keep_partial", "resume", "allow_large_dt", "allow_overlap", "allow_fast_wall", "plots"):
         o[name] = _check_bool(name, o[name])
     if o["max_steps"] is not None:
         o["max_steps"] = _loop.check_steps(o["max_steps"], "max_steps")
@@ -500,12 +516,18 @@ def _resume_script(experiment, setup, opt, on_checkpoint):
         raise ValueError(f"the run in {out} ran in the {run.get('engine')!r} engine; resume it with idem-yade resume")
     if run.get("experiment") != experiment:
         raise ValueError(f"the run in {out} is a {run.get('experiment')!r} run, not {experiment!r}")
-    from ..experiments.setups import setup_from_dict
+    import dataclasses
 
-    default = setup_from_dict(experiment, {})
+    from ..experiments.setups import _SETUPS, convert_param, setup_from_dict
+
+    defaults = {f.name: f.default for f in dataclasses.fields(_SETUPS[experiment])}
     saved = run["setup"]
-    changed = [f"{k}={v!r}" for k, v in _setup_fields(setup).items()
-               if v != getattr(default, k) and (tuple(saved[k]) if isinstance(v, tuple) else saved[k]) != v]
+
+    def same(a, b):
+        return (tuple(a) if isinstance(a, (list, tuple)) else a) == (tuple(b) if isinstance(b, (list, tuple)) else b)
+
+    given = {k: convert_param(k, v, defaults[k]) for k, v in (opt.get("setup_given") or {}).items()}
+    changed = [f"{k}={v!r}" for k, v in given.items() if not same(v, saved.get(k))]
     if changed:
         raise ValueError(f"resume=1 continues the run in {out} with its own parameters; these differ from it: "
                          f"{', '.join(changed)}")
@@ -592,7 +614,7 @@ def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, 
         t = sim.timings
         print(f"[idem_yade] time split: contact+integration {t['contact']:.2f} s, breakage {t['breakage']:.2f} s, "
               f"output {t['output']:.2f} s", flush=True)
-        if opt["out"]:
+        if opt["out"] and opt["plots"]:
             from ..results.plots import plot_all
 
             paths = plot_all(opt["out"])
