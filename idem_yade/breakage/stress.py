@@ -24,6 +24,8 @@ __all__ = [
     "criterion_met",
     "size_effect_strength",
     "sample_weibull_strength",
+    "grain_strengths",
+    "check_reference_diameter",
 ]
 
 #: Names accepted by :func:`criterion_met`. ``"both"`` is the paper's rule (Algorithm 1);
@@ -190,22 +192,33 @@ def size_effect_strength(strength, diameter, parent_diameter, m):
     return float(out) if out.ndim == 0 else out
 
 
-def sample_weibull_strength(scale, m, size=None, *, seed=None):
-    """Random initial strengths from a Weibull distribution (off by default in the engines).
+def sample_weibull_strength(scale, m, size=None, *, seed=None, diameter=None, reference_diameter=None):
+    """Random strengths from a Weibull distribution, with the size effect (McDowell & Bolton 1998).
 
-    ``P(σ_B ≤ s) = 1 − exp(−(s/scale)^m)``: the characteristic strength ``scale`` is
-    the 63rd percentile; the mean is ``scale · Γ(1 + 1/m)``.
+    Without ``diameter``: ``P(σ_B ≤ s) = 1 − exp(−(s/scale)^m)``; the characteristic
+    strength ``scale`` is the 63rd percentile (37 % survive it); the mean is
+    ``scale · Γ(1 + 1/m)``.
+
+    With ``diameter`` d and ``reference_diameter`` d_0 the survival probability of a
+    grain of size d under σ is ``exp[−(d/d_0)³ (σ/scale)^m]`` (weakest link over the
+    volume): a Weibull of the same modulus and the scale ``scale (d/d_0)^(−3/m)``
+    (:func:`size_effect_strength`), so a grain twice d_0 is 2^(3/m) weaker at every
+    percentile.
 
     Parameters
     ----------
     scale : float
-        Characteristic strength, Pa.
+        Characteristic strength σ_0 at ``reference_diameter``, Pa.
     m : float
         Weibull modulus (shape), > 0.
     size : int or tuple or None
-        Output shape; None gives a float.
+        Output shape; None gives a float (with ``diameter``: its shape, or ``size``).
     seed : int, numpy.random.Generator or None
         Seed of ``numpy.random.default_rng`` (the same seed gives the same strengths).
+    diameter : float or array or None
+        Volume-equivalent diameters d of the grains, m (broadcast against ``size``).
+    reference_diameter : float or None
+        d_0, m, > 0; needed with ``diameter``.
     """
     scale = float(scale)
     m = float(m)
@@ -214,5 +227,60 @@ def sample_weibull_strength(scale, m, size=None, *, seed=None):
     if not (math.isfinite(m) and m > 0.0):
         raise ValueError(f"Weibull modulus m must be finite and positive, got {m!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    if diameter is not None:
+        d0 = check_reference_diameter(reference_diameter)
+        sc = np.asarray(size_effect_strength(scale, diameter, d0, m), dtype=np.float64)
+        shape = sc.shape if size is None else size
+        out = sc * rng.weibull(m, size=shape)
+        return float(out) if np.ndim(out) == 0 else out
     out = scale * rng.weibull(m, size=size)
     return float(out) if size is None else out
+
+
+def check_reference_diameter(value):
+    """d_0 as a float, m; ValueError naming the value unless it is a finite length > 0."""
+    try:
+        d0 = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"reference_diameter d_0 must be a length > 0 m, got {value!r}") from None
+    if isinstance(value, bool) or not (math.isfinite(d0) and d0 > 0.0):
+        raise ValueError(f"reference_diameter d_0 must be a finite length > 0 m, got {value!r}")
+    return d0
+
+
+def grain_strengths(strength, m, diameters, *, reference_diameter, random=False, seed=None):
+    """σ_B of grains of volume-equivalent ``diameters`` (m), size-hardened for every grain (DESIGN.md §5).
+
+    ``σ_B(d) = σ_0 (d/d_0)^(−3/m)`` (the law of Eq. 16 taken relative to d_0 instead of the
+    parent); with ``random`` the draws have the survival probability
+    ``exp[−(d/d_0)³ (σ/σ_0)^m]`` (:func:`sample_weibull_strength`), of which σ_B(d) is the
+    37th percentile from the top (the characteristic strength).
+
+    Parameters
+    ----------
+    strength : float
+        σ_0, the characteristic strength of a grain of diameter d_0, Pa.
+    m : float
+        Weibull modulus, > 0.
+    diameters : (n,) float
+        Volume-equivalent diameters, m, > 0.
+    reference_diameter : float
+        d_0, m, > 0 (refused with its value otherwise).
+    random : bool
+        Draw (True) or take the characteristic strength (False).
+    seed : int, numpy.random.Generator or None
+        Seed of the draws.
+
+    Returns
+    -------
+    (n,) float64
+        Pa.
+    """
+    d0 = check_reference_diameter(reference_diameter)
+    d = np.atleast_1d(np.asarray(diameters, dtype=np.float64))
+    if d.ndim != 1 or not np.all(np.isfinite(d)) or np.any(d <= 0.0):
+        raise ValueError(f"diameters must be finite lengths > 0 m, got {np.asarray(diameters).tolist()!r}")
+    if random:
+        return np.asarray(sample_weibull_strength(strength, m, d.shape, seed=seed, diameter=d,
+                                                  reference_diameter=d0), dtype=np.float64)
+    return np.asarray(size_effect_strength(strength, d, d0, m), dtype=np.float64).reshape(d.shape)

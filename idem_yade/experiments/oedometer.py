@@ -302,6 +302,11 @@ class OedometerSetup(_Common):
 
     # ------------------------------------------------------------------ sizes
     @property
+    def d0(self):
+        """d_0, m: ``reference_diameter``, or the pack's ``d50`` (the σ_B asked is that of a d50 grain)."""
+        return float(self.d50 if self.reference_diameter is None else self.reference_diameter)
+
+    @property
     def voxel_size(self):
         """Voxel edge of the grains, m (``d50 / grain_voxels``, or the image's)."""
         return self.image_voxel_size if self.source != "grading" else self.d50 / self.grain_voxels
@@ -393,7 +398,7 @@ class OedometerSetup(_Common):
                                          seed=int(self.grain_seed) * 100003 + k)
                 particles.append(self.particle(m, h))
         rotations = quat_to_matrix(random_quat(rng, n)).reshape(n, 3, 3)
-        strengths = self.initial_strengths(n)
+        strengths = self.initial_strengths([p.equivalent_diameter for p in particles])
         metas = [{"parent": -1, "generation": 0, "original": k, "strength": float(strengths[k])} for k in range(n)]
         return particles, rotations, metas
 
@@ -434,7 +439,7 @@ class OedometerSetup(_Common):
                 if len(ps) != len(rots):
                     raise ValueError(f"{len(ps)} particles given for n_grains = {self.n_grains}")
             scene, _ = packing.pack_box(
-                ps, rots, box=self.box_section(ps), porosity=self.porosity, material=self.material(self.d50),
+                ps, rots, box=self.box_section(ps), porosity=self.porosity, material=self.material(self.d0),
                 gravity=self.gravity, dt=self.dt, damping=self.damping, dt_mode=self.dt_mode, dt_safety=self.dt_safety,
                 seed=self.orientation_seed,
                 packing_stiffness=self.packing_stiffness, packing_friction=self.packing_friction,
@@ -464,8 +469,8 @@ class OedometerSetup(_Common):
         gap = 0.5 * h
         shift = gap - lo  # the box from the origin; the grains keep their imaged places relative to each other
         lx, ly, lz = hi - lo + 2.0 * gap
-        scene = self.scene(self.d50)
-        strengths = self.initial_strengths(len(placed))
+        scene = self.scene(self.d0)
+        strengths = self.initial_strengths([g.particle.equivalent_diameter for g in placed])
         for k, g in enumerate(placed):
             scene.add_body(g.particle, g.pos + shift, matrix_to_quat(g.rotation),
                            meta={"parent": -1, "generation": 0, "original": k, "label": int(g.label),
@@ -538,7 +543,7 @@ def load_pack(path, setup):
 
     from .packing import PackingReport
 
-    scene = setup.scene(setup.d50)
+    scene = setup.scene(setup.d0)
     with h5py.File(path, "r") as f:
         if f.attrs.get("format") != "idem_yade.pack":
             raise ValueError(f"{path} is not a pack file (format {f.attrs.get('format')!r})")
@@ -557,6 +562,10 @@ def load_pack(path, setup):
         wall_rows = list(zip(walls["id"][()].tolist(), walls["point"][()], walls["normal"][()]))
         top, bottom = int(walls.attrs["top"]), int(walls.attrs["bottom"])
         rep = json.loads(f.attrs["packing"])
+    # σ_B from this set-up (size-hardened, DESIGN.md §5), not from whoever wrote the file
+    originals = sorted((it for it in items if it[4].get("generation", 0) == 0), key=lambda it: it[4].get("original", 0))
+    for it, s in zip(originals, setup.initial_strengths([it[1].equivalent_diameter for it in originals])):
+        it[4]["strength"] = float(s)
     for sid in sorted([i for i, *_ in items] + [i for i, *_ in wall_rows]):
         hit = [it for it in items if it[0] == sid]
         if hit:

@@ -168,8 +168,9 @@ class _Common:
     min_fragment_fraction: float = 0.005  # minimum fragment, fraction of the original grain's volume (0.5 %)
     min_fragment_size: float | None = None  # minimum fragment as a volume-equivalent diameter, m (overrides the fraction)
     min_fragment_voxels: int = 64  # voxel floor: pieces of fewer voxels are not resolved, whatever the minimum
-    random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength, m)
+    random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength (d/d0)^(-3/m), m)
     strength_seed: int = 0  # seed of those draws
+    reference_diameter: float | None = None  # d_0, m: strength is σ_B of a grain this size (None: the set-up's own)
     check_every: int = 200  # steps between breakage checks
     output_every: int = 1000  # steps between time-series rows
     vtk_every: int = 10000  # steps between VTK snapshots
@@ -214,6 +215,10 @@ class _Common:
         self._set("min_fragment_fraction", f)
         if self.min_fragment_size is not None:
             self._set("min_fragment_size", _check_positive("min_fragment_size", self.min_fragment_size))
+        if self.reference_diameter is not None:
+            from ..breakage.stress import check_reference_diameter
+
+            self._set("reference_diameter", check_reference_diameter(self.reference_diameter))
         steps = self.target_displacement / (self.top_velocity * self.dt)
         if not steps < 2**62:
             raise ValueError(f"target_displacement / (top_velocity dt) = {steps:.3g} steps is too many to run")
@@ -262,14 +267,27 @@ class _Common:
         """Steps for the top wall to travel ``target_displacement`` at the step ``dt``."""
         return int(math.ceil(self.target_displacement / (self.top_velocity * self.dt)))
 
-    def initial_strengths(self, n):
-        """(n,) σ_B of the original grains, Pa: ``strength`` each, or Weibull draws of scale
-        ``strength`` and modulus ``weibull_modulus`` if ``random_strength``."""
-        if self.random_strength:
-            from ..breakage.stress import sample_weibull_strength
+    #: d_0 when ``reference_diameter`` is None, m: the paper's grain size (its experiments'
+    #: σ_B is that of a 0.75 mm grain); a pack overrides it with its d50.
+    DEFAULT_REFERENCE_DIAMETER = 0.75e-3
 
-            return sample_weibull_strength(self.strength, self.weibull_modulus, int(n), seed=self.strength_seed)
-        return np.full(int(n), float(self.strength))
+    @property
+    def d0(self):
+        """d_0, m: ``reference_diameter``, or the set-up's own (:attr:`DEFAULT_REFERENCE_DIAMETER`)."""
+        return float(self.DEFAULT_REFERENCE_DIAMETER if self.reference_diameter is None else self.reference_diameter)
+
+    def initial_strengths(self, diameters):
+        """(n,) σ_B of original grains of volume-equivalent ``diameters`` (m), Pa, size-hardened (DESIGN.md §5).
+
+        ``strength (d/d_0)^(−3/m)`` each, or, if ``random_strength``, Weibull draws of
+        survival probability ``exp[−(d/d_0)³ (σ/strength)^m]`` (seed ``strength_seed``),
+        with d_0 = :attr:`d0` and m = ``weibull_modulus``
+        (:func:`idem_yade.breakage.stress.grain_strengths`).
+        """
+        from ..breakage.stress import grain_strengths
+
+        return grain_strengths(self.strength, self.weibull_modulus, diameters, reference_diameter=self.d0,
+                               random=self.random_strength, seed=self.strength_seed)
 
     def particle(self, mask, voxel_size):
         """An :class:`ImageParticle` of ``mask`` at ``voxel_size`` (m) with this set-up's density and node spacing.
@@ -459,7 +477,7 @@ class ThreeParticleSetup(_Common):
             masks, h = self.grain_masks()
             particles = [_particle(m, h, self) for m in masks]
         h = particles[0].voxel_size
-        scene = self.scene(self.diameter)
+        scene = self.scene(self.d0)
         lx, ly, lz = self.box
         centre = np.array([0.5 * lx, 0.5 * ly])
         gap = 0.25 * h
@@ -486,7 +504,7 @@ class ThreeParticleSetup(_Common):
             raise ValueError(
                 f"the stacked grains are {top * 1e3:.3f} mm high and do not fit the {lz * 1e3:g} mm box"
             )
-        strengths = self.initial_strengths(len(placed))
+        strengths = self.initial_strengths([p.equivalent_diameter for p, _, _ in placed])
         for k, (p, pos, rot) in enumerate(placed):
             scene.add_body(
                 p, pos, matrix_to_quat(rot),
@@ -526,11 +544,11 @@ class SingleSphereSetup(_Common):
         (p,) = particles
         h = p.voxel_size
         gap = 0.25 * h
-        scene = self.scene(self.diameter)
+        scene = self.scene(self.d0)
         lo, hi = p.nodes.min(axis=0), p.nodes.max(axis=0)
         pos = np.array([0.0, 0.0, gap - lo[2]])
         scene.add_body(p, pos, meta={"parent": -1, "generation": 0, "original": 0,
-                                     "strength": float(self.initial_strengths(1)[0])})
+                                     "strength": float(self.initial_strengths([p.equivalent_diameter])[0])})
         scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
         scene.add_wall((0.0, 0.0, pos[2] + hi[2] + gap), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity),
                        role="top")

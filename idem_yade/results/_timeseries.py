@@ -33,7 +33,8 @@ CHECKPOINT_NAME = "checkpoint.h5"
 
 #: Parameter names the plots read from ``params`` for their captions (SI units).
 PARAM_KEYS = {
-    "sigma_B": "strength of the original grains, Pa",
+    "sigma_B": "characteristic strength sigma_0 of a grain of diameter d0, Pa (each grain's own: grains/strength)",
+    "d0": "reference diameter d_0 of the size law sigma_B(d) = sigma_0 (d/d0)^(-3/m), m",
     "kn": "normal node stiffness K, N/m",
     "mu": "friction coefficient",
     "dt": "time step, s",

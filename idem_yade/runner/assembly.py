@@ -56,6 +56,8 @@ def run_params(setup, engine):
     """The parameters a run records (HDF5 attributes, plot captions): the setup's and the engine."""
     params = setup.to_dict()
     params.update(engine=engine, sigma_B=setup.strength, loading_rate=setup.top_velocity)
+    if hasattr(setup, "d0"):
+        params["d0"] = setup.d0  # m: the size at which sigma_B applies (each grain's own is in grains/strength)
     if hasattr(setup, "box"):
         params["domain"] = [[0.0, 0.0, 0.0], list(setup.box)]
     return params
