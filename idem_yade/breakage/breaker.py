@@ -117,6 +117,14 @@ class BreakageConfig:
         failure can give three pieces or more. False: one generation per call (the
         pieces wait for the next check). The engines turn it on
         (:func:`idem_yade.runner.loop.breakage_config`).
+    resample_voxels : float or None
+        Fragments fewer voxels across (volume-equivalent) than this are re-sampled on a
+        finer grid from the parent's smooth field, so every body keeps about this many
+        voxels across (:mod:`idem_yade.breakage.resample`; 10 is
+        :data:`~idem_yade.breakage.resample.RESAMPLE_VOXELS`), with the mass of their
+        voxels; then the minimum fragment is the physical one alone (no voxel floor:
+        ``min_fragment_voxels`` is not used). None (the default): every fragment at its
+        parent's voxel size, and the voxel floor applies.
     random_strength : bool
         If True, :meth:`initial_strengths` draws σ_B per grain from a Weibull
         distribution of scale ``strength`` and modulus ``weibull_m``; off by default.
@@ -139,6 +147,7 @@ class BreakageConfig:
     field_loads: str = "couple"
     cost_percentiles: tuple = (1.0, 99.0)
     cascade: bool = False
+    resample_voxels: float | None = None
     random_strength: bool = False
     seed: int | None = None
 
@@ -165,6 +174,10 @@ class BreakageConfig:
         d = self.min_fragment_size
         if d is not None and not (isinstance(d, (int, float)) and math.isfinite(d) and d > 0.0):
             raise ValueError(f"min_fragment_size must be None or a finite positive length in m, got {d!r}")
+        r = self.resample_voxels
+        if r is not None and not (isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
+                                  and 1.0 <= r <= 64.0):
+            raise ValueError(f"resample_voxels must be None or a number of voxels across in [1, 64], got {r!r}")
         if not (isinstance(self.n_angles, int) and self.n_angles >= 1):
             raise ValueError(f"n_angles must be an int >= 1, got {self.n_angles!r}")
         if self.sheet_smoothing > 0.25:
@@ -182,8 +195,9 @@ class BreakageConfig:
     def minimum_fragment(self, voxel_size, original_volume):
         """The :class:`~idem_yade.breakage.fragment.MinimumFragment` of a grain of this image
         resolution (m) descended from an original grain of ``original_volume`` (m³)."""
+        floor = 1 if self.resample_voxels is not None else self.min_fragment_voxels
         return _fg.minimum_fragment(voxel_size, original_volume=original_volume, fraction=self.min_fragment_fraction,
-                                    size=self.min_fragment_size, floor_voxels=self.min_fragment_voxels)
+                                    size=self.min_fragment_size, floor_voxels=floor)
 
     def initial_strengths(self, n):
         """(n,) σ_B of n new grains: ``strength`` each, or Weibull draws if ``random_strength``."""
@@ -659,7 +673,7 @@ def _break(particle, *, pos, rot, vel, angvel, patch_points, patch_forces, node_
     try:
         frags = _fg.make_fragments(
             particle, grain, labels, pos=pos, rot=rot, vel=vel, angvel=angvel, strength=s, weibull_m=config.weibull_m,
-            allow_partial=fines is not None,
+            allow_partial=fines is not None, resample_voxels=config.resample_voxels,
         )
     except _fg.UnresolvedPiece as exc:  # what is left is thinner than this image resolves: all of it is fines
         return comminuted(f"what the sheets leave cannot be resolved at this voxel size: {exc}", **extra)

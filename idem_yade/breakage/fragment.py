@@ -26,6 +26,7 @@ from scipy import ndimage
 
 from ..particles import field as _field
 from ..particles.particle import ImageParticle
+from . import resample as _rs
 from .stress import size_effect_strength
 
 __all__ = [
@@ -148,6 +149,10 @@ def minimum_fragment(voxel_size, *, original_volume, fraction, size=None, floor_
         d = float(size)
         if not (math.isfinite(d) and d > 0.0):
             raise ValueError(f"size must be a finite positive length in m, got {size!r}")
+        d0 = (6.0 * v0 / math.pi) ** (1.0 / 3.0)
+        if d > d0 * (1.0 + 1e-12):
+            raise ValueError(f"the minimum fragment size {d!r} m is above the original grain's size {d0:.4g} m "
+                             "(volume-equivalent diameter)")
         physical, limit = math.pi / 6.0 * d**3, "size"
     floor = int(floor_voxels) * h**3
     if floor > physical:
@@ -536,8 +541,8 @@ def separate_siblings(particles, *, tolerance=1e-3, iterations=4):
     parts = list(particles)
     if len(parts) < 2:
         return 0
-    h = parts[0].voxel_size
-    boxes = [(p.field_origin, p.field_origin + h * (np.array(p.field.shape) - 1)) for p in parts]
+    # each its own voxel size: a re-sampled piece is imaged finer than its siblings
+    boxes = [(p.field_origin, p.field_origin + p.voxel_size * (np.array(p.field.shape) - 1)) for p in parts]
     moved = 0
     for a, pa in enumerate(parts):
         pts = pa.body_to_grid(pa.nodes)
@@ -545,6 +550,7 @@ def separate_siblings(particles, *, tolerance=1e-3, iterations=4):
         for b, pb in enumerate(parts):
             if b == a or np.any(boxes[a][1] < boxes[b][0]) or np.any(boxes[b][1] < boxes[a][0]):
                 continue
+            h = pb.voxel_size
             for _ in range(iterations):
                 d, g = _field_trilinear(pb, pts)
                 inside = d > tolerance * h
@@ -649,7 +655,8 @@ def _field_trilinear(particle, points_grid):
     return _field.trilinear(particle.field, particle.field_origin, particle.voxel_size, points_grid)
 
 
-def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, weibull_m, allow_partial=False):
+def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, weibull_m, allow_partial=False,
+                   resample_voxels=None):
     """One new particle per label, placed and moving as the parent's voxels were (§2.2.3).
 
     Each fragment is an :class:`ImageParticle` built from its voxels (the parent's
@@ -680,6 +687,11 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
     allow_partial : bool
         Some grain voxels may be unlabelled (0): they leave as fines
         (:func:`fines_of_pieces`), the caller accounts for them.
+    resample_voxels : float or None
+        A piece fewer voxels across than this (volume-equivalent) is re-sampled finer
+        from the parent's smooth field (:func:`idem_yade.breakage.resample.resample_piece`),
+        with the mass of its voxels; its velocity is that of its voxels' centroid, so
+        the linear momentum stays exact. None: every piece at the parent's voxel size.
 
     Returns
     -------
@@ -705,8 +717,18 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
     h = parent.voxel_size
     labels = np.array(labels, dtype=np.int32, copy=True)
 
+    coarse_centre = {}
+
     def build(lab, sl):
         start = np.array([s.start for s in sl])
+        piece = labels[sl] == lab
+        n = int(piece.sum())
+        k = 1 if resample_voxels is None else _rs.resample_factor(n, resample_voxels)
+        coarse_centre.pop(lab, None)
+        if k > 1:
+            coarse_centre[lab] = grain.origin + h * (start + np.argwhere(piece).mean(axis=0))
+            return _rs.resample_piece(parent, piece, grain.origin + h * start, factor=k,
+                                      mass=parent.density * n * h**3)
         return ImageParticle.from_mask(
             labels[sl] == lab,
             h,
@@ -750,15 +772,18 @@ def make_fragments(parent, grain, labels, *, pos, rot, vel, angvel, strength, we
         labels[labels == lab] = target
         cache.pop(target, None)
     built = [cache[lab] for lab in sorted(cache)]
+    centres = [coarse_centre.get(lab, cache[lab].centroid) for lab in sorted(cache)]
     n_moved = separate_siblings(built)
     if n_moved:
         log.debug("moved %d fragment nodes out of their siblings", n_moved)
     out = []
-    for frag in built:
+    for frag, c_voxels in zip(built, centres):
         r_world = rot @ parent.grid_to_body(frag.centroid[None, :])[0]
         f_pos = pos + r_world
         f_rot = rot @ parent.axes.T @ frag.axes
-        f_vel = vel + np.cross(angvel, r_world)
+        # the velocity of the piece's voxels' centroid: the momenta add up to the parent's exactly
+        # (a re-sampled piece's own centroid is a fraction of a voxel away from it)
+        f_vel = vel + np.cross(angvel, rot @ parent.grid_to_body(c_voxels[None, :])[0])
         f_strength = size_effect_strength(strength, frag.equivalent_diameter, parent.equivalent_diameter, weibull_m)
         arrays = [f_pos, f_rot, f_vel, angvel.copy()]
         for a in arrays:

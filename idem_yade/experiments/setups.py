@@ -168,6 +168,7 @@ class _Common:
     min_fragment_fraction: float = 0.005  # minimum fragment, fraction of the original grain's volume (0.5 %)
     min_fragment_size: float | None = None  # minimum fragment as a volume-equivalent diameter, m (overrides the fraction)
     min_fragment_voxels: int = 64  # voxel floor: pieces of fewer voxels are not resolved, whatever the minimum
+    resample_voxels: float | None = None  # re-sample fragments thinner than this many voxels across (None: off, floor)
     random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength (d/d0)^(-3/m), m)
     strength_seed: int = 0  # seed of those draws
     reference_diameter: float | None = None  # d_0, m: strength is σ_B of a grain this size (None: the set-up's own)
@@ -215,6 +216,15 @@ class _Common:
         self._set("min_fragment_fraction", f)
         if self.min_fragment_size is not None:
             self._set("min_fragment_size", _check_positive("min_fragment_size", self.min_fragment_size))
+            d = getattr(self, "diameter", getattr(self, "d50", None))
+            if d is not None and self.min_fragment_size > d:
+                raise ValueError(f"min_fragment_size must not exceed the grain size ({d:.4g} m), got "
+                                 f"{self.min_fragment_size!r}")
+        if self.resample_voxels is not None:
+            r = _check_positive("resample_voxels", self.resample_voxels)
+            if not 1.0 <= r <= 64.0:
+                raise ValueError(f"resample_voxels must be in [1, 64] voxels across (or None), got {self.resample_voxels!r}")
+            self._set("resample_voxels", r)
         if self.reference_diameter is not None:
             from ..breakage.stress import check_reference_diameter
 

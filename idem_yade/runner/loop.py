@@ -227,7 +227,8 @@ def breakage_config(setup, **overrides):
     kw = dict(strength=setup.strength, weibull_m=setup.weibull_modulus,
               min_fragment_fraction=float(getattr(setup, "min_fragment_fraction", 0.005)),
               min_fragment_size=getattr(setup, "min_fragment_size", None),
-              min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)), cascade=True)
+              min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)), cascade=True,
+              resample_voxels=getattr(setup, "resample_voxels", None))
     kw.update(overrides)
     return _bk.BreakageConfig(**kw)
 
