@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 
 import numpy as np
 from scipy import ndimage
@@ -87,11 +88,30 @@ def resample_bytes(box_shape, factor, *, smoothing=1.0):
     return int(n * BYTES_PER_FINE_VOXEL)
 
 
+def _available_memory():
+    """``(bytes or None, source)``: the physical memory free now (``sysconf``), or the cgroup's limit less its
+    use if lower. (The set-ups' :func:`idem_yade.experiments.setups.available_memory` is the fuller figure; this
+    layer may not import it.)"""
+    found = []
+    try:
+        found.append((os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "free physical memory"))
+    except (ValueError, OSError, AttributeError):
+        pass
+    try:
+        with open("/sys/fs/cgroup/memory.max") as f:
+            limit = f.read().strip()
+        with open("/sys/fs/cgroup/memory.current") as f:
+            used = int(f.read().strip())
+        if limit != "max":
+            found.append((int(limit) - used, "cgroup memory.max less memory.current"))
+    except (OSError, ValueError):
+        pass
+    return min(found) if found else (None, "no memory information")
+
+
 def _check_memory(need, available):
     if available is None:
-        from ..experiments.setups import available_memory
-
-        available = available_memory()
+        available = _available_memory()
     have, source = available
     if have is not None and need > have:
         raise ResampleTooLarge(f"re-sampling a fragment needs about {need / 1e9:.3g} GB, more than the "
@@ -150,7 +170,8 @@ def resample_piece(parent, piece, origin, *, factor, mass, available=None):
         The mass the piece's voxels carry, kg (kept exactly).
     available : (bytes or None, str) or None
         Memory this process may still use, as
-        :func:`idem_yade.experiments.setups.available_memory` gives it (the default).
+        :func:`idem_yade.experiments.setups.available_memory` gives it; None: the free
+        physical memory, or the cgroup's room if less.
 
     Returns
     -------
