@@ -540,8 +540,7 @@ def _inherit_histories(parent_id, parent, frags, hist, geoms, walls, pose_of, st
     # parent slot of each fragment node (slab order), -1 for new nodes
     match = {}
     for i, g in frags.items():
-        if g.particle.voxel_size != h:
-            raise ValueError(f"fragment {i}: voxel size {g.particle.voxel_size!r} differs from the parent's {h!r}")
+        # a fragment re-sampled finer (breakage.resample) has nodes of its own: none match, all start anew
         dist, idx = tree.query(g.particle.body_to_grid(g.nodes), distance_upper_bound=1e-6 * h)
         match[i] = np.where(np.isfinite(dist), idx, -1)
     all_geoms = dict(geoms)
@@ -589,7 +588,8 @@ def _inherit_histories(parent_id, parent, frags, hist, geoms, walls, pose_of, st
             continue
         world = o_pose[0] + geoms[other].nodes[live] @ o_pose[1].T
         grid = parent.particle.body_to_grid((world - p_pose[0]) @ p_pose[1])
-        depth = np.stack([trilinear(g.particle.field, g.particle.field_origin, h, grid)[0] for g in frags.values()])
+        depth = np.stack([trilinear(g.particle.field, g.particle.field_origin, g.particle.voxel_size, grid)[0]
+                          for g in frags.values()])
         best = np.argmax(depth, axis=0)
         for k, i in enumerate(frags):
             sel = live[best == k]
