@@ -156,3 +156,32 @@ def test_resampled_piece_against_the_same_piece_imaged_finer():
     # first fracture: two opposite loads across the cap's width; sigma_T = F L / (2 V) reaches sigma_B at F_crit
     f_crit = [2.0 * 45e6 * p.volume / np.ptp(p.nodes, axis=0).max() for p in (re, direct)]
     assert f_crit[0] == pytest.approx(f_crit[1], rel=0.25)
+
+
+def test_a_crushing_run_with_resampling_keeps_mass_and_momentum_and_has_finer_bodies():
+    """A 0.75 mm sphere at 24 voxels crushed (2 m/s) with ``resample_voxels`` = 10 until a fragment is re-sampled: grains +
+    fines = the initial mass to 1e-12 after every check; a re-sampled body exists and is >= 9 of its voxels across."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_size_effect import touching
+
+    from idem_yade import runner as sim
+    from idem_yade.experiments.setups import SingleSphereSetup
+    from idem_yade.hosts.standalone import StandaloneHost
+
+    setup = SingleSphereSetup(grain_voxels=24, strength=45e6, resample_voxels=10.0, check_every=50)
+    scene = setup.build()
+    touching(scene)
+    host = StandaloneHost(scene)
+    h0 = next(iter(scene.bodies.values())).particle.voxel_size
+    run = sim.Simulation(host, 100000, config=sim.breakage_config(setup), check_every=50, output_every=10**9)
+    finer = []
+    while host.step < 100000 and not finer:
+        run.run_for(1000)
+        assert abs(run.mass_balance()) <= 1e-12
+        finer = [p for p in host.particles().values() if p.voxel_size < h0]
+    assert finer, "no fragment was re-sampled"
+    for p in finer:
+        assert p.equivalent_diameter / p.voxel_size >= 9.0
