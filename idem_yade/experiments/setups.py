@@ -168,8 +168,10 @@ class _Common:
     min_fragment_fraction: float = 0.005  # —: minimum fragment, a fraction of the original grain's volume
     min_fragment_size: float | None = None  # m: minimum fragment as a volume-equivalent diameter (none: the fraction)
     min_fragment_voxels: int = 64  # voxels: floor of the minimum fragment (smaller pieces are not resolved)
-    random_strength: bool = False  # —: draw each original grain's σ_B from Weibull(strength, weibull_modulus)
+    resample_voxels: float | None = None  # voxels: re-sample fragments thinner than this across, finer (none: off)
+    random_strength: bool = False  # —: draw each original grain's σ_B from Weibull(strength (d/d0)^(-3/m), m)
     strength_seed: int = 0  # —: seed of those draws
+    reference_diameter: float | None = None  # m: d_0, a grain of this size has σ_B = strength (none: the set-up's)
     check_every: int = 200  # steps: between breakage checks
     output_every: int = 1000  # steps: between time-series rows
     vtk_every: int = 10000  # steps: between VTK snapshots
@@ -214,6 +216,19 @@ class _Common:
         self._set("min_fragment_fraction", f)
         if self.min_fragment_size is not None:
             self._set("min_fragment_size", _check_positive("min_fragment_size", self.min_fragment_size))
+            d = getattr(self, "diameter", getattr(self, "d50", None))
+            if d is not None and self.min_fragment_size > d:
+                raise ValueError(f"min_fragment_size must not exceed the grain size ({d:.4g} m), got "
+                                 f"{self.min_fragment_size!r}")
+        if self.resample_voxels is not None:
+            r = _check_positive("resample_voxels", self.resample_voxels)
+            if not 1.0 <= r <= 64.0:
+                raise ValueError(f"resample_voxels must be in [1, 64] voxels across (or None), got {self.resample_voxels!r}")
+            self._set("resample_voxels", r)
+        if self.reference_diameter is not None:
+            from ..breakage.stress import check_reference_diameter
+
+            self._set("reference_diameter", check_reference_diameter(self.reference_diameter))
         steps = self.target_displacement / (self.top_velocity * self.dt)
         if not steps < 2**62:
             raise ValueError(f"target_displacement / (top_velocity dt) = {steps:.3g} steps is too many to run")
@@ -262,14 +277,27 @@ class _Common:
         """Steps for the top wall to travel ``target_displacement`` at the step ``dt``."""
         return int(math.ceil(self.target_displacement / (self.top_velocity * self.dt)))
 
-    def initial_strengths(self, n):
-        """(n,) σ_B of the original grains, Pa: ``strength`` each, or Weibull draws of scale
-        ``strength`` and modulus ``weibull_modulus`` if ``random_strength``."""
-        if self.random_strength:
-            from ..breakage.stress import sample_weibull_strength
+    #: d_0 when ``reference_diameter`` is None, m: the paper's grain size (its experiments'
+    #: σ_B is that of a 0.75 mm grain); a pack overrides it with its d50.
+    DEFAULT_REFERENCE_DIAMETER = 0.75e-3
 
-            return sample_weibull_strength(self.strength, self.weibull_modulus, int(n), seed=self.strength_seed)
-        return np.full(int(n), float(self.strength))
+    @property
+    def d0(self):
+        """d_0, m: ``reference_diameter``, or the set-up's own (:attr:`DEFAULT_REFERENCE_DIAMETER`)."""
+        return float(self.DEFAULT_REFERENCE_DIAMETER if self.reference_diameter is None else self.reference_diameter)
+
+    def initial_strengths(self, diameters):
+        """(n,) σ_B of original grains of volume-equivalent ``diameters`` (m), Pa, size-hardened (DESIGN.md §5).
+
+        ``strength (d/d_0)^(−3/m)`` each, or, if ``random_strength``, Weibull draws of
+        survival probability ``exp[−(d/d_0)³ (σ/strength)^m]`` (seed ``strength_seed``),
+        with d_0 = :attr:`d0` and m = ``weibull_modulus``
+        (:func:`idem_yade.breakage.stress.grain_strengths`).
+        """
+        from ..breakage.stress import grain_strengths
+
+        return grain_strengths(self.strength, self.weibull_modulus, diameters, reference_diameter=self.d0,
+                               random=self.random_strength, seed=self.strength_seed)
 
     def particle(self, mask, voxel_size):
         """An :class:`ImageParticle` of ``mask`` at ``voxel_size`` (m) with this set-up's density and node spacing.
@@ -459,7 +487,7 @@ class ThreeParticleSetup(_Common):
             masks, h = self.grain_masks()
             particles = [_particle(m, h, self) for m in masks]
         h = particles[0].voxel_size
-        scene = self.scene(self.diameter)
+        scene = self.scene(self.d0)
         lx, ly, lz = self.box
         centre = np.array([0.5 * lx, 0.5 * ly])
         gap = 0.25 * h
@@ -486,7 +514,7 @@ class ThreeParticleSetup(_Common):
             raise ValueError(
                 f"the stacked grains are {top * 1e3:.3f} mm high and do not fit the {lz * 1e3:g} mm box"
             )
-        strengths = self.initial_strengths(len(placed))
+        strengths = self.initial_strengths([p.equivalent_diameter for p, _, _ in placed])
         for k, (p, pos, rot) in enumerate(placed):
             scene.add_body(
                 p, pos, matrix_to_quat(rot),
@@ -526,11 +554,11 @@ class SingleSphereSetup(_Common):
         (p,) = particles
         h = p.voxel_size
         gap = 0.25 * h
-        scene = self.scene(self.diameter)
+        scene = self.scene(self.d0)
         lo, hi = p.nodes.min(axis=0), p.nodes.max(axis=0)
         pos = np.array([0.0, 0.0, gap - lo[2]])
         scene.add_body(p, pos, meta={"parent": -1, "generation": 0, "original": 0,
-                                     "strength": float(self.initial_strengths(1)[0])})
+                                     "strength": float(self.initial_strengths([p.equivalent_diameter])[0])})
         scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
         scene.add_wall((0.0, 0.0, pos[2] + hi[2] + gap), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity),
                        role="top")
