@@ -14,6 +14,8 @@ Parameters: ``name=value`` arguments, or columns of a yade-batch table.
 ``yade -n -x yade_scripts/single_sphere.py --help`` lists every one with its default, unit and
 meaning: the fields of ``idem_yade.experiments.setups.SingleSphereSetup`` (documented by their
 comments) and the script options of ``idem_yade.runner.yade_script.SCRIPT_OPTIONS``.
+``debug=1`` raises an error with its traceback (otherwise one line, the traceback in
+``<out>/idem_yade_error.log``).
 """
 
 import os
@@ -24,6 +26,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.runner.yade_script import run_script  # noqa: E402
+from idem_yade.runner.yade_script import main  # noqa: E402
 
-simulation = run_script("single_sphere", sys.argv[1:])
+simulation = main("single_sphere", sys.argv[1:])

@@ -15,6 +15,8 @@ Parameters: ``name=value`` arguments, or columns of a yade-batch table.
 ``yade -n -x yade_scripts/three_particle.py --help`` lists every one with its default, unit and
 meaning: the fields of ``idem_yade.experiments.setups.ThreeParticleSetup`` (documented by their
 comments) and the script options of ``idem_yade.runner.yade_script.SCRIPT_OPTIONS``.
+``debug=1`` raises an error with its traceback (otherwise one line, the traceback in
+``<out>/idem_yade_error.log``).
 
 Progress lines give the step, time, top-wall displacement and force, grain count and
 steps per second; the run stops at the target displacement.
@@ -28,6 +30,6 @@ _ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(sys.argv[0]
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
-from idem_yade.runner.yade_script import run_script  # noqa: E402
+from idem_yade.runner.yade_script import main  # noqa: E402
 
-simulation = run_script("three_particle", sys.argv[1:])
+simulation = main("three_particle", sys.argv[1:])

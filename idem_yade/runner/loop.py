@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import _blas
 from ..breakage import breaker as _bk
 from ..hosts.base import views_kinetic_energy
 from ..mechanics.contact import spot_link_distance
@@ -227,7 +228,8 @@ def breakage_config(setup, **overrides):
     kw = dict(strength=setup.strength, weibull_m=setup.weibull_modulus,
               min_fragment_fraction=float(getattr(setup, "min_fragment_fraction", 0.005)),
               min_fragment_size=getattr(setup, "min_fragment_size", None),
-              min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)), cascade=True)
+              min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)), cascade=True,
+              resample_voxels=getattr(setup, "resample_voxels", None))
     kw.update(overrides)
     return _bk.BreakageConfig(**kw)
 
@@ -575,7 +577,8 @@ class Simulation:
         :class:`~idem_yade.results.checkpoint.RunInterrupted`.
         """
         ck = self.checkpointer
-        with ck.signals() if ck is not None else contextlib.nullcontext():
+        # BLAS on one thread (idem_yade._blas): the same trajectory on any number of CPUs
+        with ck.signals() if ck is not None else contextlib.nullcontext(), _blas.one_thread():
             return self._run()
 
     def run_for(self, n):
