@@ -9,7 +9,7 @@ What it measures: the top-plate force F at the first breakage of each sphere, as
 (Pa), for each size the mean and the value 37 % of the members exceed (the
 characteristic strength's percentile of a Weibull), and the slope of ln(F/d²) against
 ln d, fitted by least squares over every member. McDowell & Bolton's size effect, which
-every grain's strength follows (DESIGN.md §5, σ_B(d) = σ_0 (d/d_0)^(−3/m)), predicts
+every grain's strength follows (docs/design.md §5, σ_B(d) = σ_0 (d/d_0)^(−3/m)), predicts
 −3/m: −1 at m = 3; the goal is −1 ± 0.2.
 
 How: each sphere is the same voxel sphere (``--voxels`` across, node spacing two voxels,

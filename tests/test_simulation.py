@@ -251,7 +251,7 @@ def test_yade_runs_break_with_outputs(tmp_path, script, args):
 
 def test_random_initial_strengths_are_seeded_weibull_draws():
     plain = ThreeParticleSetup(grain_voxels=16).build()
-    # size-hardened about d_0 = 0.75 mm (DESIGN.md §5)
+    # size-hardened about d_0 = 0.75 mm (docs/design.md §5)
     assert [b.meta["strength"] for b in plain.bodies.values()] == pytest.approx(
         [100e6 * (b.particle.equivalent_diameter / 0.75e-3) ** -1.0 for b in plain.bodies.values()], rel=1e-13)
     a = ThreeParticleSetup(grain_voxels=16, random_strength=True, strength_seed=5).build()

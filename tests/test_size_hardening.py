@@ -1,4 +1,4 @@
-"""Size hardening of every grain's strength (DESIGN.md §5): σ_B(d) = σ_0 (d/d_0)^(−3/m),
+"""Size hardening of every grain's strength (docs/design.md §5): σ_B(d) = σ_0 (d/d_0)^(−3/m),
 and Weibull draws of survival probability exp[−(d/d_0)³ (σ/σ_0)^m]."""
 
 import math

@@ -1,4 +1,4 @@
-"""A fragment too small for its parent's voxels, re-sampled on a finer grid from the parent's smooth field (DESIGN.md §5).
+"""A fragment too small for its parent's voxels, re-sampled on a finer grid from the parent's smooth field (docs/design.md §5).
 
 Contract: :func:`resample_piece` takes the parent :class:`~idem_yade.particles.particle.ImageParticle`,
 one piece's voxels (a crop of the parent's grid) and the mass those voxels carry, and

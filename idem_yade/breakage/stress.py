@@ -249,7 +249,7 @@ def check_reference_diameter(value):
 
 
 def grain_strengths(strength, m, diameters, *, reference_diameter, random=False, seed=None):
-    """σ_B of grains of volume-equivalent ``diameters`` (m), size-hardened for every grain (DESIGN.md §5).
+    """σ_B of grains of volume-equivalent ``diameters`` (m), size-hardened for every grain (docs/design.md §5).
 
     ``σ_B(d) = σ_0 (d/d_0)^(−3/m)`` (the law of Eq. 16 taken relative to d_0 instead of the
     parent); with ``random`` the draws have the survival probability

@@ -562,7 +562,7 @@ def load_pack(path, setup):
         wall_rows = list(zip(walls["id"][()].tolist(), walls["point"][()], walls["normal"][()]))
         top, bottom = int(walls.attrs["top"]), int(walls.attrs["bottom"])
         rep = json.loads(f.attrs["packing"])
-    # σ_B from this set-up (size-hardened, DESIGN.md §5), not from whoever wrote the file
+    # σ_B from this set-up (size-hardened, docs/design.md §5), not from whoever wrote the file
     originals = sorted((it for it in items if it[4].get("generation", 0) == 0), key=lambda it: it[4].get("original", 0))
     for it, s in zip(originals, setup.initial_strengths([it[1].equivalent_diameter for it in originals])):
         it[4]["strength"] = float(s)

@@ -287,7 +287,7 @@ class _Common:
         return float(self.DEFAULT_REFERENCE_DIAMETER if self.reference_diameter is None else self.reference_diameter)
 
     def initial_strengths(self, diameters):
-        """(n,) σ_B of original grains of volume-equivalent ``diameters`` (m), Pa, size-hardened (DESIGN.md §5).
+        """(n,) σ_B of original grains of volume-equivalent ``diameters`` (m), Pa, size-hardened (docs/design.md §5).
 
         ``strength (d/d_0)^(−3/m)`` each, or, if ``random_strength``, Weibull draws of
         survival probability ``exp[−(d/d_0)³ (σ/strength)^m]`` (seed ``strength_seed``),
