@@ -429,3 +429,20 @@ def test_engine_motion_gives_yade_its_bounds(tmp_path):
         lo, hi, pos = (np.array(row[k]) for k in ("lo", "hi", "pos"))
         assert np.all(lo < pos) and np.all(pos < hi)
         assert np.all((hi - lo > 0.3e-3) & (hi - lo < 2.0e-3))
+
+
+@pytest.mark.yade
+@needs_yade
+def test_a_file_size_limit_in_a_yade_script_gives_one_line_and_discards_the_overwrite(tmp_path):
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / "notes.txt").write_text("the user's own file")
+    proc = subprocess.run([YADE, "-n", "-x", str(ROOT / "yade_scripts" / "three_particle.py"), f"out={out}",
+                           "grain_voxels=16", "max_steps=300", "overwrite=1"], cwd=tmp_path, env=_env(),
+                          capture_output=True, text=True, timeout=600, preexec_fn=_limited(200_000))
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]  # not 139
+    mine = [ln for ln in proc.stderr.splitlines() if ln.startswith("[idem_yade]")]
+    assert len(mine) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert f"cannot write {tmp_path / '.old.partial' / 'timeseries.h5'}: File too large" in mine[0]
+    assert f"the failed overwrite was discarded; the previous run in {out} is unchanged" in mine[0]
+    assert not (tmp_path / ".old.partial").exists() and (out / "notes.txt").read_text() == "the user's own file"

@@ -573,6 +573,7 @@ def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, 
         t1 = time.perf_counter()
         step0 = sim_host.step
         status = "failed"
+        error = None
         try:
             if programme is not None:
                 programme.run()
@@ -582,9 +583,14 @@ def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, 
         except KeyboardInterrupt:
             status = "interrupted"
             raise
+        except OSError as exc:  # a failed write: its message says what became of the outputs
+            error = exc
+            raise
         finally:
             if recorder is not None:
                 recorder.close(status)
+                if error is not None and hasattr(error, "outcome") and not error.outcome:
+                    error.outcome = recorder.outcome
         wall = time.perf_counter() - t1
         done = sim_host.step - step0
         print(f"[idem_yade] done: {done:,} steps in {wall:.1f} s ({done / max(wall, 1e-9):,.0f} steps/s), "
