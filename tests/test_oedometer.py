@@ -255,9 +255,12 @@ def test_compression_to_the_target_strain_with_breakage(graded_run):
     ke = np.array([r["kinetic_energy"] for r in rows])
     work = np.array([r["wall_work"] for r in rows])
     assert np.allclose(kw[work > 0], ke[work > 0] / work[work > 0], rtol=1e-12)
-    # before any breakage the grains cannot move with more energy than the walls put in
-    before = (steps < first) & (work > 0)
-    assert before.sum() >= 2 and np.all(kw[before] < 1.0)
+    # before any breakage the grains cannot move with more energy than the walls put in.
+    # The rows up to the first breakage's step are before it (a check step's row is
+    # recorded before the check); there is at least one loaded one on any trajectory: the
+    # first check's (check_every = output_every), with the pack under the top wall from step 1
+    before = (steps <= first) & (work > 0)
+    assert before.sum() >= 1 and np.all(kw[before] < 1.0)
 
 
 def test_grains_and_fines_are_the_initial_mass_exactly(graded_run):
@@ -281,6 +284,10 @@ def test_the_oedometer_table_is_in_the_time_series(graded_run):
         assert np.array_equal(f["oedometer"]["step"][()], f["series"]["step"][()])
         assert f["oedometer"]["grading"].shape == (f["series"]["step"].shape[0], GRADING_SIZES)
         assert f.attrs["oedometer_grading_sizes"].shape == (GRADING_SIZES,)
+        # every column has its units (issue 25)
+        from idem_yade.experiments.loading import OEDOMETER_UNITS
+
+        assert {k: f["oedometer"][k].attrs["units"] for k in f["oedometer"]} == OEDOMETER_UNITS
 
 
 def test_stress_control_servo_holds_each_stage_then_unloads(graded_pack, tmp_path):
@@ -297,11 +304,19 @@ def test_stress_control_servo_holds_each_stage_then_unloads(graded_pack, tmp_pat
         assert rows[end]["step"] - rows[run.stage_ends[k - 1] if k else 0]["step"] < stage.max_steps
     strain = [rows[end]["axial_strain"] for end in run.stage_ends]
     assert strain[1] > strain[0] > 0.0  # loading compresses
-    # unloading: the servo first moves the top wall back (away from the grains), and the
-    # stress comes down to within 10 % of the target (27 grains, three across, creep a
-    # little under it, held by the walls' friction)
-    first_unload = run.stage_ends[1] + 1
-    assert rows[first_unload]["top_velocity"] < 0.0
+    # unloading: the servo moves the top wall back (away from the grains: less strain at
+    # the end than at the peak), and the stress comes down to within 10 % of the target
+    # (27 grains, three across, creep a little under it, held by the walls' friction).
+    # Each unloading row's wall speed has the sign of the stress error (the servo law:
+    # into the grains below the target, out above it) -- whichever row comes first: the
+    # stress may already be at the target one output interval into the stage
+    assert strain[2] < strain[1]
+    unload = rows[run.stage_ends[1] + 1: run.stage_ends[2] + 1]
+    assert unload
+    for r in unload:
+        err = 0.3e6 - r["sigma_v"]
+        if abs(err) > 1e-9 * 0.3e6:
+            assert np.sign(r["top_velocity"]) == np.sign(err), (r["step"], r["sigma_v"], r["top_velocity"])
     assert rows[run.stage_ends[2]]["sigma_v"] == pytest.approx(0.3e6, rel=0.1)
     assert s.stages()[2].label.startswith("unloading")
 
@@ -393,6 +408,8 @@ def test_the_series_are_the_same_on_one_and_two_threads(graded_pack, tmp_path, m
     monkeypatch.setattr(contact, "PARALLEL_PAIRS", 0)
     setup, _, path = graded_pack
     s = OedometerSetup(**dict(GRADED, target_strain=0.0012, top_velocity=4.0, strength=10e6))
+    # two numba threads even on one CPU: tests/conftest.py makes numba's pool at least two large
+    assert numba.config.NUMBA_NUM_THREADS >= 2, "numba's pool has one thread: set NUMBA_NUM_THREADS=2"
     before = numba.get_num_threads()
     out = {}
     try:
@@ -572,15 +589,16 @@ def test_bilinear_yield_finds_the_corner_of_two_straight_branches():
 
 
 def test_readme_ct_image_example_runs(tmp_path, monkeypatch):
-    # the README's worked example of the CT-image path, as written (a README that lies is a bug)
+    # the docs' worked example of the CT-image path (docs/oedometer.md, once the README's),
+    # as written (docs that lie are a bug)
     import re
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    code = re.search(r"### Your own CT image\n.*?```python\n(.*?)```", text, re.S).group(1)
+    text = (Path(__file__).resolve().parents[1] / "docs" / "oedometer.md").read_text()
+    code = re.search(r"## Your own CT image\n.*?```python\n(.*?)```", text, re.S).group(1)
     monkeypatch.chdir(tmp_path)
     env = {}
-    exec(compile(code, "README.md", "exec"), env)  # noqa: S102 - our own README
+    exec(compile(code, "docs/oedometer.md", "exec"), env)  # noqa: S102 - our own docs
     run = env["run"]
     assert run.packing.method == "settling" and run.packing.n_grains == 8
     assert run.rows[-1]["axial_strain"] == pytest.approx(0.002, abs=1e-5)
