@@ -1,13 +1,18 @@
-"""VTK helpers of the recorder: the walls' quads, the units of the fields, the ParaView collection.
+"""The VTK side of the run outputs: wall quads, the units in each frame's FieldData, the ParaView collection.
 
-Contract: small pure functions over numpy arrays and paths, used by
-:class:`idem_yade.results.output.Recorder` to write ``vtk/``. Lengths in m.
+Contract: private helpers of :class:`idem_yade.results.output.Recorder` (which writes the
+frames; the layout is in :mod:`idem_yade.results.output`'s docstring).
 """
+
+from __future__ import annotations
 
 import os
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
+
+__all__ = ["VTK_UNITS"]
+
 
 def _plane_basis(n):
     """Two unit vectors u, v in the plane of unit normal n with u × v = n."""

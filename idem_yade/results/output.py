@@ -106,8 +106,8 @@ import numpy as np
 
 from . import analysis as _an
 from ._oserrors import WriteError, abandon, install_quiet_hook, require_writable, write_error
+from ._vtk import VTK_UNITS, _add_units, _wall_quad, _write_pvd
 from .analysis import SHAPE_FIELDS, TIMESERIES_NAME
-from ._vtk import VTK_UNITS, _add_units, _wall_quad, _write_pvd  # noqa: F401 (VTK_UNITS: re-exported)
 from ._timeseries import (_CONTACT_COLUMNS, _EVENT_COLUMNS, _GRAIN_COLUMNS, _SHAPE_COLUMNS, CHECKPOINT_NAME,
                           EULER_CONVENTION, FORMAT_VERSION, N_SIEVES, PARAM_KEYS, UNITS, Snapshot,
                           _json_default, _series_columns, _Table)
@@ -122,10 +122,6 @@ log = logging.getLogger(__name__)
 #: (sub-folder or "", glob pattern).
 _OWN_FILES = (("", TIMESERIES_NAME), ("", CHECKPOINT_NAME), ("vtk", "grains*"), ("plots", "*.png"))
 
-
-# ---------------------------------------------------------------------------
-# VTK
-# ---------------------------------------------------------------------------
 
 # ---------------------------------------------------------------------------
 # the output folder
