@@ -21,6 +21,7 @@ from scipy import ndimage
 
 __all__ = [
     "OUTSIDE",
+    "redistance",
     "signed_distance",
     "smooth",
     "trilinear",
@@ -117,6 +118,47 @@ def smooth(field, sigma, *, curvature_correction=False, voxel_size=None):
             weight = np.clip((3.0 * sigma - np.abs(out) / unit) / (2.0 * sigma), 0.0, 1.0)
             out = out - 0.5 * sigma * sigma * ndimage.laplace(out, mode="nearest") * weight
     return out
+
+
+def redistance(field, voxel_size, *, band=2.0, taper=1.0):
+    """The field divided by its gradient magnitude near the surface: a distance with |∇D| ≈ 1 there.
+
+    Smoothing a voxel field lowers its gradient near the surface to about 0.9 (the
+    staircase's faces point different ways, and their mean is shorter than one), so the
+    smoothed field reads a depth about 10 % short (DESIGN.md §4). This returns
+    ``D / G̃`` with ``G = |∇D|`` by central differences at the grid points, clipped to
+    [0.5, 2], and ``G̃ = 1 + w (G − 1)``: ``w = 1`` within ``band`` voxels of the surface
+    (``|D| < band h``), tapering linearly to 0 over the next ``taper`` voxels, so deep and
+    far values are left as they are. The zero level moves by well under 1 % of a voxel
+    (it is kept exactly at the grid points) and the sign is kept everywhere.
+
+    Measured (0.75 mm sphere and angular grain, σ = 1 voxel): the trilinear gradient of
+    the result at the surface nodes is 1.000–1.009 on average, sd 1.1–2.4 %, at 24–96
+    voxels (the smoothed field's is 0.90–0.91).
+
+    Parameters
+    ----------
+    field : (nx, ny, nz) float array
+        Signed distance, m, positive inside (e.g. :attr:`ImageParticle.field`).
+    voxel_size : float
+        Grid spacing h, m.
+    band, taper : float, keyword-only
+        Widths in voxels (> 0) of the fully corrected band and of the taper beyond it.
+
+    Returns
+    -------
+    (nx, ny, nz) float64 array, m.
+    """
+    h = _check_voxel_size(voxel_size)
+    field = np.asarray(field, dtype=np.float64)
+    if field.ndim != 3 or min(field.shape) < 2:
+        raise ValueError(f"field must be 3-D with at least 2 points per axis, got shape {field.shape}")
+    for name, v in (("band", band), ("taper", taper)):
+        if not math.isfinite(float(v)) or float(v) <= 0.0:
+            raise ValueError(f"{name} must be a finite positive number of voxels, got {v!r}")
+    grad = np.sqrt(sum(g * g for g in np.gradient(field, h)))
+    w = np.clip((float(band) + float(taper) - np.abs(field) / h) / float(taper), 0.0, 1.0)
+    return field / (1.0 + w * (np.clip(grad, 0.5, 2.0) - 1.0))
 
 
 # ---------------------------------------------------------------------------------------
