@@ -147,13 +147,14 @@ def test_redistanced_field_has_a_unit_gradient_at_the_surface_and_keeps_the_sign
     assert np.mean(depth) == pytest.approx(2e-6, rel=0.03)
 
 
-def test_redistance_leaves_far_values_and_refuses_bad_input():
+def test_redistance_scales_far_values_by_one_number_and_refuses_bad_input():
     mask, _ = _ball(20.0, pad=0)
     h = 1e-5
     d = field.smooth(field.signed_distance(mask, h, pad=6), 1.0)
     d2 = field.redistance(d, h, band=1.0, taper=1.0)
     far = np.abs(d) > 2.0 * h
-    np.testing.assert_array_equal(d2[far], d[far])
+    ratio = d[far] / d2[far]  # beyond the band: divided by one number, the band's median |∇D|
+    assert np.ptp(ratio) < 1e-12 and 0.85 < ratio[0] < 1.0
     with pytest.raises(ValueError, match="band"):
         field.redistance(d, h, band=0.0)
     with pytest.raises(ValueError, match="voxel_size"):
