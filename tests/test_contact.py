@@ -616,16 +616,32 @@ def test_per_node_law_is_the_papers_and_stiffens_with_the_node_density():
     assert forces[0] > 2.5 * forces[1]
 
 
+def _pair_law_exact(radius, overlap):
+    """Area law of two spheres ``overlap`` into each other, without the small-overlap expansion, N.
+
+    ``(K / a_ref) ∫ δ n_z dA`` over the surface of one inside the other, ``δ`` its depth
+    below the other's surface along the other's radius (both directions, half the
+    stiffness each, add to one such integral).
+    """
+    th = np.linspace(0.0, 2.0 * math.sqrt(overlap / radius) + 1e-3, 200001)
+    z = 2.0 * radius - overlap - radius * np.cos(th)
+    rho = np.hypot(radius * np.sin(th), z)
+    depth = np.clip(radius - rho, 0.0, None)
+    return K_AREA * np.trapz(depth * (z / rho) * 2.0 * math.pi * radius**2 * np.sin(th), th)
+
+
 def test_two_spheres_have_the_same_law_whichever_body_s_nodes_penetrate():
     """Two 0.75 mm spheres (48 voxels) pressed together, one sampled every voxel, the other every 4.
 
     The nodes of each carry half of the pair's force within 5 % (each direction sees the
     whole overlap with half the stiffness), and the pair follows the area law of two
-    spheres, ``(K / a_ref) π R Δ² / 2`` for an overlap Δ, within 5 %: the depth is read
-    from the re-distanced field, whose |∇D| is 1 near the surface (the smoothed field's is
-    0.85–0.95, which read the depth about 10 % short before issue 27). Both directions at
-    full stiffness (the law before issue 11) would give twice that. Means over 12
-    orientations.
+    spheres within 8 %: ``(K / a_ref) ∫ δ n_z dA`` over the lens, which is
+    ``(K / a_ref) π R Δ² / 2`` for an overlap Δ to first order in Δ / R (0.98 and 0.96
+    of it at 20 and 40 µm). The depth is read from the re-distanced field, whose |∇D| is
+    1 near the surface (the smoothed field's is 0.85–0.95, which read the depth about
+    10 % short before issue 27; this test then allowed 8 % about 0.9 times the law).
+    Both directions at full stiffness (the law before issue 11) would give twice that.
+    Means over 12 orientations.
     """
     h = D_GRAIN / 48
     fine = ImageParticle.from_mask(grains.sphere(48), h, density=2650.0, node_spacing=h)
@@ -652,7 +668,9 @@ def test_two_spheres_have_the_same_law_whichever_body_s_nodes_penetrate():
             parts.append((of_fine, of_coarse, res.force[1, 2]))
         of_fine, of_coarse, total = np.mean(parts, axis=0)
         assert of_fine == pytest.approx(of_coarse, rel=0.05)
-        assert total == pytest.approx(K_AREA * math.pi * r * overlap**2 / 2.0, rel=0.05)
+        exact = _pair_law_exact(r, overlap)
+        assert exact == pytest.approx(K_AREA * math.pi * r * overlap**2 / 2.0, rel=0.05)
+        assert total == pytest.approx(exact, rel=0.08)
 
 
 # ---------------------------------------------------------------------------------------
