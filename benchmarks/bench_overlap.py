@@ -2,7 +2,7 @@
 
 Run with Debian's interpreter from the repository root (or any checkout of the project)::
 
-    /usr/bin/python3 benchmarks/bench_overlap.py [--orientations 16] [--no-collisions]
+    /usr/bin/python3 benchmarks/bench_overlap.py [--orientations 16] [--no-collisions] [--cost]
 
 With Table 1's stiffness (K / a_ref = 9.25e15 N/m³) a 0.75 mm grain carries its breaking
 load (25–55 N) at 1.5–2.5 µm of overlap, about 0.1 voxel at 48 voxels, so that is where the
@@ -22,6 +22,12 @@ poses, each over ``--orientations`` random orientations (seed 0):
    kinetic energy (translation + rotation) over the collision, the share of it that ends as
    spin, and the normal restitution of the centroids' velocity.
 
+7. (``--cost``, after issue 27 only) the cost of a contact step with the re-distanced
+   field against the smoothed field, alternating A/B in one process on
+   ``bench_contact.py``'s stack of three angular grains drifting for 300 steps, with and
+   without temporal culling: best µs per step of each and the node queries per step
+   (the re-distanced field's Lipschitz bound is larger, so fewer clusters are rejected).
+
 The targets (issue 27, item 3) are printed beside the numbers. The script runs on any
 commit that has ``idem_yade.mechanics.contact`` (main ac961fa and later), so the same
 table can be taken before and after a change. About 2–4 minutes on the shared 2-core
@@ -39,6 +45,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from idem_yade.particles import grains  # noqa: E402
 from idem_yade.particles.frames import random_quat  # noqa: E402
@@ -165,6 +172,50 @@ def collide(ps, speed, seed, dt=1e-9):
     return (ke_t + ke_r) / ke0 - 1.0, ke_r / ke0, (vel[1, 0] - vel[0, 0]) / speed
 
 
+def cost_ab(rounds=6, steps=300):
+    """Rows (culling, µs before, µs after, queries before, queries after): the contact step on the
+    smoothed field (before) and on the re-distanced one (after), alternating, best of ``rounds``."""
+    import bench_contact
+    from idem_yade.mechanics import _contact_pairs
+
+    real = _contact_pairs.redistance
+    parts, pos, quats, top = bench_contact.build_stack(0)
+    walls = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, top]])
+    rng = np.random.default_rng(0)
+    vel = rng.normal(scale=0.05, size=(3, 3))
+    angvel = rng.normal(scale=50.0, size=(3, 3))
+
+    def model(after, culling):
+        _contact_pairs.redistance = real if after else (lambda f, h: np.asarray(f, dtype=np.float64))
+        try:
+            m = ContactModel(ContactParams(), temporal_culling=culling)
+            for k, p in enumerate(parts):
+                m.add_body(k, p)
+            m.add_wall(10, (0.0, 0.0, 1.0))
+            m.add_wall(11, (0.0, 0.0, -1.0))
+        finally:
+            _contact_pairs.redistance = real
+        return m
+
+    out = []
+    for culling in (True, False):
+        models = {"before": model(False, culling), "after": model(True, culling)}
+        best = dict.fromkeys(models, math.inf)
+        queries = {}
+        for _ in range(rounds):
+            for key, m in models.items():
+                p = pos.copy()
+                nq = 0
+                t = time.perf_counter()
+                for _ in range(steps):
+                    p = p + vel * 1e-9
+                    nq += m.compute(m.ids, p, quats, vel, angvel, walls, np.zeros((2, 3)), 1e-9).n_queries
+                best[key] = min(best[key], (time.perf_counter() - t) / steps * 1e6)
+                queries[key] = nq / steps
+        out.append((culling, best["before"], best["after"], queries["before"], queries["after"]))
+    return out
+
+
 def row(name, value, target=""):
     print(f"  {name:58s} {value:>22s}   {target}", flush=True)
 
@@ -173,6 +224,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--orientations", type=int, default=16)
     ap.add_argument("--no-collisions", action="store_true")
+    ap.add_argument("--cost", action="store_true", help="also the A/B cost of a contact step (after issue 27)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     quats = random_quat(np.random.default_rng(0), args.orientations)
@@ -228,6 +280,12 @@ def main(argv=None):
                 a = np.array([collide(ps, speed, seed) for seed in range(4)])
                 row(f"{name} at {speed} m/s", f"{np.abs(a[:, 0]).max():.1e}, {a[:, 1].mean():.3f}, {a[:, 2].mean():.3f}",
                     "|ΔKE|/KE <= 1e-5")
+    if args.cost:
+        print("7. cost of a contact step, smoothed field (before) / re-distanced field (after), A/B alternating")
+        for culling, tb, ta, qb, qa in cost_ab():
+            row(f"temporal culling {'on' if culling else 'off'}: µs/step, after/before",
+                f"{tb:.1f} / {ta:.1f}, {ta / tb:.3f}")
+            row(f"temporal culling {'on' if culling else 'off'}: node queries/step", f"{qb:.0f} / {qa:.0f}")
     print(f"({time.perf_counter() - t0:.0f} s)")
 
 
