@@ -11,8 +11,9 @@ The law (DESIGN.md §4), for a node ``p`` of body ``j`` and the field ``D_i`` of
 ``i`` (``D > 0`` inside):
 
 - overlap ``δ = D_i(p) > 0``, read from ``i``'s field re-distanced near its surface
-  (:func:`idem_yade.particles.field.redistance`: the smoothed field over its gradient
-  magnitude, so that ``|∇D_i| = 1`` within a few % there and ``δ`` is the true depth);
+  (:func:`idem_yade.particles.field.redistance`: the smoothed field over its median
+  gradient magnitude there, so that ``|∇D_i| = 1`` within a few % and ``δ`` is the true
+  depth; the surface, its zero level, does not move);
   contact normal ``n = -∇D_i/|∇D_i|`` (outward of ``i``, Eq. 1);
 - node stiffnesses ``k_n = K_n w_p / 2`` and ``k_s = K_s w_p / 2``, with the node's weight
   ``w_p = a_p / a_ref`` (``stiffness="per_area"``, the default): ``a_p`` the node's share

@@ -120,26 +120,23 @@ def smooth(field, sigma, *, curvature_correction=False, voxel_size=None):
     return out
 
 
-def redistance(field, voxel_size, *, band=3.0, taper=1.0):
-    """The field divided by its gradient magnitude near the surface: a distance with |∇D| ≈ 1 there.
+def redistance(field, voxel_size, *, band=1.0):
+    """The field divided by its median gradient magnitude near the surface: a distance with |∇D| ≈ 1 there.
 
-    Smoothing a voxel field lowers its gradient near the surface to about 0.9 (the
-    staircase's faces point different ways, and their mean is shorter than one), so the
-    smoothed field reads a depth about 10 % short (DESIGN.md §4). This returns
-    ``D / G̃`` with ``G = |∇D|`` by central differences at the grid points, clipped to
-    [0.5, 2], and ``G̃ = G₀ + w (G − G₀)``: ``w = 1`` within ``band`` voxels of the
-    surface (``|D| < band h``), tapering linearly to 0 over the next ``taper`` voxels;
-    ``G₀`` is the median of ``G`` in the band, which divides the field beyond it (the
-    smoothed field's gradient is about 0.9 a few voxels deep too). The zero level moves
-    by well under 1 % of a voxel (it is kept exactly at the grid points) and the sign is
-    kept everywhere.
+    Smoothing a voxel field lowers its gradient to about 0.9 near the surface and a few
+    voxels deep (the staircase's faces point different ways, and their mean is shorter
+    than one), so the smoothed field reads a depth about 10 % short (DESIGN.md §4). This
+    returns ``D / G₀``, ``G₀`` the median of ``|∇D|`` (central differences) over the grid
+    points within ``band`` voxels of the surface (``|D| < band h``). One number per
+    field: the zero level, and with it the surface nodes, stay exactly where they are,
+    and two fragments whose fields meet at a common face still touch there with no
+    overlap (a gradient corrected point by point moves the trilinear zero level by up to
+    a percent of a voxel, which a fracture face's hundreds of nodes turn into springs).
 
     Measured (0.75 mm sphere and angular grain, σ = 1 voxel, 24–96 voxels): the trilinear
-    gradient of the result at the surface nodes is 1.000–1.009 on average, sd 1.1–2.4 %
+    gradient of the result at the surface nodes is 1.007–1.012 on average, sd 2.4–3.4 %
     (the smoothed field's is 0.90–0.91); the depth read 2–20 µm into the sphere is
-    0.97–1.00 of the geometric depth (the smoothed field's, 0.90–0.92). Its Lipschitz
-    bound (√3 × the largest edge difference over h, which the contacts' culling uses)
-    grows from 1.73 to about 2.4, from the taper in the padding outside.
+    0.997–1.016 of the geometric depth (the smoothed field's, 0.90–0.92).
 
     Parameters
     ----------
@@ -147,8 +144,9 @@ def redistance(field, voxel_size, *, band=3.0, taper=1.0):
         Signed distance, m, positive inside (e.g. :attr:`ImageParticle.field`).
     voxel_size : float
         Grid spacing h, m.
-    band, taper : float, keyword-only
-        Widths in voxels (> 0) of the fully corrected band and of the taper beyond it.
+    band : float, keyword-only
+        Half-width in voxels (> 0) of the band around the surface whose median gradient
+        divides the field.
 
     Returns
     -------
@@ -158,17 +156,16 @@ def redistance(field, voxel_size, *, band=3.0, taper=1.0):
     field = np.asarray(field, dtype=np.float64)
     if field.ndim != 3 or min(field.shape) < 2:
         raise ValueError(f"field must be 3-D with at least 2 points per axis, got shape {field.shape}")
-    for name, v in (("band", band), ("taper", taper)):
-        if not math.isfinite(float(v)) or float(v) <= 0.0:
-            raise ValueError(f"{name} must be a finite positive number of voxels, got {v!r}")
-    grad = np.clip(np.sqrt(sum(g * g for g in np.gradient(field, h))), 0.5, 2.0)
+    if not math.isfinite(float(band)) or float(band) <= 0.0:
+        raise ValueError(f"band must be a finite positive number of voxels, got {band!r}")
     near = np.abs(field) < float(band) * h
-    # Strategy: beyond the band the field is divided by the band's median gradient, not
-    # left alone: the smoothed voxel field's |∇D| is about 0.9 a few voxels deep as well,
-    # and a taper from G to 1 would leave a shell of low gradient behind the band.
-    base = float(np.median(grad[near])) if np.any(near) else 1.0
-    w = np.clip((float(band) + float(taper) - np.abs(field) / h) / float(taper), 0.0, 1.0)
-    return field / (base + w * (grad - base))
+    if not np.any(near):
+        return field.copy()
+    grad = np.sqrt(sum(g[near] ** 2 for g in np.gradient(field, h)))
+    base = float(np.median(grad))
+    if not math.isfinite(base) or base <= 0.0:
+        return field.copy()
+    return field / base
 
 
 # ---------------------------------------------------------------------------------------
