@@ -719,7 +719,7 @@ def test_head_on_cubes_touch_for_pi_sqrt_m_star_over_k():
     5 %. Measured: 1.6 % longer, the same at 4× smaller steps: a few nodes at the rims
     push a little sideways and off-centre, and the cubes leave turning slowly. Since
     issue 27 2.2 % longer: the force is the gradient of ½ k D², ``k D |∇D|``, and at the
-    rims the trilinear gradient of the unsmoothed field reaches √2."""
+    rims the trilinear gradient of the unsmoothed field reaches 1.22 (21 of 571 nodes)."""
     block = ImageParticle.from_mask(np.ones((20, 20, 20), dtype=bool), 1e-3 / 20, density=2650.0, smoothing=0.0)
     q = matrix_to_quat(block.axes)
     z = (block.nodes @ quat_to_matrix(q).T)[:, 2]

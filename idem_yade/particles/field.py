@@ -121,7 +121,7 @@ def smooth(field, sigma, *, curvature_correction=False, voxel_size=None):
 
 
 def redistance(field, voxel_size, *, band=1.0):
-    """The field divided by its median gradient magnitude near the surface: a distance with |∇D| ≈ 1 there.
+    """The field divided by its median gradient magnitude near the surface: a distance with ``|∇D|`` ≈ 1 there.
 
     Smoothing a voxel field lowers its gradient to about 0.9 near the surface and a few
     voxels deep (the staircase's faces point different ways, and their mean is shorter
