@@ -10,9 +10,10 @@ engine and the YADE host run alike. Nothing here integrates anything.
   (Figs. 22–23).
 - :class:`SingleSphereSetup`: one sphere crushed between two plates (Figs. 8–9).
 
-Grains are placed touching (within a quarter voxel) bottom-up: each one is lowered onto
-the one below until a node of either would enter the other, so the loading starts at
-once instead of after the top wall has crossed empty space.
+Grains start at rest on what holds them (issue 28): the lowest grain's lowest node on
+the bottom plate, each next one lowered onto the one below until a node of either would
+enter the other (no gap), the top plate on the highest node. The loading starts from
+that state, and the top plate never strikes a free grain.
 
 Every parameter is checked when a setup is made (a ValueError names it and its value),
 and :meth:`~_Common.check_memory` refuses, before any grid is built, a resolution whose
@@ -326,7 +327,8 @@ def place_on_top(lower, lower_pos, lower_rot, upper, upper_rot, xy, *, gap):
     lower_rot, upper_rot : (3, 3) body → world rotations
     xy : (2,) world x, y of ``upper``'s centroid, m
     gap : float
-        Clearance left between them, m.
+        Clearance left between them, m (0: touching — the lowest height at which no node
+        of either is inside the other, to a millionth of a voxel).
 
     Strategy: start from a separation where the bounding boxes cannot touch, then bisect
     on the height with a node-in-field test in both directions.
@@ -350,7 +352,7 @@ def place_on_top(lower, lower_pos, lower_rot, upper, upper_rot, xy, *, gap):
             hi = mid
         else:
             lo = mid
-        if hi - lo < 0.05 * gap:
+        if hi - lo < max(0.05 * gap, 1e-6 * min(lower.voxel_size, upper.voxel_size)):
             break
     return hi
 
@@ -450,7 +452,7 @@ class ThreeParticleSetup(_Common):
         return out
 
     def build(self, *, particles=None):
-        """The scene: grains stacked bottom-up, four side walls, bottom wall, moving top wall.
+        """The scene: grains stacked bottom-up, touching, four side walls, bottom wall, moving top wall touching the stack.
 
         ``particles`` (optional list of ImageParticle) skips the mask → particle step.
         Raises ValueError when a grain does not fit the box in its orientation.
@@ -462,7 +464,10 @@ class ThreeParticleSetup(_Common):
         scene = self.scene(self.diameter)
         lx, ly, lz = self.box
         centre = np.array([0.5 * lx, 0.5 * ly])
-        gap = 0.25 * h
+        # at rest from the start (issue 28): each grain touches what holds it (the lowest
+        # node on the bottom plate, the next grain on the one below), the top plate the
+        # highest node; gravity's overlap on the plate is mg/k, below a picometre
+        gap = 0.0
         rots = self.orientations()
         placed = []
         for k, (p, rot) in enumerate(zip(particles, rots)):
@@ -524,15 +529,15 @@ class SingleSphereSetup(_Common):
             self.check_memory()
             particles = [_particle(grains.sphere(self.grain_voxels), h, self)]
         (p,) = particles
-        h = p.voxel_size
-        gap = 0.25 * h
         scene = self.scene(self.diameter)
         lo, hi = p.nodes.min(axis=0), p.nodes.max(axis=0)
-        pos = np.array([0.0, 0.0, gap - lo[2]])
+        # at rest from the start (issue 28): the lowest node on the bottom plate, the top
+        # plate on the highest, no gap (gravity's overlap on the plate is mg/k, a picometre)
+        pos = np.array([0.0, 0.0, -lo[2]])
         scene.add_body(p, pos, meta={"parent": -1, "generation": 0, "original": 0,
                                      "strength": float(self.initial_strengths(1)[0])})
         scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
-        scene.add_wall((0.0, 0.0, pos[2] + hi[2] + gap), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity),
+        scene.add_wall((0.0, 0.0, pos[2] + hi[2]), (0.0, 0.0, -1.0), velocity=(0.0, 0.0, -self.top_velocity),
                        role="top")
         return scene
 

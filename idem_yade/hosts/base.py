@@ -19,7 +19,7 @@ import numpy as np
 from ..results.analysis import kinetic_energy
 from ..results.output import Snapshot
 
-__all__ = ["BodyView", "Host", "HostBase", "make_snapshot", "initial_of", "views_kinetic_energy", "refuse_overlaps",
+__all__ = ["BodyView", "Crossing", "Host", "HostBase", "make_snapshot", "initial_of", "views_kinetic_energy", "refuse_overlaps",
            "overlap_tolerance"]
 
 log = logging.getLogger(__name__)
@@ -41,6 +41,19 @@ class BodyView(NamedTuple):
     meta: dict
 
 
+class Crossing(NamedTuple):
+    """The step at which a watched body's criterion ratio passed 1 (:meth:`Host.advance` stopped after it).
+
+    ``step`` and ``time`` (s) are the host's after that step; ``body`` the id, ``ratio``
+    its σ_T/σ_B (or σ_v/σ_B, by the criterion) from that step's node forces.
+    """
+
+    step: int
+    time: float
+    body: int
+    ratio: float
+
+
 class Host(Protocol):
     """What :class:`Simulation` needs from an engine."""
 
@@ -53,8 +66,17 @@ class Host(Protocol):
     def wall_state(self):
         """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force received (W, 3))`` in id order."""
 
-    def advance(self, n: int, *, want_details: bool) -> None:
-        """Run ``n`` steps; keep contact details of the last one if ``want_details``."""
+    crossing: Crossing | None  # why the last advance stopped short (None: it did not)
+
+    def advance(self, n: int, *, want_details: bool, strengths: dict | None = None, criterion: str = "both") -> int:
+        """Run ``n`` steps; keep contact details of the last one if ``want_details``; return the steps done.
+
+        ``strengths`` (``{id: σ_B, Pa}``): also watch the breakage criterion at every step
+        (:meth:`ContactModel.watch <idem_yade.mechanics.contact.ContactModel.watch>`) and
+        stop after the first step at which a watched body's ratio reaches 1
+        (:data:`idem_yade.mechanics.integrator.RATIO_STOP`), with that step's contact
+        details and :attr:`crossing` set.
+        """
 
     def contacts(self):
         """:class:`~idem_yade.mechanics.contact.ContactResult` of the last step (with details)."""

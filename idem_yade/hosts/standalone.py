@@ -15,7 +15,7 @@ import numpy as np
 from ..mechanics.integrator import Engine
 from ..mechanics.scene import Scene
 from ..results.analysis import kinetic_energy
-from .base import BodyView, HostBase, initial_of
+from .base import BodyView, Crossing, HostBase, initial_of
 
 __all__ = ["StandaloneHost"]
 
@@ -30,6 +30,7 @@ class StandaloneHost(HostBase):
         self.top_wall = top if top_wall is None else int(top_wall)
         self.bottom_wall = bottom if bottom_wall is None else int(bottom_wall)
         self._initial = initial_of(self.bodies())
+        self.crossing = None
 
     # ------------------------------------------------------------------ checkpoints
     def get_state(self):
@@ -78,8 +79,12 @@ class StandaloneHost(HostBase):
         """``(smallest, largest)`` step since the last call, s."""
         return self.engine.dt_range()
 
-    def advance(self, n, *, want_details):
-        self.engine.step(int(n), want_details=want_details)
+    def advance(self, n, *, want_details, strengths=None, criterion="both"):
+        """Run ``n`` steps (fewer when a watched criterion is met: :attr:`crossing`); returns the steps done."""
+        done = self.engine.step(int(n), want_details=want_details, strengths=strengths, criterion=criterion)
+        c = self.engine.crossing
+        self.crossing = None if c is None else Crossing(self.step, self.time, c[1], c[0])
+        return done
 
     def contacts(self):
         return self.engine.last_contacts

@@ -32,24 +32,34 @@ _BAD_WALL = 3
 
 # columns of the packed per-body arrays
 # bint: node_start, node_end, cluster_start, cluster_end, field_offset, nx, ny, nz
-# bflt: goff (3) = centroid - field_origin (grid frame), inv_h, lipschitz, radius, m_eff
+# bflt: goff (3) = centroid - field_origin (grid frame), inv_h, lipschitz, radius, m_eff,
+#   volume (m³) and the strength the criterion watch compares with (Pa; inf: not watched)
 # nodes: x, y, z (body frame, m), stiffness weight w
 # bout (out): summed node stiffness k_b, then, on an updating step, the position (3) and
-#   rotation matrix (9, row-major) the forces were computed at
+#   rotation matrix (9, row-major) the forces were computed at, then the first moment of
+#   the node forces about the centroid, sym Σ f ⊗ (p − x) (N·m: xx, yy, zz, xy, xz, yz)
 # (Strategy: numba's dispatcher costs ~0.2 µs per array argument of every call, so per-body
 # and per-node columns share arrays instead of adding arguments.)
 _NO_STAMP = -(2**62)
 
 # slots of fpar (float parameters in, results out)
-F_KN, F_KS, F_MU, F_MU_WALL, F_DT, F_HALF_SKIN, F_MAX_OVERLAP, F_ELASTIC, F_DISSIPATION, F_DT_CRIT = range(10)
-N_FPAR = 10
+F_KN, F_KS, F_MU, F_MU_WALL, F_DT, F_HALF_SKIN, F_MAX_OVERLAP, F_ELASTIC, F_DISSIPATION, F_DT_CRIT, F_RATIO = range(11)
+N_FPAR = 11
+#: columns of bflt: the body's volume and its watched strength; of bout: the first moment
+B_VOLUME, B_STRENGTH, B_MOMENT = 7, 8, 13
+N_BFLT, N_BOUT = 9, 19
+#: criterion codes of the watch (ipar[5]): none, Tresca (the paper's "both", and
+#: "tresca"), von Mises ("von_mises", and "either": σ_v ≥ σ_T always)
+CRIT_NONE, CRIT_TRESCA, CRIT_VON_MISES = 0, 1, 2
 
 # columns of the per-pair output rows (pout): force (3) and torque (3) on the pair's first
 # body, then on the second (a wall pair: the force the wall receives in 6-8); the springs'
 # summed stiffness; elastic energy and slip work; the largest overlap; counts of springs,
 # field queries and records
 P_K, P_ENERGY, P_MAXOV, P_NCONTACT, P_NQUERY, P_NREC = 12, 13, 15, 16, 17, 18
-POUT = 19
+# then the first moment of the node forces (6, bout's order) on the first body, on the second
+P_MOMENT = 19
+POUT = 31
 #: pairs are dealt to this many strided chunks, the units of work of the threads
 NCHUNK = 256
 
@@ -166,6 +176,17 @@ def _record(rec_int, rec_flt, k, owner, other, kind, fx, fy, fz, px, py, pz, nx,
         rec_flt[k, 7] = ny
         rec_flt[k, 8] = nz
         rec_flt[k, 9] = depth
+
+
+@numba.njit(cache=True, inline="always")
+def _moment(out, o, fx, fy, fz, rx, ry, rz):
+    """Add sym(f ⊗ r) of one node force ``f`` at lever arm ``r`` to ``out[o:o + 6]`` (xx, yy, zz, xy, xz, yz)."""
+    out[o] += fx * rx
+    out[o + 1] += fy * ry
+    out[o + 2] += fz * rz
+    out[o + 3] += 0.5 * (fx * ry + fy * rx)
+    out[o + 4] += 0.5 * (fx * rz + fz * rx)
+    out[o + 5] += 0.5 * (fy * rz + fz * ry)
 
 
 @numba.njit(cache=True)
@@ -335,6 +356,9 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, cbase, bint, bflt, axes, nodes, c
             out[oi + 3] -= aiy * fz - aiz * fy
             out[oi + 4] -= aiz * fx - aix * fz
             out[oi + 5] -= aix * fy - aiy * fx
+            # Eq. 10's sum: the first moment of the force about each centroid
+            _moment(out, P_MOMENT + 6 * sj, fx, fy, fz, ajx, ajy, ajz)
+            _moment(out, P_MOMENT + 6 * si, -fx, -fy, -fz, aix, aiy, aiz)
             n_contact += 1
             if d > out[P_MAXOV]:
                 out[P_MAXOV] = d
@@ -411,6 +435,7 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
             out[3] += ay * fz - az * fy
             out[4] += az * fx - ax * fz
             out[5] += ax * fy - ay * fx
+            _moment(out, P_MOMENT, fx, fy, fz, ax, ay, az)
             out[6] -= fx
             out[7] -= fy
             out[8] -= fz
@@ -578,10 +603,119 @@ def _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_nor
                            out, rec_int, rec_flt)
 
 
+_SQRT3 = math.sqrt(3.0)
+
+
+@numba.njit(cache=True)
+def _principal_spread(sxx, syy, szz, sxy, sxz, syz):
+    """``σ_max − σ_min`` of a symmetric 3×3 tensor: its eigenvalues by cyclic Jacobi rotations (exact to round-off).
+
+    Strategy: the closed form (trigonometric) loses half the digits where two eigenvalues
+    are equal, which is the two-point load of a grain between plates; Jacobi does not.
+    """
+    a = np.empty((3, 3))
+    a[0, 0] = sxx
+    a[1, 1] = syy
+    a[2, 2] = szz
+    a[0, 1] = a[1, 0] = sxy
+    a[0, 2] = a[2, 0] = sxz
+    a[1, 2] = a[2, 1] = syz
+    scale = abs(sxx) + abs(syy) + abs(szz) + abs(sxy) + abs(sxz) + abs(syz)
+    if scale == 0.0:
+        return 0.0
+    for _sweep in range(32):
+        off = abs(a[0, 1]) + abs(a[0, 2]) + abs(a[1, 2])
+        if off <= 1e-17 * scale:
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                apq = a[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                if abs(theta) > 1e150:
+                    t = 0.5 / theta
+                else:
+                    t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                    if theta < 0.0:
+                        t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * c
+                for k in range(3):
+                    akp = a[k, p]
+                    akq = a[k, q]
+                    a[k, p] = c * akp - sn * akq
+                    a[k, q] = sn * akp + c * akq
+                for k in range(3):
+                    apk = a[p, k]
+                    aqk = a[q, k]
+                    a[p, k] = c * apk - sn * aqk
+                    a[q, k] = sn * apk + c * aqk
+    return max(a[0, 0], a[1, 1], a[2, 2]) - min(a[0, 0], a[1, 1], a[2, 2])
+
+
+@numba.njit(cache=True)
+def _criterion_ratio(m, o, volume, strength, crit, exact):
+    """σ/σ_B of one body from its first moment ``m[o:o + 6]`` (N·m), volume (m³) and strength (Pa).
+
+    The stress is ``σ = sym Σ f ⊗ (p − x) / V`` (Eq. 10); ``crit`` :data:`CRIT_TRESCA`
+    gives ``σ_T / σ_B`` with ``σ_T = ½ (σ_max − σ_min)`` (Eq. 11), :data:`CRIT_VON_MISES`
+    ``σ_v / σ_B`` (Eq. 12). Not ``exact``: a Tresca ratio that cannot reach 1 (``σ_v <
+    √3 σ_B`` (1 − 10⁻⁶), as ``σ_T ≤ σ_v / √3``) comes back as the bound ``σ_v / (2 σ_B)``
+    below it (``σ_T ≥ σ_v / 2``), without the eigenvalues.
+    """
+    sxx = m[o] / volume
+    syy = m[o + 1] / volume
+    szz = m[o + 2] / volume
+    sxy = m[o + 3] / volume
+    sxz = m[o + 4] / volume
+    syz = m[o + 5] / volume
+    vm = math.sqrt(0.5 * ((sxx - syy) ** 2 + (syy - szz) ** 2 + (szz - sxx) ** 2)
+                   + 3.0 * (sxy * sxy + sxz * sxz + syz * syz))
+    if crit == CRIT_VON_MISES:
+        return vm / strength
+    if not exact and vm < _SQRT3 * strength * (1.0 - 1e-6):
+        return 0.5 * vm / strength
+    return 0.5 * _principal_spread(sxx, syy, szz, sxy, sxz, syz) / strength
+
+
+@numba.njit(cache=True)
+def watched_ratio(bout, bflt, crit):
+    """``(largest ratio, its row)`` over the bodies with a finite strength in ``bflt`` (-1: none).
+
+    Exact where the ratio may reach 1; below that a bound under 1 (:func:`_criterion_ratio`).
+    """
+    best = 0.0
+    row = -1
+    for b in range(bout.shape[0]):
+        s = bflt[b, B_STRENGTH]
+        if not (s < math.inf) or not (s > 0.0):
+            continue
+        r = _criterion_ratio(bout[b], B_MOMENT, bflt[b, B_VOLUME], s, crit, False)
+        if row < 0 or r > best:
+            best = r
+            row = b
+    return best, row
+
+
+@numba.njit(cache=True)
+def criterion_ratios(moments, volumes, strengths, crit):
+    """(B,) exact criterion ratios σ_T/σ_B or σ_v/σ_B (``crit``) of first moments ``moments`` (B, 6), N·m."""
+    out = np.empty(moments.shape[0])
+    for b in range(moments.shape[0]):
+        out[b] = _criterion_ratio(moments[b], 0, volumes[b], strengths[b], crit, True)
+    return out
+
+
 @numba.njit(cache=True)
 def _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
-            want_rec):
-    """The pairs' rows into the bodies and walls, in pair order, and the step's totals."""
+            want_rec, crit):
+    """The pairs' rows into the bodies and walls, in pair order, and the step's totals.
+
+    With a criterion (``crit``, :data:`CRIT_TRESCA` or :data:`CRIT_VON_MISES`), also the
+    largest criterion ratio of the watched bodies into ``fpar[F_RATIO]`` and its row into
+    ``info[5]`` (-1: none watched) (:func:`watched_ratio`).
+    """
     nb = pos.shape[0]
     npairs = pairs.shape[0]
     force[:, :] = 0.0
@@ -589,6 +723,8 @@ def _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_in
     wall_force[:, :] = 0.0
     for b in range(nb):
         bout[b, 0] = 0.0
+        for k in range(6):
+            bout[b, B_MOMENT + k] = 0.0
     for w in range(N_FPAR, fpar.shape[0]):
         fpar[w] = 0.0
     n_contact = 0
@@ -603,11 +739,15 @@ def _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_in
         for k in range(3):
             force[a, k] += pout[p, k]
             torque[a, k] += pout[p, 3 + k]
+        for k in range(6):
+            bout[a, B_MOMENT + k] += pout[p, P_MOMENT + k]
         bout[a, 0] += pout[p, P_K]
         if pairs[p, 2] == 0:
             for k in range(3):
                 force[b, k] += pout[p, 6 + k]
                 torque[b, k] += pout[p, 9 + k]
+            for k in range(6):
+                bout[b, B_MOMENT + k] += pout[p, P_MOMENT + 6 + k]
             bout[b, 0] += pout[p, P_K]
         else:
             for k in range(3):
@@ -647,6 +787,12 @@ def _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_in
     info[2] = n_contact
     info[3] = n_query
     info[4] = n_rec
+    fpar[F_RATIO] = 0.0
+    info[5] = -1
+    if crit != CRIT_NONE:
+        r, row = watched_ratio(bout, bflt, crit)
+        fpar[F_RATIO] = r
+        info[5] = row
     fpar[F_MAX_OVERLAP] = maxov
     fpar[F_ELASTIC] = e_el
     fpar[F_DISSIPATION] = e_slip
@@ -664,13 +810,16 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     ``fpar`` (float64, :data:`N_FPAR` + W): ``kn, ks, mu, mu_wall, dt, half_skin`` in; out:
     the largest overlap, the elastic energy of the springs and the work of Coulomb slip
     of this step, the critical time step ``min_b sqrt(m_eff,b / k_b)`` of the bodies
-    in contact (``inf`` without contact), and in ``fpar[N_FPAR + w]`` the summed node
+    in contact (``inf`` without contact), the largest criterion ratio of the watched
+    bodies (``F_RATIO``, 0 without a watch), and in ``fpar[N_FPAR + w]`` the summed node
     stiffness of wall w's contacts (N/m, for wall servos). ``ipar = (step, update,
-    want_rec, check_skin, temporal_culling)``; ``info`` (int64, 6) receives ``(status,
-    bad_index, n_contact, n_query, n_records, -)``. ``bout`` (B, 13) receives each body's
-    summed node stiffness ``Σ max(kn_node, ks_node)`` (N/m) in column 0 and, on an
-    updating step, the position and rotation matrix the forces were computed at in
-    columns 1–3 and 4–12. ``pout`` (P, :data:`POUT`) is scratch: one row per pair.
+    want_rec, check_skin, temporal_culling, criterion code)``; ``info`` (int64, 6)
+    receives ``(status, bad_index, n_contact, n_query, n_records, row of the largest
+    ratio or -1)``. ``bout`` (B, :data:`N_BOUT`) receives each body's summed node
+    stiffness ``Σ max(kn_node, ks_node)`` (N/m) in column 0, on an updating step the
+    position and rotation matrix the forces were computed at in columns 1–3 and 4–12,
+    and the first moment of its node forces in columns 13–18 (:data:`B_MOMENT`).
+    ``pout`` (P, :data:`POUT`) is scratch: one row per pair.
     ``pairs`` rows are ``(a, b, kind, node slab offset, cluster slab offset)``;
     ``recheck``/``recheck_cl`` hold the temporal-culling bounds of each pair's nodes and
     clusters (:func:`_nodes_in_body`).
@@ -708,7 +857,7 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
                     angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu,
                     mu_wall, dt, step, update, want_rec, cull, recheck_cl)
     _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
-            want_rec)
+            want_rec, ipar[5])
 
 
 @numba.njit(cache=True, parallel=True, nogil=True)
@@ -741,4 +890,4 @@ def _contact_kernel_parallel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_no
                     angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu,
                     mu_wall, dt, step, update, want_rec, cull, recheck_cl)
     _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
-            want_rec)
+            want_rec, ipar[5])

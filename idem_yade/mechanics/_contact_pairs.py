@@ -16,7 +16,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ._contact_kernel import _NO_STAMP, F_DT_CRIT, N_FPAR, POUT, _live_slabs
+from ._contact_kernel import B_MOMENT, B_STRENGTH, B_VOLUME, N_BFLT, N_BOUT, _NO_STAMP, F_DT_CRIT, N_FPAR, POUT, _live_slabs
 from ._contact_law import effective_mass, node_areas
 
 log = logging.getLogger(__name__)
@@ -201,7 +201,10 @@ class _PairLists:
             bflt.append(hit[2])
             axes.append(hit[3])
         self._bint = np.array(bint, dtype=np.int64).reshape(nb, 8)
-        self._bflt = np.array(bflt, dtype=np.float64).reshape(nb, 7)
+        self._bflt = np.empty((nb, N_BFLT))
+        self._bflt[:, :7] = np.array(bflt, dtype=np.float64).reshape(nb, 7)
+        self._bflt[:, B_VOLUME] = [g.particle.volume for g in geoms]
+        self._bflt[:, B_STRENGTH] = math.inf  # not watched (ContactModel.watch fills it in)
         self._axes = np.array(axes, dtype=np.float64).reshape(nb, 3, 3)
         st = self._store
         # nodes: body-frame position and stiffness weight (one array: one kernel argument);
@@ -216,13 +219,14 @@ class _PairLists:
         self._rot = np.zeros((nb, 3, 3))
         # per body, out of the kernel: summed node stiffness; position and rotation of the
         # last updating step (for replace_body)
-        self._bout = np.full((nb, 13), np.nan)
+        self._bout = np.full((nb, N_BOUT), np.nan)
         self._bout[:, 0] = 0.0
+        self._bout[:, B_MOMENT:] = 0.0
         self._last_ids = self._ids
         self._force = np.zeros((nb, 3))
         self._torque = np.zeros((nb, 3))
         self._wall_force = np.zeros((nw, 3))
-        self._ipar = np.zeros(5, dtype=np.int64)
+        self._ipar = np.zeros(6, dtype=np.int64)
         self._info = np.zeros(6, dtype=np.int64)
         skin = self.params.skin
         if skin is None:

@@ -80,8 +80,9 @@ import numba
 import numpy as np
 
 from ..particles.particle import ImageParticle
-from ._contact_kernel import (_BAD_BODY, _BAD_WALL, _NO_STAMP, _REBUILD, F_DISSIPATION, F_DT_CRIT, F_ELASTIC,
-                              F_MAX_OVERLAP, N_FPAR, _contact_kernel, _contact_kernel_parallel)
+from ._contact_kernel import (_BAD_BODY, _BAD_WALL, _NO_STAMP, _REBUILD, B_MOMENT, B_STRENGTH, B_VOLUME, CRIT_NONE,
+                              CRIT_TRESCA, CRIT_VON_MISES, F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP,
+                              F_RATIO, N_FPAR, _contact_kernel, _contact_kernel_parallel, criterion_ratios)
 from ._contact_law import (REFERENCE_NODE_AREA, STIFFNESS_LAWS, ContactParams, ContactPatches, ContactResult,
                            NodeForces, Overlap, coordination_number, critical_timestep, effective_mass, node_areas,
                            spot_link_distance)
@@ -174,6 +175,9 @@ class ContactModel(_PairLists):
         self._ids.flags.writeable = False
         self._wall_ids.flags.writeable = False
         self.n_rebuilds = 0
+        self._watch_code = CRIT_NONE  # the criterion watch (watch()): code, {id: strength}, the bflt it is in
+        self._watch_strengths = {}
+        self._watch_bflt = None
 
     @property
     def params(self):
@@ -282,6 +286,7 @@ class ContactModel(_PairLists):
         "_params", "leaf_size", "_geoms", "_walls", "_ids", "_wall_ids", "_bint", "_bflt", "_axes", "_nodes",
         "_cl", "_cl_node", "_pool", "_wall_normal", "_radius", "_rot", "_force", "_torque", "_wall_force",
         "_ipar", "_info", "_fpar", "_skin", "_areas", "_store", "_place", "_pending", "_caps",
+        "_watch_code", "_watch_strengths", "_watch_bflt",
     })
     #: Per-step scratch buffers: only their sizes are state (the kernel writes into them).
     _SCRATCH = {"_rec_int": np.int64, "_rec_flt": np.float64, "_pout": np.float64}
@@ -388,13 +393,16 @@ class ContactModel(_PairLists):
             self._repack()
         elif self._pending is not None:
             self._apply_pending(pos, quat, wall_pos)
+        if self._watch_code != CRIT_NONE and self._watch_bflt is not self._bflt:
+            self._fill_watch()
         fpar = self._fpar
         fpar[4] = dt
         ipar = self._ipar
         ipar[0] = self._step + 1 if update else self._step
         ipar[1] = update
-        ipar[2] = want_rec
+        ipar[2] = want_rec or self._watch_code != CRIT_NONE  # a watched step keeps its records (last_result)
         ipar[4] = self.temporal_culling
+        ipar[5] = self._watch_code
         for attempt in range(2):
             if not self._pairs_valid:
                 # state is checked by the kernel first; rebuild only from finite state
@@ -561,17 +569,107 @@ class ContactModel(_PairLists):
             return np.zeros(self._wall_ids.size)
         return self._fpar[N_FPAR:N_FPAR + self._wall_ids.size].copy()
 
-    def last_result(self):
-        """:class:`ContactResult` (without details) of the last :meth:`compute` or :meth:`compute_forces`.
+    def last_result(self, *, details=False):
+        """:class:`ContactResult` of the last :meth:`compute` or :meth:`compute_forces`.
 
-        Rows follow :attr:`ids`; call it before the next step.
+        Rows follow :attr:`ids`; call it before the next step. ``details``: with the node
+        records, which a step keeps when it asked for them or when a criterion is watched
+        (:meth:`watch`); RuntimeError otherwise.
         """
         info = self._info.tolist()
         f = self._fpar
+        records = None
+        if details:
+            if self._dirty or not self._ipar[2]:
+                raise RuntimeError("the last contact step kept no node records: compute(want_details=True) or "
+                                   "watch() a criterion")
+            k = info[4]
+            records = (self._rec_int[:k].copy(), self._rec_flt[:k].copy(), self._ids, self._wall_ids)
         return ContactResult(self._ids, self._force.copy(), self._torque.copy(), self._wall_ids,
                              self._wall_force.copy(), info[2], info[3], self._pairs.shape[0], f.item(F_MAX_OVERLAP),
-                             elastic_energy=f.item(F_ELASTIC), friction_dissipation=f.item(F_DISSIPATION),
-                             dt_critical=f.item(F_DT_CRIT))
+                             bool(details), records, elastic_energy=f.item(F_ELASTIC),
+                             friction_dissipation=f.item(F_DISSIPATION), dt_critical=f.item(F_DT_CRIT))
+
+    # ------------------------------------------------------------------ the criterion watch
+    #: Criterion names (:data:`idem_yade.breakage.stress.CRITERIA`) → the ratio the watch computes.
+    _CRITERION_CODES = {"both": CRIT_TRESCA, "tresca": CRIT_TRESCA, "von_mises": CRIT_VON_MISES,
+                        "either": CRIT_VON_MISES}
+
+    def watch(self, strengths, criterion="both"):
+        """Evaluate the breakage criterion of the bodies ``strengths`` names at every step, in the kernel.
+
+        Each step then also gives the largest criterion ratio over them (:meth:`watched`):
+        the stress of Eq. 10 from the same node forces the step applies, about each
+        body's centroid at that step, over its particle's volume; ``σ_T / σ_B`` (Eq. 11)
+        for ``"both"`` and ``"tresca"`` (``"both"`` is the Tresca condition,
+        :func:`~idem_yade.breakage.stress.criterion_met`), ``σ_v / σ_B`` (Eq. 12) for
+        ``"von_mises"`` and ``"either"``; and each watched step keeps its node records, so
+        that :meth:`last_result` ``(details=True)`` can give a breakage check the step at
+        which the ratio passed 1. The forces are not changed.
+
+        Parameters
+        ----------
+        strengths : dict or None
+            ``{body id: σ_B (Pa, > 0; inf: not watched)}``; ids not registered are
+            ignored (they are watched once added). None or empty: stop watching. Kept by
+            reference: pass a new dict to change it.
+        criterion : {"both", "tresca", "von_mises", "either"}
+        """
+        code = self._CRITERION_CODES.get(criterion)
+        if code is None:
+            raise ValueError(f"criterion must be one of {tuple(self._CRITERION_CODES)}, got {criterion!r}")
+        if not strengths:
+            self._watch_code, self._watch_strengths, self._watch_bflt = CRIT_NONE, {}, None
+            return
+        if strengths is self._watch_strengths and code == self._watch_code:
+            return
+        for i, v in strengths.items():
+            if not (float(v) > 0.0):  # (NaN fails too)
+                raise ValueError(f"strength of body {i} must be > 0 Pa (inf: not watched), got {v!r}")
+        self._watch_code, self._watch_strengths, self._watch_bflt = code, strengths, None
+
+    def _fill_watch(self):
+        get = self._watch_strengths.get
+        self._bflt[:, B_STRENGTH] = [float(get(int(i), math.inf)) for i in self._ids.tolist()]
+        self._watch_bflt = self._bflt
+
+    def watched(self):
+        """``(ratio, body id)``: the largest criterion ratio of the watched bodies at the last step and whose it is.
+
+        Exact (to round-off, the ratio :func:`~idem_yade.breakage.breaker.check_criterion`
+        computes from the node forces) where it may reach 1; below about 0.58 (Tresca), a
+        bound under the ratio. ``(0.0, None)`` without a watch or before a step.
+        """
+        if self._watch_code == CRIT_NONE or self._dirty:
+            return 0.0, None
+        row = int(self._info[5])
+        if row < 0:
+            return 0.0, None
+        return float(self._fpar[F_RATIO]), int(self._ids[row])
+
+    def stress_moments(self):
+        """(B, 6) first moment of each body's node forces at the last step, ``sym Σ f ⊗ (p − x)`` (N·m).
+
+        Columns xx, yy, zz, xy, xz, yz; rows in :attr:`ids` order, ``x`` the centroid at
+        that step; divided by the volume it is the stress of Eq. 10.
+        """
+        if self._dirty:
+            return np.zeros((self._ids.size, 6))
+        return self._bout[:, B_MOMENT:B_MOMENT + 6].copy()
+
+    def criterion_ratios(self, strengths, criterion="both"):
+        """(B,) each body's criterion ratio at the last step, exact (rows in :attr:`ids` order).
+
+        ``strengths``: (B,) σ_B in Pa, or one value for all; ``criterion`` as :meth:`watch`.
+        """
+        code = self._CRITERION_CODES.get(criterion)
+        if code is None:
+            raise ValueError(f"criterion must be one of {tuple(self._CRITERION_CODES)}, got {criterion!r}")
+        s = np.broadcast_to(np.asarray(strengths, dtype=np.float64), (self._ids.size,)).copy()
+        if np.any(~(s > 0.0)):
+            raise ValueError(f"strengths must be > 0 Pa, got {s[~(s > 0.0)][0]!r}")
+        vol = np.array([self._geoms[int(i)].particle.volume for i in self._ids.tolist()], dtype=np.float64)
+        return criterion_ratios(np.ascontiguousarray(self.stress_moments()), vol, s, code)
 
     def overlaps(self, ids, pos, quat, wall_pos=None, *, tolerance=0.0):
         """Overlaps deeper than ``tolerance`` (m), without touching the histories.

@@ -44,18 +44,23 @@ import time as _time
 import numba
 import numpy as np
 
-from ._contact_kernel import F_DISSIPATION, F_DT_CRIT, N_FPAR
+from ._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_RATIO, N_FPAR
 from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
 from .servo import WallServo, servo_speed
 from .timestep import TimeStep
 
-__all__ = ["Engine", "integrate", "integrate_numpy", "WORK_TERMS", "step_work", "damping_work"]
+__all__ = ["Engine", "integrate", "integrate_numpy", "WORK_TERMS", "RATIO_STOP", "step_work", "damping_work"]
 
 #: Slots of the work accumulator of :func:`integrate` (J): local-damping dissipation,
 #: work of gravity, work of walls and fixed bodies on the grains.
 WORK_TERMS = ("damping", "gravity_work", "wall_work")
+
+#: A watched criterion ratio (:meth:`ContactModel.watch <idem_yade.mechanics.contact.ContactModel.watch>`)
+#: at or above this stops :meth:`Engine.step` (and the YADE host's run) after the step: 1
+#: less a margin for the round-off between the kernel's sums and the breakage check's.
+RATIO_STOP = 1.0 - 1e-9
 
 log = logging.getLogger(__name__)
 
@@ -385,6 +390,7 @@ class Engine:
         self._version = None
         self._result = None
         self._fast_result_valid = False
+        self.crossing = None  # (ratio, body id) when the last step() stopped at a watched criterion
         #: work of the steps so far (:data:`WORK_TERMS`, J), summed by the integrator kernel
         self.work = np.zeros(len(WORK_TERMS))
         #: energy dissipated by Coulomb slip so far, J (the contact kernel's slip work, summed every step)
@@ -533,7 +539,7 @@ class Engine:
     _NOT_STATE = frozenset({
         "scene", "params", "model", "_version", "_result", "_fast_result_valid", "ids",
         "wall_ids", "inv_mass", "inertia", "fixed", "ext_force", "ext_torque", "_has_ext", "_force", "_torque",
-        "_gravity", "initial_overlaps",
+        "_gravity", "initial_overlaps", "crossing",
     })
 
     def get_state(self):
@@ -680,6 +686,10 @@ class Engine:
         has_walls = wall_pos.shape[0] > 0
         work = self.wall_work
         servo_rows = self._servo_rows
+        watching = model._watch_code != 0
+        fpar_out = model._fpar
+        self.crossing = None
+        done = 0
         for k in range(n):
             details = want_details_last and k == n - 1
             if details:
@@ -692,6 +702,11 @@ class Engine:
                 force, torque, wall_force = model.compute_forces(pos, quat, vel, angvel, wall_pos, wall_vel, dt)
                 self._result = None
                 self._fast_result_valid = True
+            crossed = watching and fpar_out.item(F_RATIO) >= RATIO_STOP
+            if crossed:
+                if self._result is None:  # this step's node records, before the next step overwrites them
+                    self._result = model.last_result(details=True)
+                self.crossing = model.watched()
             if self._has_ext:
                 force = force + self.ext_force
                 torque = torque + self.ext_torque
@@ -712,17 +727,30 @@ class Engine:
                 wall_pos += wall_vel * dt
             scene.step += 1
             scene.time += dt
+            done += 1
+            if crossed:
+                break
         if has_walls:
             self.wall_force = model._wall_force.copy()
+        return done
 
-    def step(self, n=1, *, want_details=False):
-        """Advance ``n`` steps; the last one keeps contact details if ``want_details``."""
+    def step(self, n=1, *, want_details=False, strengths=None, criterion="both"):
+        """Advance ``n`` steps; the last one keeps contact details if ``want_details``. Returns the steps done.
+
+        ``strengths`` (``{body id: σ_B, Pa}``, optional): watch the breakage criterion
+        (``criterion``, :meth:`ContactModel.watch <idem_yade.mechanics.contact.ContactModel.watch>`)
+        at every step, and stop after the first step at which a watched body's ratio
+        reaches :data:`RATIO_STOP`: that step keeps its contact details
+        (:attr:`last_contacts`) and :attr:`crossing` is ``(ratio, body id)`` (None when
+        the run went the ``n`` steps). None: no watch (the model's watch is cleared).
+        """
         n = int(n)
         if n < 0:
             raise ValueError(f"number of steps must be >= 0, got {n}")
         if self.scene.version != self._version:
             self.sync_from_scene()
-        self._advance(n, want_details)
+        self.model.watch(strengths, criterion)
+        return self._advance(n, want_details)
 
     def sync_from_scene(self):
         """Re-read the scene (after bodies or walls were changed from outside the engine).

@@ -266,6 +266,15 @@ class Simulation:
     run_info : dict or None
         What the run was started with (experiment, setup parameters, engine, options),
         stored in each checkpoint's ``run`` group for :func:`resume`.
+    watch_criterion : bool, keyword-only
+        Catch the criterion when it is met (issue 28): the host evaluates every grain's
+        criterion ratio at every step (from the node forces of that step, in the contact
+        kernel) and stops after the first step at which one reaches 1; the breakage check
+        runs at that step, whatever ``check_every``. A grain that meets the criterion but
+        cannot be broken (:func:`~idem_yade.breakage.breaker.break_particle` refuses: say
+        its load is one-sided, as when a plate strikes it) is not watched until the next
+        regular check. Needs a host with ``crossing`` (both hosts have it);
+        False: only the regular checks, every ``check_every`` steps.
 
     Attributes
     ----------
@@ -290,7 +299,8 @@ class Simulation:
     """
 
     def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
-                 recorder=None, progress=None, progress_seconds=5.0, end_time=None, checkpointer=None, run_info=None):
+                 recorder=None, progress=None, progress_seconds=5.0, end_time=None, checkpointer=None, run_info=None,
+                 watch_criterion=True):
         n_steps = check_steps(n_steps, "n_steps")
         if end_time is not None and not (math.isfinite(float(end_time)) and float(end_time) >= 0.0):
             raise ValueError(f"end_time must be a finite time >= 0 s, got {end_time!r}")
@@ -327,6 +337,10 @@ class Simulation:
         self._breakage_energy = 0.0
         self._pending = None  # energy bookkeeping of the last check's replacements, settled one step later
         self._floor_warned = False
+        self.watch_criterion = bool(watch_criterion) and config is not None and hasattr(host, "crossing")
+        self._no_break = set()  # grains that met the criterion but could not be broken: not watched
+        self._watch_key = None  # (events, refusals) the watched strengths were made for
+        self._watch_strengths = None
         if host.top_wall is not None:
             ids, pos, *_ = host.wall_state()
             self._top_start = pos[list(ids).index(host.top_wall)].copy()
@@ -409,6 +423,7 @@ class Simulation:
             )
             if not res.broken:
                 log.info("grain %d meets the criterion but does not break: %s", view.id, res.reason)
+                self._no_break.add(view.id)
                 continue
             if pending is None:  # the state before the first replacement, for the energy account
                 pending = dict(elastic=contact_elastic_energy(contacts, ids, self._ratio),
@@ -551,6 +566,19 @@ class Simulation:
         return (m + self.fines.mass - self.initial_mass) / self.initial_mass if self.initial_mass else 0.0
 
     # ------------------------------------------------------------------ loop
+    def _watch_args(self):
+        """The host's ``advance`` arguments of the criterion watch: each grain's strength (made again after
+        a breakage), and the criterion; none without the watch."""
+        if not self.watch_criterion:
+            return {}
+        key = (len(self.events), frozenset(self._no_break))
+        if key != self._watch_key:
+            default = self.config.strength
+            self._watch_strengths = {v.id: float(v.meta.get("strength", default)) for v in self.host.bodies()
+                                     if v.id not in self._no_break}
+            self._watch_key = key
+        return {"strengths": self._watch_strengths, "criterion": self.config.criterion}
+
     def _record(self, force=False, force_frame=None):
         if self.recorder is None:
             return
@@ -625,8 +653,16 @@ class Simulation:
             at_check = self.config is not None and nxt % self.check_every == 0
             at_output = nxt % self.output_every == 0 or nxt == end
             t = _time.perf_counter()
-            host.advance(nxt - s, want_details=at_check or at_output or (settle and self.settle_needs_details()))
+            host.advance(nxt - s, want_details=at_check or at_output or (settle and self.settle_needs_details()),
+                         **self._watch_args())
             self.timings["contact"] += _time.perf_counter() - t
+            if self.watch_criterion:
+                if at_check:
+                    self._no_break.clear()  # a regular check looks at every grain again
+                if host.crossing is not None:
+                    # a grain met its criterion at this step (its contact details are kept): check it now
+                    at_output = at_output and host.step == nxt
+                    at_check = True
             if settle:
                 self._settle_energy()
             if at_output:
