@@ -91,14 +91,32 @@ def angular_particle(voxels, node_spacing_vox=None):
 CHECK_EVERY = 20
 
 
+def _initial_gaps(host, particle):
+    """The two plates' initial clearance to the grain, summed, m: the plates' distance less the grain's node height."""
+    ids, pos, *_ = host.wall_state()
+    (view,) = host.bodies()
+    z = (particle.nodes @ _rot(view.quat).T)[:, 2]
+    return float(abs(pos[0, 2] - pos[1, 2]) - (z.max() - z.min()))
+
+
+def _rot(quat):
+    from idem_yade.particles.frames import quat_to_matrix
+
+    return quat_to_matrix(np.asarray(quat, dtype=np.float64))
+
+
 def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY, speed=2.0):
     """Crush the grain between plates until it first breaks (a breakage check every ``check_every`` steps).
 
+    Where the package has it (issue 28), the run's criterion watch breaks the grain at the
+    step its σ_T first passes σ_B, whatever ``check_every``; the row is taken there.
+
     Returns a dict: ``voxels``; ``force`` (N), the load through the grain at the check
     that broke it, the mean of the two plates' forces; ``top`` and ``bottom`` (N), each
-    plate's force there; ``travel`` (m, top plate since the start); ``beyond`` (m, travel
-    minus the two initial gaps); ``fragments``, ``steps``, ``seconds``; the forces are NaN
-    if it did not break within ``max_travel``.
+    plate's force there; ``ratio``, σ_T/σ_B of the breaking grain there; ``travel`` (m,
+    top plate since the start); ``beyond`` (m, travel minus the two initial gaps between
+    the plates and the grain's nodes); ``fragments``, ``steps``, ``seconds``; the forces
+    are NaN if it did not break within ``max_travel``.
 
     Why the mean: at 2 m/s the grain rings between the plates (the top plate strikes it;
     a period of about 1.5 µs against the 5–8 µs to the first fracture), so each plate's
@@ -112,7 +130,7 @@ def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY, speed=2
     particle = angular_particle(voxels)
     scene = setup.build(particles=[particle])
     host = StandaloneHost(scene)
-    gaps = 2 * 0.25 * particle.voxel_size  # SingleSphereSetup leaves a quarter voxel at each plate
+    gaps = _initial_gaps(host, particle)
     run = sim.Simulation(host, 10**9, config=sim.breakage_config(setup), check_every=check_every,
                          output_every=10**9)
     ids, pos, *_ = host.wall_state()
@@ -120,19 +138,30 @@ def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY, speed=2
     z0 = pos[top, 2]
     bottom = 1 - top
     out = dict(voxels=voxels, force=math.nan, top=math.nan, bottom=math.nan, travel=math.nan, beyond=math.nan,
-               fragments=0)
-    while True:
-        host.advance(check_every, want_details=True)
+               fragments=0, ratio=math.nan)
+    check = run.check_breakage
+
+    def check_and_read():  # the plates at the check that breaks the grain (the run's own loop calls it)
         ids, pos, normal, vel, force = host.wall_state()
         travel = z0 - pos[top, 2]
         f_top = float(-force[top] @ normal[top])
         f_bottom = float(-force[bottom] @ normal[bottom])
-        events = run.check_breakage()
-        if events:
+        events = check()
+        if events and not out["fragments"]:
             out.update(force=0.5 * (f_top + f_bottom), top=f_top, bottom=f_bottom, travel=travel,
-                       beyond=travel - gaps, fragments=len(events[0].fragments))
-            break
-        if travel > max_travel:
+                       beyond=travel - gaps, fragments=len(events[0].fragments),
+                       ratio=events[0].sigma_T / STRENGTH)
+        return events
+
+    run.check_breakage = check_and_read
+    while not out["fragments"]:
+        if hasattr(run, "run_for"):
+            run.run_for(check_every)
+        else:  # (an old checkout)
+            host.advance(check_every, want_details=True)
+            check_and_read()
+        ids, pos, *_ = host.wall_state()
+        if z0 - pos[top, 2] > max_travel:
             break
     out.update(steps=host.step, seconds=time.perf_counter() - t0)
     return out
@@ -173,17 +202,22 @@ def print_crushing(rows):
     r0 = rows[0]
     print(f"1. one angular grain (d = {DIAMETER * 1e3:g} mm, angularity 0.6, elongation 1.25) crushed between plates, "
           f"{r0['speed']:g} m/s, σ_B = {STRENGTH / 1e6:g} MPa: first fracture (ratios to {r0['reference']} voxels)")
-    print(f"{'voxels':>7}{'load (N)':>10}{'ratio':>7}{'top (N)':>9}{'ratio':>7}{'bottom (N)':>12}"
+    print(f"{'voxels':>7}{'σT/σB':>7}{'load (N)':>10}{'ratio':>7}{'top (N)':>9}{'ratio':>7}{'bottom (N)':>12}"
           f"{'travel (µm)':>13}{'beyond contact (µm)':>21}{'ratio':>7}{'pieces':>8}{'steps':>8}{'time (s)':>10}")
     for r in rows:
-        print(f"{r['voxels']:>7d}{r['force']:>10.2f}{r['force_ratio']:>7.3f}{r['top']:>9.2f}{r['top_ratio']:>7.3f}"
-              f"{r['bottom']:>12.2f}{r['travel'] * 1e6:>13.2f}{r['beyond'] * 1e6:>21.2f}{r['beyond_ratio']:>7.3f}"
-              f"{r['fragments']:>8d}{r['steps']:>8d}{r['seconds']:>10.1f}")
+        print(f"{r['voxels']:>7d}{r['ratio']:>7.3f}{r['force']:>10.2f}{r['force_ratio']:>7.3f}{r['top']:>9.2f}"
+              f"{r['top_ratio']:>7.3f}{r['bottom']:>12.2f}{r['travel'] * 1e6:>13.2f}{r['beyond'] * 1e6:>21.2f}"
+              f"{r['beyond_ratio']:>7.3f}{r['fragments']:>8d}{r['steps']:>8d}{r['seconds']:>10.1f}")
     v = crushing_verdict(rows)
     yes = {True: "yes", False: "NO"}
     print(f"within 10 % from 32 voxels up (target): load {yes[v['force_ratio']]}, top plate {yes[v['top_ratio']]}, "
           f"travel beyond contact {yes[v['beyond_ratio']]}")
-    print("(load = the mean of the two plates' forces at the check that broke the grain, the load the criterion")
+    f1 = {r["voxels"]: abs(r["force_ratio"] - 1.0) for r in rows}
+    print("F1 (load) within 5 % from 16 voxels up and 10 % at 10 (issue 28's goal): "
+          + yes[all(e <= 0.05 for n, e in f1.items() if n >= 16) and all(e <= 0.10 for n, e in f1.items() if n < 16)]
+          + " (largest: " + ", ".join(f"{n}: {100 * e:.1f} %" for n, e in f1.items()) + ")")
+    print("(σT/σB: the breaking grain's Tresca stress over its strength at the breaking step;")
+    print(" load = the mean of the two plates' forces at the check that broke the grain, the load the criterion")
     print(" sees; each plate's force swings about it as the grain rings between them: first_fracture's docstring)")
 
 

@@ -23,7 +23,8 @@ import yade
 from yade import wrapper as _yw
 from yade import Quaternion as _Quaternion, Vector3 as _Vector3
 
-from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP, N_FPAR
+from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP, F_RATIO, N_FPAR
+from ..mechanics.integrator import RATIO_STOP
 from ..mechanics.contact import ContactModel, ContactParams, ContactResult
 from ..mechanics.integrator import WORK_TERMS, _integrate_kernel, step_work
 from ..mechanics.timestep import DEFAULT_SAFETY, TimeStep
@@ -209,6 +210,7 @@ class YadeHost:
         #: energy dissipated by Coulomb slip so far, J (the contact kernel's slip work, every step)
         self.friction = 0.0
         self._stop = False
+        self.crossing = None  # (ratio, body id): the step at which a watched criterion passed 1 (run stops after it)
         self._hooks_ran_at = -1
         #: added to ``O.iter`` for the step count of a resumed run (``O.iter`` cannot be set)
         self.iter_offset = 0
@@ -561,6 +563,15 @@ class YadeHost:
                                          dt_critical=float(f[F_DT_CRIT]))
         return self._result
 
+    def _crossed(self):
+        """A watched criterion passed 1 at this contact step: keep its details, stop the run after the step."""
+        m = self.model
+        if self._result is None or not self._result.has_details:
+            self._result = m.last_result(details=True)
+            self._fast_valid = False
+        self.crossing = m.watched()
+        self._stop = True
+
     def step(self, details=False):
         """One contact step: [due hooks], read states, compute contacts, write permanent forces.
 
@@ -619,6 +630,8 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
+            if m._watch_code and m._fpar.item(F_RATIO) >= RATIO_STOP:
+                self._crossed()
             # the step NewtonIntegrator takes next (DESIGN.md §4), from this step's contacts
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
             if dt != self._dt_set:
@@ -831,6 +844,8 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
+            if m._watch_code and m._fpar.item(F_RATIO) >= RATIO_STOP:
+                self._crossed()
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
             self.friction += m._fpar.item(F_DISSIPATION)
             _integrate_kernel(pos, quat, vel, angvel, self._angmom, self._inv_mass, self._inertia, self._fixed,
@@ -935,11 +950,16 @@ class YadeHost:
         the other engines (``NewtonIntegrator``, progress and check ``PyRunner``s) run
         inside ``O.step()`` as usual. The trajectory is the one ``O.run(n_steps)`` gives,
         bit for bit, with about 15 µs less per step (docs/yade.md). ``want_details``:
-        the last step's :attr:`last` keeps its node details.
+        the last step's :attr:`last` keeps its node details. With a criterion watched
+        (:meth:`ContactModel.watch <idem_yade.mechanics.contact.ContactModel.watch>`), the
+        run stops after the first step at which a watched ratio reaches
+        :data:`~idem_yade.mechanics.integrator.RATIO_STOP`, with that step's details in
+        :attr:`last` and ``(ratio, body id)`` in :attr:`crossing`.
         """
         if self._engine is None:
             raise RuntimeError("call install() before run()")
         n_steps = int(n_steps)
+        self.crossing = None
         if self._engine_motion:
             return self._run_engine(n_steps, want_details)
         self._stop = False

@@ -59,7 +59,7 @@ from ..results.analysis import kinetic_energy as _kinetic_energy
 from ..results.palette import grain_colour
 from ._yade_bodies import YADE_NONDIAGONAL_LIMIT, level_set_shape, levelset_mass_properties, particle_body, wall_body
 from ._yade_loop import O, HostTimings, YadeHost
-from .base import BodyView, HostBase, initial_of, overlap_tolerance, refuse_overlaps
+from .base import BodyView, Crossing, HostBase, initial_of, overlap_tolerance, refuse_overlaps
 
 __all__ = [
     "YadeHost",
@@ -128,6 +128,7 @@ class YadeSimHost(HostBase):
         self.time_offset = 0.0
         self._check_overlaps(allow_overlap, overlap_tolerance)
         self._initial = initial_of(self.bodies())
+        self.crossing = None
         self._top_start = None
         if self.top_wall is not None:
             self._top_start = np.array(O.bodies[self.top_wall].state.pos.__getinitargs__())
@@ -264,8 +265,13 @@ class YadeSimHost(HostBase):
         """``(smallest, largest)`` step since the last call, s."""
         return self.host.timestep.take_range()
 
-    def advance(self, n, *, want_details):
-        self.host.run(int(n), want_details=want_details)
+    def advance(self, n, *, want_details, strengths=None, criterion="both"):
+        """Run ``n`` steps (fewer when a watched criterion is met: :attr:`crossing`); returns the steps done."""
+        self.host.model.watch(strengths, criterion)
+        done = self.host.run(int(n), want_details=want_details)
+        c = self.host.crossing
+        self.crossing = None if c is None else Crossing(self.step, self.time, c[1], c[0])
+        return done
 
     def contacts(self):
         return self.host.last

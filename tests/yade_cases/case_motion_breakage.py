@@ -2,7 +2,8 @@
 standalone host, in this one process, with the same breakage configuration.
 
 16-voxel grains, σ_B = 20 MPa, the top wall at 5 m/s, checks every 100 steps: the first
-grain breaks after about 9,000 steps. Each run's events (step, parent, mechanism,
+grain breaks after about 500 steps (the grains start at rest, touching), and breaks
+again; every breakage happens at the step its criterion is met (the criterion watch, issue 28). Each run's events (step, parent, mechanism,
 fragments' masses) and its final grains' states are written, and YADE's own bodies.
 
 Run: yade -n -x tests/yade_cases/case_motion_breakage.py OUT.json [n_steps]
@@ -31,7 +32,7 @@ def run(host):
     sim.run()
     views = sorted(host.bodies(), key=lambda v: v.id)
     return dict(events=[dict(step=e.step, parent=e.parent, mechanism=e.mechanism,
-                             masses=[float(host.particles()[i].mass) for i in e.fragments]) for e in sim.events],
+                             masses=[float(m) for m in e.masses]) for e in sim.events],
                 ids=[v.id for v in views], pos=[v.pos.tolist() for v in views], quat=[v.quat.tolist() for v in views],
                 vel=[v.vel.tolist() for v in views], angvel=[v.angvel.tolist() for v in views],
                 step=int(host.step), kinetic_energy=host.kinetic_energy())
