@@ -35,8 +35,9 @@ import compare_runs  # noqa: E402
 YADE = shutil.which("yade")
 
 #: A single sphere that splits at step 10,000 (checked below), with outputs every 500 steps.
+# (the sphere starts touching both plates: at 0.08 m/s it first breaks after about 10,000 steps)
 RUN = dict(experiment="single_sphere", grain_voxels="20", strength="10e6", min_fragment_voxels="16",
-           output_every="500", vtk_every="2000")
+           output_every="500", vtk_every="2000", top_velocity="0.08")
 N_STEPS = 16000
 
 
@@ -205,13 +206,19 @@ def test_contact_model_state_continues_bit_for_bit():
 # ---------------------------------------------------------------------------------------
 
 
+def _one_breakage_between_the_kills(events):
+    """One breakage, after the late kill's rows (9,500) and before the early kill (12,000): the kills straddle it."""
+    steps = events["step"].tolist()
+    return len(steps) == 1 and 9500 < steps[0] < 12000
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("ck") / "whole"
     proc = _run_and_kill("standalone", -1, out)
     assert proc.returncode == 0, proc.stderr[-3000:]
     events = analysis.load_events(out)
-    assert events["step"].tolist() == [10000]  # the breakage the kills below straddle
+    assert _one_breakage_between_the_kills(events)
     return out
 
 
@@ -289,7 +296,7 @@ def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path, motio
     whole = tmp_path / "whole"
     proc = _run_and_kill("yade", -1, whole, **extra)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert analysis.load_events(whole)["step"].tolist() == [10000]
+    assert _one_breakage_between_the_kills(analysis.load_events(whole))
     out = tmp_path / "killed"
     proc = _run_and_kill("yade", 9000, out, late=True, **extra)
     assert proc.returncode == -signal.SIGKILL, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -301,7 +308,7 @@ def test_yade_run_killed_after_a_checkpoint_resumes_to_round_off(tmp_path, motio
     # O.time cannot be set in YADE: the resumed time is the checkpoint's plus O.time, equal to round-off
     assert n > 60 and {name for name, _ in diffs} <= {"series/time", "events/time"}, diffs
     assert compare_runs.compare(whole, out, rtol=1e-12)[0] == []
-    assert analysis.load_events(out)["step"].tolist() == [10000]
+    assert analysis.load_events(out)["step"].tolist() == analysis.load_events(whole)["step"].tolist()
 
 
 def test_a_checkpoint_written_before_the_modules_moved_still_reads(tmp_path):

@@ -1,11 +1,14 @@
 """The first fracture of one angular grain crushed between plates converges as the image is refined (issue 11).
 
 The same functions as ``benchmarks/bench_convergence.py`` (table 1), at 32, 48 and 64
-voxels across: the load through the grain and the plate travel beyond contact at the
-first fracture within 10 % of the 64-voxel values. At the paper's 2 m/s the grain rings
-between the plates, so each plate's force alone is not converged (it depends on the
-phase of the ringing at the check that breaks the grain); at 0.5 m/s it is, within 10 %.
-A few seconds a resolution.
+voxels across: the grain breaks at the step its σ_T reaches σ_B (issue 28: σ_T/σ_B
+within 3 % of 1 there), and the load through it at the first fracture is within 5 % of
+the 64-voxel value. At the paper's 2 m/s the grain rings between the plates, so each
+plate's force alone is not converged (it depends on the phase of the ringing at the
+breaking step); at 0.5 m/s it is, within 10 %. The plate travel from contact (the grain
+starts touching both plates) is within 25 %: at about 30 N a contact is a handful of
+nodes, and its stiffness depends on where they sit (table 2), so the few µm of travel
+to the first fracture do not converge as the load does. A few seconds a resolution.
 
 Past the first fracture (table 3, issue 12) the benchmark averages runs of the grain
 turned about the loading axis; the last test checks that those runs are one experiment.
@@ -27,8 +30,7 @@ def bench():
     return module
 
 
-@pytest.mark.parametrize("speed, converged", [(2.0, ("force_ratio", "beyond_ratio")),
-                                              (0.5, ("force_ratio", "top_ratio", "beyond_ratio"))])
+@pytest.mark.parametrize("speed, converged", [(2.0, ()), (0.5, ("top_ratio",))])
 def test_first_fracture_load_and_travel_converge_from_32_voxels(bench, speed, converged):
     rows = bench.crushing_table((32, 48, 64), speed=speed)
     assert [r["reference"] for r in rows] == [64, 64, 64]
@@ -37,6 +39,9 @@ def test_first_fracture_load_and_travel_converge_from_32_voxels(bench, speed, co
         # the load is the mean of the two plates, and the criterion (45 MPa) is met near 30 N
         assert r["force"] == pytest.approx(0.5 * (r["top"] + r["bottom"]), rel=1e-12)
         assert 20.0 < r["force"] < 40.0
+        assert 1.0 <= r["ratio"] <= 1.03, r  # broken at the step σ_T passed σ_B
+        assert abs(r["force_ratio"] - 1.0) <= 0.05, r
+        assert abs(r["beyond_ratio"] - 1.0) <= 0.25, r
     verdict = bench.crushing_verdict(rows)
     for key in converged:
         assert verdict[key], (key, [(r["voxels"], round(r[key], 3)) for r in rows])

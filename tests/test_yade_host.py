@@ -285,18 +285,34 @@ def test_engine_motion_is_the_standalone_engine_bit_for_bit(tmp_path):
 
 
 def test_engine_motion_breakage_run_is_the_standalone_run(tmp_path):
-    """Algorithm 1 with ``motion="engine"`` (three-particle scene, σ_B = 20 MPa, 10,000 steps, a grain splits):
-    the same events and the same final states, bit for bit, as the standalone host in the same process;
-    YADE's bodies hold them at the end (angular momenta included)."""
-    y = case("motion_breakage", tmp_path, 10000, timeout=300)
+    """Algorithm 1 with ``motion="engine"`` (three-particle scene, σ_B = 20 MPa, 6,500 steps, a grain splits at
+    the step its criterion is met, stopping both hosts there): the same events and the same final states, bit
+    for bit, as the standalone host in the same process; YADE's bodies hold them at the end (angular momenta
+    included)."""
+    y = case("motion_breakage", tmp_path, 6500, timeout=300)
     e, s = y["engine"], y["standalone"]
     assert e["events"] and e["events"] == s["events"]
-    assert e["ids"] == s["ids"] and e["step"] == s["step"] == 10000
+    assert e["ids"] == s["ids"] and e["step"] == s["step"] == 6500
     for name in ("pos", "quat", "vel", "angvel"):
         assert e[name] == s[name], name
     assert e["kinetic_energy"] == s["kinetic_energy"]
     assert y["yade_pos"] == e["pos"]
     assert all(np.isfinite(y["yade_angmom"]).ravel())
+
+
+def test_yade_host_breaks_at_the_crossing_step_both_motions(tmp_path):
+    """The criterion watch (issue 28) in YADE, checks every 1,000 steps: a 12-voxel sphere breaks at the step
+    its σ_T reaches σ_B (within 3 %), with ``motion="newton"`` and ``"engine"``; the engine motion at the
+    standalone host's step and load exactly, YADE's integrator within a step and 1 % of the load."""
+    y = case("watch", tmp_path, timeout=300)
+    s = y["standalone"]
+    for motion in ("newton", "engine"):
+        r = y[motion]
+        assert 1.0 <= r["sigma_T"] / 45e6 <= 1.03, (motion, r)
+        assert r["step"] % 1000 != 0, (motion, r)  # not at a regular check
+    assert y["engine"] == s
+    assert abs(y["newton"]["step"] - s["step"]) <= 1
+    assert y["newton"]["load"] == pytest.approx(s["load"], rel=0.01)
 
 
 # ---------------------------------------------------------------------------------------

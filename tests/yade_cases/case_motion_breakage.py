@@ -22,7 +22,7 @@ from idem_yade.experiments.setups import ThreeParticleSetup  # noqa: E402
 from idem_yade.hosts.standalone import StandaloneHost  # noqa: E402
 from idem_yade.hosts.yade_host import YadeSimHost  # noqa: E402
 
-n_steps = int(sys.argv[2]) if len(sys.argv) > 2 else 10000
+n_steps = int(sys.argv[2]) if len(sys.argv) > 2 else 6500
 setup = ThreeParticleSetup(grain_voxels=16, strength=20e6, top_velocity=5.0, check_every=100, output_every=500)
 
 
