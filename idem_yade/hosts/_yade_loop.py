@@ -23,10 +23,9 @@ import yade
 from yade import wrapper as _yw
 from yade import Quaternion as _Quaternion, Vector3 as _Vector3
 
-from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP, F_RATIO, N_FPAR
-from ..mechanics.integrator import RATIO_STOP
-from ..mechanics.contact import ContactModel, ContactParams, ContactResult
-from ..mechanics.integrator import WORK_TERMS, _integrate_kernel, step_work
+from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_RATIO, N_FPAR
+from ..mechanics.contact import ContactModel, ContactParams
+from ..mechanics.integrator import RATIO_STOP, WORK_TERMS, _integrate_kernel, step_work
 from ..mechanics.timestep import DEFAULT_SAFETY, TimeStep
 from ..particles.frames import quat_to_matrix
 from ..mechanics.scene import _vec3
@@ -553,24 +552,15 @@ class YadeHost:
     def last(self):
         """:class:`ContactResult` of the latest contact step (None before the first)."""
         if self._result is None and self._fast_valid:  # the kernel's buffers of the last step
-            m = self.model
-            f = m._fpar
-            self._result = ContactResult(m.ids, m._force.copy(), m._torque.copy(), m.wall_ids,
-                                         m._wall_force.copy(), int(m._info[2]), int(m._info[3]),
-                                         int(m._pairs.shape[0]), float(f[F_MAX_OVERLAP]),
-                                         elastic_energy=float(f[F_ELASTIC]),
-                                         friction_dissipation=float(f[F_DISSIPATION]),
-                                         dt_critical=float(f[F_DT_CRIT]))
+            self._result = self.model.last_result()
         return self._result
 
-    def _crossed(self):
-        """A watched criterion passed 1 at this contact step: keep its details, stop the run after the step."""
-        m = self.model
-        if self._result is None or not self._result.has_details:
-            self._result = m.last_result(details=True)
-            self._fast_valid = False
-        self.crossing = m.watched()
-        self._stop = True
+    def _crossed(self, m):
+        """A watched criterion (``model.watch``) met at this step: its details to :attr:`last`, stop after it."""
+        if m._watch_code and m._fpar.item(F_RATIO) >= RATIO_STOP:
+            if self._result is None or not self._result.has_details:
+                self._result, self._fast_valid = m.last_result(details=True), False
+            self.crossing, self._stop = m.watched(), True
 
     def step(self, details=False):
         """One contact step: [due hooks], read states, compute contacts, write permanent forces.
@@ -630,8 +620,7 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
-            if m._watch_code and m._fpar.item(F_RATIO) >= RATIO_STOP:
-                self._crossed()
+            self._crossed(m)
             # the step NewtonIntegrator takes next (DESIGN.md §4), from this step's contacts
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
             if dt != self._dt_set:
@@ -844,8 +833,7 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
-            if m._watch_code and m._fpar.item(F_RATIO) >= RATIO_STOP:
-                self._crossed()
+            self._crossed(m)
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
             self.friction += m._fpar.item(F_DISSIPATION)
             _integrate_kernel(pos, quat, vel, angvel, self._angmom, self._inv_mass, self._inertia, self._fixed,
@@ -950,11 +938,7 @@ class YadeHost:
         the other engines (``NewtonIntegrator``, progress and check ``PyRunner``s) run
         inside ``O.step()`` as usual. The trajectory is the one ``O.run(n_steps)`` gives,
         bit for bit, with about 15 µs less per step (docs/yade.md). ``want_details``:
-        the last step's :attr:`last` keeps its node details. With a criterion watched
-        (:meth:`ContactModel.watch <idem_yade.mechanics.contact.ContactModel.watch>`), the
-        run stops after the first step at which a watched ratio reaches
-        :data:`~idem_yade.mechanics.integrator.RATIO_STOP`, with that step's details in
-        :attr:`last` and ``(ratio, body id)`` in :attr:`crossing`.
+        the last step's :attr:`last` keeps its node details; a watched criterion stops it (:meth:`_crossed`).
         """
         if self._engine is None:
             raise RuntimeError("call install() before run()")
@@ -981,7 +965,6 @@ class YadeHost:
         if self.timing:
             self._t[5] += time.perf_counter() - t_start
         return done
-
 
     def _run_engine(self, n_steps, want_details):
         """:meth:`run` with ``motion="engine"``: each step's contact kernel runs on a second thread while this one

@@ -716,7 +716,7 @@ class Simulation:
                 # the mass balance, the grading and the energy account (issue 12)
                 "initial_mass": self.initial_mass, "min_size": self.min_size,
                 "breakage_energy": self._breakage_energy, "pending": self._pending,
-                "floor_warned": self._floor_warned,
+                "floor_warned": self._floor_warned, "watch_criterion": self.watch_criterion,
             },
             "host": host.get_state(),
         }
@@ -747,7 +747,7 @@ class Simulation:
         self = cls(host, s["end_step"] - s["start_step"], config=s["config"], check_every=s["check_every"],
                    output_every=s["output_every"], recorder=recorder, progress=progress,
                    progress_seconds=progress_seconds, end_time=s["end_time"], checkpointer=checkpointer,
-                   run_info=state.get("run"))
+                   run_info=state.get("run"), watch_criterion=s.get("watch_criterion", True))
         self._start_step = int(s["start_step"])
         self._end = int(s["end"])
         self._top_start = None if s["top_start"] is None else np.array(s["top_start"], dtype=np.float64)
