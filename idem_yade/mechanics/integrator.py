@@ -791,6 +791,7 @@ class Engine:
                 raise ValueError(f"every must be >= 1, got {every}")
         if self.scene.version != self._version:
             self._pack()
+        self.model.watch(None)  # every step runs: no criterion watch stops it
         t_start = _time.perf_counter()
         t_last = t_start
         step_last = 0
