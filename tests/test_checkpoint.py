@@ -35,9 +35,9 @@ import compare_runs  # noqa: E402
 YADE = shutil.which("yade")
 
 #: A single sphere that splits at step 10,000 (checked below), with outputs every 500 steps.
-# (the sphere starts touching both plates: at 0.08 m/s it first breaks after about 10,000 steps)
+# (the sphere starts touching both plates: at 0.042 m/s it first breaks after 10,690 steps, once)
 RUN = dict(experiment="single_sphere", grain_voxels="20", strength="10e6", min_fragment_voxels="16",
-           output_every="500", vtk_every="2000", top_velocity="0.08")
+           output_every="500", vtk_every="2000", top_velocity="0.042")
 N_STEPS = 16000
 
 

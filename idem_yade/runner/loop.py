@@ -657,7 +657,7 @@ class Simulation:
                          **self._watch_args())
             self.timings["contact"] += _time.perf_counter() - t
             if self.watch_criterion:
-                if at_check:
+                if at_check and host.step == nxt:
                     self._no_break.clear()  # a regular check looks at every grain again
                 if host.crossing is not None:
                     # a grain met its criterion at this step (its contact details are kept): check it now
