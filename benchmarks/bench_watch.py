@@ -11,12 +11,14 @@ Timed on two scenes, loaded first until both plates carry 5 N: the three grains 
 plates at 24 voxels (``ThreeParticleSetup``) and one 48-voxel sphere between plates
 (``SingleSphereSetup``), the strengths 100 times the set-ups'
 so that nothing reaches its criterion. Chunks of ``--steps`` steps alternate between
-the variants in one process (the same machine load for each); the median chunk is
-reported, and the ratios to "off".
+the variants in one process (the same machine load for each); the median and the best
+chunk are reported, and the ratios to "off" (on a loaded machine the best is the
+steadier).
 
 ``--before DIR``: also time the engine of another checkout (its ``idem_yade`` package,
 copied under another name into a temporary directory so that both load in one process),
-e.g. the main branch before the watch; its scenes are built by its own set-ups.
+e.g. the main branch before the watch; its engine gets this checkout's states (positions,
+orientations, velocities, walls) after the preload, so that both step the same contacts.
 """
 
 from __future__ import annotations
@@ -74,7 +76,10 @@ def main(argv=None):
         variants = {"off": lambda: eng.step(args.steps),
                     "on": lambda: eng.step(args.steps, strengths=strengths)}
         if before is not None:
-            old, _ = _engine(before, kind, args.preload)
+            old, _ = _engine(before, kind, 10)
+            # the same state as this checkout's engine (its set-ups may place the grains otherwise)
+            for name in ("pos", "quat", "vel", "angvel", "angmom", "wall_pos", "wall_vel"):
+                getattr(old, name)[...] = getattr(eng, name)
             variants["before"] = lambda: old.step(args.steps)
         for fn in variants.values():  # warm-up (numba compiles on first use)
             fn()
@@ -92,7 +97,8 @@ def main(argv=None):
         n = eng.model.n_nodes if hasattr(eng.model, "n_nodes") else ""
         print(f"{kind}: {len(eng.ids)} grains, {n} nodes")
         for k in variants:
-            print(f"  {k:>7}: {statistics.median(times[k]):8.1f} µs/step   ratio to off {statistics.median(ratios[k]):.3f}")
+            print(f"  {k:>7}: median {statistics.median(times[k]):8.1f} µs/step, best {min(times[k]):8.1f}   "
+                  f"ratio to off: median {statistics.median(ratios[k]):.3f}, of the bests {min(times[k]) / min(times['off']):.3f}")
         if eng.crossing is not None:
             print("  (a watched grain reached its criterion: the timing is not of plain steps)")
 
