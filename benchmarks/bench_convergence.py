@@ -9,15 +9,16 @@ Tables (one function each; later sections add their own function and a line in `
 1. :func:`crushing_table` — one angular grain of 0.75 mm (volume-equivalent), lying on
    its flat side between two plates (nodes as the set-ups place them), σ_B = 45 MPa, with
    breakage, at 24, 32, 48 and 64 voxels across (``--voxels`` for others), checked every
-   :data:`CHECK_EVERY` steps; once with the top plate at 2 m/s (the paper's loading) and
-   once at 0.5 m/s (``--speeds``). Printed: the load through the grain at the first
+   :data:`CHECK_EVERY` steps and (issue 28) at the step the criterion is met; once with
+   the top plate at 2 m/s (the paper's loading) and once at 0.5 m/s (``--speeds``).
+   Printed: σ_T/σ_B of the grain at the breaking step, the load through it at the first
    fracture (the mean of the two plates' forces), each plate's force, and the plate
-   travel at the first fracture, from the start and *beyond contact* (minus the two
-   quarter-voxel gaps the set-up leaves between the grain and the plates, which shrink
-   with the voxel). At 2 m/s the grain rings between the plates and each plate's force
-   alone swings by about ±20 % (see :func:`first_fracture`); at 0.5 m/s by a quarter of
-   that. Target (issue 11): the force and the travel within 10 % of the 64-voxel value
-   from 32 voxels up.
+   travel at the first fracture, from the start and *beyond contact* (minus the initial
+   gaps between the plates and the grain's nodes: a quarter voxel each before issue 28,
+   none since). At 2 m/s the grain rings between the plates and each plate's force alone
+   swings about the load (see :func:`first_fracture`); at 0.5 m/s by a quarter of that.
+   Targets: the force and the travel within 10 % of the 64-voxel value from 32 voxels up
+   (issue 11); the force within 5 % from 16 voxels up and 10 % at 10 (issue 28).
 2. :func:`stiffness_table` — the secant stiffness ``50 N / δ`` of the grain pressed on a
    plane wall, and against a copy of itself, at node spacings of 1, 2 and 4 voxels (48
    voxels across), δ the approach from the first touch of the full-resolution surfaces.
