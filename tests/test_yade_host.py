@@ -274,9 +274,11 @@ def test_engine_motion_is_the_standalone_engine_bit_for_bit(tmp_path):
         times = [st["time"] for st in snaps]
         assert all(t1 > t0 for t0, t1 in zip(times, times[1:]))
         assert times[-1] <= n_steps * 5e-9 * (1 + 1e-12)
-    # a velocity set from the script between runs: one step later it is that velocity (+ one step's change)
+    # a velocity set from the script between runs: one step later it is that velocity (+ one step's change:
+    # the grains start touching (issue 28), and the top grain is in contact, so that change is its contacts'
+    # few cm/s, against the 3 m/s kick it replaced)
     vx, vy, vz = y["kicked_vel_after"]
-    assert vz == pytest.approx(1.5, abs=1e-3) and abs(vx) < 1e-3 and abs(vy) < 1e-3
+    assert vz == pytest.approx(1.5, abs=0.1) and abs(vx) < 0.1 and abs(vy) < 0.1
     e = y["errors"]
     assert "motion" in e["motion"] and "verlet" in e["motion"]
     assert "mirror_every" in e["mirror_every"] and "0" in e["mirror_every"]
