@@ -115,7 +115,8 @@ def test_yade_erases_the_comminuted_grain_and_sums_the_same_work(trapped, tmp_pa
     assert np.all(ts["fines_mass"][ts["step"] > ev["step"]] == y["fines_mass"])
     # the energy account closes in YADE too (the comminuted grain's energy went with the fines)
     work = ts["energy_wall_work"] + ts["energy_gravity_work"]
-    assert work[-1] > 1e-5 and ts["energy_fines"][-1] > 0.0
+    # (4 µJ: the sphere starts touching the plates and fails at the step its criterion is met, issue 28)
+    assert work[-1] > 2e-6 and ts["energy_fines"][-1] > 0.0
     assert np.max(np.abs(ts["energy_residual"][work > 0]) / work[work > 0]) <= 0.05
     # the work sums, step by step from the same forces, are the standalone engine's
     _, scene = kicked_three_particle()
