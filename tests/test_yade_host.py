@@ -361,10 +361,9 @@ def test_three_particle_script(tmp_path):
                         "summary_every=1000", "progress_seconds=0.2")
     rows, h = _check_run(out, s, n)
     assert all(r["grains"] == 3 for r in rows)
-    # the top-wall force rises from zero once the wall reaches the stack
+    # the top wall starts on the stack (issue 28): no force at the start, load from the first row on
     force = np.array([r["top_force"] for r in rows])
-    assert force[0] == 0.0 and force[: len(force) // 4].max() == 0.0
-    assert force.max() > 2.0
+    assert force[0] == 0.0 and force[1] > 2.0
     # grains stay in the box: centroids inside, no node deeper than a quarter voxel behind a wall
     assert max(r["max_wall_penetration"] for r in rows) < 0.25 * h
     lx, ly, _ = s["box"]
