@@ -74,7 +74,7 @@ def crush(voxels, travel, out_dir, *, grain="sphere", every=200, azimuth=0.0, **
     """Crush one grain between plates until the top plate has travelled ``travel`` (m); write ``out_dir``.
 
     Returns a dict of what the run amounts to: ``voxels``, ``steps``, ``seconds``,
-    ``first_force`` (N, top plate at the first breakage), ``max_force`` (N),
+    ``first_force`` (N, top plate at the last output row up to the first breakage), ``max_force`` (N),
     ``force_ratio``, ``mechanisms`` (counts), ``first`` (the first event's mechanism and
     whether its fragments sit side by side across the loading axis), ``grains`` (at the
     end, fines excluded), ``largest_fraction`` (largest grain / initial mass), ``fines``
@@ -102,7 +102,10 @@ def crush(voxels, travel, out_dir, *, grain="sphere", every=200, azimuth=0.0, **
     first = {}
     if run.events:
         e0 = run.events[0]
-        first_force = float(force[ts["step"] == e0.step][0]) if np.any(ts["step"] == e0.step) else math.nan
+        # the last row at or before the breaking step (a grain breaks at the step its criterion is met,
+        # issue 28, which need not be an output row)
+        k = int(np.searchsorted(ts["step"], e0.step, side="right")) - 1
+        first_force = float(force[k]) if k >= 0 else math.nan
         side_by_side = False
         if len(e0.result.fragments) >= 2:
             a, b = sorted(e0.result.fragments, key=lambda f: -f.mass)[:2]
