@@ -274,9 +274,11 @@ def test_engine_motion_is_the_standalone_engine_bit_for_bit(tmp_path):
         times = [st["time"] for st in snaps]
         assert all(t1 > t0 for t0, t1 in zip(times, times[1:]))
         assert times[-1] <= n_steps * 5e-9 * (1 + 1e-12)
-    # a velocity set from the script between runs: one step later it is that velocity (+ one step's change)
+    # a velocity set from the script between runs: one step later it is that velocity (+ one step's change:
+    # the grains start touching (issue 28), and the top grain is in contact, so that change is its contacts'
+    # few cm/s, against the 3 m/s kick it replaced)
     vx, vy, vz = y["kicked_vel_after"]
-    assert vz == pytest.approx(1.5, abs=1e-3) and abs(vx) < 1e-3 and abs(vy) < 1e-3
+    assert vz == pytest.approx(1.5, abs=0.1) and abs(vx) < 0.1 and abs(vy) < 0.1
     e = y["errors"]
     assert "motion" in e["motion"] and "verlet" in e["motion"]
     assert "mirror_every" in e["mirror_every"] and "0" in e["mirror_every"]
@@ -285,18 +287,34 @@ def test_engine_motion_is_the_standalone_engine_bit_for_bit(tmp_path):
 
 
 def test_engine_motion_breakage_run_is_the_standalone_run(tmp_path):
-    """Algorithm 1 with ``motion="engine"`` (three-particle scene, σ_B = 20 MPa, 10,000 steps, a grain splits):
-    the same events and the same final states, bit for bit, as the standalone host in the same process;
-    YADE's bodies hold them at the end (angular momenta included)."""
-    y = case("motion_breakage", tmp_path, 10000, timeout=300)
+    """Algorithm 1 with ``motion="engine"`` (three-particle scene, σ_B = 20 MPa, 6,500 steps, a grain splits at
+    the step its criterion is met, stopping both hosts there): the same events and the same final states, bit
+    for bit, as the standalone host in the same process; YADE's bodies hold them at the end (angular momenta
+    included)."""
+    y = case("motion_breakage", tmp_path, 6500, timeout=300)
     e, s = y["engine"], y["standalone"]
     assert e["events"] and e["events"] == s["events"]
-    assert e["ids"] == s["ids"] and e["step"] == s["step"] == 10000
+    assert e["ids"] == s["ids"] and e["step"] == s["step"] == 6500
     for name in ("pos", "quat", "vel", "angvel"):
         assert e[name] == s[name], name
     assert e["kinetic_energy"] == s["kinetic_energy"]
     assert y["yade_pos"] == e["pos"]
     assert all(np.isfinite(y["yade_angmom"]).ravel())
+
+
+def test_yade_host_breaks_at_the_crossing_step_both_motions(tmp_path):
+    """The criterion watch (issue 28) in YADE, checks every 1,000 steps: a 12-voxel sphere breaks at the step
+    its σ_T reaches σ_B (within 3 %), with ``motion="newton"`` and ``"engine"``; the engine motion at the
+    standalone host's step and load exactly, YADE's integrator within a step and 1 % of the load."""
+    y = case("watch", tmp_path, timeout=300)
+    s = y["standalone"]
+    for motion in ("newton", "engine"):
+        r = y[motion]
+        assert 1.0 <= r["sigma_T"] / 45e6 <= 1.03, (motion, r)
+        assert r["step"] % 1000 != 0, (motion, r)  # not at a regular check
+    assert y["engine"] == s
+    assert abs(y["newton"]["step"] - s["step"]) <= 1
+    assert y["newton"]["load"] == pytest.approx(s["load"], rel=0.01)
 
 
 # ---------------------------------------------------------------------------------------
@@ -343,10 +361,9 @@ def test_three_particle_script(tmp_path):
                         "summary_every=1000", "progress_seconds=0.2")
     rows, h = _check_run(out, s, n)
     assert all(r["grains"] == 3 for r in rows)
-    # the top-wall force rises from zero once the wall reaches the stack
+    # the top wall starts on the stack (issue 28): no force at the start, load from the first row on
     force = np.array([r["top_force"] for r in rows])
-    assert force[0] == 0.0 and force[: len(force) // 4].max() == 0.0
-    assert force.max() > 2.0
+    assert force[0] == 0.0 and force[1] > 2.0
     # grains stay in the box: centroids inside, no node deeper than a quarter voxel behind a wall
     assert max(r["max_wall_penetration"] for r in rows) < 0.25 * h
     lx, ly, _ = s["box"]

@@ -23,9 +23,9 @@ import yade
 from yade import wrapper as _yw
 from yade import Quaternion as _Quaternion, Vector3 as _Vector3
 
-from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP, N_FPAR
-from ..mechanics.contact import ContactModel, ContactParams, ContactResult
-from ..mechanics.integrator import WORK_TERMS, _integrate_kernel, step_work
+from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_RATIO, N_FPAR
+from ..mechanics.contact import ContactModel, ContactParams
+from ..mechanics.integrator import RATIO_STOP, WORK_TERMS, _integrate_kernel, step_work
 from ..mechanics.timestep import DEFAULT_SAFETY, TimeStep
 from ..particles.frames import quat_to_matrix
 from ..mechanics.scene import _vec3
@@ -212,6 +212,7 @@ class YadeHost:
         #: energy dissipated by Coulomb slip so far, J (the contact kernel's slip work, every step)
         self.friction = 0.0
         self._stop = False
+        self.crossing = None  # (ratio, body id): the step at which a watched criterion passed 1 (run stops after it)
         self._hooks_ran_at = -1
         #: added to ``O.iter`` for the step count of a resumed run (``O.iter`` cannot be set)
         self.iter_offset = 0
@@ -555,15 +556,15 @@ class YadeHost:
     def last(self):
         """:class:`ContactResult` of the latest contact step (None before the first)."""
         if self._result is None and self._fast_valid:  # the kernel's buffers of the last step
-            m = self.model
-            f = m._fpar
-            self._result = ContactResult(m.ids, m._force.copy(), m._torque.copy(), m.wall_ids,
-                                         m._wall_force.copy(), int(m._info[2]), int(m._info[3]),
-                                         int(m._pairs.shape[0]), float(f[F_MAX_OVERLAP]),
-                                         elastic_energy=float(f[F_ELASTIC]),
-                                         friction_dissipation=float(f[F_DISSIPATION]),
-                                         dt_critical=float(f[F_DT_CRIT]))
+            self._result = self.model.last_result()
         return self._result
+
+    def _crossed(self, m):
+        """A watched criterion (``model.watch``) met at this step: its details to :attr:`last`, stop after it."""
+        if m._watch_code and m._fpar.item(F_RATIO) >= RATIO_STOP:
+            if self._result is None or not self._result.has_details:
+                self._result, self._fast_valid = m.last_result(details=True), False
+            self.crossing, self._stop = m.watched(), True
 
     def step(self, details=False):
         """One contact step: [due hooks], read states, compute contacts, write permanent forces.
@@ -623,6 +624,7 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
+            self._crossed(m)
             # the step NewtonIntegrator takes next (docs/design.md §4), from this step's contacts
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
             if dt != self._dt_set:
@@ -837,6 +839,7 @@ class YadeHost:
                 self._result = None
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
+            self._crossed(m)
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
             self.friction += m._fpar.item(F_DISSIPATION)
             _integrate_kernel(pos, quat, vel, angvel, self._angmom, self._inv_mass, self._inertia, self._fixed,
@@ -941,11 +944,12 @@ class YadeHost:
         the other engines (``NewtonIntegrator``, progress and check ``PyRunner``s) run
         inside ``O.step()`` as usual. The trajectory is the one ``O.run(n_steps)`` gives,
         bit for bit, with about 15 µs less per step (docs/yade.md). ``want_details``:
-        the last step's :attr:`last` keeps its node details.
+        the last step's :attr:`last` keeps its node details; a watched criterion stops it (:meth:`_crossed`).
         """
         if self._engine is None:
             raise RuntimeError("call install() before run()")
         n_steps = int(n_steps)
+        self.crossing = None
         if self._engine_motion:
             return self._run_engine(n_steps, want_details)
         self._stop = False

@@ -125,7 +125,7 @@ def redistance(field, voxel_size, *, band=1.0):
 
     Smoothing a voxel field lowers its gradient to about 0.9 near the surface and a few
     voxels deep (the staircase's faces point different ways, and their mean is shorter
-    than one), so the smoothed field reads a depth about 10 % short (DESIGN.md §4). This
+    than one), so the smoothed field reads a depth about 10 % short (docs/design.md §4). This
     returns ``D / G₀``, ``G₀`` the median of ``|∇D|`` (central differences) over the grid
     points within ``band`` voxels of the surface (``|D| < band h``). One number per
     field: the zero level, and with it the surface nodes, stay exactly where they are,
