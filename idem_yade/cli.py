@@ -52,15 +52,15 @@ def _count(name, minimum):
     return parse
 
 
-def _seconds(text):
+def _seconds(text, flag="--checkpoint-seconds"):
     from .experiments.setups import convert_param
 
     try:
-        v = convert_param("--checkpoint-seconds", text, None, kind="float")
+        v = convert_param(flag, text, None, kind="float")
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     if v is not None and not (v > 0.0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"--checkpoint-seconds must be a finite time > 0 s (or none), got {text!r}")
+        raise argparse.ArgumentTypeError(f"{flag} must be a finite time > 0 s (or none), got {text!r}")
     return v
 
 
@@ -134,7 +134,8 @@ def _default_out(scene):
 
 def _run_options(args):
     return dict(overwrite=args.overwrite, keep_partial=args.keep_partial, allow_large_dt=args.allow_large_dt,
-                checkpoint_every=args.checkpoint_every, checkpoint_seconds=args.checkpoint_seconds)
+                checkpoint_every=args.checkpoint_every, checkpoint_seconds=args.checkpoint_seconds,
+                checkpoint_interval=args.checkpoint_interval)
 
 
 def _cmd_run(args):
@@ -306,6 +307,8 @@ def _run_flags(p):
                    help="write DIR/checkpoint.h5 every STEPS steps (also at Ctrl-C, SIGTERM and the end)")
     p.add_argument("--checkpoint-seconds", type=_seconds, default=600.0, metavar="S",
                    help="write a checkpoint every S seconds of wall time (default 600; none: by steps only)")
+    p.add_argument("--checkpoint-interval", type=lambda t: _seconds(t, "--checkpoint-interval"), default=None,
+                   metavar="S", help="write a checkpoint every S seconds of simulated time")
 
 
 def main(argv=None):

@@ -15,8 +15,9 @@ Parameters (``name=value`` arguments, or columns of a yade-batch table; see
 strength (45 MPa), density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt,
 dt_mode, dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
 node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_voxels,
-check_every, output_every, vtk_every, diameter; out, overwrite,
-keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, allow_large_dt,
+check_interval, output_interval, vtk_interval (s; or check_every, output_every, vtk_every
+in steps of dt), diameter; out, overwrite,
+keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, checkpoint_interval, allow_large_dt,
 allow_overlap, shape, progress_seconds, summary, summary_every.
 """
 

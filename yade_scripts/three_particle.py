@@ -16,9 +16,10 @@ Parameters (``name=value`` arguments, or columns of a yade-batch table; see
 strength, density, kn, ks, mu, walls_mu, stiffness, weibull_modulus, dt, dt_mode,
 dt_safety, damping, gravity, top_velocity, target_displacement, grain_voxels,
 node_spacing, breakage, min_fragment_fraction, min_fragment_size, min_fragment_voxels,
-check_every, output_every, vtk_every, box, n_grains, diameter,
+check_interval, output_interval, vtk_interval (s; or check_every, output_every, vtk_every
+in steps of dt), box, n_grains, diameter,
 diameter_spread, angularity, elongation, grain_seed, orientation_seed; out, overwrite,
-keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, allow_large_dt,
+keep_partial, resume, max_steps, checkpoint_every, checkpoint_seconds, checkpoint_interval, allow_large_dt,
 allow_overlap, shape, progress_seconds, summary, summary_every.
 
 Progress lines give the step, time, top-wall displacement and force, grain count and

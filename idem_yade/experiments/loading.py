@@ -71,8 +71,8 @@ class _Recorder:
         self.recorder = recorder
         self.run = run
 
-    def wants(self, step):
-        return self.recorder.wants(step)
+    def wants(self, step, time=None):
+        return self.recorder.wants(step, time)
 
     def record(self, snapshot, particles=None, **kw):
         before = self.recorder.last_row_step
@@ -216,7 +216,7 @@ class OedometerRun:
     def _write_checkpoint(self, complete=False):
         sim = self.sim
         sim._complete = bool(complete)  # an interval's end is not the run's
-        return self.checkpointer.write(sim.get_state(), self.host.step)
+        return self.checkpointer.write(sim.get_state(), self.host.step, self.host.time)
 
     def attach(self, recorder):
         """Write the run's outputs with ``recorder`` (a :class:`~idem_yade.results.output.Recorder`):
@@ -304,17 +304,19 @@ class OedometerRun:
             self.host.set_wall_target(top, stage.stress * self.area, max_speed=stage.max_speed)
 
     def _chunk(self, stage, done):
-        """Steps to the next output row, or to the end of a compression stage's strain."""
-        every = self.setup.output_every
-        step = self.host.step
-        n = every - step % every
+        """``(steps, time)`` of the next interval: at most the steps left in the budgets, up to the next
+        output row's time or the time a compression stage reaches its strain, s (the host lands on it)."""
+        from ..runner.loop import _next_on_grid
+
+        step, t = self.host.step, self.host.time
+        until = _next_on_grid(t, self.sim.output_interval)
         if stage.kind == "strain" and stage.velocity > 0.0:
-            left = (stage.until_strain - self.axial_strain()) * self.height0 / (stage.velocity * self.host_dt())
-            n = min(n, max(1, int(math.ceil(left - 1e-9))))
-        n = min(n, stage.max_steps - done)
+            left = max(0.0, (stage.until_strain - self.axial_strain()) * self.height0 / stage.velocity)
+            until = min(until, t + left)
+        n = stage.max_steps - done
         if self.max_steps is not None:
             n = min(n, self._start + self.max_steps - step)
-        return max(n, 0)
+        return max(n, 0), until
 
     def host_dt(self):
         """The host's time step now, s."""
@@ -343,7 +345,8 @@ class OedometerRun:
             return True
         if stage.kind == "strain":
             if stage.velocity > 0.0:
-                return self.axial_strain() >= stage.until_strain - 1e-12
+                # (the host lands on the strain's time: within the rounding of the time and the wall's travel)
+                return self.axial_strain() >= stage.until_strain * (1.0 - 1e-9) - 1e-12
             return self.vertical_stress() <= stage.until_stress
         return calm >= 3
 
@@ -371,7 +374,7 @@ class OedometerRun:
             self.host.advance(1, want_details=True)
             sim.record_now()
         if ck is not None:
-            ck.start(self.host.step)
+            ck.start(self.host.step, self.host.time)
         for k in range(first, len(self.stages)):
             stage = self.stages[k]
             self.stage = k
@@ -383,19 +386,22 @@ class OedometerRun:
                 log.info("oedometer stage %d: %s", k, stage.label)
             while True:
                 self._done, self._calm = done, calm
-                if ck is not None and ck.due(self.host.step):
+                if ck is not None and ck.due(self.host.step, self.host.time):
                     self._write_checkpoint()
                     if ck.requested is not None:
                         from ..results.checkpoint import RunInterrupted
 
                         raise RunInterrupted(ck.requested, self.host.step, ck.path)
-                n = self._chunk(stage, done)
+                n, until = self._chunk(stage, done)
                 if n <= 0:
                     break
                 # Strategy: one Simulation over the whole programme, run one interval at a
                 # time, so every stage shares Algorithm 1 (checks, replacement, records)
-                sim.run_for(n)
-                done += n
+                before = self.host.step
+                sim.run_for(n, until=until)
+                if self.host.step == before:
+                    break  # (the stage's strain is reached to the rounding of the time)
+                done += self.host.step - before
                 now = _time.perf_counter()
                 if self.progress is not None and now - t_last >= self.progress_seconds:
                     t_last = now

@@ -257,9 +257,8 @@ class OedometerSetup(_Common):
     stage_steps: int = 400_000  # stress control: most steps per stage
     random_strength: bool = True  # Weibull strengths (scale strength, modulus weibull_modulus)
     record_shapes: bool = False  # shape descriptors of every new grain in the outputs (slow with many fragments)
-    output_every: int = 1000
-    vtk_every: int = 20000
-    check_every: int = 500
+    #: the paper's cadence of an oedometer: 500, 1,000 and 20,000 steps of 1 ns
+    DEFAULT_INTERVALS = {"check": 5.0e-7, "output": 1.0e-6, "vtk": 2.0e-5}
 
     def __post_init__(self):
         super().__post_init__()

@@ -170,9 +170,16 @@ class _Common:
     min_fragment_voxels: int = 64  # voxel floor: pieces of fewer voxels are not resolved, whatever the minimum
     random_strength: bool = False  # draw each original grain's σ_B from Weibull(strength, m)
     strength_seed: int = 0  # seed of those draws
-    check_every: int = 200  # steps between breakage checks
-    output_every: int = 1000  # steps between time-series rows
-    vtk_every: int = 10000  # steps between VTK snapshots
+    check_interval: float | None = None  # s of simulated time between breakage checks (None: 2e-7 s)
+    output_interval: float | None = None  # s between time-series rows (None: 1e-6 s)
+    vtk_interval: float | None = None  # s between VTK snapshots (None: 1e-5 s)
+    check_every: int | None = None  # or the same in steps of dt, converted once (give one of the two)
+    output_every: int | None = None
+    vtk_every: int | None = None
+
+    #: the intervals when neither ``*_interval`` nor ``*_every`` is given, s (the paper's
+    #: 200, 1,000 and 10,000 steps of 1 ns)
+    DEFAULT_INTERVALS = {"check": 2.0e-7, "output": 1.0e-6, "vtk": 1.0e-5}
 
     def _set(self, name, value):
         object.__setattr__(self, name, value)
@@ -204,8 +211,15 @@ class _Common:
         self._set("grain_voxels", _check_int("grain_voxels", self.grain_voxels, 8))
         self._set("min_fragment_voxels", _check_int("min_fragment_voxels", self.min_fragment_voxels, 1))
         self._set("strength_seed", _check_int("strength_seed", self.strength_seed, 0))
-        for name in ("check_every", "output_every", "vtk_every"):
-            self._set(name, _check_int(name, getattr(self, name), 1))
+        for kind in ("check", "output", "vtk"):
+            every, interval = getattr(self, f"{kind}_every"), getattr(self, f"{kind}_interval")
+            if every is not None and interval is not None:
+                raise ValueError(f"give {kind}_interval (s) or {kind}_every (steps of dt), not both: got "
+                                 f"{interval!r} and {every!r}")
+            if every is not None:
+                self._set(f"{kind}_every", _check_int(f"{kind}_every", every, 1))
+            if interval is not None:
+                self._set(f"{kind}_interval", _check_positive(f"{kind}_interval", interval))
         for name in ("breakage", "random_strength"):
             self._set(name, _check_bool(name, getattr(self, name)))
         f = _number("min_fragment_fraction", self.min_fragment_fraction)
@@ -256,6 +270,21 @@ class _Common:
                 f"{have / 1e9:.3g} GB this process may still use ({source}); lower grain_voxels"
             )
         return need
+
+    def interval(self, kind):
+        """Simulated time between breakage checks (``"check"``), time-series rows (``"output"``) or
+        VTK frames (``"vtk"``), s: ``<kind>_interval``, or ``<kind>_every`` steps of ``dt``
+        converted once, or :attr:`DEFAULT_INTERVALS`. Intervals are in time (DESIGN.md §4), so
+        that a change of ``dt`` changes nothing else.
+        """
+        if kind not in self.DEFAULT_INTERVALS:
+            raise ValueError(f"kind must be one of {tuple(self.DEFAULT_INTERVALS)}, got {kind!r}")
+        every, interval = getattr(self, f"{kind}_every"), getattr(self, f"{kind}_interval")
+        if interval is not None:
+            return float(interval)
+        if every is not None:
+            return int(every) * self.dt
+        return float(self.DEFAULT_INTERVALS[kind])
 
     @property
     def n_steps(self):
@@ -568,8 +597,12 @@ def setup_from_dict(name, params=None):
         if key not in fields or key == "name":
             raise ValueError(f"unknown parameter {key!r} for {name}; known: {', '.join(sorted(k for k in fields if k != 'name'))}")
         default = fields[key].default
-        kwargs[key] = convert_param(key, value, default)
+        kwargs[key] = convert_param(key, value, default, kind=_FIELD_KINDS.get(key))
     return cls(**kwargs)
+
+
+#: Setup fields whose None default does not say their type (for :func:`convert_param`).
+_FIELD_KINDS = {"check_every": "int", "output_every": "int", "vtk_every": "int"}
 
 
 def convert_param(key, value, default, *, kind=None):

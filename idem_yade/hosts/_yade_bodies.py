@@ -16,6 +16,7 @@ import logging
 import math
 import queue
 import threading
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -444,3 +445,36 @@ class _KernelThread:
     def close(self):
         self._jobs.put(None)
         self._thread.join()
+
+
+# ---------------------------------------------------------------------------------------
+# what the host's loop keeps of the rows YADE holds, and its timings
+# ---------------------------------------------------------------------------------------
+
+
+#: Below this many rows, states are read body by body and forces written in a plain loop:
+#: for a few bodies numpy's fixed costs (a few µs a call) exceed the per-body ones.
+_FEW = 32
+
+
+def _written_store(n):
+    """What :func:`_write` keeps of the rows YADE holds: none yet (NaN, so the first call writes all)."""
+    return [[math.nan] * 3 for _ in range(n)] if n < _FEW else np.full((n, 3), np.nan)
+
+
+@dataclass(frozen=True)
+class HostTimings:
+    """Wall-clock split of the contact steps since :meth:`YadeHost.reset_timings` (s).
+
+    ``read`` = states from YADE to numpy, ``contact`` = the contact model, ``write`` =
+    forces to YADE, ``hooks`` = the step hooks, ``steps`` counted; ``total`` = the
+    whole of :meth:`YadeHost.run` (so ``O.step()`` is ``total`` minus the rest).
+    Collected while :attr:`YadeHost.timing` is True.
+    """
+
+    steps: int
+    read: float
+    contact: float
+    write: float
+    hooks: float
+    total: float

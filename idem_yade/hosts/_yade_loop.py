@@ -15,7 +15,6 @@ import logging
 import math
 import struct
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,14 +25,14 @@ from yade import Quaternion as _Quaternion, Vector3 as _Vector3
 from ..mechanics._contact_kernel import F_DISSIPATION, F_DT_CRIT, F_ELASTIC, F_MAX_OVERLAP, N_FPAR
 from ..mechanics.contact import ContactModel, ContactParams, ContactResult
 from ..mechanics.integrator import WORK_TERMS, _integrate_kernel, step_work
-from ..mechanics.timestep import DEFAULT_SAFETY, TimeStep
+from ..mechanics.timestep import DEFAULT_SAFETY, TimeStep, land_on, may_land, reached
 from ..particles.frames import quat_to_matrix
 from ..mechanics.scene import _vec3
 from ..mechanics.servo import WallServo, servo_speed
 from ..results.analysis import kinetic_energy as _kinetic_energy
 from ..results.palette import grain_colour
-from ._yade_bodies import (_READ_STATES, _WRITE_STATES, _ZERO, _KernelThread, _rows, _wall_axis, _write, particle_body,
-                           wall_body)
+from ._yade_bodies import (_FEW, _READ_STATES, _WRITE_STATES, _ZERO, HostTimings, _KernelThread, _rows, _wall_axis,
+                           _write, _written_store, particle_body, wall_body)
 
 log = logging.getLogger(__name__)
 
@@ -51,38 +50,6 @@ _LABELS = itertools.count()
 
 #: :class:`YadeHost`'s ways of moving the grains
 MOTIONS = ("newton", "engine")
-
-
-# the host
-# =======================================================================================
-
-
-#: Below this many rows, states are read body by body and forces written in a plain loop:
-#: for a few bodies numpy's fixed costs (a few µs a call) exceed the per-body ones.
-_FEW = 32
-
-
-def _written_store(n):
-    """What :func:`_write` keeps of the rows YADE holds: none yet (NaN, so the first call writes all)."""
-    return [[math.nan] * 3 for _ in range(n)] if n < _FEW else np.full((n, 3), np.nan)
-
-
-@dataclass(frozen=True)
-class HostTimings:
-    """Wall-clock split of the contact steps since :meth:`YadeHost.reset_timings` (s).
-
-    ``read`` = states from YADE to numpy, ``contact`` = the contact model, ``write`` =
-    forces to YADE, ``hooks`` = the step hooks, ``steps`` counted; ``total`` = the
-    whole of :meth:`YadeHost.run` (so ``O.step()`` is ``total`` minus the rest).
-    Collected while :attr:`YadeHost.timing` is True.
-    """
-
-    steps: int
-    read: float
-    contact: float
-    write: float
-    hooks: float
-    total: float
 
 
 class YadeHost:
@@ -218,6 +185,8 @@ class YadeHost:
         self._work = {}  # wall id -> J
         self._next_dt = self.timestep.next
         self._dt_set = None
+        self._until = None  # in run(): the time (O.time's clock, s) a step lands on, shortened (land_on)
+        self._landed = False
         self._sync()
         self.timing = False
         self.reset_timings()
@@ -621,6 +590,8 @@ class YadeHost:
                 force, torque, wall_force = m._force, m._torque, m._wall_force
             # the step NewtonIntegrator takes next (DESIGN.md §4), from this step's contacts
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
+            if self._until is not None:
+                dt = self._land(O.time, dt, details)
             if dt != self._dt_set:
                 O.dt = dt
                 self._dt_set = dt
@@ -832,6 +803,8 @@ class YadeHost:
                 self._fast_valid = True
                 force, torque, wall_force = m._force, m._torque, m._wall_force
             dt = self._next_dt(m._fpar.item(F_DT_CRIT))
+            if self._until is not None:  # (the states are a step ahead of O.time while a mirror is pending)
+                dt = self._land(O.time + (dt_in if self._mirror_pending else 0.0), dt, details)
             self.friction += m._fpar.item(F_DISSIPATION)
             _integrate_kernel(pos, quat, vel, angvel, self._angmom, self._inv_mass, self._inertia, self._fixed,
                               force, torque, self.gravity, self.damping, dt, wall_force if wp.shape[0] else wpk,
@@ -859,6 +832,15 @@ class YadeHost:
         self._mirror_pending = True
         if timing:
             self._count_times(t0, t1, t2, t3, time.perf_counter())
+
+    def _land(self, now, dt, details):
+        """The step from ``now`` (s, O.time's clock) towards :attr:`_until`: shortened to land on it (sets
+        :attr:`_landed`); without the contact details asked for, half the way, to land on the next step."""
+        dt, landed = land_on(now, dt, self._until)
+        if landed and self._want_details and not details:
+            dt, landed = 0.5 * (self._until - now), False
+        self._landed = landed
+        return dt
 
     def _count_times(self, t0, t1, t2, t3, t4):
         """Add one step's parts to :meth:`timings`: hooks t0–t1, read t1–t2, contact t2–t3, write t3–t4."""
@@ -928,8 +910,12 @@ class YadeHost:
         self._stop = True
         O.pause()
 
-    def run(self, n_steps, *, want_details=False):
+    def run(self, n_steps, *, want_details=False, until=None):
         """Run ``n_steps`` steps (or until :meth:`request_stop`) from a Python loop; returns steps done.
+
+        ``until`` (s, ``O.time``'s clock): stop earlier, at the step that reaches this time,
+        shortened to land on it (:func:`idem_yade.mechanics.timestep.land_on`; no step if
+        it is reached already).
 
         Each iteration calls :meth:`step` then ``O.step()`` with our ``PyRunner`` off;
         the other engines (``NewtonIntegrator``, progress and check ``PyRunner``s) run
@@ -940,22 +926,32 @@ class YadeHost:
         if self._engine is None:
             raise RuntimeError("call install() before run()")
         n_steps = int(n_steps)
+        if until is not None:
+            until = float(until)
+            if reached(O.time + (self._dt_set if self._engine_motion and self._mirror_pending else 0.0), until):
+                return 0
+        self._until, self._landed, self._want_details = until, False, bool(want_details)
         if self._engine_motion:
-            return self._run_engine(n_steps, want_details)
+            try:
+                return self._run_engine(n_steps, want_details)
+            finally:
+                self._until, self._landed = None, False
         self._stop = False
         self._engine.dead = True
-        step = self.step
-        o_step = O.step
+        step, o_step, ts = self.step, O.step, self.timestep
         done = 0
         t_start = time.perf_counter()
         try:
             last = n_steps - 1
             while done < n_steps and not self._stop:
-                step(want_details and done == last)
+                step(want_details and (done == last or (until is not None and may_land(O.time, until, ts.dt))))
                 o_step()
                 done += 1
+                if self._landed:
+                    break
         finally:
             self._engine.dead = False
+            self._until, self._landed = None, False
         if self._hooks and not self._stop:
             self._run_hooks(O.iter + self.iter_offset)
         if self.timing:
@@ -974,12 +970,19 @@ class YadeHost:
                 else None)
         done = 0
         t_start = time.perf_counter()
+        until = self._until
+        ts = self.timestep
         try:
             last = n_steps - 1
             step = self._engine_step
             while done < n_steps and not self._stop:
-                step(want_details and done == last, pipe)
+                # (the states are a step ahead of O.time while a mirror is pending)
+                d = want_details and (done == last or (until is not None and may_land(
+                    O.time + (self._dt_set if self._mirror_pending else 0.0), until, ts.dt)))
+                step(d, pipe)
                 done += 1
+                if self._landed:
+                    break
             if self._mirror_pending:
                 self._mirror_step(force=True)
         finally:

@@ -53,8 +53,12 @@ class Host(Protocol):
     def wall_state(self):
         """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force received (W, 3))`` in id order."""
 
-    def advance(self, n: int, *, want_details: bool) -> None:
-        """Run ``n`` steps; keep contact details of the last one if ``want_details``."""
+    dt_max: float  # the user's step (upper bound of the adaptive one, or the fixed one), s
+
+    def advance(self, n: int, *, want_details: bool, until: float | None = None) -> int:
+        """Run ``n`` steps, or fewer: up to the one that reaches the time ``until`` (s), shortened to
+        land on it (:func:`idem_yade.mechanics.timestep.land_on`); keep contact details of the last
+        step if ``want_details``. Returns the steps done."""
 
     def contacts(self):
         """:class:`~idem_yade.mechanics.contact.ContactResult` of the last step (with details)."""

@@ -78,8 +78,13 @@ class StandaloneHost(HostBase):
         """``(smallest, largest)`` step since the last call, s."""
         return self.engine.dt_range()
 
-    def advance(self, n, *, want_details):
-        self.engine.step(int(n), want_details=want_details)
+    @property
+    def dt_max(self):
+        """The user's step, s: the upper bound of the adaptive step, or the fixed one."""
+        return self.engine.timestep.dt_max
+
+    def advance(self, n, *, want_details, until=None):
+        return self.engine.step(int(n), want_details=want_details, until=until)
 
     def contacts(self):
         return self.engine.last_contacts

@@ -257,15 +257,20 @@ class YadeSimHost(HostBase):
 
     @property
     def dt(self):
-        """The step in force (``O.dt``), s."""
-        return float(O.dt)
+        """The step in force (the time-step rule's; ``O.dt`` but where a last step was shortened onto a target), s."""
+        return float(self.host.timestep.dt)
+
+    @property
+    def dt_max(self):
+        """The user's step, s: the upper bound of the adaptive step, or the fixed one."""
+        return float(self.host.timestep.dt_max)
 
     def dt_range(self):
         """``(smallest, largest)`` step since the last call, s."""
         return self.host.timestep.take_range()
 
-    def advance(self, n, *, want_details):
-        self.host.run(int(n), want_details=want_details)
+    def advance(self, n, *, want_details, until=None):
+        return self.host.run(int(n), want_details=want_details, until=None if until is None else until - self.time_offset)
 
     def contacts(self):
         return self.host.last

@@ -49,7 +49,7 @@ from .contact import ContactModel, ContactParams
 from ..particles.frames import quat_to_matrix
 from .scene import Scene
 from .servo import WallServo, servo_speed
-from .timestep import TimeStep
+from .timestep import TimeStep, land_on, may_land, reached
 
 __all__ = ["Engine", "integrate", "integrate_numpy", "WORK_TERMS", "step_work", "damping_work"]
 
@@ -667,12 +667,16 @@ class Engine:
             self._result = self.model.last_result()
         return self._result
 
-    def _advance(self, n, want_details_last):
+    def _advance(self, n, want_details_last, until=None):
+        """``n`` steps, or fewer: up to the one that lands on the time ``until`` (s), shortened to end there
+        (:func:`~idem_yade.mechanics.timestep.land_on`). Returns the steps done."""
         scene = self.scene
         model = self.model
         ts = self.timestep
         step_dt = ts.next
-        dt = ts.dt  # the step that brought the bodies here: the tangential springs' increment
+        # the step that brought the bodies here (a last step shortened onto a target is not ts.dt):
+        # the tangential springs' increment
+        dt = getattr(self, "_dt_last", None) or ts.dt
         damping = scene.damping
         gravity = self._gravity
         pos, quat, vel, angvel, angmom = self.pos, self.quat, self.vel, self.angvel, self.angmom
@@ -680,8 +684,10 @@ class Engine:
         has_walls = wall_pos.shape[0] > 0
         work = self.wall_work
         servo_rows = self._servo_rows
+        done = 0
         for k in range(n):
-            details = want_details_last and k == n - 1
+            # a step that may land on ``until`` keeps its details: it is chosen after its contacts
+            details = want_details_last and (k == n - 1 or (until is not None and may_land(scene.time, until, ts.dt)))
             if details:
                 self._result = model.compute(self.ids, pos, quat, vel, angvel, wall_pos, wall_vel, dt,
                                              want_details=True)
@@ -696,6 +702,12 @@ class Engine:
                 force = force + self.ext_force
                 torque = torque + self.ext_torque
             dt = step_dt(model._fpar.item(F_DT_CRIT))
+            landed = False
+            if until is not None:
+                dt, landed = land_on(scene.time, dt, until)
+                if landed and want_details_last and not details and k != n - 1:
+                    dt = 0.5 * (until - scene.time)  # (the step grew by half at once) land on the next one
+                    landed = False
             self.friction += model._fpar.item(F_DISSIPATION)
             _integrate_kernel(pos, quat, vel, angvel, angmom, self.inv_mass, self.inertia, self.fixed,
                               force, torque, gravity, damping, dt, wall_force, wall_vel, self.work)
@@ -712,17 +724,33 @@ class Engine:
                 wall_pos += wall_vel * dt
             scene.step += 1
             scene.time += dt
+            done += 1
+            if landed:
+                break
+        self._dt_last = dt
         if has_walls:
             self.wall_force = model._wall_force.copy()
+        return done
 
-    def step(self, n=1, *, want_details=False):
-        """Advance ``n`` steps; the last one keeps contact details if ``want_details``."""
+    def step(self, n=1, *, want_details=False, until=None):
+        """Advance ``n`` steps; the last one keeps contact details if ``want_details``.
+
+        ``until`` (s): stop earlier, at the step that reaches this time, shortened to land
+        on it (:func:`~idem_yade.mechanics.timestep.land_on`; none if the time is reached
+        already). Returns the steps done.
+        """
         n = int(n)
         if n < 0:
             raise ValueError(f"number of steps must be >= 0, got {n}")
+        if until is not None:
+            until = float(until)
+            if not math.isfinite(until):
+                raise ValueError(f"until must be a finite time in s, got {until!r}")
+            if reached(self.scene.time, until):
+                return 0
         if self.scene.version != self._version:
             self.sync_from_scene()
-        self._advance(n, want_details)
+        return self._advance(n, want_details, until)
 
     def sync_from_scene(self):
         """Re-read the scene (after bodies or walls were changed from outside the engine).

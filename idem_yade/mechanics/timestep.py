@@ -38,7 +38,7 @@ from __future__ import annotations
 import logging
 import math
 
-__all__ = ["TimeStep", "DT_MODES", "DEFAULT_SAFETY"]
+__all__ = ["TimeStep", "DT_MODES", "DEFAULT_SAFETY", "LANDING_RTOL", "land_on", "reached", "may_land"]
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,42 @@ DT_MODES = ("adaptive", "fixed")
 
 #: Default safety fraction of the critical step.
 DEFAULT_SAFETY = 0.7
+
+#: Relative tolerance on a target time (a check, an output, the end): a step that lands
+#: within ``LANDING_RTOL × target`` of it lands on it. It covers the rounding of the time
+#: summed step by step (measured: 4.5e-12 of the time after 450,000 steps of 1 ns), so a
+#: fixed step whose count reaches the target takes no extra, tiny step.
+LANDING_RTOL = 1.0e-10
+
+
+def reached(time, target):
+    """Whether ``time`` (s) is at or past ``target`` (s), within :data:`LANDING_RTOL`."""
+    return time >= target - LANDING_RTOL * abs(target)
+
+
+def may_land(time, target, dt):
+    """Whether a step of up to 1.5 ``dt`` (s) from ``time`` may land on ``target`` (s): a host
+    keeps the contact details of such a step (the step is chosen after its contacts)."""
+    return target is not None and target - time <= 1.5 * dt + LANDING_RTOL * abs(target)
+
+
+def land_on(time, dt, target):
+    """The step to take from ``time`` towards ``target`` and whether it lands there, ``(dt, landed)``.
+
+    Intervals are in simulated time (DESIGN.md §4): the step that would pass ``target`` is
+    shortened to end on it, and one that ends within :data:`LANDING_RTOL` of it is taken
+    unchanged (a fixed step that reaches the target in a whole number of steps stays bit
+    for bit the same). ``target=None``: ``(dt, False)``. Units: s.
+    """
+    if target is None:
+        return dt, False
+    left = target - time
+    tol = LANDING_RTOL * abs(target)
+    if left > dt + tol:
+        return dt, False
+    if abs(left - dt) <= tol:
+        return dt, True
+    return max(left, 0.0), True
 
 
 class TimeStep:

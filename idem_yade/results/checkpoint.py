@@ -99,7 +99,7 @@ import numpy as np
 
 from ..particles import field as _field
 from ..particles.particle import ImageParticle
-from .output import staging_dir
+from .output import _reached, staging_dir
 
 __all__ = [
     "FORMAT",
@@ -510,6 +510,9 @@ class Checkpointer:
     every_seconds : float or None
         Write when at least this much wall time has passed (default 600 s); None: not
         by time.
+    every_time : float or None, keyword-only
+        Write when at least this much simulated time has passed, s (the interval in time,
+        DESIGN.md §4; at the next check or output, as ``every_steps``); None: not so.
     on_write : callable(step, path) or None
         Called after each checkpoint is written.
     fields : bool
@@ -519,8 +522,16 @@ class Checkpointer:
     :class:`RunInterrupted`; a second Ctrl-C stops it at once (KeyboardInterrupt).
     """
 
-    def __init__(self, path, *, every_steps=None, every_seconds=600.0, on_write=None, fields=False):
+    def __init__(self, path, *, every_steps=None, every_seconds=600.0, on_write=None, fields=False, every_time=None):
         self.path = Path(path)
+        if every_time is not None:
+            t = every_time
+            if isinstance(t, bool) or not isinstance(t, (int, float, np.integer, np.floating)) \
+                    or not (math.isfinite(float(t)) and float(t) > 0.0):
+                raise ValueError(f"checkpoint_interval must be a finite simulated time > 0 s, got {every_time!r}")
+            every_time = float(t)
+        self.every_time = every_time
+        self.last_sim_time = None
         if every_steps is not None:
             if isinstance(every_steps, bool) or not _is_int(every_steps) or every_steps < 1:
                 raise ValueError(f"checkpoint_every must be a whole number of steps >= 1, got {every_steps!r}")
@@ -539,24 +550,31 @@ class Checkpointer:
         self.last_time = _time.monotonic()
         self.n_written = 0
 
-    def start(self, step):
-        """Count from ``step`` (the run's first, or the resumed one)."""
+    def start(self, step, time=None):
+        """Count from ``step`` and the simulated ``time`` (s) (the run's first, or the resumed one)."""
         self.last_step = int(step)
+        self.last_sim_time = None if time is None else float(time)
         self.last_time = _time.monotonic()
 
-    def due(self, step):
-        """Whether a checkpoint is due at ``step`` (a signal, the step count or the wall time)."""
+    def due(self, step, time=None):
+        """Whether a checkpoint is due at ``step`` and simulated ``time`` (s): a signal, the step count,
+        the simulated time or the wall time."""
         if self.requested is not None:
             return True
         if self.every_steps is not None and (self.last_step is None or step - self.last_step >= self.every_steps):
             return True
+        if self.every_time is not None and time is not None and (
+                self.last_sim_time is None or _reached(time, self.last_sim_time + self.every_time)):
+            return True
         return self.every_seconds is not None and _time.monotonic() - self.last_time >= self.every_seconds
 
-    def write(self, state, step):
-        """Write ``state`` at ``step``; returns the path."""
+    def write(self, state, step, time=None):
+        """Write ``state`` at ``step`` (simulated ``time``, s); returns the path."""
         t = _time.perf_counter()
         write_checkpoint(self.path, state, fields=self.fields)
         self.last_step = int(step)
+        if time is not None:
+            self.last_sim_time = float(time)
         self.last_time = _time.monotonic()
         self.n_written += 1
         log.info("checkpoint at step %d written to %s in %.2f s", step, self.path, _time.perf_counter() - t)

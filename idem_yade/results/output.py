@@ -114,6 +114,12 @@ __all__ = ["Snapshot", "Recorder", "FORMAT_VERSION", "EULER_CONVENTION", "PARAM_
 log = logging.getLogger(__name__)
 
 
+def _reached(time, target, rtol=1.0e-10):
+    """Whether ``time`` (s) is at or past ``target`` (s) to ``rtol`` of it: the hosts' landing tolerance
+    (:data:`idem_yade.mechanics.timestep.LANDING_RTOL`; results does not import mechanics)."""
+    return time >= target - rtol * abs(target)
+
+
 #: What a run owns in its output folder (an overwrite replaces these and nothing else):
 #: (sub-folder or "", glob pattern).
 _OWN_FILES = (("", TIMESERIES_NAME), ("", CHECKPOINT_NAME), ("vtk", "grains*"), ("plots", "*.png"))
@@ -216,7 +222,11 @@ class Recorder:
         the staging folder, the old run untouched either way).
     h5_every, vtk_every : int or None
         Minimum number of steps between two time-series rows / VTK frames; the first
-        snapshot is always written. ``vtk_every=None`` writes no VTK.
+        snapshot is always written. ``vtk_every=None`` (and no ``vtk_interval``) writes no VTK.
+    h5_interval, vtk_interval : float or None
+        Instead: the minimum simulated time between two rows / frames, s (a snapshot
+        within 1e-10 of it counts, as :func:`idem_yade.mechanics.timestep.reached` says); the
+        runs give their cadence so, in time (DESIGN.md §4).
     shapes : bool
         Compute the shape descriptors of every new grain id (``idem_yade.particles.shape``,
         once per id) into the ``shapes`` table.
@@ -230,14 +240,19 @@ class Recorder:
     Engines should call :meth:`wants` before building a snapshot.
     """
 
+    #: (class defaults: the state of a recorder of before the time cadence has none)
+    h5_interval = vtk_interval = _last_h5_time = _last_vtk_time = None
+
     def __init__(self, out_dir, *, params, overwrite=False, keep_partial=False, h5_every=1, vtk_every=1, shapes=True,
-                 domain=None):
+                 domain=None, h5_interval=None, vtk_interval=None):
         import h5py
 
         if not isinstance(params, dict):
             raise TypeError(f"params must be a dict of run parameters, got {type(params).__name__}")
         self.h5_every = self._every("h5_every", h5_every)
         self.vtk_every = None if vtk_every is None else self._every("vtk_every", vtk_every)
+        self.h5_interval = None if h5_interval is None else self._interval("h5_interval", h5_interval)
+        self.vtk_interval = None if vtk_interval is None else self._interval("vtk_interval", vtk_interval)
         self.shapes = bool(shapes)
         self.params = dict(params)
         box = domain if domain is not None else self.params.get("domain")
@@ -290,6 +305,13 @@ class Recorder:
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{name} must be an integer >= 1 (steps), got {v!r}")
         return int(v)
+
+    @staticmethod
+    def _interval(name, v):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(float(v)) and float(v) > 0.0):
+            raise ValueError(f"{name} must be a finite time > 0 s, got {v!r}")
+        return float(v)
 
     @staticmethod
     def _prepare_dir(out, overwrite):
@@ -468,9 +490,27 @@ class Recorder:
     def _due(self, last, every, step):
         return every is not None and (last is None or step - last >= every)
 
-    def wants(self, step):
-        """Whether :meth:`record` at ``step`` would write anything (so the engine can skip building a snapshot)."""
-        return (self._due(self._last_h5, self.h5_every, step) or self._due(self._last_vtk, self.vtk_every, step)
+    @property
+    def writes_vtk(self):
+        """Whether VTK frames are written (a ``vtk_every`` or a ``vtk_interval`` was given)."""
+        return self.vtk_every is not None or self.vtk_interval is not None
+
+    def _due_h5(self, step, time):
+        if self.h5_interval is None or time is None:
+            return self._due(self._last_h5, self.h5_every, step)
+        return self._last_h5 is None or _reached(time, self._last_h5_time + self.h5_interval)
+
+    def _due_vtk(self, step, time):
+        if not self.writes_vtk:
+            return False
+        if self.vtk_interval is None or time is None:
+            return self._due(self._last_vtk, self.vtk_every, step)
+        return self._last_vtk is None or _reached(time, self._last_vtk_time + self.vtk_interval)
+
+    def wants(self, step, time=None):
+        """Whether :meth:`record` at ``step`` (and ``time``, s) would write anything (so the engine can skip
+        building a snapshot)."""
+        return (self._due_h5(step, time) or self._due_vtk(step, time)
                 or (self._vtk_after_break and step != self._last_vtk))
 
     # ------------------------------------------------------------------ recording
@@ -506,19 +546,21 @@ class Recorder:
         self._init_run(s)
         self._track_material(s)
         # force=True never writes the same step twice (e.g. a final call at a step just written)
-        do_h5 = (force and s.step != self._last_h5) or self._due(self._last_h5, self.h5_every, s.step)
+        do_h5 = (force and s.step != self._last_h5) or self._due_h5(s.step, s.time)
         frame = force if force_frame is None else bool(force and force_frame)
-        do_vtk = self.vtk_every is not None and (
+        do_vtk = self.writes_vtk and (
             ((frame or self._vtk_after_break) and s.step != self._last_vtk)
-            or self._due(self._last_vtk, self.vtk_every, s.step))
+            or self._due_vtk(s.step, s.time))
         if do_h5 or do_vtk:
             self._prune(s)
         if do_h5:
             self._write_h5(s, particles, descriptors)
             self._last_h5 = s.step
+            self._last_h5_time = float(s.time)
         if do_vtk:
             self._write_vtk(s, particles)
             self._last_vtk = s.step
+            self._last_vtk_time = float(s.time)
             self._vtk_after_break = False
         return bool(do_h5 or do_vtk)
 
@@ -583,7 +625,7 @@ class Recorder:
             raise ValueError("record_event: a breakage event needs at least one fragment or some fines")
         if not isinstance(mechanism, str):
             raise TypeError(f"record_event: mechanism must be a str, got {mechanism!r}")
-        if self.vtk_every is not None and self._events.n == 0:
+        if self.writes_vtk and self._events.n == 0:
             self._vtk_after_break = True  # the first fracture gets a VTK frame at the next record
         self._events.append({
             "step": [int(step)], "time": [float(time)], "parent": [int(parent)], "n_fragments": [frag.size],

@@ -202,8 +202,10 @@ def _plot_euler(run, path):
     eul = s.get("euler")
     order, labels, n_orig = _fig17_grains(run)
     rows = max(1, len(order))
-    every = run.params.get("output_every")
-    per = f"per output interval ({int(every):,} steps)" if isinstance(every, (int, float)) else "per output interval"
+    every, interval = run.params.get("output_every"), run.params.get("output_interval")
+    per = (f"per output interval ({int(every):,} steps)" if isinstance(every, (int, float)) else
+           f"per output interval ({interval * 1e6:.3g} µs)" if isinstance(interval, (int, float)) else
+           "per output interval")
     more = f"; {len(order)} of {n_orig} original grains" if n_orig > len(order) else ""
     fig, ax = _figure("Rotation of each original grain (Fig. 17): (a-c) per step, (d-f) since the start" + more,
                       run.params, nrows=rows, ncols=2, sharex=True, size=(10.0, 1.2 + 2.3 * rows))

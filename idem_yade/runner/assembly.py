@@ -55,7 +55,8 @@ def print_progress(info, stream=None):
 def run_params(setup, engine):
     """The parameters a run records (HDF5 attributes, plot captions): the setup's and the engine."""
     params = setup.to_dict()
-    params.update(engine=engine, sigma_B=setup.strength, loading_rate=setup.top_velocity)
+    params.update(engine=engine, sigma_B=setup.strength, loading_rate=setup.top_velocity,
+                  **{f"{k}_interval": setup.interval(k) for k in ("check", "output", "vtk")})
     if hasattr(setup, "box"):
         params["domain"] = [[0.0, 0.0, 0.0], list(setup.box)]
     return params
@@ -81,12 +82,20 @@ def build_scene(setup):
     return setup.build(progress=ProgressFile(path))
 
 
-def _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint):
+def _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint, checkpoint_interval=None):
     from ..results.checkpoint import Checkpointer
 
     # the path is set once the Recorder has chosen the folder it writes into
     return Checkpointer(Path("checkpoint.h5"), every_steps=checkpoint_every, every_seconds=checkpoint_seconds,
-                        on_write=on_checkpoint)
+                        on_write=on_checkpoint, every_time=checkpoint_interval)
+
+
+def cadence(setup, *, vtk=True):
+    """The intervals of a run in simulated time, s (DESIGN.md §4): the :class:`Simulation`'s
+    keywords and the :class:`~idem_yade.results.output.Recorder`'s."""
+    return (dict(check_interval=setup.interval("check"), output_interval=setup.interval("output")),
+            dict(h5_interval=setup.interval("output"), vtk_interval=setup.interval("vtk") if vtk else None,
+                 vtk_every=None))
 
 
 def _progress_fn(progress):
@@ -101,7 +110,7 @@ def _progress_fn(progress):
 
 def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
                    n_steps=None, vtk=True, checkpoint_every=None, checkpoint_seconds=600.0, on_checkpoint=None,
-                   **engine_kwargs):
+                   checkpoint_interval=None, **engine_kwargs):
     """Run an experiment setup with the standalone engine; write ``out_dir``; return the Simulation.
 
     Every parameter and input is checked first — the step count, the breakage
@@ -125,8 +134,14 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
         Wall-clock seconds between checkpoints (default 600); None: by steps only. A
         checkpoint is also written at SIGINT/SIGTERM (then
         :class:`~idem_yade.results.checkpoint.RunInterrupted` is raised) and at the end.
+    checkpoint_interval : float or None
+        Simulated time between checkpoints, s; None: not by simulated time.
     on_checkpoint : callable(step, path) or None
         Called after each checkpoint.
+
+    The breakage checks, time-series rows and VTK frames fall on the multiples of the
+    setup's intervals in simulated time (:meth:`setup.interval <idem_yade.experiments.setups._Common.interval>`),
+    and a full run ends exactly when the top wall has travelled ``target_displacement``.
     **engine_kwargs
         For :class:`~idem_yade.mechanics.integrator.Engine` (``allow_large_dt``,
         ``allow_overlap``, ``params``, ...).
@@ -137,12 +152,12 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
         return run_oedometer(setup, out_dir, overwrite=overwrite, keep_partial=keep_partial, progress=progress,
                              progress_seconds=progress_seconds, n_steps=n_steps, vtk=vtk,
                              checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
-                             on_checkpoint=on_checkpoint, **engine_kwargs)
+                             on_checkpoint=on_checkpoint, checkpoint_interval=checkpoint_interval, **engine_kwargs)
     # 1. every check that needs no grain
     n = setup.n_steps if n_steps is None else check_steps(n_steps, "n_steps")
     config = breakage_config(setup) if setup.breakage else None
     progress_fn = _progress_fn(progress)
-    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint)
+    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint, checkpoint_interval)
     setup.check_memory()
     check_output_dir(out_dir, overwrite)
     # 2. the grains, the engine (overlaps, time step) and the loop
@@ -150,16 +165,16 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
     host = StandaloneHost(scene, **engine_kwargs)
     run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
                     n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
-                    checkpoint_seconds=checkpoint_seconds, keep_partial=bool(keep_partial),
-                    engine_options=dict(engine_kwargs))
-    # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
+                    checkpoint_seconds=checkpoint_seconds, checkpoint_interval=checkpoint_interval,
+                    keep_partial=bool(keep_partial), engine_options=dict(engine_kwargs))
+    # a full run ends when the top wall has travelled its target, whatever the (adaptive) step
     end_time = setup.target_displacement / setup.top_velocity if n_steps is None else None
-    sim = Simulation(host, n, config=config, check_every=setup.check_every, output_every=setup.output_every,
-                     progress=progress_fn, progress_seconds=progress_seconds, end_time=end_time, checkpointer=ck,
-                     run_info=run_info)
+    loop_cadence, rec_cadence = cadence(setup, vtk=vtk)
+    sim = Simulation(host, n, config=config, **loop_cadence, progress=progress_fn, progress_seconds=progress_seconds,
+                     end_time=end_time, checkpointer=ck, run_info=run_info)
     # 3. only now the output folder
     rec = Recorder(out_dir, params=run_params(setup, "standalone"), overwrite=overwrite, keep_partial=keep_partial,
-                   h5_every=setup.output_every, vtk_every=setup.vtk_every if vtk else None)
+                   **rec_cadence)
     sim.recorder = rec
     ck.path = rec.out_dir / CHECKPOINT_NAME
     with rec:
@@ -202,13 +217,14 @@ def resume_standalone(out_dir, *, progress=True, progress_seconds=5.0, keep_part
     progress_fn = _progress_fn(progress)
     host = StandaloneHost.from_state(state["host"])
     ck = Checkpointer(Path(folder) / CHECKPOINT_NAME, every_steps=run_info.get("checkpoint_every"),
-                      every_seconds=run_info.get("checkpoint_seconds"), on_write=on_checkpoint)
+                      every_seconds=run_info.get("checkpoint_seconds"), on_write=on_checkpoint,
+                      every_time=run_info.get("checkpoint_interval"))
     rec = Recorder.resume(folder, state["recorder"], target=out_dir, keep_partial=keep)
     if run_info.get("experiment") == "oedometer":
         return _resume_oedometer(host, state, rec, ck, progress_fn, progress_seconds, out_dir)
     sim = Simulation.from_state(host, state, recorder=rec, progress=progress_fn, progress_seconds=progress_seconds,
                                 checkpointer=ck)
-    log.info("resuming %s at step %d of %d", out_dir, host.step, sim._end)
+    log.info("resuming %s at step %d of about %d", out_dir, host.step, sim._end_estimate())
     with rec:
         sim.run()
     return sim
@@ -236,7 +252,7 @@ def _resume_oedometer(host, state, rec, ck, progress_fn, progress_seconds, out_d
 
 def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
                   n_steps=None, vtk=True, scene=None, checkpoint_every=None, checkpoint_seconds=600.0,
-                  on_checkpoint=None, **engine_kwargs):
+                  on_checkpoint=None, checkpoint_interval=None, **engine_kwargs):
     """Pack (or load) an oedometer sample and run its loading programme in the standalone engine; write ``out_dir``.
 
     ``setup`` is an :class:`~idem_yade.experiments.oedometer.OedometerSetup`; ``scene`` (a
@@ -256,22 +272,22 @@ def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progre
     n = None if n_steps is None else check_steps(n_steps, "n_steps")
     config = breakage_config(setup) if setup.breakage else None
     progress_fn = _progress_fn(progress)
-    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint)
+    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint, checkpoint_interval)
     setup.check_memory()
     check_output_dir(out_dir, overwrite)
     scene = build_scene(setup) if scene is None else scene
     host = StandaloneHost(scene, **engine_kwargs)
     run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
                     n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
-                    checkpoint_seconds=checkpoint_seconds, keep_partial=bool(keep_partial),
-                    engine_options=dict(engine_kwargs))
-    sim = Simulation(host, 0, config=config, check_every=setup.check_every, output_every=setup.output_every,
-                     progress=progress_fn, progress_seconds=progress_seconds, run_info=run_info)
+                    checkpoint_seconds=checkpoint_seconds, checkpoint_interval=checkpoint_interval,
+                    keep_partial=bool(keep_partial), engine_options=dict(engine_kwargs))
+    loop_cadence, rec_cadence = cadence(setup, vtk=vtk)
+    sim = Simulation(host, 0, config=config, **loop_cadence, progress=progress_fn, progress_seconds=progress_seconds,
+                     run_info=run_info)
     run = OedometerRun(sim, setup, max_steps=n)
     run.packing = scene.info.get("packing")
     params = oedometer_params(setup, scene, run_params(setup, "standalone"))
-    rec = Recorder(out_dir, params=params, overwrite=overwrite, keep_partial=keep_partial,
-                   h5_every=setup.output_every, vtk_every=setup.vtk_every if vtk else None,
+    rec = Recorder(out_dir, params=params, overwrite=overwrite, keep_partial=keep_partial, **rec_cadence,
                    shapes=bool(getattr(setup, "record_shapes", True)))
     run.attach(rec)
     ck.path = rec.out_dir / CHECKPOINT_NAME
@@ -285,7 +301,7 @@ YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_
 
 
 def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_partial=False, allow_large_dt=False,
-             checkpoint_every=None, checkpoint_seconds=None):
+             checkpoint_every=None, checkpoint_seconds=None, checkpoint_interval=None):
     """Run an experiment setup in YADE (``yade -n -x yade_scripts/<experiment>.py``); return its exit code.
 
     Every parameter of ``setup`` that differs from its class's default is passed as
@@ -301,7 +317,8 @@ def run_yade(setup, out_dir, *, overwrite=False, n_steps=None, extra=(), keep_pa
             cmd.append(f"--{flag}=1")
     if n_steps is not None:
         cmd.append(f"--steps={check_steps(n_steps, 'n_steps')}")
-    for name, value in (("checkpoint_every", checkpoint_every), ("checkpoint_seconds", checkpoint_seconds)):
+    for name, value in (("checkpoint_every", checkpoint_every), ("checkpoint_seconds", checkpoint_seconds),
+                        ("checkpoint_interval", checkpoint_interval)):
         if value is not None:
             cmd.append(f"--{name}={value}")
     for f in dataclasses.fields(setup):
@@ -370,7 +387,7 @@ def run(setup, out_dir, *, engine="standalone", overwrite=False, n_steps=None, p
     n_steps : int or None
         Stop after this many steps (a short run; 0 runs none); None: the setup's full run.
     **options
-        ``keep_partial``, ``checkpoint_every``, ``checkpoint_seconds`` (both engines),
+        ``keep_partial``, ``checkpoint_every``, ``checkpoint_seconds``, ``checkpoint_interval`` (both engines),
         ``allow_large_dt`` (both), and the engine's own (:func:`run_standalone`,
         :func:`run_yade`).
     """

@@ -32,6 +32,7 @@ import numpy as np
 from ..breakage import breaker as _bk
 from ..hosts.base import views_kinetic_energy
 from ..mechanics.contact import spot_link_distance
+from ..mechanics.timestep import reached
 from ..particles.frames import matrix_to_quat, quat_to_matrix
 from ..results.analysis import EnergyAccount
 
@@ -43,6 +44,7 @@ __all__ = [
     "contact_elastic_energy",
     "breakage_config",
     "check_steps",
+    "interval_seconds",
 ]
 
 log = logging.getLogger(__name__)
@@ -222,6 +224,35 @@ def check_steps(value, name="n_steps"):
     return int(value)
 
 
+def interval_seconds(name, seconds, steps, dt):
+    """An interval in simulated time, s: ``seconds``, or ``steps`` steps of the nominal step ``dt`` (s), converted once.
+
+    Intervals are in simulated time (DESIGN.md §4), so that a change of the step changes
+    nothing else; a step count is a way to give one at the nominal step. ValueError names
+    ``name`` and the value: both given, neither, a time that is not finite and > 0.
+    """
+    if seconds is not None and steps is not None:
+        raise ValueError(f"give {name}_interval (s) or {name}_every (steps), not both: got {seconds!r} and {steps!r}")
+    if seconds is None:
+        if steps is None:
+            raise ValueError(f"{name}_interval (s) or {name}_every (steps) is needed")
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"{name}_every must be a whole number of steps >= 1, got {steps!r}")
+        seconds = int(steps) * float(dt)
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(float(seconds)) and float(seconds) > 0.0):
+        raise ValueError(f"{name}_interval must be a finite time > 0 s, got {seconds!r}")
+    return float(seconds)
+
+
+def _next_on_grid(time, interval):
+    """The first multiple of ``interval`` after ``time`` (s), one on which ``time`` has landed not counted."""
+    k = math.floor(time / interval) + 1
+    while reached(time, k * interval):
+        k += 1
+    return k * interval
+
+
 def breakage_config(setup, **overrides):
     """The :class:`~idem_yade.breakage.breaker.BreakageConfig` of an experiment setup."""
     kw = dict(strength=setup.strength, weibull_m=setup.weibull_modulus,
@@ -244,20 +275,25 @@ class Simulation:
     ----------
     host : Host
     n_steps : int
-        Steps to run (the top wall's travel / (speed dt) for the experiments).
+        Steps to run, when no ``end_time`` is given (with one: the estimate of the progress lines).
     config : BreakageConfig or None
         None: no breakage.
-    check_every, output_every : int
-        Steps between breakage checks and between time-series rows.
+    check_interval, output_interval : float or None, keyword-only
+        Simulated time between breakage checks and between time-series rows, s: the checks
+        and rows fall on the multiples of these, the step before each shortened to land on
+        it (:func:`~idem_yade.mechanics.timestep.land_on`), whatever the step.
+    check_every, output_every : int or None, keyword-only
+        The same as step counts at the host's nominal step (``host.dt_max``), converted
+        once; default 200 and 1000 steps when neither is given.
     recorder : idem_yade.results.output.Recorder or None
     progress : callable(dict) or None
         Called about every ``progress_seconds`` with step, time, n_steps, top-wall
         displacement and force, grain count, steps/s.
     end_time : float or None, keyword-only
-        Also run until the host's time reaches this, s: when the adaptive time step
-        (:mod:`idem_yade.mechanics.timestep`) goes below ``dt``, ``n_steps`` steps cover
-        less time, and the run goes on past them (the experiments pass the top wall's
-        travel time, so that it travels ``target_displacement``).
+        Run until the host's time is this, s, the last step shortened to land on it
+        (the experiments pass the top wall's travel time, so that it travels
+        ``target_displacement`` exactly, whatever the adaptive step
+        (:mod:`idem_yade.mechanics.timestep`) did); None: run ``n_steps`` steps.
     checkpointer : idem_yade.results.checkpoint.Checkpointer or None
         Writes :meth:`get_state` every so often and at SIGINT/SIGTERM (then the run stops
         with :class:`~idem_yade.results.checkpoint.RunInterrupted`), and once more when
@@ -289,24 +325,28 @@ class Simulation:
         hands each its ``set_state``.
     """
 
-    def __init__(self, host, n_steps, *, config=None, check_every=200, output_every=1000,
-                 recorder=None, progress=None, progress_seconds=5.0, end_time=None, checkpointer=None, run_info=None):
+    def __init__(self, host, n_steps, *, config=None, check_every=None, output_every=None, check_interval=None,
+                 output_interval=None, recorder=None, progress=None, progress_seconds=5.0, end_time=None,
+                 checkpointer=None, run_info=None):
         n_steps = check_steps(n_steps, "n_steps")
         if end_time is not None and not (math.isfinite(float(end_time)) and float(end_time) >= 0.0):
             raise ValueError(f"end_time must be a finite time >= 0 s, got {end_time!r}")
-        for name, v in (("check_every", check_every), ("output_every", output_every)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be a whole number of steps >= 1, got {v!r}")
+        dt0 = float(getattr(host, "dt_max", host.dt))  # the nominal step: step counts are converted at it, once
+        if check_every is None and check_interval is None:
+            check_every = 200
+        if output_every is None and output_interval is None:
+            output_every = 1000
+        self.check_interval = interval_seconds("check", check_interval, check_every, dt0)
+        self.output_interval = interval_seconds("output", output_interval, output_every, dt0)
         p = float(progress_seconds)
         if not (math.isfinite(p) and p >= 0.0):
             raise ValueError(f"progress_seconds must be a finite time >= 0 s, got {progress_seconds!r}")
         self.host = host
         self.n_steps = int(n_steps)
         self.end_time = None if end_time is None else float(end_time)
-        self._end = None  # the step the loop runs to (moved on when the adaptive step falls short of end_time)
+        self._end = None  # the step the loop runs to (no end_time), or an interval's (run_for)
+        self._until = None  # run_for: the time an interval ends at, s
         self.config = config
-        self.check_every = int(check_every)
-        self.output_every = int(output_every)
         self.recorder = recorder
         self.progress = progress
         self.progress_seconds = p
@@ -555,7 +595,7 @@ class Simulation:
         if self.recorder is None:
             return
         t = _time.perf_counter()
-        if force or self.recorder.wants(self.host.step):
+        if force or self.recorder.wants(self.host.step, self.host.time):
             particles = self.host.particles()
             snap = self.host.snapshot()
             snap = dataclasses.replace(
@@ -578,8 +618,9 @@ class Simulation:
         with ck.signals() if ck is not None else contextlib.nullcontext():
             return self._run()
 
-    def run_for(self, n):
-        """Run ``n`` more steps from the current one (one interval of a loading programme,
+    def run_for(self, n, *, until=None):
+        """Run ``n`` more steps from the current one, or up to the time ``until`` (s) if that comes first,
+        the last step shortened to land on it (one interval of a loading programme,
         :class:`idem_yade.experiments.loading.OedometerRun`); returns the events so far.
 
         Its last step is a time-series row, but a VTK frame only where one is due (the
@@ -587,61 +628,80 @@ class Simulation:
         end is not the run's.
         """
         self._end = self.host.step + check_steps(n, "n")
+        if until is not None and not math.isfinite(float(until)):
+            raise ValueError(f"until must be a finite time in s, got {until!r}")
+        self._until = None if until is None else float(until)
         self._interval = True
         try:
             return self.run()
         finally:
             self._interval = False
+            self._until = None
 
     def record_now(self):
         """Record the state now: a time-series row and a VTK frame, unless this step has them already."""
         self._record(force=True)
 
+    def _end_time(self):
+        """The time the run (or the interval of :meth:`run_for`) ends at, s; None: at a step count."""
+        return self._until if self._interval else self.end_time
+
+    def _done(self):
+        t_end = self._end_time()
+        if self._interval:
+            return self.host.step >= self._end or (t_end is not None and reached(self.host.time, t_end))
+        return reached(self.host.time, t_end) if t_end is not None else self.host.step >= self._end
+
     def _run(self):
         host = self.host
         if self._end is None:
             self._end = self._start_step + self.n_steps
-        end = self._end
         ck = self.checkpointer
         t_start = _time.perf_counter()
         t_last = t_start
         self._step_at_run = host.step
         if ck is not None:
-            ck.start(host.step)
+            ck.start(host.step, host.time)
         if not self._resumed and not self._interval:
             self._record(force=True)
-        while True:
-            end = self._end
-            if host.step >= end:
-                # adaptive time step: the steps so far may fall short of the time asked for
-                if self.end_time is None or host.time >= self.end_time * (1.0 - 1e-9):
-                    break
-                end = self._end = host.step + max(1, int(math.ceil((self.end_time - host.time) / float(host.dt))))
-            s = host.step
-            nxt = min(end, (s // self.check_every + 1) * self.check_every, (s // self.output_every + 1) * self.output_every)
+        t_end = self._end_time()
+        dt_max = float(getattr(host, "dt_max", host.dt))
+        while not self._done():
+            s, t = host.step, host.time
+            # Strategy: the next stop is the first of the next check, the next row and the end, in
+            # simulated time; the host shortens the step that would pass it, to land on it
+            t_check = _next_on_grid(t, self.check_interval) if self.config is not None else math.inf
+            t_out = _next_on_grid(t, self.output_interval)
+            target = min(t_check, t_out, math.inf if t_end is None else t_end)
+            n = self._end - s if (self._interval or t_end is None) else 2**62
             settle = self._pending is not None
             if settle:
-                nxt = s + 1  # one step with details: the energy the last replacements released
-            at_check = self.config is not None and nxt % self.check_every == 0
-            at_output = nxt % self.output_every == 0 or nxt == end
-            t = _time.perf_counter()
-            host.advance(nxt - s, want_details=at_check or at_output or (settle and self.settle_needs_details()))
-            self.timings["contact"] += _time.perf_counter() - t
+                n = 1  # one step with details: the energy the last replacements released
+                want = self.settle_needs_details() or target - t <= dt_max * (1.0 + 1e-9)
+            else:
+                want = True  # every stop is a check, a row or the end
+            t0 = _time.perf_counter()
+            host.advance(n, want_details=want, until=target)
+            self.timings["contact"] += _time.perf_counter() - t0
+            now_t = host.time
+            at_end = self._done()
+            at_check = self.config is not None and reached(now_t, t_check)
+            at_output = reached(now_t, t_out) or at_end
             if settle:
                 self._settle_energy()
             if at_output:
                 # an interval's end is a row, but a frame only when one is due (run_for)
-                self._record(force=nxt == end, force_frame=False if self._interval else None)
+                self._record(force=at_end, force_frame=False if self._interval else None)
             if at_check:
-                t = _time.perf_counter()
+                t0 = _time.perf_counter()
                 # the new grains appear in the next output row, with their own contacts
                 self.check_breakage()
-                self.timings["breakage"] += _time.perf_counter() - t
+                self.timings["breakage"] += _time.perf_counter() - t0
             now = _time.perf_counter()
-            if self.progress is not None and (now - t_last >= self.progress_seconds or host.step >= end):
+            if self.progress is not None and (now - t_last >= self.progress_seconds or at_end):
                 t_last = now
-                self.progress(self._progress_info(end, now - t_start))
-            if ck is not None and host.step < end and ck.due(host.step):
+                self.progress(self._progress_info(self._end_estimate(), now - t_start))
+            if ck is not None and not at_end and ck.due(host.step, host.time):
                 self.write_checkpoint()
                 if ck.requested is not None:
                     from ..results.checkpoint import RunInterrupted
@@ -651,6 +711,14 @@ class Simulation:
         if ck is not None:
             self.write_checkpoint()  # the finished state: resume says there is nothing left to do
         return self.events
+
+    def _end_estimate(self):
+        """The step the run (or interval) ends at: its step count, or the steps to its end time at the step in force."""
+        t_end = self._end_time()
+        if t_end is None:
+            return self._end
+        left = max(0, math.ceil((t_end - self.host.time) / float(self.host.dt) - 1e-9))
+        return min(self._end, self.host.step + left) if self._interval else self.host.step + left
 
     def top_displacement(self):
         """Travel of the top wall into the domain since the start, m (NaN without a top wall)."""
@@ -674,7 +742,7 @@ class Simulation:
                 "start_step": int(self._start_step), "end_step": int(self._start_step + self.n_steps),
                 "end": int(self._start_step + self.n_steps if self._end is None else self._end),
                 "end_time": self.end_time, "complete": bool(self._complete),
-                "check_every": self.check_every, "output_every": self.output_every,
+                "check_interval": self.check_interval, "output_interval": self.output_interval,
                 "n_events": self._n_events_before + len(self.events), "unresolved": set(self.unresolved),
                 "top_start": self._top_start, "config": self.config,
                 # the mass balance, the grading and the energy account (issue 12)
@@ -698,7 +766,7 @@ class Simulation:
         """Write :meth:`get_state` with the :attr:`checkpointer`; returns the path."""
         if self.checkpointer is None:
             raise RuntimeError("this Simulation has no checkpointer")
-        return self.checkpointer.write(self.get_state(), self.host.step)
+        return self.checkpointer.write(self.get_state(), self.host.step, self.host.time)
 
     @classmethod
     def from_state(cls, host, state, *, recorder=None, progress=None, progress_seconds=5.0, checkpointer=None):
@@ -708,8 +776,12 @@ class Simulation:
         writing the first row again.
         """
         s = state["simulation"]
-        self = cls(host, s["end_step"] - s["start_step"], config=s["config"], check_every=s["check_every"],
-                   output_every=s["output_every"], recorder=recorder, progress=progress,
+        if "check_interval" in s:
+            cadence = dict(check_interval=s["check_interval"], output_interval=s["output_interval"])
+        else:  # a checkpoint of before the intervals were in time: steps of the nominal step
+            cadence = dict(check_every=s["check_every"], output_every=s["output_every"])
+        self = cls(host, s["end_step"] - s["start_step"], config=s["config"], **cadence, recorder=recorder,
+                   progress=progress,
                    progress_seconds=progress_seconds, end_time=s["end_time"], checkpointer=checkpointer,
                    run_info=state.get("run"))
         self._start_step = int(s["start_step"])

@@ -51,6 +51,7 @@ SCRIPT_OPTIONS = {
     "max_steps": (None, "steps to run (none: to the target displacement; 0: none); alias steps"),
     "checkpoint_every": (None, "steps between checkpoints (none: by time only)"),
     "checkpoint_seconds": (600.0, "wall-clock seconds between checkpoints (none: by steps only)"),
+    "checkpoint_interval": (None, "simulated seconds between checkpoints (none: not by simulated time)"),
     "allow_large_dt": (False, "run even if dt is above the critical time step"),
     "allow_overlap": (False, "start even if grains overlap each other or the walls"),
     "shape": ("levelset", "grain shapes in YADE: 'levelset' (3D view) or 'none'"),
@@ -65,7 +66,8 @@ SCRIPT_OPTIONS = {
 }
 
 #: Types of the options whose default does not say it (None defaults).
-_OPTION_KINDS = {"max_steps": "int", "checkpoint_every": "int", "checkpoint_seconds": "float"}
+_OPTION_KINDS = {"max_steps": "int", "checkpoint_every": "int", "checkpoint_seconds": "float",
+                 "checkpoint_interval": "float"}
 
 #: Camera of the 3D view per ``view`` option: (view direction, up vector).
 VIEW_DIRECTIONS = {"xz": ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), "yz": ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))}
@@ -366,7 +368,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     if out:
         check_output_dir(out, opt["overwrite"])
         ck = Checkpointer(CHECKPOINT_NAME, every_steps=opt["checkpoint_every"],
-                          every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint)
+                          every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint,
+                          every_time=opt["checkpoint_interval"])
     # 2. the grains in YADE (overlaps, time step)
     t0 = time.perf_counter()
     scene = _run.build_scene(setup)
@@ -383,12 +386,14 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     run_info = dict(experiment=experiment, setup=_setup_fields(setup), engine="yade", out_dir=out,
                     n_steps=opt["max_steps"] if oedometer else n_steps,
                     vtk=True, checkpoint_every=opt["checkpoint_every"], checkpoint_seconds=opt["checkpoint_seconds"],
+                    checkpoint_interval=opt["checkpoint_interval"],
                     keep_partial=opt["keep_partial"], engine_options=dict(shape=opt["shape"], motion=opt["motion"],
                                                                          mirror_every=opt["mirror_every"]))
-    # a full run goes on until the top wall has travelled its target (the adaptive step may be smaller than dt)
+    # a full run ends when the top wall has travelled its target, whatever the (adaptive) step
     end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] is None and not oedometer else None
-    sim = _loop.Simulation(sim_host, 0 if oedometer else n_steps, config=config, check_every=setup.check_every,
-                          output_every=setup.output_every, progress=_progress(sim_host),
+    loop_cadence, rec_cadence = _run.cadence(setup)
+    sim = _loop.Simulation(sim_host, 0 if oedometer else n_steps, config=config, **loop_cadence,
+                          progress=_progress(sim_host),
                           progress_seconds=opt["progress_seconds"], checkpointer=None if oedometer else ck,
                           run_info=run_info, end_time=end_time)
     if summary is not None:
@@ -410,9 +415,8 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
             from ..experiments.loading import oedometer_params
 
             params = oedometer_params(setup, scene, params)
-        recorder = Recorder(out, params=params, overwrite=opt["overwrite"],
-                            keep_partial=opt["keep_partial"], h5_every=setup.output_every, vtk_every=setup.vtk_every,
-                            shapes=bool(getattr(setup, "record_shapes", True)))
+        recorder = Recorder(out, params=params, overwrite=opt["overwrite"], keep_partial=opt["keep_partial"],
+                            **rec_cadence, shapes=bool(getattr(setup, "record_shapes", True)))
         if programme is not None:
             programme.attach(recorder)
             programme.checkpointer = ck
@@ -453,7 +457,8 @@ def _resume_script(experiment, setup, opt, on_checkpoint):
             summary.set_state(state["parts"]["summary"])
     keep = opt["keep_partial"] or bool(run.get("keep_partial"))
     ck = Checkpointer(os.path.join(folder, CHECKPOINT_NAME), every_steps=run.get("checkpoint_every"),
-                      every_seconds=run.get("checkpoint_seconds"), on_write=on_checkpoint)
+                      every_seconds=run.get("checkpoint_seconds"), on_write=on_checkpoint,
+                      every_time=run.get("checkpoint_interval"))
     recorder = Recorder.resume(folder, state["recorder"], target=out, keep_partial=keep)
     oedometer = experiment == "oedometer"
     sim = _loop.Simulation.from_state(sim_host, state, recorder=None if oedometer else recorder,
@@ -468,7 +473,7 @@ def _resume_script(experiment, setup, opt, on_checkpoint):
         programme = OedometerRun.from_state(sim, setup, state["parts"]["oedometer"], max_steps=run.get("n_steps"))
         programme.attach(recorder)
         programme.checkpointer = ck
-    end = sim._end
+    end = sim._end_estimate()
     where = f"stage {programme.stage + 1} of {len(programme.stages)}" if oedometer else f"of {end:,}"
     print(f"[idem_yade] {experiment}: resuming {out} at step {sim_host.step:,} {where} "
           f"({len(sim_host.host.ids)} grains, {sim.n_events} breakages so far)", flush=True)
@@ -551,7 +556,7 @@ def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, 
             if opt["view"] != "free":
                 direction = VIEW_DIRECTIONS[opt["view"]][0]
                 sim_host.host.add_hook(lambda host, result: hide_facing_walls(host.walls, direction),
-                                       every=setup.output_every, details=False)
+                                       every=max(1, round(setup.interval("output") / setup.dt)), details=False)
         except Exception as exc:  # the view is a convenience; the run goes on without it
             log.warning("could not open YADE's 3D view: %s", exc)
         threading.Thread(target=finish, name="idem_yade run", daemon=True).start()
