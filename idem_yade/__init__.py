@@ -17,6 +17,10 @@ Units are SI throughout; quaternions are (w, x, y, z), body → world.
 
 __version__ = "0.1.0"
 
+from . import _numba_notice
+
+_numba_notice.install()  # say so when a kernel compiles (python3 -m idem_yade warm-up fills the cache)
+
 from .breakage import BreakageConfig, BreakResult, break_particle
 from .experiments import OedometerSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict
 from .particles import ImageParticle, angular_grain, ellipsoid, load_mask, save_mask, sphere

@@ -206,6 +206,14 @@ def _cmd_demo(args):
     return 0
 
 
+def _cmd_warm_up(args):
+    from .runner.warmup import warm_up
+
+    print("[idem_yade] warm-up: compiling the numba kernels into their cache (about a minute, once)", flush=True)
+    print(f"[idem_yade] warm-up done in {warm_up():.1f} s", flush=True)
+    return 0
+
+
 def _cmd_sweep(args):
     from .ensemble import orientation_study
 
@@ -288,6 +296,12 @@ def build_parser():
     d.add_argument("--size", type=_count("--size", 8), default=48, help="voxels across the grain")
     d.add_argument("--seed", type=_count("--seed", 0), default=3, help="seed of the grain's shape")
     d.set_defaults(func=_cmd_demo)
+
+    u = sub.add_parser("warm-up", help="compile the numba kernels once, into their on-disk cache",
+                       description="Run a tiny scene through every numba kernel, so that numba's cache "
+                                   "(__pycache__ beside the sources) holds them and no later run compiles "
+                                   "(tools/setup.sh does this).")
+    u.set_defaults(func=_cmd_warm_up)
     return parser
 
 

@@ -18,3 +18,4 @@ if ((${#missing[@]})); then
 else
     echo "[setup] all ${#pkgs[@]} Debian packages present"
 fi
+(cd "$here" && /usr/bin/python3 -m idem_yade warm-up)  # numba kernels into their on-disk cache, once
