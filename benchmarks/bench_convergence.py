@@ -33,6 +33,19 @@ Tables (one function each; later sections add their own function and a line in `
    of an hour, two runs at a time; ``--no-crushing-convergence`` skips it
    (``--quick``: 24 and 32 voxels to 0.1 mm, three turns).
 
+4. :func:`dt_table` (issue 22; off by default, ``--dt-table``) — the three-particle run at
+   Table 1 to 0.4 mm with the step capped at 1, 2, 5, 10 and 20 ns and uncapped (the
+   cap at :data:`UNCAPPED`, far above any stable step: the step is then safety × the
+   critical step of the bodies in contact), :data:`DT_RUNS` runs a cap perturbed by a
+   relative 1e-6 k of the top wall's speed (k = 0, 1, ...: the same run to the first
+   fracture, one sample of the cascade after it), the breakage check every
+   ``--dt-check`` s of simulated time (default 0.2 µs) whatever the step. Printed per
+   cap: the mean and standard error of B_r at the end, the mean grain count, the original
+   grains broken in each run, the energy residual (|residual| / wall work at the end)
+   and the steps. Targets (issue 22, item 1): mean B_r and grains within 10 % (or one
+   standard error) of the 1 ns values, the same originals broken, residual ≤ 1 %. A full
+   run at 1 ns is 200,000 steps: the table takes hours here (``--dt-travel`` shortens it).
+
 ``--quick`` runs a short version (tables 1–2 at 24, 32 and 48 voxels, the spacings at 32
 voxels; table 3 at 24 and 32 voxels to 0.1 mm). Tables 1 and 2 take under a minute here
 (one grain: a few seconds a resolution), table 3 a few minutes. Tables 1 and 2 use only
@@ -311,6 +324,70 @@ def crushing_convergence_section(voxel_list=(32, 48, 64), travel=0.2e-3, *, figu
     return rows
 
 
+#: The cap of an "uncapped" run, s: far above any stable step of these grains (whole grains allow 1.8e-8 s).
+UNCAPPED = 1.0e-6
+#: Perturbed runs per cap in :func:`dt_table`.
+DT_RUNS = 4
+
+
+def _dt_run(cap, k, *, travel, check_interval, out):
+    from idem_yade.experiments.setups import ThreeParticleSetup
+    from idem_yade.results import analysis
+
+    setup = ThreeParticleSetup(dt=UNCAPPED if cap is None else cap, top_velocity=2.0 * (1.0 + 1e-6 * k),
+                               target_displacement=travel, check_interval=check_interval)
+    t0 = time.perf_counter()
+    run = sim.run_standalone(setup, out, progress=False, vtk=False, checkpoint_seconds=None)
+    ts = analysis.load_timeseries(out)
+    summary = analysis.breakage_summary(out)
+    work = float(ts["energy_wall_work"][-1] + ts["energy_gravity_work"][-1])
+    return dict(cap=cap, k=k, br=float(ts["relative_breakage"][-1]), grains=int(ts["grain_count"][-1]),
+                broken=tuple(summary.originals_broken), residual=abs(float(ts["energy_residual"][-1])) / work,
+                steps=int(run.host.step), wall=time.perf_counter() - t0, travel=run.top_displacement())
+
+
+def dt_table(caps=(1e-9, 2e-9, 5e-9, 10e-9, 20e-9, None), runs=DT_RUNS, *, travel=0.4e-3, check_interval=2e-7,
+             out_root=None):
+    """Rows of :func:`_dt_run` for each cap (None: :data:`UNCAPPED`) and perturbation ``k < runs``."""
+    import shutil
+    import tempfile
+
+    root = out_root or tempfile.mkdtemp(prefix="dt_table_")
+    rows = []
+    try:
+        for cap in caps:
+            for k in range(runs):
+                out = os.path.join(root, f"cap{cap}_k{k}")
+                rows.append(_dt_run(cap, k, travel=travel, check_interval=check_interval, out=out))
+                r = rows[-1]
+                print(f"  cap {_cap_text(cap)} run {k}: B_r {r['br']:.3f}, {r['grains']} grains, broken "
+                      f"{list(r['broken'])}, residual {r['residual'] * 100:.2f} %, {r['steps']:,} steps, "
+                      f"{r['wall']:.0f} s", flush=True)
+    finally:
+        if out_root is None:
+            shutil.rmtree(root, ignore_errors=True)
+    return rows
+
+
+def _cap_text(cap):
+    return "none" if cap is None else f"{cap * 1e9:g} ns"
+
+
+def print_dt_table(rows, *, travel, check_interval):
+    print(f"three-particle run to {travel * 1e3:g} mm, checks every {check_interval * 1e6:g} µs of simulated time")
+    print(f"{'cap':>8}{'runs':>6}{'B_r mean':>10}{'± s.e.':>8}{'grains':>8}{'originals broken':>24}"
+          f"{'residual %':>14}{'steps':>20}")
+    for cap in dict.fromkeys(r["cap"] for r in rows):
+        rs = [r for r in rows if r["cap"] == cap]
+        br = np.array([r["br"] for r in rs])
+        se = br.std(ddof=1) / math.sqrt(br.size) if br.size > 1 else math.nan
+        res = [r["residual"] * 100 for r in rs]
+        steps = [r["steps"] for r in rs]
+        broken = " ".join("".join(str(i) for i in r["broken"]) or "-" for r in rs)
+        print(f"{_cap_text(cap):>8}{len(rs):>6}{br.mean():>10.3f}{se:>8.3f}{np.mean([r['grains'] for r in rs]):>8.1f}"
+              f"{broken:>24}{min(res):>7.2f}–{max(res):<6.2f}{min(steps):>10,}–{max(steps):<9,}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
@@ -320,7 +397,20 @@ def main(argv=None):
     ap.add_argument("--no-crushing-convergence", action="store_true",
                     help="skip table 3 (crushing to 0.2 mm at 32, 48, 64 voxels: several minutes)")
     ap.add_argument("--figures", default=None, help="write table 3's figure here (e.g. docs/figures)")
+    ap.add_argument("--dt-table", action="store_true",
+                    help="table 4 only: the three-particle run at step caps 1-20 ns and uncapped (hours)")
+    ap.add_argument("--dt-runs", type=int, default=DT_RUNS, help="table 4: perturbed runs a cap")
+    ap.add_argument("--dt-travel", type=float, default=0.4e-3, help="table 4: travel of the top wall, m")
+    ap.add_argument("--dt-check", type=float, default=2e-7, help="table 4: simulated time between checks, s")
+    ap.add_argument("--dt-caps", type=float, nargs="+", default=None,
+                    help="table 4: step caps, s (0: uncapped; default 1 2 5 10 20 ns and uncapped)")
     args = ap.parse_args(argv)
+    if args.dt_table:
+        caps = (1e-9, 2e-9, 5e-9, 10e-9, 20e-9, None) if args.dt_caps is None else \
+            tuple(None if c == 0 else c for c in args.dt_caps)
+        rows = dt_table(caps, args.dt_runs, travel=args.dt_travel, check_interval=args.dt_check)
+        print_dt_table(rows, travel=args.dt_travel, check_interval=args.dt_check)
+        return
     if any(not (math.isfinite(v) and v > 0.0) for v in args.speeds):
         ap.error(f"--speeds must be positive speeds in m/s, got {args.speeds}")
     t0 = time.perf_counter()
