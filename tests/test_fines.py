@@ -106,7 +106,7 @@ def test_yade_erases_the_comminuted_grain_and_sums_the_same_work(trapped, tmp_pa
     assert ev["mechanism"] == "comminution" and ev["fragments"] == [] and ev["limit"] == "size"
     # the same grain fails at about the same plate travel (the trajectories part by 1e-5 in
     # the bouncing before it fails, so the check it fails at may differ by one)
-    assert abs(ev["step"] - sim.events[0].step) <= 2 * trapped[0].check_every
+    assert abs(ev["step"] - sim.events[0].step) <= 2 * round(trapped[0].interval("check") / trapped[0].dt)
     assert y["erased"] == [True] and y["host_ids"] == [] and y["model_ids"] == []
     assert y["fines_mass"] == pytest.approx(y["initial_mass"], rel=1e-15)
     ts = analysis.load_timeseries(out_dir)

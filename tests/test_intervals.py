@@ -6,6 +6,9 @@ check, a row or the end is shortened to land on it, so a change of dt changes no
 """
 
 import math
+import os
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +19,8 @@ from idem_yade.hosts.standalone import StandaloneHost
 from idem_yade.mechanics.timestep import LANDING_RTOL, land_on
 from idem_yade.runner.assembly import run_standalone
 from idem_yade.runner.loop import Simulation, breakage_config, interval_seconds
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_land_on_shortens_the_step_that_would_pass_the_target():
@@ -100,3 +105,19 @@ def test_a_short_run_at_two_caps_gives_the_same_first_fracture():
     # measured: 9.66 and 9.68 µs, one check apart, σ_v 24.8 and 26.5 MPa (the stress grows ~7 % in
     # those 20 ns); a check at the crossing step itself would find both at the same stress
     assert a.sigma_v == pytest.approx(b.sigma_v, rel=0.10)
+
+
+@pytest.mark.parametrize("motion", ["newton", "engine"])
+def test_a_yade_run_ends_at_its_target_travel_to_1e_9(tmp_path, motion):
+    # the YADE host lands its last step on the end time as the standalone engine does (both motions)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("DISPLAY", None)
+    proc = subprocess.run(
+        ["yade", "-n", "-x", str(ROOT / "yade_scripts" / "three_particle.py"), "grain_voxels=16",
+         "target_displacement=3e-6", "dt=0.7e-9", "breakage=0", f"motion={motion}", f"out={tmp_path / 'y'}"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    ts = analysis.load_timeseries(tmp_path / "y")
+    assert abs(ts["time"][-1] - 1.5e-6) <= 1e-9 * 1.5e-6
+    assert abs(ts["top_displacement"][-1] - 3e-6) <= 1e-9 * 3e-6

@@ -177,7 +177,8 @@ def test_simulation_checks_every_interval_and_records_events(tmp_path):
     host = StandaloneHost(setup.build())
     sim = Simulation(host, 20000, config=breakage_config(setup), check_every=500, output_every=1000)
     events = sim.run()
-    assert events and all(ev.step % 500 == 0 for ev in events)
+    # the checks fall on multiples of 500 steps of the nominal 1 ns in time, whatever the adaptive step
+    assert events and all(abs(ev.time / 5e-7 - round(ev.time / 5e-7)) < 1e-6 for ev in events)
     assert host.step == 20000
 
 

@@ -848,8 +848,8 @@ def test_a_sliding_block_s_friction_is_unchanged_by_a_breakage_elsewhere(block, 
 
 def test_a_run_reaches_its_end_time_when_the_step_comes_down(chip):
     """Simulation(end_time=...): the chip squeezed for 3 µs with an upper bound of 50 ns: 60 steps
-    at the bound, many more at the adaptive step; the run goes on until 3 µs (the experiments
-    pass the top wall's travel time, so it travels its whole target displacement)."""
+    at the bound, many more at the adaptive step; the run goes on until 3 µs exactly (the
+    experiments pass the top wall's travel time, so it travels its whole target displacement)."""
     from idem_yade.hosts.standalone import StandaloneHost
     from idem_yade.runner import Simulation
 
@@ -861,7 +861,7 @@ def test_a_run_reaches_its_end_time_when_the_step_comes_down(chip):
     host = StandaloneHost(scene)
     sim = Simulation(host, 60, output_every=10, end_time=3e-6)
     sim.run()
-    assert scene.time == pytest.approx(3e-6, rel=0.01) and scene.time >= 3e-6 * (1 - 1e-9)
+    assert scene.time == pytest.approx(3e-6, rel=1e-9)  # the last step shortened to land on it
     assert scene.step > 200
     scene2 = Scene(material=Material(mu=0.4), dt=5e-8, damping=0.0)
     scene2.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))

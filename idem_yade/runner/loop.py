@@ -32,7 +32,7 @@ import numpy as np
 from ..breakage import breaker as _bk
 from ..hosts.base import views_kinetic_energy
 from ..mechanics.contact import spot_link_distance
-from ..mechanics.timestep import reached
+from ..mechanics.timestep import may_land, reached
 from ..particles.frames import matrix_to_quat, quat_to_matrix
 from ..results.analysis import EnergyAccount
 
@@ -677,7 +677,7 @@ class Simulation:
             settle = self._pending is not None
             if settle:
                 n = 1  # one step with details: the energy the last replacements released
-                want = self.settle_needs_details() or target - t <= dt_max * (1.0 + 1e-9)
+                want = self.settle_needs_details() or may_land(t, target, dt_max)  # (a check or row after it)
             else:
                 want = True  # every stop is a check, a row or the end
             t0 = _time.perf_counter()
