@@ -425,6 +425,7 @@ class Engine:
         if ts.dt_max != scene.dt or ts.mode != scene.dt_mode or ts.safety != scene.dt_safety:
             # the scene's time step was changed from outside (sync_from_scene): a new rule
             self.timestep = TimeStep(scene.dt, mode=scene.dt_mode, safety=scene.dt_safety)
+            self._dt_last = None  # (the next step's spring increment is the new rule's step, as before)
             if self._version == scene.version:
                 self._check_dt(initial=False)
         if self._version != scene.version:
