@@ -306,10 +306,10 @@ class OedometerRun:
     def _chunk(self, stage, done):
         """``(steps, time)`` of the next interval: at most the steps left in the budgets, up to the next
         output row's time or the time a compression stage reaches its strain, s (the host lands on it)."""
-        from ..runner.loop import _next_on_grid
+        from ..mechanics.timestep import next_on_grid
 
         step, t = self.host.step, self.host.time
-        until = _next_on_grid(t, self.sim.output_interval)
+        until = next_on_grid(t, self.sim.output_interval)
         if stage.kind == "strain" and stage.velocity > 0.0:
             left = max(0.0, (stage.until_strain - self.axial_strain()) * self.height0 / stage.velocity)
             until = min(until, t + left)

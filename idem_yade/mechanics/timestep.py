@@ -38,7 +38,7 @@ from __future__ import annotations
 import logging
 import math
 
-__all__ = ["TimeStep", "DT_MODES", "DEFAULT_SAFETY", "LANDING_RTOL", "land_on", "reached", "may_land"]
+__all__ = ["TimeStep", "DT_MODES", "DEFAULT_SAFETY", "LANDING_RTOL", "land_on", "reached", "may_land", "next_on_grid"]
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +64,15 @@ def may_land(time, target, dt):
     """Whether a step of up to 1.5 ``dt`` (s) from ``time`` may land on ``target`` (s): a host
     keeps the contact details of such a step (the step is chosen after its contacts)."""
     return target is not None and target - time <= 1.5 * dt + LANDING_RTOL * abs(target)
+
+
+def next_on_grid(time, interval):
+    """The first multiple of ``interval`` after ``time`` (s), one that ``time`` has landed on not counted:
+    the next check or row of a cadence in simulated time."""
+    k = math.floor(time / interval) + 1
+    while reached(time, k * interval):
+        k += 1
+    return k * interval
 
 
 def land_on(time, dt, target):

@@ -32,7 +32,7 @@ import numpy as np
 from ..breakage import breaker as _bk
 from ..hosts.base import views_kinetic_energy
 from ..mechanics.contact import spot_link_distance
-from ..mechanics.timestep import may_land, reached
+from ..mechanics.timestep import may_land, next_on_grid as _next_on_grid, reached
 from ..particles.frames import matrix_to_quat, quat_to_matrix
 from ..results.analysis import EnergyAccount
 
@@ -243,14 +243,6 @@ def interval_seconds(name, seconds, steps, dt):
             or not (math.isfinite(float(seconds)) and float(seconds) > 0.0):
         raise ValueError(f"{name}_interval must be a finite time > 0 s, got {seconds!r}")
     return float(seconds)
-
-
-def _next_on_grid(time, interval):
-    """The first multiple of ``interval`` after ``time`` (s), one on which ``time`` has landed not counted."""
-    k = math.floor(time / interval) + 1
-    while reached(time, k * interval):
-        k += 1
-    return k * interval
 
 
 def breakage_config(setup, **overrides):
