@@ -24,6 +24,9 @@ from . import _blas
 
 _blas.pin()  # before any particle is built: its principal frame (a 3×3 eigh) follows BLAS's threads
 
+from . import _numba_notice
+
+_numba_notice.install()  # say so when a kernel compiles (python3 -m idem_yade warm-up fills the cache)
 
 from .breakage import BreakageConfig, BreakResult, break_particle
 from .experiments import OedometerSetup, PlatesSetup, SingleSphereSetup, ThreeParticleSetup, setup_from_dict

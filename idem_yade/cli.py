@@ -52,15 +52,15 @@ def _count(name, minimum):
     return parse
 
 
-def _seconds(text):
+def _seconds(text, flag="--checkpoint-seconds"):
     from .experiments.setups import convert_param
 
     try:
-        v = convert_param("--checkpoint-seconds", text, None, kind="float")
+        v = convert_param(flag, text, None, kind="float")
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     if v is not None and not (v > 0.0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"--checkpoint-seconds must be a finite time > 0 s (or none), got {text!r}")
+        raise argparse.ArgumentTypeError(f"{flag} must be a finite time > 0 s (or none), got {text!r}")
     return v
 
 
@@ -169,7 +169,7 @@ def _default_out(scene):
 def _run_options(args):
     return dict(overwrite=args.overwrite, keep_partial=args.keep_partial, allow_large_dt=args.allow_large_dt,
                 checkpoint_every=args.checkpoint_every, checkpoint_seconds=args.checkpoint_seconds,
-                allow_fast_wall=args.allow_fast_wall)
+                allow_fast_wall=args.allow_fast_wall, checkpoint_interval=args.checkpoint_interval)
 
 
 def _cmd_run(args):
@@ -237,6 +237,14 @@ def _cmd_demo(args):
 
     png = demo_figure(args.out, size=args.size, seed=args.seed)
     print(f"fracture demo: {png}")
+    return 0
+
+
+def _cmd_warm_up(args):
+    from .runner.warmup import warm_up
+
+    print("[idem_yade] warm-up: compiling the numba kernels into their cache (about a minute, once)", flush=True)
+    print(f"[idem_yade] warm-up done in {warm_up():.1f} s", flush=True)
     return 0
 
 
@@ -328,6 +336,12 @@ def build_parser():
     d.add_argument("--size", type=_count("--size", 8), default=48, help="voxels across the grain")
     d.add_argument("--seed", type=_count("--seed", 0), default=3, help="seed of the grain's shape")
     d.set_defaults(func=_cmd_demo)
+
+    u = sub.add_parser("warm-up", help="compile the numba kernels once, into their on-disk cache",
+                       description="Run a tiny scene through every numba kernel, so that numba's cache "
+                                   "(__pycache__ beside the sources) holds them and no later run compiles "
+                                   "(tools/setup.sh does this).")
+    u.set_defaults(func=_cmd_warm_up)
     return parser
 
 
@@ -349,6 +363,8 @@ def _run_flags(p):
                    help="write DIR/checkpoint.h5 every STEPS steps (also at Ctrl-C, SIGTERM and the end)")
     p.add_argument("--checkpoint-seconds", type=_seconds, default=600.0, metavar="S",
                    help="write a checkpoint every S seconds of wall time (default 600; none: by steps only)")
+    p.add_argument("--checkpoint-interval", type=lambda t: _seconds(t, "--checkpoint-interval"), default=None,
+                   metavar="S", help="write a checkpoint every S seconds of simulated time")
 
 
 def main(argv=None):

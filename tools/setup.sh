@@ -38,3 +38,5 @@ else
     "$py" -m pip install "${pipflags[@]}" -e "$here"
     (cd / && "$py" -c 'import idem_yade') || { echo "[setup] error: import idem_yade fails after the install" >&2; exit 1; }
 fi
+
+(cd "$here" && /usr/bin/python3 -m idem_yade warm-up)  # numba kernels into their on-disk cache, once

@@ -66,10 +66,15 @@ class Host(Protocol):
     def wall_state(self):
         """``(ids, point (W, 3), normal (W, 3), velocity (W, 3), force received (W, 3))`` in id order."""
 
-    crossing: Crossing | None  # why the last advance stopped short (None: it did not)
+    crossing: Crossing | None  # why the last advance stopped short at a criterion (None: it did not)
+    dt_max: float  # the user's step (upper bound of the adaptive one, or the fixed one), s
 
-    def advance(self, n: int, *, want_details: bool, strengths: dict | None = None, criterion: str = "both") -> int:
+    def advance(self, n: int, *, want_details: bool, until: float | None = None, strengths: dict | None = None,
+                criterion: str = "both") -> int:
         """Run ``n`` steps; keep contact details of the last one if ``want_details``; return the steps done.
+
+        ``until`` (s): fewer steps, up to the one that reaches this time, shortened to land on
+        it (:func:`idem_yade.mechanics.timestep.land_on`).
 
         ``strengths`` (``{id: σ_B, Pa}``): also watch the breakage criterion at every step
         (:meth:`ContactModel.watch <idem_yade.mechanics.contact.ContactModel.watch>`) and

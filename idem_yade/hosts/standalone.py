@@ -79,9 +79,15 @@ class StandaloneHost(HostBase):
         """``(smallest, largest)`` step since the last call, s."""
         return self.engine.dt_range()
 
-    def advance(self, n, *, want_details, strengths=None, criterion="both"):
-        """Run ``n`` steps (fewer when a watched criterion is met: :attr:`crossing`); returns the steps done."""
-        done = self.engine.step(int(n), want_details=want_details, strengths=strengths, criterion=criterion)
+    @property
+    def dt_max(self):
+        """The user's step, s: the upper bound of the adaptive step, or the fixed one."""
+        return self.engine.timestep.dt_max
+
+    def advance(self, n, *, want_details, until=None, strengths=None, criterion="both"):
+        """Run ``n`` steps (fewer at ``until`` or when a watched criterion is met: :attr:`crossing`); returns the steps done."""
+        done = self.engine.step(int(n), want_details=want_details, until=until, strengths=strengths,
+                                criterion=criterion)
         c = self.engine.crossing
         self.crossing = None if c is None else Crossing(self.step, self.time, c[1], c[0])
         return done
