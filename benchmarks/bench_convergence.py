@@ -127,7 +127,7 @@ def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY, speed=2
 
     Returns a dict: ``voxels``; ``force`` (N), the load through the grain at the check
     that broke it, the mean of the two plates' forces; ``top`` and ``bottom`` (N), each
-    plate's force there; ``ratio``, σ_T/σ_B of the breaking grain there; ``travel`` (m,
+    plate's force there; ``ratio``, σ_T/σ_B of the breaking grain there (its own σ_B at its size); ``travel`` (m,
     top plate since the start); ``beyond`` (m, travel minus the two initial gaps between
     the plates and the grain's nodes); ``fragments``, ``steps``, ``seconds``; the forces
     are NaN if it did not break within ``max_travel``.
@@ -154,6 +154,8 @@ def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY, speed=2
     out = dict(voxels=voxels, force=math.nan, top=math.nan, bottom=math.nan, travel=math.nan, beyond=math.nan,
                fragments=0, ratio=math.nan)
     check = run.check_breakage
+    # the grain's own strength: σ_B at its size (size hardening, σ_B(d) = σ_0 (d/d_0)^(-3/m))
+    strength = float(next(iter(scene.bodies.values())).meta["strength"])
 
     def check_and_read():  # the plates at the check that breaks the grain (the run's own loop calls it)
         ids, pos, normal, vel, force = host.wall_state()
@@ -164,7 +166,7 @@ def first_fracture(voxels, *, max_travel=60e-6, check_every=CHECK_EVERY, speed=2
         if events and not out["fragments"]:
             out.update(force=0.5 * (f_top + f_bottom), top=f_top, bottom=f_bottom, travel=travel,
                        beyond=travel - gaps, fragments=len(events[0].fragments),
-                       ratio=events[0].sigma_T / STRENGTH)
+                       ratio=events[0].sigma_T / strength)
         return events
 
     run.check_breakage = check_and_read

@@ -136,11 +136,17 @@ def _first_fracture(*, check_every, dt=1e-9, voxels=12, watch=True):
     return sim.events[0], seen["load"], setup
 
 
+def _own_strength(setup):
+    """σ_B of the set-up's sphere at its own size (size hardening: STRENGTH at d_0, a little off it)."""
+    (body,) = setup.build().bodies.values()
+    return float(body.meta["strength"])
+
+
 def _ratio_after(setup, n_steps):
     """σ_T/σ_B of the sphere after ``n_steps`` steps of a fresh run, from the forces of the last step."""
     host = StandaloneHost(setup.build())
     host.advance(n_steps, want_details=False)
-    return float(host.model.criterion_ratios(STRENGTH, "both")[0])
+    return float(host.model.criterion_ratios(_own_strength(setup), "both")[0])
 
 
 def test_breaking_step_is_the_crossing_step():
@@ -151,7 +157,7 @@ def test_breaking_step_is_the_crossing_step():
     ev25, load25, _ = _first_fracture(check_every=25)
     assert ev.step == ev25.step
     assert load25 == pytest.approx(load, rel=0.03)
-    assert 1.0 <= ev.sigma_T / STRENGTH <= 1.03
+    assert 1.0 <= ev.sigma_T / _own_strength(setup) <= 1.03
     assert _ratio_after(setup, ev.step - 1) < 1.0 <= _ratio_after(setup, ev.step)
     late, late_load, _ = _first_fracture(check_every=1000, watch=False)
     assert late.step > ev.step and late.sigma_T > ev.sigma_T

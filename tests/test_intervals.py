@@ -67,8 +67,10 @@ def test_a_run_ends_at_its_target_travel_to_1e_9(tmp_path, dt):
 def _check_times(dt, *, mode="adaptive", interval=5e-8, end=1e-6):
     setup = SingleSphereSetup(grain_voxels=16, dt=dt, dt_mode=mode)
     host = StandaloneHost(setup.build())
+    # the regular checks' cadence: the criterion watch (which adds a check at the step a grain
+    # crosses its strength, tests/test_first_fracture.py) is off, since the stand-in check breaks nothing
     sim = Simulation(host, 0, config=breakage_config(setup), check_interval=interval, output_interval=2.5e-7,
-                     end_time=end)
+                     end_time=end, watch_criterion=False)
     times = []
     sim.check_breakage = lambda: times.append(host.time)
     sim.run()

@@ -79,8 +79,11 @@ def test_the_grain_is_placed_between_the_plates_as_the_sphere_is(grain_file):
     assert np.array_equal(body.pos, tb.pos) and np.array_equal(body.quat, tb.quat)
     for wid, w in scene.walls.items():
         assert np.array_equal(w.point, twin.walls[wid].point) and np.array_equal(w.normal, twin.walls[wid].normal)
-    lo = (body.pos + body.particle.nodes)[:, 2].min()
-    assert 0.0 < lo <= 0.5 * VOXEL  # resting on the bottom plate, within a quarter voxel and the nodes' rounding
+    z = (body.pos + body.particle.nodes)[:, 2]
+    # at rest from the start (issue 28): the lowest node on the bottom plate (z = 0), the top plate on the highest
+    assert abs(z.min()) <= 1e-9 * VOXEL
+    tops = [w.point[2] for w in scene.walls.values() if w.normal[2] < 0]
+    assert len(tops) == 1 and abs(tops[0] - z.max()) <= 1e-9 * VOXEL
 
 
 def test_a_real_looking_grain_is_crushed_to_its_first_fracture(crushed):

@@ -310,7 +310,7 @@ def test_yade_host_breaks_at_the_crossing_step_both_motions(tmp_path):
     s = y["standalone"]
     for motion in ("newton", "engine"):
         r = y[motion]
-        assert 1.0 <= r["sigma_T"] / 45e6 <= 1.03, (motion, r)
+        assert 1.0 <= r["sigma_T"] / r["strength"] <= 1.03, (motion, r)  # its own σ_B at its size
         assert r["step"] % 1000 != 0, (motion, r)  # not at a regular check
     assert y["engine"] == s
     assert abs(y["newton"]["step"] - s["step"]) <= 1

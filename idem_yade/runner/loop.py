@@ -724,6 +724,11 @@ class Simulation:
                 t0 = _time.perf_counter()
                 # the new grains appear in the next output row, with their own contacts
                 self.check_breakage()
+                crossed = host.crossing if self.watch_criterion else None
+                if crossed is not None and crossed.body in self.host.particles():
+                    # the grain that stopped the run is still whole (the exact check did not break it):
+                    # not watched again until the next regular check, so it cannot stop every step
+                    self._no_break.add(crossed.body)
                 self.timings["breakage"] += _time.perf_counter() - t0
             now = _time.perf_counter()
             if self.progress is not None and (now - t_last >= self.progress_seconds or at_end):

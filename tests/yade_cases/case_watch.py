@@ -38,7 +38,9 @@ def run(host):
     while not sim.events and host.step < 20000:
         sim.run_for(1000)
     ev = sim.events[0]
-    return dict(step=int(ev.step), sigma_T=float(ev.sigma_T), load=seen["load"])
+    # the grain's own σ_B: 45 MPa at d_0, a little off it at the voxel sphere's size (size hardening)
+    (body,) = setup.build().bodies.values()
+    return dict(step=int(ev.step), sigma_T=float(ev.sigma_T), load=seen["load"], strength=float(body.meta["strength"]))
 
 
 result = {}
