@@ -191,8 +191,8 @@ _LIMIT_AFTER_CHECKPOINT = """
 import resource, signal, sys
 from idem_yade.results import checkpoint as ck
 first = ck.Checkpointer.write
-def write(self, state, step):
-    path = first(self, state, step)
+def write(self, state, step, time=None):
+    path = first(self, state, step, time)
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
     return path

@@ -782,6 +782,7 @@ class Simulation:
                 "initial_mass": self.initial_mass, "min_size": self.min_size,
                 "breakage_energy": self._breakage_energy, "pending": self._pending,
                 "floor_warned": self._floor_warned, "watch_criterion": self.watch_criterion,
+                "no_break": set(self._no_break),  # grains not watched until the next regular check
             },
             "host": host.get_state(),
         }
@@ -821,6 +822,7 @@ class Simulation:
         self._end = int(s["end"])
         self._top_start = None if s["top_start"] is None else np.array(s["top_start"], dtype=np.float64)
         self.unresolved = set(s["unresolved"])
+        self._no_break = set(s.get("no_break", ()))
         self._n_events_before = int(s["n_events"])
         if "initial_mass" in s:  # (the host now holds fragments: these are not recomputed from it)
             self.initial_mass = float(s["initial_mass"])
