@@ -183,6 +183,7 @@ class YadeSimHost(HostBase):
         if len(O.bodies):
             raise ValueError(f"resuming needs an empty O.bodies (it holds {len(O.bodies)}): call O.reset() first")
         self = object.__new__(cls)
+        self.crossing = None  # (the criterion watch: a host without it would resume with the watch off)
         ts = state["timestep"]
         h = YadeHost(state["params"], dt=state["dt_max"], damping=state["damping"], gravity=state["gravity"],
                      dt_mode=ts.mode, dt_safety=ts.safety, allow_large_dt=True,  # dt was checked at the start
