@@ -657,7 +657,9 @@ def test_an_oedometer_killed_after_a_checkpoint_resumes_bit_for_bit(graded_pack,
 def test_a_yade_hosted_oedometer_killed_after_a_checkpoint_resumes_to_round_off(graded_pack, tmp_path):
     """The same through YADE (``yade_scripts/oedometer.py``): SIGKILL right after a checkpoint
     inside the compression, then ``resume=1``; the series equal the uninterrupted run's to
-    round-off (YADE's ``O.time`` cannot be set, so the time columns differ at ~1e-13)."""
+    round-off (YADE's ``O.time`` cannot be set, so the time columns differ at ~1e-13, and the
+    steps shortened to land on the checks' and rows' times in simulated time, issue 22, take that
+    into the forces: measured 3e-12 relative), and the same breakages at the same steps."""
     import os
     import signal
     import subprocess
@@ -694,8 +696,11 @@ def test_a_yade_hosted_oedometer_killed_after_a_checkpoint_resumes_to_round_off(
                           timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "resuming" in proc.stdout and "stage 1 of 2" in proc.stdout
-    diffs, n = compare_runs.compare(tmp_path / "whole", tmp_path / "killed", rtol=1e-12)
-    assert n > 60 and diffs == []
+    diffs, n = compare_runs.compare(tmp_path / "whole", tmp_path / "killed", rtol=1e-9)
+    assert n > 60 and diffs == [], diffs
+    from idem_yade.results.analysis import load_events
+
+    assert load_events(tmp_path / "killed")["step"].tolist() == load_events(tmp_path / "whole")["step"].tolist()
 
 
 # ---------------------------------------------------------------------------------------
