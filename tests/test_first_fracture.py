@@ -61,6 +61,7 @@ def test_kernel_ratio_is_check_criterion():
     host = _loaded_three_particles()
     eng = host.engine
     model = eng.model
+    model.watch({i: STRENGTH for i in model.ids.tolist()})  # (the kernel sums the moments only for a watch)
     pos, quat = eng.pos.copy(), eng.quat.copy()
     res = model.compute(eng.ids, pos, quat, eng.vel.copy(), eng.angvel.copy(), eng.wall_pos.copy(),
                         eng.wall_vel.copy(), eng.dt, want_details=True)
@@ -82,6 +83,27 @@ def test_kernel_ratio_is_check_criterion():
         assert tresca[row] == pytest.approx(check.stresses.tresca / STRENGTH, rel=1e-12, abs=1e-300)
         assert mises[row] == pytest.approx(check.stresses.von_mises / STRENGTH, rel=1e-12, abs=1e-300)
     assert n_loaded == 3  # every grain carries load (on each other and on the plates)
+
+
+def test_the_watch_changes_no_force_and_its_moments_are_summed_only_when_on():
+    """The same step with the watch off and on gives bit-identical forces, torques and wall forces (the watch
+    only adds sums); without a watch the kernel sums no first moments (zeros), with one it does."""
+    host = _loaded_three_particles()
+    eng = host.engine
+    model = eng.model
+    state = (eng.ids, eng.pos.copy(), eng.quat.copy(), eng.vel.copy(), eng.angvel.copy(), eng.wall_pos.copy(),
+             eng.wall_vel.copy(), eng.dt)
+    history = model.get_state()
+    out = {}
+    for on in (False, True, False):
+        model.set_state(history)
+        model.watch({i: STRENGTH for i in model.ids.tolist()} if on else None)
+        res = model.compute(*state)
+        out.setdefault(on, []).append((res.force.copy(), res.torque.copy(), res.wall_force.copy(),
+                                       model.stress_moments()))
+    for (f0, t0, w0, m0), (f1, t1, w1, m1) in [(out[False][0], out[True][0]), (out[False][1], out[True][0])]:
+        assert np.array_equal(f0, f1) and np.array_equal(t0, t1) and np.array_equal(w0, w1)
+        assert np.all(m0 == 0.0) and np.all(np.abs(m1).max(axis=1) > 0.0)
 
 
 def test_watched_ratio_is_the_largest_and_the_numba_reference():

@@ -192,7 +192,7 @@ def _moment(out, o, fx, fy, fz, rx, ry, rz):
 @numba.njit(cache=True)
 def _nodes_in_body(i, j, si, sj, hbase, rbase, cbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
                    pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                   out, rec_int, rec_flt, cull, travel, recheck, recheck_cl):
+                   out, rec_int, rec_flt, cull, travel, recheck, recheck_cl, moments):
     """Nodes of body j in the field of body i; springs act on j (+F) and i (-F).
 
     Everything goes to the pair's output row ``out`` (:data:`POUT` columns): force and
@@ -356,9 +356,9 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, cbase, bint, bflt, axes, nodes, c
             out[oi + 3] -= aiy * fz - aiz * fy
             out[oi + 4] -= aiz * fx - aix * fz
             out[oi + 5] -= aix * fy - aiy * fx
-            # Eq. 10's sum: the first moment of the force about each centroid
-            _moment(out, P_MOMENT + 6 * sj, fx, fy, fz, ajx, ajy, ajz)
-            _moment(out, P_MOMENT + 6 * si, -fx, -fy, -fz, aix, aiy, aiz)
+            if moments:  # Eq. 10's sum (the criterion watch): the first moment of the force about each centroid
+                _moment(out, P_MOMENT + 6 * sj, fx, fy, fz, ajx, ajy, ajz)
+                _moment(out, P_MOMENT + 6 * si, -fx, -fy, -fz, aix, aiy, aiz)
             n_contact += 1
             if d > out[P_MAXOV]:
                 out[P_MAXOV] = d
@@ -376,7 +376,7 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, cbase, bint, bflt, axes, nodes, c
 @numba.njit(cache=True)
 def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                    wall_normal, wall_pos, wall_vel, kn, ks, mu, dt, step, update, want_rec,
-                   out, rec_int, rec_flt):
+                   out, rec_int, rec_flt, moments):
     """Nodes of body a behind plane wall w; springs act on a (+F) and the wall (-F).
 
     Into the pair's output row ``out``: force and torque on a in slot 0, the force the wall
@@ -435,7 +435,8 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
             out[3] += ay * fz - az * fy
             out[4] += az * fx - ax * fz
             out[5] += ax * fy - ay * fx
-            _moment(out, P_MOMENT, fx, fy, fz, ax, ay, az)
+            if moments:
+                _moment(out, P_MOMENT, fx, fy, fz, ax, ay, az)
             out[6] -= fx
             out[7] -= fy
             out[8] -= fz
@@ -565,8 +566,8 @@ def _prologue(bflt, wall_normal, pos, quat, vel, angvel, wall_pos, wall_vel, ref
 @numba.njit(cache=True)
 def _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
                 angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu, mu_wall,
-                dt, step, update, want_rec, cull, recheck_cl):
-    """The pairs ``ch, ch + nchunk, ...``: each into its own row of ``pout``."""
+                dt, step, update, want_rec, cull, recheck_cl, moments):
+    """The pairs ``ch, ch + nchunk, ...``: each into its own row of ``pout`` (with the first moments if ``moments``)."""
     npairs = pairs.shape[0]
     for p in range(ch, npairs, nchunk):
         a = pairs[p, 0]
@@ -592,15 +593,15 @@ def _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_nor
             cbase = pairs[p, 4]
             _nodes_in_body(a, b, 0, 1, hbase, hbase, cbase, bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp,
                            pos, vel, angvel, rot, kn, ks, mu, dt, step, update, want_rec,
-                           out, rec_int, rec_flt, cull, travel[p], recheck, recheck_cl)
+                           out, rec_int, rec_flt, cull, travel[p], recheck, recheck_cl, moments)
             _nodes_in_body(b, a, 1, 0, hbase + bint[b, 1] - bint[b, 0], hbase, cbase + bint[b, 3] - bint[b, 2],
                            bint, bflt, axes, nodes, cl, cl_node, pool, hist, stamp, pos, vel, angvel, rot, kn, ks,
                            mu, dt, step, update, want_rec, out, rec_int, rec_flt, cull, travel[p], recheck,
-                           recheck_cl)
+                           recheck_cl, moments)
         else:
             _nodes_on_wall(a, b, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel, angvel, rot,
                            wall_normal, wall_pos, wall_vel, kn, ks, mu_wall, dt, step, update, want_rec,
-                           out, rec_int, rec_flt)
+                           out, rec_int, rec_flt, moments)
 
 
 _SQRT3 = math.sqrt(3.0)
@@ -739,15 +740,17 @@ def _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_in
         for k in range(3):
             force[a, k] += pout[p, k]
             torque[a, k] += pout[p, 3 + k]
-        for k in range(6):
-            bout[a, B_MOMENT + k] += pout[p, P_MOMENT + k]
+        if crit != CRIT_NONE:
+            for k in range(6):
+                bout[a, B_MOMENT + k] += pout[p, P_MOMENT + k]
         bout[a, 0] += pout[p, P_K]
         if pairs[p, 2] == 0:
             for k in range(3):
                 force[b, k] += pout[p, 6 + k]
                 torque[b, k] += pout[p, 9 + k]
-            for k in range(6):
-                bout[b, B_MOMENT + k] += pout[p, P_MOMENT + 6 + k]
+            if crit != CRIT_NONE:
+                for k in range(6):
+                    bout[b, B_MOMENT + k] += pout[p, P_MOMENT + 6 + k]
             bout[b, 0] += pout[p, P_K]
         else:
             for k in range(3):
@@ -818,7 +821,8 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     ratio or -1)``. ``bout`` (B, :data:`N_BOUT`) receives each body's summed node
     stiffness ``Σ max(kn_node, ks_node)`` (N/m) in column 0, on an updating step the
     position and rotation matrix the forces were computed at in columns 1–3 and 4–12,
-    and the first moment of its node forces in columns 13–18 (:data:`B_MOMENT`).
+    and, with a criterion code (a watch), the first moment of its node forces in columns
+    13–18 (:data:`B_MOMENT`; zeros without: the sums cost a watch-free step nothing).
     ``pout`` (P, :data:`POUT`) is scratch: one row per pair.
     ``pairs`` rows are ``(a, b, kind, node slab offset, cluster slab offset)``;
     ``recheck``/``recheck_cl`` hold the temporal-culling bounds of each pair's nodes and
@@ -847,6 +851,7 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     if not go:
         return
     cull = update and ipar[3] != 0 and ipar[4] != 0
+    moments = ipar[5] != CRIT_NONE  # the first moments only for the criterion watch
     npairs = pairs.shape[0]
     for p in range(npairs):
         for k in range(POUT):
@@ -855,7 +860,7 @@ def _contact_kernel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal,
     for ch in range(nchunk):
         _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
                     angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu,
-                    mu_wall, dt, step, update, want_rec, cull, recheck_cl)
+                    mu_wall, dt, step, update, want_rec, cull, recheck_cl, moments)
     _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
             want_rec, ipar[5])
 
@@ -880,6 +885,7 @@ def _contact_kernel_parallel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_no
     if not go:
         return
     cull = update and ipar[3] != 0 and ipar[4] != 0
+    moments = ipar[5] != CRIT_NONE  # the first moments only for the criterion watch
     npairs = pairs.shape[0]
     for p in range(npairs):
         for k in range(POUT):
@@ -888,6 +894,6 @@ def _contact_kernel_parallel(bint, bflt, axes, nodes, cl, cl_node, pool, wall_no
     for ch in numba.prange(nchunk):
         _pair_chunk(ch, nchunk, bint, bflt, axes, nodes, cl, cl_node, pool, wall_normal, pairs, hist, stamp, pos, vel,
                     angvel, wall_pos, wall_vel, rot, rec_int, rec_flt, travel, recheck, pout, mov, kn, ks, mu,
-                    mu_wall, dt, step, update, want_rec, cull, recheck_cl)
+                    mu_wall, dt, step, update, want_rec, cull, recheck_cl, moments)
     _reduce(pairs, fpar, force, torque, wall_force, bout, bflt, pos, rot, rec_int, rec_flt, info, pout, update,
             want_rec, ipar[5])

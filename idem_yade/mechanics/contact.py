@@ -651,7 +651,8 @@ class ContactModel(_PairLists):
         """(B, 6) first moment of each body's node forces at the last step, ``sym Σ f ⊗ (p − x)`` (N·m).
 
         Columns xx, yy, zz, xy, xz, yz; rows in :attr:`ids` order, ``x`` the centroid at
-        that step; divided by the volume it is the stress of Eq. 10.
+        that step; divided by the volume it is the stress of Eq. 10. The kernel sums them
+        only while a criterion watch is on (:meth:`watch`): zeros without one.
         """
         if self._dirty:
             return np.zeros((self._ids.size, 6))
