@@ -6,7 +6,8 @@
   eigenvalues, degenerate (two-point load) tensors included;
 - a grain breaks at the step at which its ratio first passes 1, whatever the check
   interval (1000 or 25 steps) and the time-step cap (1 or 2 ns);
-- the set-ups start the grains at rest, touching: both plates carry load from the first
+- the set-ups start the grains at rest: the single grain touching both plates, the three
+  grains seated (unbalanced force ratio below 0.01); both plates carry load from the first
   rows on, and the top plate's force never drops to zero before the first fracture.
 
 Small grains (10–12 voxels) so that each run takes a few seconds.
@@ -49,7 +50,7 @@ def test_principal_spread_is_numpys_eigenvalues():
 
 
 def _loaded_three_particles(steps=600):
-    setup = ThreeParticleSetup(grain_voxels=10, strength=STRENGTH)
+    setup = ThreeParticleSetup(grain_voxels=10, strength=STRENGTH, seating=False)  # (the kernel's sums, not the seating)
     host = StandaloneHost(setup.build())
     host.advance(steps, want_details=False)
     return host
@@ -167,7 +168,8 @@ def _own_strength(setup):
 def _ratio_after(setup, n_steps):
     """σ_T/σ_B of the sphere after ``n_steps`` steps of a fresh run, from the forces of the last step."""
     host = StandaloneHost(setup.build())
-    host.advance(n_steps, want_details=False)
+    # a watch that never stops the run (σ_B = inf), so that the kernel sums the first moments
+    host.advance(n_steps, want_details=False, strengths={i: math.inf for i in host.model.ids.tolist()})
     return float(host.model.criterion_ratios(_own_strength(setup), "both")[0])
 
 
@@ -197,9 +199,9 @@ def test_first_fracture_force_does_not_depend_on_the_time_step():
 # ---------------------------------------------------------------------------------------
 
 
-def _plate_forces_to_first_fracture(setup, every=20):
-    """(step, top, bottom) plate forces (N) every ``every`` steps up to the first fracture."""
-    host = StandaloneHost(setup.build())
+def _plate_forces_to_first_fracture(setup, scene, every=20):
+    """(step, top, bottom) plate forces (N) every ``every`` steps of ``scene``'s loading up to the first fracture."""
+    host = StandaloneHost(scene)  # refuses overlaps deeper than a hundredth of a voxel
     sim = Simulation(host, 10**9, config=breakage_config(setup), check_every=200, output_every=10**9)
     rows = []
     ids = list(host.wall_state()[0])
@@ -214,35 +216,108 @@ def _plate_forces_to_first_fracture(setup, every=20):
     return np.array(rows), sim.events[0]
 
 
-#: Rows (every 20 steps, 40 nm of travel at 2 m/s) over which both plates must carry load: to the first
-#: fracture for the sphere; for the three grains, over the first 6 µm of travel (the loading up to about
-#: 25 N), after which the stack of three point contacts rearranges (at 10 voxels its grains slide apart
-#: between about 9 and 36 µm of travel, both plates unloaded: the stack's own instability, not a strike
-#: on a grain left free at the start).
-LOADED_ROWS = {"single_sphere": None, "three_particle": 150}
-
-
-@pytest.mark.parametrize("setup", [SingleSphereSetup(grain_voxels=10, strength=STRENGTH),
-                                   ThreeParticleSetup(grain_voxels=10, strength=STRENGTH)],
-                         ids=["sphere", "three-particle"])
-def test_grains_start_at_rest_and_the_top_plate_never_strikes_a_free_grain(setup):
-    """The grains start touching (no node inside anything, the top plate on the highest node) and, at 2 m/s,
-    both plates carry load from the second row (40 steps, 80 nm of travel) on: the top plate's force never
-    drops to zero (it would, were a grain free), to the first fracture (the sphere) or over the first 6 µm
-    of travel (the three grains, :data:`LOADED_ROWS`)."""
-    scene = setup.build()
-    host = StandaloneHost(scene)  # refuses overlaps deeper than a hundredth of a voxel
-    views = host.bodies()
-    ids, pos, normal, *_ = host.wall_state()
+def _nodes_and_plates(scene):
     from idem_yade.particles.frames import quat_to_matrix
 
-    nodes = np.concatenate([v.pos + v.particle.nodes @ quat_to_matrix(v.quat).T for v in views])
-    k_top, k_bottom = list(ids).index(host.top_wall), list(ids).index(host.bottom_wall)
-    h = views[0].particle.voxel_size
-    assert nodes[:, 2].max() == pytest.approx(pos[k_top, 2], abs=1e-9 * h)
-    assert nodes[:, 2].min() == pytest.approx(pos[k_bottom, 2], abs=1e-9 * h)
-    rows, ev = _plate_forces_to_first_fracture(setup)
+    nodes = np.concatenate([b.pos + b.particle.nodes @ quat_to_matrix(b.quat).T for b in scene.bodies.values()])
+    return (nodes, float(scene.walls[scene.top_wall].point[2]), float(scene.walls[scene.bottom_wall].point[2]),
+            min(b.particle.voxel_size for b in scene.bodies.values()))
+
+
+def test_the_single_grain_starts_touching_both_plates_and_both_carry_it_to_the_first_fracture():
+    """The sphere starts touching (no node inside anything, the top plate on the highest node, the bottom one
+    on the lowest, to 1e-9 of a voxel) and, at 2 m/s, both plates carry load from the second row (40 steps,
+    80 nm of travel) to the first fracture: the top plate's force never drops to zero (it would, were the
+    grain free)."""
+    setup = SingleSphereSetup(grain_voxels=10, strength=STRENGTH)
+    scene = setup.build()
+    nodes, top, bottom, h = _nodes_and_plates(scene)
+    assert nodes[:, 2].max() == pytest.approx(top, abs=1e-9 * h)
+    assert nodes[:, 2].min() == pytest.approx(bottom, abs=1e-9 * h)
+    rows, ev = _plate_forces_to_first_fracture(setup, scene)
     assert len(rows) >= 5
-    loaded = rows[1:LOADED_ROWS[setup.name]]
+    loaded = rows[1:]
     assert np.all(loaded[:, 1] > 0.0), loaded[loaded[:, 1] <= 0.0][:3]
     assert np.all(loaded[:, 2] > 0.0), loaded[loaded[:, 2] <= 0.0][:3]
+
+
+#: The unbalanced force ratio below which the seated grains count as at rest (the set-up's default).
+SEATING_TOLERANCE = 0.01
+
+
+def test_the_three_grains_are_seated_at_rest_and_both_plates_carry_them_from_the_first_row_to_the_first_fracture():
+    """Seated (gravity and a 0.02 N preload, no breakage), the three grains end with an unbalanced force ratio
+    below :data:`SEATING_TOLERANCE`, both plates carrying the preload within 10 %, the grains standing still,
+    no node deeper than a hundredth of a voxel in a plate, and the clock at 0. Loaded at 2 m/s from there,
+    both plates carry load from the first row (20 steps, 40 nm of travel) to the first fracture: the top
+    plate's force never drops to zero (before the seating, at 10 voxels, both plates were unloaded between
+    about 9 and 36 µm of travel as the stack came apart sideways)."""
+    setup = ThreeParticleSetup(grain_voxels=10, strength=STRENGTH)
+    assert setup.seating and setup.seating_tolerance == SEATING_TOLERANCE
+    scene = setup.build()
+    rep = scene.info["seating"]
+    assert rep.converged
+    assert rep.unbalanced < SEATING_TOLERANCE
+    assert rep.top_force == pytest.approx(setup.seating_force, rel=0.1)
+    assert rep.bottom_force == pytest.approx(setup.seating_force, rel=0.1)
+    assert scene.time == 0.0 and scene.step == 0
+    for b in scene.bodies.values():
+        assert np.all(b.vel == 0.0) and np.all(b.angvel == 0.0)
+    nodes, top, bottom, h = _nodes_and_plates(scene)
+    assert top - 0.01 * h < nodes[:, 2].max() < top + 0.01 * h
+    assert bottom - 0.01 * h < nodes[:, 2].min() < bottom + 0.01 * h
+    assert scene.walls[scene.top_wall].velocity[2] == -setup.top_velocity
+    rows, ev = _plate_forces_to_first_fracture(setup, scene)
+    assert len(rows) >= 5
+    assert np.all(rows[:, 1] > 0.0), rows[rows[:, 1] <= 0.0][:3]
+    assert np.all(rows[:, 2] > 0.0), rows[rows[:, 2] <= 0.0][:3]
+
+
+def test_the_unbalanced_force_ratio_is_zero_at_rest_and_one_for_a_grain_pushed_from_one_side():
+    """A sphere resting on a plate under gravity (settled, strong damping): ratio below 1e-3; the same sphere
+    pushed down by a plate with nothing below it is not in equilibrium: ratio 1 to 1e-9; a grain in
+    flight counts as 1; a step without details is refused."""
+    from idem_yade.experiments.seating import unbalanced_force_ratio
+    from idem_yade.mechanics.integrator import Engine
+    from idem_yade.mechanics.scene import Scene
+
+    setup = SingleSphereSetup(grain_voxels=10, strength=STRENGTH)
+    (p,) = [b.particle for b in setup.build().bodies.values()]
+    lo = p.nodes.min(axis=0)
+    scene = Scene(material=setup.material(setup.d0), gravity=(0.0, 0.0, -9.81), dt=1e-9, damping=0.9)
+    scene.add_body(p, (0.0, 0.0, -lo[2]))
+    scene.add_wall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), role="bottom")
+    eng = Engine(scene)
+    eng.step(20000)
+    eng.step(1, want_details=True)
+    assert unbalanced_force_ratio(eng) < 1e-3
+    eng.step(1)
+    with pytest.raises(ValueError, match="want_details"):
+        unbalanced_force_ratio(eng)
+    free = Scene(material=setup.material(setup.d0), gravity=(0.0, 0.0, 0.0), dt=1e-9, damping=0.0)
+    free.add_body(p, (0.0, 0.0, -lo[2] - 1e-7))  # a tenth of a micrometre into the plate above it, none below
+    free.add_wall((0.0, 0.0, p.nodes[:, 2].max() - lo[2] - 1e-7 - 1e-7), (0.0, 0.0, -1.0), role="top")
+    eng = Engine(free, allow_overlap=True, overlap_tolerance=math.inf)
+    eng.step(1, want_details=True)
+    assert unbalanced_force_ratio(eng) == pytest.approx(1.0, abs=1e-9)
+    flying = Scene(material=setup.material(setup.d0), gravity=(0.0, 0.0, -9.81), dt=1e-9)
+    flying.add_body(p, (0.0, 0.0, 1e-3))
+    eng = Engine(flying)
+    eng.step(1, want_details=True)
+    assert unbalanced_force_ratio(eng) == 1.0
+
+
+def test_seating_refuses_bad_parameters_naming_them():
+    with pytest.raises(ValueError, match="seating_force"):
+        ThreeParticleSetup(seating_force=0.0)
+    with pytest.raises(ValueError, match="seating_tolerance"):
+        ThreeParticleSetup(seating_tolerance=1.5)
+    with pytest.raises(ValueError, match="seating"):
+        ThreeParticleSetup(seating="maybe")
+    from idem_yade.experiments.seating import seat_stack
+
+    scene = ThreeParticleSetup(grain_voxels=10, seating=False).build()
+    with pytest.raises(ValueError, match="preload"):
+        seat_stack(scene, preload=-1.0)
+    with pytest.raises(ValueError, match="tolerance"):
+        seat_stack(scene, preload=0.02, tolerance=float("nan"))

@@ -12,8 +12,14 @@ engine and the YADE host run alike. Nothing here integrates anything.
 
 Grains start at rest on what holds them (issue 28): the lowest grain's lowest node on
 the bottom plate, each next one lowered onto the one below until a node of either would
-enter the other (no gap), the top plate on the highest node. The loading starts from
-that state, and the top plate never strikes a free grain.
+enter the other (no gap), the top plate on the highest node. The three grains are then
+seated (``seating``, :func:`~idem_yade.experiments.seating.seat_stack`): they settle
+quasi-statically under gravity and a top-plate preload of ``seating_force``, without
+breakage, until the unbalanced force ratio is below ``seating_tolerance`` and both
+plates carry load, since a grain placed touching rests on one point that is not under
+its centroid and a stack so placed comes apart sideways under load. The loading starts
+from that state (``scene.info["seating"]``), and the top plate never strikes a free
+grain. The single grain needs no seating: touching both plates it is at rest.
 
 Every parameter is checked when a setup is made (a ValueError names it and its value),
 and :meth:`~_Common.check_memory` refuses, before any grid is built, a resolution whose
@@ -428,9 +434,19 @@ class ThreeParticleSetup(_Common):
     grain_seed: int = 1  # —: seed of the grains' shapes
     orientation: str = "resting"  # —: initial orientations: resting, random or aligned (see orientations())
     orientation_seed: int = 0  # —: seed of the initial orientations
+    seating: bool = True  # —: seat the stack under gravity and a preload before the loading (1) or not (0)
+    seating_force: float = 0.02  # N: the top plate's preload while seating (20 kPa on the 1 mm² box)
+    seating_tolerance: float = 0.01  # —: the unbalanced force ratio at which the seated grains are at rest
 
     def __post_init__(self):
         super().__post_init__()
+        self._set("seating", _check_bool("seating", self.seating))
+        self._set("seating_force", _check_positive("seating_force", self.seating_force))
+        tol = _number("seating_tolerance", self.seating_tolerance)
+        if not 0.0 < tol < 1.0:
+            raise ValueError(f"seating_tolerance must be in (0, 1) (an unbalanced force ratio), got "
+                             f"{self.seating_tolerance!r}")
+        self._set("seating_tolerance", tol)
         try:
             box = tuple(self.box)
         except TypeError:
@@ -509,7 +525,8 @@ class ThreeParticleSetup(_Common):
         return out
 
     def build(self, *, particles=None):
-        """The scene: grains stacked bottom-up, touching, four side walls, bottom wall, moving top wall touching the stack.
+        """The scene: grains stacked bottom-up, touching, four side walls, bottom wall, moving top wall touching the
+        stack; then seated (``seating``: :meth:`seat`).
 
         ``particles`` (optional list of ImageParticle) skips the mask → particle step.
         Raises ValueError when a grain does not fit the box in its orientation.
@@ -561,7 +578,20 @@ class ThreeParticleSetup(_Common):
         scene.add_wall((lx, 0.0, 0.0), (-1.0, 0.0, 0.0))
         scene.add_wall((0.0, 0.0, 0.0), (0.0, 1.0, 0.0))
         scene.add_wall((0.0, ly, 0.0), (0.0, -1.0, 0.0))
+        if self.seating:
+            self.seat(scene)
         return scene
+
+    def seat(self, scene):
+        """Seat the stack of ``scene`` (:func:`~idem_yade.experiments.seating.seat_stack`, no breakage) and set the
+        top wall moving down at ``top_velocity`` from where it rests; returns the
+        :class:`~idem_yade.experiments.seating.SeatingReport` (also ``scene.info["seating"]``)."""
+        from .seating import seat_stack
+
+        report = seat_stack(scene, preload=self.seating_force, tolerance=self.seating_tolerance,
+                            walls_mu=self.walls_mu)
+        scene.walls[scene.top_wall].velocity = np.array([0.0, 0.0, -self.top_velocity])
+        return report
 
 
 @dataclass(frozen=True)
