@@ -55,9 +55,12 @@ def print_progress(info, stream=None):
     )
 
 
-def run_params(setup, engine):
-    """The parameters a run records (HDF5 attributes, plot captions): the setup's and the engine."""
+def run_params(setup, engine, scene=None):
+    """The parameters a run records (HDF5 attributes, plot captions): the setup's, the engine and the seating
+    of ``scene``'s grains (``scene.info["seating"]``, :func:`~idem_yade.experiments.seating.seat_stack`)."""
     params = setup.to_dict()
+    if scene is not None and scene.info.get("seating") is not None:
+        params["seating"] = scene.info["seating"].as_dict()
     params.update(engine=engine, sigma_B=setup.strength, loading_rate=setup.top_velocity,
                   **{f"{k}_interval": setup.interval(k) for k in ("check", "output", "vtk")})
     if hasattr(setup, "d0"):
@@ -199,7 +202,7 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
     sim = Simulation(host, n, config=config, **loop_cadence, progress=progress_fn, progress_seconds=progress_seconds,
                      end_time=end_time, checkpointer=ck, run_info=run_info)
     # 3. only now the output folder
-    rec = Recorder(out_dir, params=run_params(setup, "standalone"), overwrite=overwrite, keep_partial=keep_partial,
+    rec = Recorder(out_dir, params=run_params(setup, "standalone", scene), overwrite=overwrite, keep_partial=keep_partial,
                    **rec_cadence)
     sim.recorder = rec
     ck.path = rec.out_dir / CHECKPOINT_NAME

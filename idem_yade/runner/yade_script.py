@@ -491,7 +491,7 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
         programme = OedometerRun(sim, setup, max_steps=opt["max_steps"])
     recorder = None
     if out:
-        params = _run.run_params(setup, "yade")
+        params = _run.run_params(setup, "yade", scene)
         if oedometer:
             from ..experiments.loading import oedometer_params
 
