@@ -248,7 +248,8 @@ SEATING_TOLERANCE = 0.01
 def test_the_three_grains_are_seated_at_rest_and_both_plates_carry_them_from_the_first_row_to_the_first_fracture():
     """Seated (gravity and a 0.02 N preload, no breakage), the three grains end with an unbalanced force ratio
     below :data:`SEATING_TOLERANCE`, both plates carrying the preload within 10 %, the grains standing still,
-    no node deeper than a hundredth of a voxel in a plate, and the clock at 0. Loaded at 2 m/s from there,
+    no node deeper than a hundredth of a voxel in a plate, the clock at 0 and the report in the run's
+    parameters. Loaded at 2 m/s from there,
     both plates carry load from the first row (20 steps, 40 nm of travel) to the first fracture: the top
     plate's force never drops to zero (before the seating, at 10 voxels, both plates were unloaded between
     about 9 and 36 µm of travel as the stack came apart sideways)."""
@@ -267,6 +268,9 @@ def test_the_three_grains_are_seated_at_rest_and_both_plates_carry_them_from_the
     assert top - 0.01 * h < nodes[:, 2].max() < top + 0.01 * h
     assert bottom - 0.01 * h < nodes[:, 2].min() < bottom + 0.01 * h
     assert scene.walls[scene.top_wall].velocity[2] == -setup.top_velocity
+    from idem_yade.runner.assembly import run_params
+
+    assert run_params(setup, "standalone", scene)["seating"] == rep.as_dict()  # (in the outputs of either host)
     rows, ev = _plate_forces_to_first_fracture(setup, scene)
     assert len(rows) >= 5
     assert np.all(rows[:, 1] > 0.0), rows[rows[:, 1] <= 0.0][:3]

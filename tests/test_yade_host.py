@@ -355,8 +355,10 @@ def _check_run(out, s, n_steps):
 
 
 def test_three_particle_script(tmp_path):
-    """A short three_particle.py run: 12-voxel grains, 24,000 steps of 2.5 ns, the top wall 0.12 mm down."""
-    n = 24000
+    """A short three_particle.py run: 12-voxel grains, 8,000 steps of 2.5 ns, the top wall 40 µm down (seated,
+    the unbreakable stack carries the load from the first row: 120 µm, as before the seating, would press its
+    nodes half a voxel into the plates)."""
+    n = 8000
     out, s = run_script("three_particle", tmp_path, "grain_voxels=12", f"max_steps={n}", "dt=2.5e-9", "breakage=0",
                         "summary_every=1000", "progress_seconds=0.2")
     rows, h = _check_run(out, s, n)

@@ -15,8 +15,11 @@ KICKS = (
 
 
 def kicked_three_particle(grain_voxels=16, dt=5e-9, **overrides):
-    """The paper's three-particle scene, coarse, with the grains thrown at each other and at the walls."""
-    setup = ThreeParticleSetup(grain_voxels=grain_voxels, dt=dt, breakage=False, **overrides)
+    """The paper's three-particle scene, coarse, with the grains thrown at each other and at the walls
+    (placed touching, not seated: the kicks move them anyway)."""
+    kw = dict(seating=False)
+    kw.update(overrides)
+    setup = ThreeParticleSetup(grain_voxels=grain_voxels, dt=dt, breakage=False, **kw)
     scene = setup.build()
     for (vel, angvel), sid in zip(KICKS, sorted(scene.bodies)):
         body = scene.bodies[sid]
