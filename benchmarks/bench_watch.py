@@ -11,7 +11,8 @@ bodies and keep the step's node records; with the watch off the kernel does none
 both plates carry 5 N: the three grains between plates (``ThreeParticleSetup``, 24
 voxels, seated) and a pack of 27 graded grains in the oedometer's box
 (``OedometerSetup``, 10 voxels, packed once and kept in ``--pack-file``), the strengths
-100 times the set-ups' so that nothing reaches its criterion.
+100 times the set-ups' so that nothing reaches its criterion; the top wall then stands
+still, so that each variant steps the same loaded contacts.
 
 Strategy: chunks of ``--steps`` steps alternate between the variants in one process (the
 same machine load for each), in a order reversed every other round (A B C, C B A, ...)
@@ -70,6 +71,9 @@ def _engine(pkg, kind, preload, pack_file):
         eng.step(preload // 10)
         if all(abs(eng.wall_force[r, 2]) > 5.0 for r in rows):
             break
+    # then the top wall stands still: every variant steps the same loaded contacts, however many steps
+    # each has run (with the wall moving, a variant run twice as often would time a stack compressed further)
+    eng.set_wall_velocity(host.top_wall, (0.0, 0.0, 0.0))
     strengths = {b.id: 100.0 * float(b.meta.get("strength", setup.strength)) for b in host.bodies()}
     return host.engine, strengths
 
