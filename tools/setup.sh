@@ -39,4 +39,6 @@ else
     (cd / && "$py" -c 'import idem_yade') || { echo "[setup] error: import idem_yade fails after the install" >&2; exit 1; }
 fi
 
-(cd "$here" && /usr/bin/python3 -m idem_yade warm-up)  # numba kernels into their on-disk cache, once
+if [ -f "$here/pyproject.toml" ]; then
+    (cd "$here" && /usr/bin/python3 -m idem_yade warm-up)  # numba kernels into their on-disk cache, once
+fi
