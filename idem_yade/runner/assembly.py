@@ -1,14 +1,20 @@
 """The assembly of a run: set-up → scene → host → programme → outputs → checkpoints → resume.
 
-Contract: :func:`run` (the one front door), :func:`run_standalone`, :func:`run_oedometer`
-and :func:`run_yade` build an experiment's scene, put it in a host, drive it with
-Algorithm 1 (:class:`~idem_yade.runner.loop.Simulation`, or an oedometer's loading
-programme, :class:`~idem_yade.experiments.loading.OedometerRun`) and write its outputs.
-A run checks every parameter and input before it touches its output folder
-(:func:`run_standalone`, and :func:`idem_yade.runner.yade_script.run_script` in YADE), writes a
-checkpoint (:mod:`idem_yade.results.checkpoint`) every so often and when it receives
-SIGINT or SIGTERM, and :func:`resume` continues it from the last one, appending to the
-same ``timeseries.h5``: the series is the one an uninterrupted run writes, bit for bit.
+Contract: :func:`assemble` is the one assembly of a new run and :func:`assemble_resume`
+of a resumed one, for either host: it is given a *hosting*, which makes the host from
+the scene (:class:`StandaloneHosting` here; inside YADE,
+:class:`idem_yade.runner.yade_script.YadeHosting`), and returns a :class:`Run` (the
+host, Algorithm 1 (:class:`~idem_yade.runner.loop.Simulation`), an oedometer's loading
+programme (:class:`~idem_yade.experiments.loading.OedometerRun`), the outputs and the
+checkpoints) whose :meth:`Run.go` runs it. Everything that starts a run goes through
+them: :func:`run` (the one front door, :func:`idem_yade.run`, the ``idem-yade``
+command), :func:`run_standalone`, :func:`run_oedometer`, :func:`resume_standalone`, and
+in YADE :func:`idem_yade.runner.yade_script.run_script` (the scripts in
+``yade_scripts/``, which :func:`run_yade` and :func:`resume` start). A run checks every
+parameter and input before it touches its output folder, writes a checkpoint
+(:mod:`idem_yade.results.checkpoint`) every so often and when it receives SIGINT or
+SIGTERM, and :func:`resume` continues it from the last one, appending to the same
+``timeseries.h5``: the series is the one an uninterrupted run writes, bit for bit.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import logging
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 from ..hosts.standalone import StandaloneHost
@@ -26,15 +33,20 @@ from .loop import Simulation, breakage_config, check_steps
 from .sanity import check_loading
 
 __all__ = [
+    "Run",
+    "StandaloneHosting",
+    "assemble",
+    "assemble_resume",
+    "build_scene",
     "print_progress",
+    "read_resume_state",
     "resume",
     "resume_standalone",
     "run",
+    "run_oedometer",
     "run_params",
     "run_standalone",
     "run_yade",
-    "run_oedometer",
-    "read_resume_state",
 ]
 
 log = logging.getLogger(__name__)
@@ -128,30 +140,309 @@ def _progress_fn(progress):
     raise ValueError(f"progress must be True, False or a callable(dict), got {progress!r}")
 
 
+# ---------------------------------------------------------------------------------------
+# the one assembly: set-up → scene → host → programme → outputs → checkpoints → resume
+# ---------------------------------------------------------------------------------------
+
+class StandaloneHosting:
+    """The standalone engine as the host of a run (:class:`~idem_yade.hosts.standalone.StandaloneHost`).
+
+    What :func:`assemble` and :func:`assemble_resume` are given to make the host of a
+    run; inside YADE they are given :class:`idem_yade.runner.yade_script.YadeHosting`
+    instead, which has the same four members.
+
+    Attributes
+    ----------
+    engine : str
+        The host's name in the run's records (``"standalone"``).
+    options : dict
+        The keywords of :class:`~idem_yade.mechanics.integrator.Engine` (``allow_large_dt``,
+        ``allow_overlap``, ``params``, ...), recorded as the checkpoint's ``engine_options``.
+    """
+
+    engine = "standalone"
+
+    def __init__(self, **engine_kwargs):
+        self.options = dict(engine_kwargs)
+
+    def make(self, scene, setup):
+        """The host of a new run: ``scene`` (built from ``setup``) in the standalone engine."""
+        return StandaloneHost(scene, **self.options)
+
+    def restore(self, state):
+        """The host of a resumed run, from its checkpoint's ``host`` part."""
+        return StandaloneHost.from_state(state)
+
+    def progress(self, host, report):
+        """The progress callable the loop is given (``report``, or None for no progress lines)."""
+        return report
+
+
+@dataclasses.dataclass
+class Run:
+    """An assembled run, ready to go: what :func:`assemble` and :func:`assemble_resume` return.
+
+    Attributes
+    ----------
+    setup : ThreeParticleSetup, SingleSphereSetup, PlatesSetup or OedometerSetup
+        The experiment (for a resumed run: rebuilt from its checkpoint).
+    host : StandaloneHost or YadeSimHost
+        The host of Algorithm 1.
+    sim : Simulation
+        Algorithm 1 over the host.
+    programme : OedometerRun or None
+        The loading programme that drives ``sim`` (an oedometer's stages,
+        :class:`~idem_yade.experiments.loading.OedometerRun`); None: ``sim`` runs at the
+        set-up's wall speed to its end.
+    recorder : Recorder or None
+        The outputs (None: a run without an output folder, as ``out=`` in a YADE script).
+    checkpointer : Checkpointer or None
+        The checkpoints (``<out>/checkpoint.h5``; None without outputs).
+    scene : Scene or None
+        The scene built for a new run (None for a resumed one).
+    build_seconds : float
+        Wall-clock time spent building the scene and the host, s.
+    """
+
+    setup: object
+    host: object
+    sim: Simulation
+    programme: object = None
+    recorder: object = None
+    checkpointer: object = None
+    scene: object = None
+    build_seconds: float = 0.0
+
+    @property
+    def result(self):
+        """What the run returns: the :class:`Simulation`, or the loading programme that holds it (``.sim``)."""
+        return self.sim if self.programme is None else self.programme
+
+    def go(self):
+        """Run to the end and close the outputs (complete, interrupted or failed); returns :attr:`result`.
+
+        The outputs are closed as :meth:`Recorder.__exit__ <idem_yade.results.output.Recorder.__exit__>`
+        says: an interrupted run (SIGINT/SIGTERM, after its checkpoint) keeps its folder
+        for :func:`resume`, a failed overwrite leaves the old run in place.
+        """
+        with self.recorder if self.recorder is not None else contextlib.nullcontext():
+            self.result.run()
+        return self.result
+
+    def _connect(self, recorder, checkpointer):
+        """The outputs and checkpoints joined to the loop (or, with a programme, to the programme)."""
+        self.recorder, self.checkpointer = recorder, checkpointer
+        if recorder is None:
+            return self
+        if self.programme is not None:
+            self.programme.attach(recorder)  # the programme writes the checkpoints, between its output intervals
+            self.programme.checkpointer = checkpointer
+        else:
+            self.sim.recorder = recorder
+            self.sim.checkpointer = checkpointer
+        return self
+
+
+def _run_info(setup, out_dir, hosting, n_steps, *, vtk, checkpoint_every, checkpoint_seconds, checkpoint_interval,
+              keep_partial):
+    """What a run's checkpoints record of how it was started (:func:`assemble_resume` goes on with it)."""
+    return dict(experiment=setup.name, setup=_setup_fields(setup), engine=hosting.engine, out_dir=str(out_dir or ""),
+                n_steps=n_steps, vtk=bool(vtk), checkpoint_every=checkpoint_every,
+                checkpoint_seconds=checkpoint_seconds, checkpoint_interval=checkpoint_interval,
+                keep_partial=bool(keep_partial), engine_options=dict(hosting.options))
+
+
+def assemble(setup, out_dir, hosting, *, n_steps=None, overwrite=False, keep_partial=False, progress=True,
+             progress_seconds=5.0, vtk=True, scene=None, checkpoint_every=None, checkpoint_seconds=600.0,
+             checkpoint_interval=None, on_checkpoint=None, allow_fast_wall=False, parts=None):
+    """Assemble a new run of ``setup`` in a host: set-up → scene → host → programme → outputs → checkpoints.
+
+    The one assembly of a run: :func:`run_standalone` (the CLI, :func:`idem_yade.run`)
+    and :func:`idem_yade.runner.yade_script.run_script` (the YADE scripts) call it, each
+    with its ``hosting``; :func:`assemble_resume` is its counterpart for a resumed run.
+    Every check comes first — the step count, the breakage configuration, the checkpoint
+    cadence, the memory the grains will need and the output folder; then the grains
+    (built, :func:`build_scene`, and checked against the loading,
+    :func:`~idem_yade.runner.sanity.check_loading`) and the host (overlaps, time step) —
+    and only then is ``out_dir`` touched. Call :meth:`Run.go` to run it.
+
+    Parameters
+    ----------
+    setup : ThreeParticleSetup, SingleSphereSetup, PlatesSetup or OedometerSetup
+    out_dir : str, Path or None
+        The output folder; None or ``""``: no outputs and no checkpoints.
+    hosting : StandaloneHosting or YadeHosting
+        Makes the host: ``hosting.make(scene, setup)``; ``hosting.engine`` and
+        ``hosting.options`` are recorded; ``hosting.progress(host, report)`` gives the
+        loop its progress callable.
+    n_steps : int or None
+        Steps to run (>= 0; 0 runs none); None: the setup's full run (to the target
+        displacement; an oedometer: its whole loading programme).
+    progress : bool or callable(dict)
+        Print progress lines (:func:`print_progress`), or call this with the progress dict.
+    vtk : bool
+        Write VTK frames at the setup's ``vtk`` interval.
+    scene : Scene or None
+        An already built scene (e.g. a loaded pack): skips :func:`build_scene`.
+    checkpoint_every, checkpoint_seconds, checkpoint_interval : int, float or None
+        Steps, wall-clock seconds and simulated seconds between checkpoints (see
+        :func:`run_standalone`); on_checkpoint : callable(step, path) is called after each.
+    allow_fast_wall : bool
+        See :func:`~idem_yade.runner.sanity.check_loading`.
+    parts : callable(host, saved) -> dict, or None
+        More parts of the run's state, made with the host and written into its
+        checkpoints (``saved``: the checkpoint's parts on a resume, None here), e.g. a
+        YADE script's summary rows.
+
+    Returns
+    -------
+    Run
+    """
+    from ..results.output import CHECKPOINT_NAME, Recorder, check_output_dir
+
+    oedometer = setup.name == "oedometer"
+    # 1. every check that needs no grain
+    max_steps = None if n_steps is None else check_steps(n_steps, "n_steps")
+    n = setup.n_steps if max_steps is None else max_steps
+    config = breakage_config(setup) if setup.breakage else None
+    report = _progress_fn(progress)
+    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint, checkpoint_interval) if out_dir else None
+    setup.check_memory()
+    if out_dir:
+        check_output_dir(out_dir, overwrite)
+    # 2. the grains, the host (overlaps, time step) and the loop
+    t0 = time.perf_counter()
+    scene = build_scene(setup, out_dir or None) if scene is None else scene
+    check_loading(setup, scene, max_steps, allow_fast_wall=allow_fast_wall)
+    host = hosting.make(scene, setup)
+    build_seconds = time.perf_counter() - t0
+    more = parts(host, None) if parts is not None else {}
+    run_info = _run_info(setup, out_dir, hosting, max_steps if oedometer else n, vtk=vtk,
+                         checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
+                         checkpoint_interval=checkpoint_interval, keep_partial=keep_partial)
+    # a full run ends when the top wall has travelled its target, whatever the (adaptive) step
+    end_time = setup.target_displacement / setup.top_velocity if max_steps is None and not oedometer else None
+    loop_cadence, rec_cadence = cadence(setup, vtk=vtk)
+    sim = Simulation(host, 0 if oedometer else n, config=config, **loop_cadence,
+                     progress=hosting.progress(host, report), progress_seconds=progress_seconds, end_time=end_time,
+                     run_info=run_info)
+    sim.parts.update(more)
+    programme = None
+    if oedometer:  # the oedometer's stages over the same Algorithm-1 loop (idem_yade.experiments.loading)
+        from ..experiments.loading import OedometerRun
+
+        programme = OedometerRun(sim, setup, max_steps=max_steps)
+        programme.packing = scene.info.get("packing")
+    run = Run(setup, host, sim, programme, scene=scene, build_seconds=build_seconds)
+    if not out_dir:
+        return run
+    # 3. only now the output folder
+    params = run_params(setup, hosting.engine)
+    if oedometer:
+        from ..experiments.loading import oedometer_params
+
+        params = oedometer_params(setup, scene, params)
+    rec = Recorder(out_dir, params=params, overwrite=overwrite, keep_partial=keep_partial, **rec_cadence,
+                   shapes=bool(getattr(setup, "record_shapes", True)))
+    ck.path = rec.out_dir / CHECKPOINT_NAME
+    return run._connect(rec, ck)
+
+
+def assemble_resume(out_dir, hosting, *, progress=True, progress_seconds=5.0, keep_partial=None, on_checkpoint=None,
+                    parts=None, experiment=None, checkpoint=None):
+    """Assemble the run of ``out_dir`` again from its last checkpoint: :func:`assemble`'s counterpart.
+
+    The host (``hosting.restore``), the loop (:meth:`Simulation.from_state`), the loading
+    programme where it stopped, the outputs (the time series cut back to the
+    checkpoint's step, :meth:`Recorder.resume <idem_yade.results.output.Recorder.resume>`)
+    and the checkpoints, at the cadence the run was started with. :meth:`Run.go` then
+    writes what the uninterrupted run writes, bit for bit.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+    hosting : StandaloneHosting or YadeHosting
+        Must be the engine the run ran in (ValueError otherwise).
+    keep_partial : bool or None
+        None: as the run was started.
+    parts : callable(host, saved) -> dict, or None
+        As in :func:`assemble`; ``saved`` holds the checkpoint's parts.
+    experiment : str or None
+        The experiment the run must be (ValueError otherwise); None: any.
+    checkpoint : (dict, Path) or None
+        :func:`read_resume_state` of ``out_dir``, if already read.
+
+    Returns
+    -------
+    Run
+    """
+    from ..experiments.setups import setup_from_dict
+    from ..results.checkpoint import Checkpointer
+    from ..results.output import CHECKPOINT_NAME, Recorder
+
+    state, folder = read_resume_state(out_dir) if checkpoint is None else checkpoint
+    run_info = state["run"]
+    if run_info.get("engine") != hosting.engine:
+        raise ValueError(f"the run in {out_dir} ran in the {run_info.get('engine')!r} engine, not "
+                         f"{hosting.engine!r}; resume it with idem_yade.resume (idem-yade resume)")
+    if experiment is not None and run_info.get("experiment") != experiment:
+        raise ValueError(f"the run in {out_dir} is a {run_info.get('experiment')!r} run, not {experiment!r}")
+    keep = bool(run_info.get("keep_partial", False)) if keep_partial is None else bool(keep_partial)
+    report = _progress_fn(progress)
+    setup = setup_from_dict(run_info["experiment"], run_info["setup"])
+    oedometer = setup.name == "oedometer"
+    host = hosting.restore(state["host"])
+    more = parts(host, state.get("parts") or {}) if parts is not None else {}
+    ck = Checkpointer(Path(folder) / CHECKPOINT_NAME, every_steps=run_info.get("checkpoint_every"),
+                      every_seconds=run_info.get("checkpoint_seconds"), on_write=on_checkpoint,
+                      every_time=run_info.get("checkpoint_interval"))
+    rec = Recorder.resume(folder, state["recorder"], target=out_dir, keep_partial=keep)
+    sim = Simulation.from_state(host, state, progress=hosting.progress(host, report),
+                                progress_seconds=progress_seconds)
+    sim.parts.update(more)
+    programme = None
+    if oedometer:  # the loading programme goes on in the stage it stopped in
+        from ..experiments.loading import OedometerRun
+
+        programme = OedometerRun.from_state(sim, setup, state["parts"]["oedometer"], max_steps=run_info.get("n_steps"))
+        programme.packing = None
+    return Run(setup, host, sim, programme)._connect(rec, ck)
+
+
+def _need_out(out_dir):
+    if out_dir is None or str(out_dir) == "":
+        raise ValueError(f"a standalone run needs an output folder, got out_dir={out_dir!r}")
+
+
 def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
-                   n_steps=None, vtk=True, checkpoint_every=None, checkpoint_seconds=600.0, on_checkpoint=None,
-                   allow_fast_wall=False, checkpoint_interval=None, **engine_kwargs):
+                   n_steps=None, vtk=True, scene=None, checkpoint_every=None, checkpoint_seconds=600.0,
+                   on_checkpoint=None, allow_fast_wall=False, checkpoint_interval=None, **engine_kwargs):
     """Run an experiment setup with the standalone engine; write ``out_dir``; return the Simulation.
 
-    Every parameter and input is checked first — the step count, the breakage
-    configuration, the memory the grains will need, the output folder, the grains
-    (built and checked for overlaps) and the time step — and only then is ``out_dir``
-    touched. An ``overwrite`` of an earlier run writes beside it and replaces it when the
-    run is complete (``keep_partial``: also when it stops early; see
+    :func:`assemble` with the standalone engine (:class:`StandaloneHosting`), then
+    :meth:`Run.go`. Every parameter and input is checked first — the step count, the
+    breakage configuration, the memory the grains will need, the output folder, the
+    grains (built and checked for overlaps) and the time step — and only then is
+    ``out_dir`` touched. An ``overwrite`` of an earlier run writes beside it and replaces
+    it when the run is complete (``keep_partial``: also when it stops early; see
     :class:`~idem_yade.results.output.Recorder`).
 
     The breakage checks, time-series rows and VTK frames fall on the multiples of the
     setup's intervals in simulated time (:meth:`setup.interval <idem_yade.experiments.setups._Common.interval>`),
     and a full run ends exactly when the top wall has travelled ``target_displacement``.
+    An :class:`~idem_yade.experiments.oedometer.OedometerSetup` runs its loading
+    programme (see :func:`run_oedometer`) and returns it instead.
 
     Parameters
     ----------
-    setup : ThreeParticleSetup or SingleSphereSetup
+    setup : ThreeParticleSetup, SingleSphereSetup, PlatesSetup or OedometerSetup
     out_dir : str or Path
     n_steps : int or None
         Steps to run (>= 0; 0 runs none); None: the setup's full run.
     progress : bool or callable(dict)
         Print progress lines, or call this with the progress dict (see :class:`Simulation`).
+    scene : Scene or None
+        An already built scene (e.g. an oedometer's packed sample): skips the building.
     checkpoint_every : int or None
         Steps between checkpoints (``<out>/checkpoint.h5``); None: by wall time only.
     checkpoint_seconds : float or None
@@ -170,42 +461,32 @@ def run_standalone(setup, out_dir, *, overwrite=False, keep_partial=False, progr
         For :class:`~idem_yade.mechanics.integrator.Engine` (``allow_large_dt``,
         ``allow_overlap``, ``params``, ...).
     """
-    from ..results.output import CHECKPOINT_NAME, Recorder, check_output_dir
+    _need_out(out_dir)
+    return assemble(setup, out_dir, StandaloneHosting(**engine_kwargs), n_steps=n_steps, overwrite=overwrite,
+                    keep_partial=keep_partial, progress=progress, progress_seconds=progress_seconds, vtk=vtk,
+                    scene=scene, checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
+                    checkpoint_interval=checkpoint_interval, on_checkpoint=on_checkpoint,
+                    allow_fast_wall=allow_fast_wall).go()
 
-    if getattr(setup, "name", None) == "oedometer":
-        return run_oedometer(setup, out_dir, overwrite=overwrite, keep_partial=keep_partial, progress=progress,
-                             progress_seconds=progress_seconds, n_steps=n_steps, vtk=vtk,
-                             checkpoint_every=checkpoint_every, checkpoint_seconds=checkpoint_seconds,
-                             on_checkpoint=on_checkpoint, allow_fast_wall=allow_fast_wall,
-                             checkpoint_interval=checkpoint_interval, **engine_kwargs)
-    # 1. every check that needs no grain
-    n = setup.n_steps if n_steps is None else check_steps(n_steps, "n_steps")
-    config = breakage_config(setup) if setup.breakage else None
-    progress_fn = _progress_fn(progress)
-    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint, checkpoint_interval)
-    setup.check_memory()
-    check_output_dir(out_dir, overwrite)
-    # 2. the grains, the engine (overlaps, time step) and the loop
-    scene = setup.build()
-    check_loading(setup, scene, n_steps, allow_fast_wall=allow_fast_wall)
-    host = StandaloneHost(scene, **engine_kwargs)
-    run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
-                    n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
-                    checkpoint_seconds=checkpoint_seconds, checkpoint_interval=checkpoint_interval,
-                    keep_partial=bool(keep_partial), engine_options=dict(engine_kwargs))
-    # a full run ends when the top wall has travelled its target, whatever the (adaptive) step
-    end_time = setup.target_displacement / setup.top_velocity if n_steps is None else None
-    loop_cadence, rec_cadence = cadence(setup, vtk=vtk)
-    sim = Simulation(host, n, config=config, **loop_cadence, progress=progress_fn, progress_seconds=progress_seconds,
-                     end_time=end_time, checkpointer=ck, run_info=run_info)
-    # 3. only now the output folder
-    rec = Recorder(out_dir, params=run_params(setup, "standalone"), overwrite=overwrite, keep_partial=keep_partial,
-                   **rec_cadence)
-    sim.recorder = rec
-    ck.path = rec.out_dir / CHECKPOINT_NAME
-    with rec:
-        sim.run()
-    return sim
+
+def run_oedometer(setup, out_dir, **options):
+    """Pack (or load) an oedometer sample and run its loading programme in the standalone engine; write ``out_dir``.
+
+    ``setup`` is an :class:`~idem_yade.experiments.oedometer.OedometerSetup`; the options
+    are :func:`run_standalone`'s: ``scene`` (a packed scene, e.g. from ``setup.build()``)
+    skips the packing; ``n_steps`` stops the loading early. As :func:`run_standalone`,
+    every check comes before ``out_dir`` is touched. The time series gets the
+    ``oedometer`` table (:data:`idem_yade.experiments.loading.OEDOMETER_COLUMNS`).
+    Checkpoints (``checkpoint_every`` steps, ``checkpoint_seconds`` of wall time,
+    SIGINT/SIGTERM, the end) are written between output intervals of the loading, and
+    :func:`resume` goes on from the last one (the packing keeps its own progress, see
+    :func:`build_scene`: start the same run again). Returns the
+    :class:`~idem_yade.experiments.loading.OedometerRun` (``.rows``, ``.sim.events``,
+    ``.packing``).
+    """
+    if getattr(setup, "name", None) != "oedometer":
+        raise ValueError(f"run_oedometer runs an OedometerSetup, got {type(setup).__name__}; use run_standalone")
+    return run_standalone(setup, out_dir, **options)
 
 
 def read_resume_state(out_dir):
@@ -227,101 +508,17 @@ def read_resume_state(out_dir):
 def resume_standalone(out_dir, *, progress=True, progress_seconds=5.0, keep_partial=None, on_checkpoint=None):
     """Continue the standalone run of ``out_dir`` from its last checkpoint; returns the Simulation.
 
-    The time series is cut back to the checkpoint's step and goes on from there; the
-    result is the one the uninterrupted run writes, bit for bit. A pending overwrite
+    :func:`assemble_resume` with the standalone engine, then :meth:`Run.go`. The time
+    series is cut back to the checkpoint's step and goes on from there; the result is
+    the one the uninterrupted run writes, bit for bit (an oedometer: its loading
+    programme goes on where it stopped, and that is returned). A pending overwrite
     (``.<name>.partial`` beside ``out_dir``) is resumed first and replaces the old run
     when it finishes.
     """
-    from ..results.checkpoint import Checkpointer
-    from ..results.output import CHECKPOINT_NAME, Recorder
-
-    state, folder = read_resume_state(out_dir)
-    run_info = state["run"]
-    if run_info.get("engine") != "standalone":
-        raise ValueError(f"the run in {out_dir} ran in {run_info.get('engine')!r}; resume it with idem_yade.resume")
-    keep = bool(run_info.get("keep_partial", False)) if keep_partial is None else bool(keep_partial)
-    progress_fn = _progress_fn(progress)
-    host = StandaloneHost.from_state(state["host"])
-    ck = Checkpointer(Path(folder) / CHECKPOINT_NAME, every_steps=run_info.get("checkpoint_every"),
-                      every_seconds=run_info.get("checkpoint_seconds"), on_write=on_checkpoint,
-                      every_time=run_info.get("checkpoint_interval"))
-    rec = Recorder.resume(folder, state["recorder"], target=out_dir, keep_partial=keep)
-    if run_info.get("experiment") == "oedometer":
-        return _resume_oedometer(host, state, rec, ck, progress_fn, progress_seconds, out_dir)
-    sim = Simulation.from_state(host, state, recorder=rec, progress=progress_fn, progress_seconds=progress_seconds,
-                                checkpointer=ck)
-    log.info("resuming %s at step %d of about %d", out_dir, host.step, sim._end_estimate())
-    with rec:
-        sim.run()
-    return sim
-
-
-def _resume_oedometer(host, state, rec, ck, progress_fn, progress_seconds, out_dir):
-    """:func:`resume_standalone` of an oedometer: its loading programme goes on where it stopped."""
-    from ..experiments.oedometer import OedometerSetup
-    from ..experiments.loading import OedometerRun
-
-    run_info = state["run"]
-    setup = OedometerSetup(**run_info["setup"])
-    # the programme writes the checkpoints, between its output intervals
-    sim = Simulation.from_state(host, state, progress=progress_fn, progress_seconds=progress_seconds)
-    run = OedometerRun.from_state(sim, setup, state["parts"]["oedometer"], max_steps=run_info.get("n_steps"))
-    run.packing = None
-    run.checkpointer = ck
-    run.attach(rec)
-    log.info("resuming the oedometer %s at step %d (stage %d of %d)", out_dir, host.step, run.stage + 1,
-             len(run.stages))
-    with rec:
-        run.run()
-    return run
-
-
-def run_oedometer(setup, out_dir, *, overwrite=False, keep_partial=False, progress=True, progress_seconds=5.0,
-                  n_steps=None, vtk=True, scene=None, checkpoint_every=None, checkpoint_seconds=600.0,
-                  on_checkpoint=None, allow_fast_wall=False, checkpoint_interval=None, **engine_kwargs):
-    """Pack (or load) an oedometer sample and run its loading programme in the standalone engine; write ``out_dir``.
-
-    ``setup`` is an :class:`~idem_yade.experiments.oedometer.OedometerSetup`; ``scene`` (a
-    packed scene, e.g. from ``setup.build()``) skips the packing; ``n_steps`` stops the
-    loading early. As :func:`run_standalone`, every check comes before ``out_dir`` is
-    touched. The time series gets the ``oedometer`` table
-    (:data:`idem_yade.experiments.loading.OEDOMETER_COLUMNS`). Checkpoints (``checkpoint_every`` steps,
-    ``checkpoint_seconds`` of wall time, SIGINT/SIGTERM, the end) are written between
-    output intervals of the loading, as :func:`run_standalone` writes them, and
-    :func:`resume` goes on from the last one (the packing keeps its own progress, see
-    :func:`build_scene`: start the same run again). Returns the :class:`~idem_yade.experiments.loading.OedometerRun`
-    (``.rows``, ``.sim.events``, ``.packing``).
-    """
-    from ..experiments.loading import OedometerRun, oedometer_params
-    from ..results.output import CHECKPOINT_NAME, Recorder, check_output_dir
-
-    n = None if n_steps is None else check_steps(n_steps, "n_steps")
-    config = breakage_config(setup) if setup.breakage else None
-    progress_fn = _progress_fn(progress)
-    ck = _checkpointer(checkpoint_every, checkpoint_seconds, on_checkpoint, checkpoint_interval)
-    setup.check_memory()
-    check_output_dir(out_dir, overwrite)
-    scene = build_scene(setup, out_dir) if scene is None else scene
-    check_loading(setup, scene, n, allow_fast_wall=allow_fast_wall)
-    host = StandaloneHost(scene, **engine_kwargs)
-    run_info = dict(experiment=setup.name, setup=_setup_fields(setup), engine="standalone", out_dir=str(out_dir),
-                    n_steps=n, vtk=bool(vtk), checkpoint_every=checkpoint_every,
-                    checkpoint_seconds=checkpoint_seconds, checkpoint_interval=checkpoint_interval,
-                    keep_partial=bool(keep_partial), engine_options=dict(engine_kwargs))
-    loop_cadence, rec_cadence = cadence(setup, vtk=vtk)
-    sim = Simulation(host, 0, config=config, **loop_cadence, progress=progress_fn, progress_seconds=progress_seconds,
-                     run_info=run_info)
-    run = OedometerRun(sim, setup, max_steps=n)
-    run.packing = scene.info.get("packing")
-    params = oedometer_params(setup, scene, run_params(setup, "standalone"))
-    rec = Recorder(out_dir, params=params, overwrite=overwrite, keep_partial=keep_partial, **rec_cadence,
-                   shapes=bool(getattr(setup, "record_shapes", True)))
-    run.attach(rec)
-    ck.path = rec.out_dir / CHECKPOINT_NAME
-    run.checkpointer = ck
-    with rec:
-        run.run()
-    return run
+    run = assemble_resume(out_dir, StandaloneHosting(), progress=progress, progress_seconds=progress_seconds,
+                          keep_partial=keep_partial, on_checkpoint=on_checkpoint)
+    log.info("resuming %s at step %d of about %d", out_dir, run.host.step, run.sim._end_estimate())
+    return run.go()
 
 #: The YADE script of each experiment, in ``yade_scripts/``.
 YADE_SCRIPTS = {"three_particle": "three_particle.py", "single_sphere": "single_sphere.py", "plates": "plates.py",

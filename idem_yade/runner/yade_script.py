@@ -3,10 +3,12 @@
 Contract: imported only inside the ``yade`` executable (it imports ``yade``, as
 :mod:`idem_yade.hosts.yade_host` does). :func:`script_params` turns a script's command
 line (and a ``yade-batch`` table line) into an experiment setup and script options;
-:func:`run_script` builds the scene, copies it into YADE
-(:class:`~idem_yade.hosts.yade_host.YadeSimHost`) and runs
-:class:`idem_yade.runner.loop.Simulation`, with outputs, progress lines and, with the
-GUI, YADE's 3D view. This is what every script in ``yade_scripts/`` calls.
+:func:`run_script` hands them to the one assembly of a run
+(:func:`idem_yade.runner.assembly.assemble`, :func:`~idem_yade.runner.assembly.assemble_resume`)
+with YADE as the host (:class:`YadeHosting`: the scene copied into
+:class:`~idem_yade.hosts.yade_host.YadeSimHost`) and runs it, with progress lines, a
+JSON summary and, with the GUI, YADE's 3D view. What is YADE's own stays here: the
+arguments, the view, the error log. This is what every script in ``yade_scripts/`` calls.
 
 As in the standalone engine, every parameter and option is checked, the grains built
 and checked (overlaps, time step) before the output folder is touched; an overwrite is
@@ -36,8 +38,8 @@ from ..hosts.yade_host import O, YadeSimHost
 from ..mechanics.contact import ContactParams
 from ..particles.frames import quat_to_matrix
 
-__all__ = ["main", "script_params", "run_script", "open_view", "hide_facing_walls", "save_view", "SCRIPT_OPTIONS",
-           "VIEW_DIRECTIONS"]
+__all__ = ["main", "script_params", "run_script", "YadeHosting", "open_view", "hide_facing_walls", "save_view",
+           "SCRIPT_OPTIONS", "VIEW_DIRECTIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -404,23 +406,71 @@ def _error_log(experiment, argv):
     return "(no writable folder for the log)"
 
 
-def _setup_fields(setup):
-    import dataclasses
+class YadeHosting:
+    """YADE as the host of a run (:class:`~idem_yade.hosts.yade_host.YadeSimHost`), for
+    :func:`idem_yade.runner.assembly.assemble` and :func:`~idem_yade.runner.assembly.assemble_resume`.
 
-    return {f.name: getattr(setup, f.name) for f in dataclasses.fields(setup) if f.name != "name"}
+    The YADE counterpart of :class:`idem_yade.runner.assembly.StandaloneHosting`, made
+    from a script's checked options (:func:`script_params`): ``shape``, ``motion``,
+    ``mirror_every`` (recorded as the checkpoint's ``engine_options``, so a resume
+    rebuilds the same host), ``allow_overlap`` and ``allow_large_dt``.
+    """
+
+    engine = "yade"
+
+    def __init__(self, opt):
+        self._opt = opt
+        self.options = dict(shape=opt["shape"], motion=opt["motion"], mirror_every=opt["mirror_every"])
+
+    def make(self, scene, setup):
+        """The scene's grains and walls copied into YADE (it refuses overlaps and a time step above the critical one)."""
+        params = ContactParams.from_material(scene.material, mu_wall=getattr(setup, "walls_mu", None))
+        return YadeSimHost(scene, params=params, shape=self._opt["shape"], allow_overlap=self._opt["allow_overlap"],
+                           allow_large_dt=self._opt["allow_large_dt"], motion=self._opt["motion"],
+                           mirror_every=self._opt["mirror_every"])
+
+    def restore(self, state):
+        """The host of a resumed run, from its checkpoint's ``host`` part, in this (empty) YADE."""
+        return YadeSimHost.from_state(state, shape=self._opt["shape"])
+
+    def progress(self, host, report):
+        """``report`` given the top wall's travel as YADE's bodies have it."""
+        if report is None:
+            return None
+
+        def progress(info):
+            report(dict(info, top_displacement=host.top_displacement()))
+
+        return progress
+
+
+def _summary_parts(opt):
+    """The ``parts`` of the assembly: a script's :class:`_Summary` rows, with ``summary=FILE``."""
+    if not opt["summary"]:
+        return None
+
+    def parts(sim_host, saved):
+        summary = _Summary(sim_host, opt["summary_every"], first_row=saved is None)
+        if saved and "summary" in saved:
+            summary.set_state(saved["summary"])
+        return {"summary": summary}
+
+    return parts
 
 
 def run_script(experiment, argv=(), *, on_checkpoint=None):
     """Run one of the paper's experiments in YADE, as the scripts in yade_scripts/ do.
 
-    Reads the parameters (:func:`script_params`) and checks them all, builds the scene
-    (:mod:`idem_yade.experiments.setups`), copies it into YADE (:class:`YadeSimHost`,
-    which refuses overlapping grains and a time step above the critical one), and only
-    then opens the outputs and runs :class:`idem_yade.runner.loop.Simulation` to the
-    target displacement (or ``max_steps`` steps), with breakage if the setup's
-    ``breakage`` is on, printing progress lines (step, time, top-wall displacement and
-    force, grains, steps/s). With ``resume=1`` it continues the run in ``out`` from its
-    last checkpoint instead. Returns the Simulation.
+    Reads the parameters (:func:`script_params`) and checks them all, then assembles the
+    run with YADE as its host (:func:`idem_yade.runner.assembly.assemble` with
+    :class:`YadeHosting`, the same assembly as the standalone engine's: it builds the
+    scene, copies it into YADE (:class:`YadeSimHost`, which refuses overlapping grains
+    and a time step above the critical one), and only then opens the outputs) and runs
+    :class:`idem_yade.runner.loop.Simulation` to the target displacement (or
+    ``max_steps`` steps), with breakage if the setup's ``breakage`` is on, printing
+    progress lines (step, time, top-wall displacement and force, grains, steps/s). With
+    ``resume=1`` it continues the run in ``out`` from its last checkpoint instead
+    (:func:`~idem_yade.runner.assembly.assemble_resume`). Returns the Simulation.
 
     With YADE's GUI (``yade script.py`` on a display) the run goes on in a thread and
     the 3D view opens (a side view, :func:`open_view`; grains coloured by their original
@@ -429,144 +479,64 @@ def run_script(experiment, argv=(), *, on_checkpoint=None):
     (SIGTERM) after writing a checkpoint.
     ``on_checkpoint(step, path)`` is called after each checkpoint.
     """
-    from ..results.checkpoint import Checkpointer
-    from ..results.output import CHECKPOINT_NAME, Recorder, check_output_dir
-
     setup, opt = script_params(experiment, argv)
     opt["out"] = str(opt["out"] or "").format(experiment=experiment)
-    out = opt["out"]
+    hosting = YadeHosting(opt)
     if opt["resume"]:
-        return _resume_script(experiment, setup, opt, on_checkpoint)
-    # 1. every check that needs no grain
+        return _resume_script(experiment, opt, hosting, on_checkpoint)
+    run = _run.assemble(setup, opt["out"] or None, hosting, n_steps=opt["max_steps"], overwrite=opt["overwrite"],
+                        keep_partial=opt["keep_partial"], progress=True, progress_seconds=opt["progress_seconds"],
+                        checkpoint_every=opt["checkpoint_every"], checkpoint_seconds=opt["checkpoint_seconds"],
+                        checkpoint_interval=opt["checkpoint_interval"], on_checkpoint=on_checkpoint,
+                        allow_fast_wall=opt["allow_fast_wall"], parts=_summary_parts(opt))
+    scene = run.scene
     n_steps = setup.n_steps if opt["max_steps"] is None else opt["max_steps"]
-    config = _loop.breakage_config(setup) if setup.breakage else None
-    setup.check_memory()
-    ck = None
-    oedometer = setup.name == "oedometer"  # its programme writes the checkpoints (idem_yade.experiments.loading)
-    if out:
-        check_output_dir(out, opt["overwrite"])
-        ck = Checkpointer(CHECKPOINT_NAME, every_steps=opt["checkpoint_every"],
-                          every_seconds=opt["checkpoint_seconds"], on_write=on_checkpoint,
-                          every_time=opt["checkpoint_interval"])
-    # 2. the grains in YADE (overlaps, time step)
-    t0 = time.perf_counter()
-    scene = _run.build_scene(setup, out or None)
-    from .sanity import check_loading
-
-    check_loading(setup, scene, opt["max_steps"], allow_fast_wall=opt["allow_fast_wall"])
-    params = ContactParams.from_material(scene.material, mu_wall=getattr(setup, "walls_mu", None))
-    sim_host = YadeSimHost(scene, params=params, shape=opt["shape"], allow_overlap=opt["allow_overlap"],
-                           allow_large_dt=opt["allow_large_dt"], motion=opt["motion"],
-                           mirror_every=opt["mirror_every"])
-    t_build = time.perf_counter() - t0
     print(f"[idem_yade] {experiment}: {len(scene.bodies)} grains, {len(scene.walls)} walls, dt = {setup.dt:.3g} s, "
           f"top wall {setup.top_velocity:g} m/s, {n_steps:,} steps to "
           f"{n_steps * setup.dt * setup.top_velocity * 1e3:.4g} mm; breakage {'on' if setup.breakage else 'off'}; "
-          f"scene built in {t_build:.1f} s", flush=True)
-    summary = _Summary(sim_host, opt["summary_every"]) if opt["summary"] else None
-    run_info = dict(experiment=experiment, setup=_setup_fields(setup), engine="yade", out_dir=out,
-                    n_steps=opt["max_steps"] if oedometer else n_steps,
-                    vtk=True, checkpoint_every=opt["checkpoint_every"], checkpoint_seconds=opt["checkpoint_seconds"],
-                    checkpoint_interval=opt["checkpoint_interval"],
-                    keep_partial=opt["keep_partial"], engine_options=dict(shape=opt["shape"], motion=opt["motion"],
-                                                                         mirror_every=opt["mirror_every"]))
-    # a full run ends when the top wall has travelled its target, whatever the (adaptive) step
-    end_time = setup.target_displacement / setup.top_velocity if opt["max_steps"] is None and not oedometer else None
-    loop_cadence, rec_cadence = _run.cadence(setup)
-    sim = _loop.Simulation(sim_host, 0 if oedometer else n_steps, config=config, **loop_cadence,
-                          progress=_progress(sim_host),
-                          progress_seconds=opt["progress_seconds"], checkpointer=None if oedometer else ck,
-                          run_info=run_info, end_time=end_time)
-    if summary is not None:
-        sim.parts["summary"] = summary
-    # 3. only now the outputs
-    programme = None
-    if oedometer:
-        # the oedometer's stages over the same Algorithm-1 loop (idem_yade.experiments.loading)
-        from ..experiments.loading import OedometerRun
-
-        rep = scene.info.get("packing")
-        if rep is not None:
-            print(f"[idem_yade] packing: {rep.summary()}", flush=True)
-        programme = OedometerRun(sim, setup, max_steps=opt["max_steps"])
-    recorder = None
-    if out:
-        params = _run.run_params(setup, "yade")
-        if oedometer:
-            from ..experiments.loading import oedometer_params
-
-            params = oedometer_params(setup, scene, params)
-        recorder = Recorder(out, params=params, overwrite=opt["overwrite"], keep_partial=opt["keep_partial"],
-                            **rec_cadence, shapes=bool(getattr(setup, "record_shapes", True)))
-        if programme is not None:
-            programme.attach(recorder)
-            programme.checkpointer = ck
-        else:
-            sim.recorder = recorder
-        ck.path = recorder.out_dir / CHECKPOINT_NAME
-    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, _scene_box(scene, setup),
-               programme=programme)
+          f"scene built in {run.build_seconds:.1f} s", flush=True)
+    rep = scene.info.get("packing")
+    if run.programme is not None and rep is not None:
+        print(f"[idem_yade] packing: {rep.summary()}", flush=True)
+    return _go(experiment, run, opt, n_steps, _scene_box(scene, setup))
 
 
-def _resume_script(experiment, setup, opt, on_checkpoint):
-    """``resume=1``: the run of ``opt["out"]`` from its last checkpoint, in this (empty) YADE."""
-    from ..results.checkpoint import Checkpointer
-    from ..results.output import CHECKPOINT_NAME, Recorder
+def _resume_script(experiment, opt, hosting, on_checkpoint):
+    """``resume=1``: the run of ``opt["out"]`` from its last checkpoint, in this (empty) YADE.
 
-    out = opt["out"]
-    state, folder = _run.read_resume_state(out)
-    run = state["run"]
-    if run.get("engine") != "yade":
-        raise ValueError(f"the run in {out} ran in the {run.get('engine')!r} engine; resume it with idem-yade resume")
-    if run.get("experiment") != experiment:
-        raise ValueError(f"the run in {out} is a {run.get('experiment')!r} run, not {experiment!r}")
+    The set-up parameters given with ``resume=1`` must be the run's own (ValueError
+    naming those that differ): the run goes on with the set-up of its checkpoint.
+    """
     import dataclasses
 
-    from ..experiments.setups import _SETUPS, convert_param, setup_from_dict
+    from ..experiments.setups import _SETUPS, convert_param
 
-    defaults = {f.name: f.default for f in dataclasses.fields(_SETUPS[experiment])}
-    saved = run["setup"]
+    out = opt["out"]
+    checkpoint = _run.read_resume_state(out)
+    run_info = checkpoint[0]["run"]
+    if run_info.get("engine") == hosting.engine and run_info.get("experiment") == experiment:
+        defaults = {f.name: f.default for f in dataclasses.fields(_SETUPS[experiment])}
+        saved = run_info["setup"]
 
-    def same(a, b):
-        return (tuple(a) if isinstance(a, (list, tuple)) else a) == (tuple(b) if isinstance(b, (list, tuple)) else b)
+        def same(a, b):
+            return (tuple(a) if isinstance(a, (list, tuple)) else a) == (tuple(b) if isinstance(b, (list, tuple)) else b)
 
-    given = {k: convert_param(k, v, defaults[k]) for k, v in (opt.get("setup_given") or {}).items()}
-    changed = [f"{k}={v!r}" for k, v in given.items() if not same(v, saved.get(k))]
-    if changed:
-        raise ValueError(f"resume=1 continues the run in {out} with its own parameters; these differ from it: "
-                         f"{', '.join(changed)}")
-    setup = setup_from_dict(experiment, saved)
-    sim_host = YadeSimHost.from_state(state["host"], shape=opt["shape"])
-    summary = None
-    if opt["summary"]:
-        summary = _Summary(sim_host, opt["summary_every"], first_row=False)
-        if "summary" in (state.get("parts") or {}):
-            summary.set_state(state["parts"]["summary"])
-    keep = opt["keep_partial"] or bool(run.get("keep_partial"))
-    ck = Checkpointer(os.path.join(folder, CHECKPOINT_NAME), every_steps=run.get("checkpoint_every"),
-                      every_seconds=run.get("checkpoint_seconds"), on_write=on_checkpoint,
-                      every_time=run.get("checkpoint_interval"))
-    recorder = Recorder.resume(folder, state["recorder"], target=out, keep_partial=keep)
-    oedometer = experiment == "oedometer"
-    sim = _loop.Simulation.from_state(sim_host, state, recorder=None if oedometer else recorder,
-                                     progress=_progress(sim_host), progress_seconds=opt["progress_seconds"],
-                                     checkpointer=None if oedometer else ck)
-    if summary is not None:
-        sim.parts["summary"] = summary
-    programme = None
-    if oedometer:  # the loading programme goes on in the stage it stopped in, and writes the checkpoints
-        from ..experiments.loading import OedometerRun
-
-        programme = OedometerRun.from_state(sim, setup, state["parts"]["oedometer"], max_steps=run.get("n_steps"))
-        programme.attach(recorder)
-        programme.checkpointer = ck
+        given = {k: convert_param(k, v, defaults[k]) for k, v in (opt.get("setup_given") or {}).items()}
+        changed = [f"{k}={v!r}" for k, v in given.items() if not same(v, saved.get(k))]
+        if changed:
+            raise ValueError(f"resume=1 continues the run in {out} with its own parameters; these differ from it: "
+                             f"{', '.join(changed)}")
+    run = _run.assemble_resume(out, hosting, progress=True, progress_seconds=opt["progress_seconds"],
+                               keep_partial=True if opt["keep_partial"] else None, on_checkpoint=on_checkpoint,
+                               parts=_summary_parts(opt), experiment=experiment, checkpoint=checkpoint)
+    sim, programme = run.sim, run.programme
     end = sim._end_estimate()
-    where = f"stage {programme.stage + 1} of {len(programme.stages)}" if oedometer else f"of {end:,}"
-    print(f"[idem_yade] {experiment}: resuming {out} at step {sim_host.step:,} {where} "
-          f"({len(sim_host.host.ids)} grains, {sim.n_events} breakages so far)", flush=True)
-    views = sim_host.bodies()
-    box = _scene_box(_Grains({v.id: _Grain(v.pos, v.particle) for v in views}), setup)
-    return _go(experiment, setup, sim, sim_host, recorder, summary, opt, end, box, programme=programme)
+    where = f"stage {programme.stage + 1} of {len(programme.stages)}" if programme is not None else f"of {end:,}"
+    print(f"[idem_yade] {experiment}: resuming {out} at step {run.host.step:,} {where} "
+          f"({len(run.host.host.ids)} grains, {sim.n_events} breakages so far)", flush=True)
+    views = run.host.bodies()
+    box = _scene_box(_Grains({v.id: _Grain(v.pos, v.particle) for v in views}), run.setup)
+    return _go(experiment, run, opt, end, box)
 
 
 class _Grain:
@@ -581,43 +551,18 @@ class _Grains:
         self.bodies = bodies
 
 
-def _progress(sim_host):
-    def progress(info):
-        _run.print_progress(dict(info, top_displacement=sim_host.top_displacement()))
-
-    return progress
-
-
-def _go(experiment, setup, sim, sim_host, recorder, summary, opt, n_steps, box, *, programme=None):
-    """Run the simulation (in a thread with the GUI, with the 3D view of ``box``), close the outputs, plot, summarise.
-
-    ``programme`` (an :class:`idem_yade.experiments.loading.OedometerRun`) runs the loading stages
-    over ``sim`` instead of ``sim.run()``.
-    """
+def _go(experiment, run, opt, n_steps, box):
+    """Run the assembled ``run`` (:meth:`~idem_yade.runner.assembly.Run.go`; in a thread with the GUI, with the
+    3D view of ``box``), then print its timings, plot and write the summary; returns its Simulation."""
     from ..results.checkpoint import RunInterrupted
+
+    sim, sim_host, setup = run.sim, run.host, run.setup
+    summary = sim.parts.get("summary")
 
     def finish():
         t1 = time.perf_counter()
         step0 = sim_host.step
-        status = "failed"
-        error = None
-        try:
-            if programme is not None:
-                programme.run()
-            else:
-                sim.run()
-            status = "complete"
-        except KeyboardInterrupt:
-            status = "interrupted"
-            raise
-        except OSError as exc:  # a failed write: its message says what became of the outputs
-            error = exc
-            raise
-        finally:
-            if recorder is not None:
-                recorder.close(status)
-                if error is not None and hasattr(error, "outcome") and not error.outcome:
-                    error.outcome = recorder.outcome
+        run.go()
         wall = time.perf_counter() - t1
         done = sim_host.step - step0
         print(f"[idem_yade] done: {done:,} steps in {wall:.1f} s ({done / max(wall, 1e-9):,.0f} steps/s), "
