@@ -4,15 +4,14 @@
     yade -n -x tests/yade_cases/case_assembly.py OUT.json resume RUN_DIR
 
 Wraps :func:`idem_yade.runner.assembly.assemble` and ``assemble_resume`` with a recorder
-of their calls, then runs ``yade_scripts/single_sphere.py`` itself (as ``yade`` would, by
-``runpy``): ``start`` a short run whose SIGINT after the checkpoint at step 200 stops it
-(exit 130, resumable), ``resume`` it (``resume=1``). Writes the calls, the exit code and
-the last step of the run's time series.
+of their calls, then runs ``yade_scripts/single_sphere.py`` itself, as ``yade`` does (its
+code executed in these globals): ``start`` a short run that a SIGINT after its checkpoint
+at step 200 stops (exit 130, resumable), or ``resume`` it (``resume=1``). Writes the
+calls, the exit code and the last step of the run's time series.
 """
 
 import json
 import os
-import runpy
 import signal
 import sys
 
@@ -58,7 +57,8 @@ else:
 code = 0
 sys.argv = [script, *argv]  # the script reads its arguments from sys.argv[1:]
 try:
-    runpy.run_path(script, run_name="__main__")
+    with open(script) as fh:  # as yade runs a script: in its own globals (YADE's labels go into __builtins__)
+        exec(compile(fh.read(), script, "exec"), globals())
 except SystemExit as exc:
     code = exc.code if isinstance(exc.code, int) else 1
 
