@@ -509,13 +509,14 @@ D_GRAIN = 0.75e-3  # m, the paper's grain
 K_AREA = 7e6 / REFERENCE_NODE_AREA  # N/m³: Table 1's K per reference node area
 
 
-def _sphere_between_plates(voxels, spacing_vox, overlaps, quats):
+def _sphere_between_plates(voxels, spacing_vox, overlaps, quats, *, per_orientation=False):
     """Mean top-plate force (N) of a 0.75 mm sphere squeezed between two plates, each ``overlap`` deep.
 
     The overlap is measured from the sphere's own surface (its mean radius: the
     smoothed image's sphere, not the nominal 0.375 mm, which smoothing shrinks by σ²/R);
     the force is averaged over the orientations ``quats`` (the node pattern under the
-    plate changes with them). Returns (forces (len(overlaps),), mean radius m).
+    plate changes with them). Returns (forces (len(overlaps),), mean radius m); with
+    ``per_orientation``, forces (len(quats), len(overlaps)).
     """
     h = D_GRAIN / voxels
     p = ImageParticle.from_mask(grains.sphere(voxels), h, density=2650.0, node_spacing=spacing_vox * h)
@@ -533,7 +534,7 @@ def _sphere_between_plates(voxels, spacing_vox, overlaps, quats):
             res = model.compute(model.ids, np.array([[0.0, 0.0, r - d]]), q[None], zero, zero, walls,
                                 np.zeros((2, 3)), 1e-9)
             out[a, b] = res.wall_force[1, 2]
-    return out.mean(axis=0), r
+    return (out if per_orientation else out.mean(axis=0)), r
 
 
 def test_force_overlap_law_does_not_depend_on_node_spacing_or_resolution():
@@ -552,6 +553,47 @@ def test_force_overlap_law_does_not_depend_on_node_spacing_or_resolution():
     for voxels, spacing, tol in ((48, 1, 0.05), (48, 4, 0.05), (96, 2, 0.05), (24, 2, 0.10)):
         f, _ = _sphere_between_plates(voxels, spacing, overlaps, quats)
         np.testing.assert_allclose(f, ref, rtol=tol, err_msg=f"{voxels} voxels, spacing {spacing} voxels")
+
+
+def _sphere_pair_force(voxels, overlap, quats_a, quats_b):
+    """Force (N) per orientation pair of two 0.75 mm spheres pressed ``overlap`` into each other; and R (m)."""
+    h = D_GRAIN / voxels
+    p = ImageParticle.from_mask(grains.sphere(voxels), h, density=2650.0)
+    r = float(np.linalg.norm(p.surface_mesh("body")[0], axis=1).mean())
+    model = ContactModel(ContactParams(mu=0.0))
+    model.add_body(0, p)
+    model.add_body(1, p)
+    zero = np.zeros((2, 3))
+    pos = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 2.0 * r - overlap]])
+    return np.array([model.compute(model.ids, pos, np.stack([qa, qb]), zero, zero, None, None, 1e-9).force[1, 2]
+                     for qa, qb in zip(quats_a, quats_b)]), r
+
+
+def test_the_law_at_the_overlaps_where_grains_break():
+    """1–3 µm, where a 0.75 mm grain carries its breaking load (issue 27), 16 orientations.
+
+    Sphere between plates, 96 voxels: the mean force follows the area law within 10 % at
+    1 µm per plate and within 5 % at 2 and 3 µm (measured 1.08, 1.01, 1.01), and the spread over orientations (sd / mean) is under 12 %
+    at 2 and 3 µm (measured: 6 % at 2 µm). At 48 voxels the mean at 2 µm is within 10 %
+    (measured 1.05), but one orientation differs from another by 36 % (sd / mean): the
+    smoothed voxel surface keeps a staircase of about 1 µm there (issue 27's item 2, not
+    yet done). Two spheres 2 µm into each other at 96 voxels: within 10 % of the pair's
+    area law ``(K / a_ref) π R Δ² / 2``, and within 5 % at 10 µm at 48 and 96 voxels."""
+    quats = random_quat(np.random.default_rng(0), 16)
+    quats_b = random_quat(np.random.default_rng(1), 16)
+    overlaps = np.array([1e-6, 2e-6, 3e-6])
+    f, r = _sphere_between_plates(96, 2, overlaps, quats, per_orientation=True)
+    law = K_AREA * math.pi * r * overlaps**2
+    assert np.all(np.abs(f.mean(axis=0) / law - 1.0) < [0.10, 0.05, 0.05]), f.mean(axis=0) / law
+    spread = f.std(axis=0) / f.mean(axis=0)
+    assert np.all(spread[1:] < 0.12), spread
+    f48, r48 = _sphere_between_plates(48, 2, overlaps[1:2], quats)
+    assert f48[0] == pytest.approx(K_AREA * math.pi * r48 * 4e-12, rel=0.10)
+    fp, r = _sphere_pair_force(96, 2e-6, quats, quats_b)
+    assert fp.mean() == pytest.approx(K_AREA * math.pi * r * 4e-12 / 2.0, rel=0.10)
+    for voxels in (48, 96):
+        fp, r = _sphere_pair_force(voxels, 10e-6, quats, quats_b)
+        assert fp.mean() == pytest.approx(K_AREA * math.pi * r * 1e-10 / 2.0, rel=0.05), voxels
 
 
 def test_per_node_law_is_the_papers_and_stiffens_with_the_node_density():
@@ -574,16 +616,32 @@ def test_per_node_law_is_the_papers_and_stiffens_with_the_node_density():
     assert forces[0] > 2.5 * forces[1]
 
 
+def _pair_law_exact(radius, overlap):
+    """Area law of two spheres ``overlap`` into each other, without the small-overlap expansion, N.
+
+    ``(K / a_ref) ∫ δ n_z dA`` over the surface of one inside the other, ``δ`` its depth
+    below the other's surface along the other's radius (both directions, half the
+    stiffness each, add to one such integral).
+    """
+    th = np.linspace(0.0, 2.0 * math.sqrt(overlap / radius) + 1e-3, 200001)
+    z = 2.0 * radius - overlap - radius * np.cos(th)
+    rho = np.hypot(radius * np.sin(th), z)
+    depth = np.clip(radius - rho, 0.0, None)
+    return K_AREA * np.trapz(depth * (z / rho) * 2.0 * math.pi * radius**2 * np.sin(th), th)
+
+
 def test_two_spheres_have_the_same_law_whichever_body_s_nodes_penetrate():
     """Two 0.75 mm spheres (48 voxels) pressed together, one sampled every voxel, the other every 4.
 
     The nodes of each carry half of the pair's force within 5 % (each direction sees the
     whole overlap with half the stiffness), and the pair follows the area law of two
-    spheres, ``(K / a_ref) π R Δ² / 2`` for an overlap Δ, with the depth read from the
-    field: within 8 % of ``ḡ`` times it, ``ḡ`` the mean |∇D| of the smoothed field just
-    inside the surface (≈ 0.9: the field of a voxel image reads a depth about 10 % short,
-    at every resolution; a wall's depth is geometric). Both directions at full stiffness
-    (the law before issue 11) would give twice that. Means over 12 orientations.
+    spheres within 8 %: ``(K / a_ref) ∫ δ n_z dA`` over the lens, which is
+    ``(K / a_ref) π R Δ² / 2`` for an overlap Δ to first order in Δ / R (0.98 and 0.96
+    of it at 20 and 40 µm). The depth is read from the re-distanced field, whose |∇D| is
+    1 near the surface (the smoothed field's is 0.85–0.95, which read the depth about
+    10 % short before issue 27; this test then allowed 8 % about 0.9 times the law).
+    Both directions at full stiffness (the law before issue 11) would give twice that.
+    Means over 12 orientations.
     """
     h = D_GRAIN / 48
     fine = ImageParticle.from_mask(grains.sphere(48), h, density=2650.0, node_spacing=h)
@@ -595,8 +653,8 @@ def test_two_spheres_have_the_same_law_whichever_body_s_nodes_penetrate():
     rng = np.random.default_rng(21)
     u = rng.normal(size=(2000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    g_mean = float(np.linalg.norm(fine.distance(u * (r - 10e-6))[1], axis=1).mean())
-    assert 0.85 < g_mean < 0.95
+    g_smoothed = float(np.linalg.norm(fine.distance(u * (r - 10e-6))[1], axis=1).mean())
+    assert 0.85 < g_smoothed < 0.95  # what the re-distancing corrects
     zero = np.zeros((2, 3))
     for overlap in (20e-6, 40e-6):
         parts = []
@@ -610,7 +668,9 @@ def test_two_spheres_have_the_same_law_whichever_body_s_nodes_penetrate():
             parts.append((of_fine, of_coarse, res.force[1, 2]))
         of_fine, of_coarse, total = np.mean(parts, axis=0)
         assert of_fine == pytest.approx(of_coarse, rel=0.05)
-        assert total == pytest.approx(g_mean * K_AREA * math.pi * r * overlap**2 / 2.0, rel=0.08)
+        exact = _pair_law_exact(r, overlap)
+        assert exact == pytest.approx(K_AREA * math.pi * r * overlap**2 / 2.0, rel=0.05)
+        assert total == pytest.approx(exact, rel=0.08)
 
 
 # ---------------------------------------------------------------------------------------
@@ -790,3 +850,80 @@ def test_sliding_block_dissipates_mu_n_v_dt_and_a_static_squeeze_stores_half_k_d
     assert res.friction_dissipation == pytest.approx(mu * n_force * v * dt, rel=1e-9)
     stored = 0.5 * (k * d**2).sum() + ((mu * k * d) ** 2 / (2 * k)).sum()
     assert res.elastic_energy == pytest.approx(stored, rel=1e-9)
+
+
+# ---------------------------------------------------------------------------------------
+# the grain–grain law is the gradient of its elastic energy (issue 27)
+# ---------------------------------------------------------------------------------------
+
+
+def _collision(parts, speed, seed, dt=1e-9):
+    """Two grains meeting head-on along x at ``speed`` (m/s), no friction, no damping, leapfrog at ``dt``.
+
+    Returns (relative change of the kinetic energy, translation + rotation, over the
+    collision; the share of the initial kinetic energy that ends as spin).
+    """
+    from idem_yade.mechanics.integrator import integrate
+
+    rng = np.random.default_rng(seed)
+    model = ContactModel(ContactParams(mu=0.0, ks=0.0))
+    for k, p in enumerate(parts):
+        model.add_body(k, p)
+    quat = random_quat(rng, 2)
+    zero = np.zeros((2, 3))
+    lo, hi = 0.0, parts[0].bounding_radius + parts[1].bounding_radius
+    for _ in range(40):  # the distance at which they touch, by bisection
+        mid = 0.5 * (lo + hi)
+        res = model.compute(model.ids, np.array([[0.0, 0, 0], [mid, 0, 0]]), quat, zero, zero, None, None, dt)
+        lo, hi = (mid, hi) if res.n_contact_nodes > 0 else (lo, mid)
+    model.reset_history()
+    pos = np.array([[0.0, 0, 0], [hi + 0.05e-6, 0, 0]])
+    vel = np.array([[speed / 2, 0, 0], [-speed / 2, 0, 0]])
+    angvel, angmom = np.zeros((2, 3)), np.zeros((2, 3))
+    m = np.array([p.mass for p in parts])
+    inertia = np.array([p.inertia for p in parts])
+    ke0 = 0.5 * np.sum(m[:, None] * vel**2)
+    seen = False
+    for _ in range(100000):
+        res = model.compute(model.ids, pos, quat, vel, angvel, None, None, dt)
+        if res.n_contact_nodes:
+            seen = True
+        elif seen:
+            break
+        integrate(pos, quat, vel, angvel, angmom, 1.0 / m, inertia, np.zeros(2, dtype=bool),
+                  np.ascontiguousarray(res.force), np.ascontiguousarray(res.torque), np.zeros(3), 0.0, dt)
+    assert seen and not res.n_contact_nodes
+    ke_rot = 0.5 * np.sum(angmom * angvel)
+    return (0.5 * np.sum(m[:, None] * vel**2) + ke_rot) / ke0 - 1.0, ke_rot / ke0
+
+
+@pytest.fixture(scope="module")
+def spheres48():
+    return [ImageParticle.from_mask(grains.sphere(48), D_GRAIN / 48, density=2650.0) for _ in range(2)]
+
+
+@pytest.mark.parametrize("speed", [0.5, 5.0])
+def test_a_frictionless_undamped_sphere_collision_keeps_its_kinetic_energy(spheres48, speed):
+    """Two 0.75 mm spheres (48 voxels) at 0.5 and 5 m/s (0.3 and 1.3 µm of overlap), 3 orientations:
+    translation + rotation keep their kinetic energy within 1e-5 (the law of main ac961fa,
+    ``k D n`` with ``½ k D²`` booked, was off by 8e-5 and 8e-4: not the gradient of a potential).
+    The staircase of the voxel spheres turns 3–4 % of it into spin (measured, below 6 %)."""
+    for seed in range(3):
+        dke, spin = _collision(spheres48, speed, seed)
+        assert abs(dke) < 1e-5, (seed, dke)
+        assert spin < 0.06
+
+
+@pytest.mark.parametrize("speed, dt, tol", [(0.5, 1e-9, 1e-5), (5.0, 2.5e-10, 2e-5)])
+def test_a_frictionless_undamped_angular_collision_keeps_its_kinetic_energy(speed, dt, tol):
+    """Two angular 0.75 mm grains (48 voxels), 4 orientations: half or more of the kinetic energy
+    goes into spin, and translation + rotation keep it within ``tol``. What is left is the
+    integrator's: at 5 m/s it is 5e-5 at 1 ns and 1e-5 at 0.25 ns (measured; the law of
+    main ac961fa lost or gained up to 4e-2 at any step)."""
+    h = D_GRAIN / 48
+    parts = [ImageParticle.from_mask(grains.angular_grain(48, angularity=0.6, elongation=1.3, seed=s), h,
+                                     density=2650.0) for s in (1, 2)]
+    for seed in range(4):
+        dke, spin = _collision(parts, speed, seed, dt)
+        assert abs(dke) < tol, (seed, dke)
+        assert spin < 1.0

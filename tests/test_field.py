@@ -118,3 +118,45 @@ def test_query_rejects_bad_shapes():
         field.trilinear(np.zeros((1, 3, 3)), np.zeros(3), 1.0, np.zeros((4, 3)))
     with pytest.raises(ValueError, match="sigma"):
         field.smooth(f, -1.0)
+
+
+@pytest.mark.parametrize("make", ["sphere", "angular"])
+def test_redistanced_field_has_a_unit_gradient_at_the_surface_and_keeps_the_sign(make):
+    """0.75 mm grains at 48 voxels, σ = 1 voxel: the smoothed field's trilinear |∇D| at the
+    surface nodes is about 0.9; the re-distanced field's is 1 within 1.5 % on average
+    (measured 1.008) and within 5 % at 90 % of the nodes (issue 27's target: 1 within 2 %
+    near the surface, on average). It is the field over one number, so it keeps the sign
+    and the zero level exactly, and a node's depth read 2 µm inside along its normal is
+    2 µm within 3 % (the smoothed field: 10 % short)."""
+    from idem_yade.particles import grains
+    from idem_yade.particles.particle import ImageParticle
+
+    h = 0.75e-3 / 48
+    mask = grains.sphere(48) if make == "sphere" else grains.angular_grain(48, angularity=0.6, elongation=1.3, seed=1)
+    p = ImageParticle.from_mask(mask, h, density=2650.0)
+    d2 = field.redistance(p.field, h)
+    assert d2.shape == p.field.shape
+    assert np.array_equal(np.sign(d2), np.sign(p.field))
+    grid = p.body_to_grid(p.nodes)
+    g_old = np.linalg.norm(field.trilinear(p.field, p.field_origin, h, grid)[1], axis=1)
+    assert 0.88 < g_old.mean() < 0.93
+    g = np.linalg.norm(field.trilinear(d2, p.field_origin, h, grid)[1], axis=1)
+    assert abs(g.mean() - 1.0) < 0.015
+    assert np.mean(np.abs(g - 1.0) < 0.05) > 0.90
+    ratio = p.field[d2 != 0.0] / d2[d2 != 0.0]
+    assert np.ptp(ratio) < 1e-12 * ratio[0]
+    inward = grid - 2e-6 * (p.normals @ p.axes.T)
+    depth = field.trilinear(d2, p.field_origin, h, inward)[0] - field.trilinear(d2, p.field_origin, h, grid)[0]
+    assert np.mean(depth) == pytest.approx(2e-6, rel=0.03)
+
+
+def test_redistance_refuses_bad_input():
+    mask, _ = _ball(20.0, pad=0)
+    h = 1e-5
+    d = field.smooth(field.signed_distance(mask, h, pad=6), 1.0)
+    with pytest.raises(ValueError, match="band"):
+        field.redistance(d, h, band=0.0)
+    with pytest.raises(ValueError, match="voxel_size"):
+        field.redistance(d, -1.0)
+    with pytest.raises(ValueError, match="3-D"):
+        field.redistance(d[0], h)

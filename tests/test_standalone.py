@@ -711,13 +711,15 @@ def test_walls_mu_of_a_setup_reaches_the_engine_and_negative_is_refused():
 
 
 def test_head_on_cubes_touch_for_pi_sqrt_m_star_over_k():
-    """Two 1 mm cubes meeting face to face at 1 cm/s, no damping: the contact lasts π √(m*/k) within 2 %,
+    """Two 1 mm cubes meeting face to face at 1 cm/s, no damping: the contact lasts π √(m*/k) within 3 %,
     m* = m/2 and k the pair's stiffness, F/δ of the two cubes pressed together statically.
 
     The cubes' fields are not smoothed, so their faces are flat to round-off and the law
     is linear. k is K Σ w_p over one face's flat nodes (half from each cube's nodes) within
     5 %. Measured: 1.6 % longer, the same at 4× smaller steps: a few nodes at the rims
-    push a little sideways and off-centre, and the cubes leave turning slowly."""
+    push a little sideways and off-centre, and the cubes leave turning slowly. Since
+    issue 27 2.2 % longer: the force is the gradient of ½ k D², ``k D |∇D|``, and at the
+    rims the trilinear gradient of the unsmoothed field reaches 1.22 (21 of 571 nodes)."""
     block = ImageParticle.from_mask(np.ones((20, 20, 20), dtype=bool), 1e-3 / 20, density=2650.0, smoothing=0.0)
     q = matrix_to_quat(block.axes)
     z = (block.nodes @ quat_to_matrix(q).T)[:, 2]
@@ -751,7 +753,7 @@ def test_head_on_cubes_touch_for_pi_sqrt_m_star_over_k():
         elif steps:
             break
     assert max_nodes >= 2 * flat_top.sum()  # both faces' flat nodes
-    assert steps * scene.dt == pytest.approx(duration, rel=0.02)
+    assert steps * scene.dt == pytest.approx(duration, rel=0.03)
     engine.sync()
     np.testing.assert_allclose(scene.bodies[a.id].vel, [0.0, 0.0, -v / 2], atol=0.05 * v)  # velocities swapped
     assert np.linalg.norm(scene.momentum() - p0) < 1e-12 * block.mass * v

@@ -65,16 +65,19 @@ NCHUNK = 256
 
 
 @numba.njit(cache=True, inline="always")
-def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks, mu, dt, wx, wy, wz, energy):
+def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks, mu, dt, wx, wy, wz, energy,
+            grad=1.0):
     """Force of one node spring: normal (Eq. 5) + tangential with history (Eq. 6), Coulomb cap.
 
     ``kn``, ``ks`` are this node's stiffnesses (N/m); ``(wx, wy, wz)`` the mean angular
     velocity of the two bodies (rad/s), whose component along the normal spins the
     contact frame. The history row ``hist[h]`` holds the tangential force (N) and the
     normal it was last turned to. ``energy[0]`` gets the elastic energy of the spring
-    (J), ``energy[1]`` the work of Coulomb slip this step (J).
+    (J), ``energy[1]`` the work of Coulomb slip this step (J). The normal force is the
+    gradient of the potential ``½ kn δ²``: ``kn δ grad`` with ``grad = |∇δ|`` (1 on a
+    wall; the re-distanced field's gradient between grains, 1 within a few %).
     """
-    fn = kn * delta
+    fn = kn * delta * grad
     tx = 0.0
     ty = 0.0
     tz = 0.0
@@ -143,7 +146,7 @@ def _spring(hist, stamp, h, step, update, nx, ny, nz, delta, vx, vy, vz, kn, ks,
         ty *= s
         tz *= s
         mag = cap
-    energy[0] += 0.5 * fn * delta
+    energy[0] += 0.5 * kn * delta * delta
     if ks > 0.0:
         energy[0] += 0.5 * mag * mag / ks
     if update:
@@ -326,6 +329,8 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, cbase, bint, bflt, axes, nodes, c
             ux /= un
             uy /= un
             uz /= un
+            # |∇D| (``un`` is per grid index): the force is the gradient of ½ k D² (docs/design.md §4)
+            gd = un * inv_h
             # node in the world, lever arms from both centroids
             ajx = rj[0, 0] * bx + rj[0, 1] * by + rj[0, 2] * bz
             ajy = rj[1, 0] * bx + rj[1, 1] * by + rj[1, 2] * bz
@@ -341,7 +346,7 @@ def _nodes_in_body(i, j, si, sj, hbase, rbase, cbase, bint, bflt, axes, nodes, c
             kn_n = khalf_n * w
             ks_n = khalf_s * w
             fx, fy, fz = _spring(hist, stamp, h, step, update, ux, uy, uz, d, vx, vy, vz, kn_n, ks_n, mu, dt,
-                                 mwx, mwy, mwz, energy)
+                                 mwx, mwy, mwz, energy, gd)
             ksum += max(kn_n, ks_n)
             out[oj] += fx
             out[oj + 1] += fy
@@ -427,7 +432,7 @@ def _nodes_on_wall(a, w, hbase, bint, nodes, cl, cl_node, hist, stamp, pos, vel,
             kn_n = kn * wn
             ks_n = ks * wn
             fx, fy, fz = _spring(hist, stamp, h, step, update, nwx, nwy, nwz, depth, vx, vy, vz, kn_n, ks_n, mu, dt,
-                                 mwx, mwy, mwz, energy)
+                                 mwx, mwy, mwz, energy, 1.0)
             ksum += max(kn_n, ks_n)
             out[0] += fx
             out[1] += fy

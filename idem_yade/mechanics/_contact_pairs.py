@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 
 from ._contact_kernel import B_MOMENT, B_STRENGTH, B_VOLUME, N_BFLT, N_BOUT, _NO_STAMP, F_DT_CRIT, N_FPAR, POUT, _live_slabs
 from ._contact_law import effective_mass, node_areas
+from ..particles.field import redistance
 
 log = logging.getLogger(__name__)
 
@@ -48,10 +49,12 @@ class _Geometry:
         self.cl_center = centers
         self.cl_radius = np.maximum.reduceat(d, starts) * (1.0 + 1e-12) + 1e-15
         self.cl_count = counts
-        fld = np.ascontiguousarray(particle.field, dtype=np.float64)
+        h = float(particle.voxel_size)
+        # the contacts read the re-distanced field (|∇D| ≈ 1 near the surface): its value is
+        # the true overlap, and the force, the gradient of ½ k D², has magnitude k D |∇D|
+        fld = np.ascontiguousarray(redistance(particle.field, h), dtype=np.float64)
         self.field = fld.ravel()
         self.shape = fld.shape
-        h = float(particle.voxel_size)
         self.inv_h = 1.0 / h
         self.goff = np.asarray(particle.centroid, dtype=np.float64) - np.asarray(particle.field_origin, dtype=np.float64)
         # Strategy: inside a cell the trilinear gradient's component a is a convex

@@ -10,7 +10,11 @@ world frame.
 The law (docs/design.md §4), for a node ``p`` of body ``j`` and the field ``D_i`` of body
 ``i`` (``D > 0`` inside):
 
-- overlap ``δ = D_i(p) > 0``; contact normal ``n = -∇D_i/|∇D_i|`` (outward of ``i``, Eq. 1);
+- overlap ``δ = D_i(p) > 0``, read from ``i``'s field re-distanced near its surface
+  (:func:`idem_yade.particles.field.redistance`: the smoothed field over its median
+  gradient magnitude there, so that ``|∇D_i| = 1`` within a few % and ``δ`` is the true
+  depth; the surface, its zero level, does not move);
+  contact normal ``n = -∇D_i/|∇D_i|`` (outward of ``i``, Eq. 1);
 - node stiffnesses ``k_n = K_n w_p / 2`` and ``k_s = K_s w_p / 2``, with the node's weight
   ``w_p = a_p / a_ref`` (``stiffness="per_area"``, the default): ``a_p`` the node's share
   of the surface area (:func:`node_areas`), ``a_ref`` the area per node at the reference
@@ -21,7 +25,10 @@ The law (docs/design.md §4), for a node ``p`` of body ``j`` and the field ``D_i
   directions are evaluated (nodes of ``j`` in ``i`` and nodes of ``i`` in ``j``), each
   sees the whole overlap, so each carries half, and the pair has Eq. 4's stiffness
   whichever body's nodes see it. Against a wall (one direction) ``k = K w_p``;
-- normal force on ``j``: ``F_n = k_n δ n`` (Eq. 5), ``-F_n`` on ``i`` at the same point;
+- normal force on ``j``: ``F_n = -∇(½ k_n δ²) = k_n δ |∇D_i| n`` (Eq. 5, ``|∇D_i| ≈ 1``),
+  ``-F_n`` on ``i`` at the same point: the gradient of the spring's potential, so the
+  elastic energy booked is the work the forces did and a collision without friction
+  or damping keeps its kinetic energy (a wall's depth has ``|∇| = 1`` exactly: one law);
 - relative velocity at ``p`` including rotation (Eq. 7),
   ``v = (v_j + ω_j × (p - x_j)) - (v_i + ω_i × (p - x_i))``, tangential part
   ``v_t = v - (v·n) n``;
@@ -46,9 +53,11 @@ deep gives the same force within 2–3 % at 1-, 2- and 4-voxel spacings and at 4
 voxels. A patch smaller than one node's share (a few µm of overlap at 4-voxel spacing) is
 carried by one or two nodes standing for their whole share, so it is stiffer than the
 area law; a node spacing given in metres (the set-ups' ``node_spacing``) keeps that error
-the same at every image resolution. Between grains the depth is read from the smoothed
-field, whose gradient is about 0.9 near a voxel surface at every resolution, so a
-grain–grain overlap reads about 10 % short of the geometric depth (a wall's is exact).
+the same at every image resolution. Between grains the depth is read from the
+re-distanced field: the smoothed field alone has a gradient of about 0.9 near a voxel
+surface at every resolution, and read a grain–grain overlap about 10 % short, with an
+elastic energy ``½ k D²`` that was not the potential of its force ``k D n`` (issue 27;
+benchmarks/bench_overlap.py gives the numbers before and after).
 
 A fragment (:meth:`ContactModel.replace_body`) inherits the tangential histories of the
 parent's nodes it keeps, and its share of the histories of the neighbours' nodes that

@@ -52,11 +52,15 @@ class ContactModelNumpy:
         self.params = ContactParams() if params is None else params
         self._particles = {}
         self._weights = {}
+        self._fields = {}
         self._walls = {}
         self._hist = {}
 
     def add_body(self, id, particle):
+        from ..particles.field import redistance
+
         self._particles[int(id)] = particle
+        self._fields[int(id)] = redistance(particle.field, particle.voxel_size)
         p = self.params
         self._weights[int(id)] = (node_areas(particle) / p.reference_area if p.stiffness == "per_area"
                                   else np.ones(particle.n_nodes))
@@ -64,6 +68,7 @@ class ContactModelNumpy:
     def remove_body(self, id):
         del self._particles[int(id)]
         del self._weights[int(id)]
+        del self._fields[int(id)]
         self._hist = {k: v for k, v in self._hist.items() if int(id) not in (k[0], k[1])}
 
     def add_wall(self, id, normal):
@@ -78,12 +83,13 @@ class ContactModelNumpy:
     def wall_ids(self):
         return np.array(list(self._walls), dtype=np.int64)
 
-    def _spring(self, keys, n, delta, vrel, kn, ks, mu, dt, spin):
+    def _spring(self, keys, n, delta, vrel, kn, ks, mu, dt, spin, grad=1.0):
         """Vectorised node springs; ``keys`` name the histories (Eq. 5, 6, Coulomb).
 
-        ``kn``, ``ks`` (K,) node stiffnesses; ``spin`` (K, 3) mean angular velocity.
+        ``kn``, ``ks`` (K,) node stiffnesses; ``spin`` (K, 3) mean angular velocity;
+        ``grad`` (K,) |∇δ|: the normal force ``kn δ grad`` is the gradient of ``½ kn δ²``.
         """
-        fn = kn * delta
+        fn = kn * delta * grad
         old = [self._hist.get(k) for k in keys]
         t = np.array([(0.0, 0.0, 0.0) if o is None else o[0] for o in old], dtype=np.float64).reshape(-1, 3)
         prev = np.array([tuple(row) if o is None else o[1] for o, row in zip(old, n)], dtype=np.float64).reshape(-1, 3)
@@ -97,7 +103,7 @@ class ContactModelNumpy:
         self._dissipation += float(np.sum(np.where(slip & (ks > 0.0), cap * (mag - cap) / safe_ks, 0.0)))
         t = t * np.where(slip, cap / np.where(mag > 0.0, mag, 1.0), 1.0)[:, None]
         mag = np.minimum(mag, cap)
-        self._elastic += float(np.sum(0.5 * fn * delta + np.where(ks > 0.0, 0.5 * mag * mag / safe_ks, 0.0)))
+        self._elastic += float(np.sum(0.5 * kn * delta * delta + np.where(ks > 0.0, 0.5 * mag * mag / safe_ks, 0.0)))
         for k, row, nn in zip(keys, t, n):
             self._new_hist[k] = (tuple(row), tuple(nn))
         return fn[:, None] * n + t
@@ -126,6 +132,7 @@ class ContactModelNumpy:
         max_ov = 0.0
         prm = self.params
         parts = [self._particles[i] for i in ids]
+        fields = [self._fields[i] for i in ids]
         weights = [self._weights[i] for i in ids]
         for a in range(nb):
             for b in range(a + 1, nb):
@@ -136,7 +143,7 @@ class ContactModelNumpy:
                     pi, pj = parts[i], parts[j]
                     p = pos[j] + pj.nodes @ rot[j].T
                     grid = pi.body_to_grid((p - pos[i]) @ rot[i])
-                    d, g = trilinear_numpy(pi.field, pi.field_origin, pi.voxel_size, grid)
+                    d, g = trilinear_numpy(fields[i], pi.field_origin, pi.voxel_size, grid)
                     gw = (g @ pi.axes) @ rot[i].T
                     gn = np.linalg.norm(gw, axis=1)
                     hit = np.flatnonzero((d > 0.0) & (gn > 0.0))
@@ -150,7 +157,7 @@ class ContactModelNumpy:
                     w = weights[j][hit]
                     kn, ks = 0.5 * prm.kn * w, 0.5 * prm.ks * w  # half: the pair is seen from both sides
                     spin = np.tile(0.5 * (angvel[i] + angvel[j]), (hit.size, 1))
-                    f = self._spring(keys, n, d[hit], v, kn, ks, prm.mu, dt, spin)
+                    f = self._spring(keys, n, d[hit], v, kn, ks, prm.mu, dt, spin, gn[hit])
                     force[j] += f.sum(axis=0)
                     force[i] -= f.sum(axis=0)
                     torque[j] += np.cross(rj, f).sum(axis=0)

@@ -21,6 +21,7 @@ from scipy import ndimage
 
 __all__ = [
     "OUTSIDE",
+    "redistance",
     "signed_distance",
     "smooth",
     "trilinear",
@@ -117,6 +118,54 @@ def smooth(field, sigma, *, curvature_correction=False, voxel_size=None):
             weight = np.clip((3.0 * sigma - np.abs(out) / unit) / (2.0 * sigma), 0.0, 1.0)
             out = out - 0.5 * sigma * sigma * ndimage.laplace(out, mode="nearest") * weight
     return out
+
+
+def redistance(field, voxel_size, *, band=1.0):
+    """The field divided by its median gradient magnitude near the surface: a distance with ``|∇D|`` ≈ 1 there.
+
+    Smoothing a voxel field lowers its gradient to about 0.9 near the surface and a few
+    voxels deep (the staircase's faces point different ways, and their mean is shorter
+    than one), so the smoothed field reads a depth about 10 % short (docs/design.md §4). This
+    returns ``D / G₀``, ``G₀`` the median of ``|∇D|`` (central differences) over the grid
+    points within ``band`` voxels of the surface (``|D| < band h``). One number per
+    field: the zero level, and with it the surface nodes, stay exactly where they are,
+    and two fragments whose fields meet at a common face still touch there with no
+    overlap (a gradient corrected point by point moves the trilinear zero level by up to
+    a percent of a voxel, which a fracture face's hundreds of nodes turn into springs).
+
+    Measured (0.75 mm sphere and angular grain, σ = 1 voxel, 24–96 voxels): the trilinear
+    gradient of the result at the surface nodes is 1.007–1.012 on average, sd 2.4–3.4 %
+    (the smoothed field's is 0.90–0.91); the depth read 2–20 µm into the sphere is
+    0.997–1.016 of the geometric depth (the smoothed field's, 0.90–0.92).
+
+    Parameters
+    ----------
+    field : (nx, ny, nz) float array
+        Signed distance, m, positive inside (e.g. :attr:`ImageParticle.field`).
+    voxel_size : float
+        Grid spacing h, m.
+    band : float, keyword-only
+        Half-width in voxels (> 0) of the band around the surface whose median gradient
+        divides the field.
+
+    Returns
+    -------
+    (nx, ny, nz) float64 array, m.
+    """
+    h = _check_voxel_size(voxel_size)
+    field = np.asarray(field, dtype=np.float64)
+    if field.ndim != 3 or min(field.shape) < 2:
+        raise ValueError(f"field must be 3-D with at least 2 points per axis, got shape {field.shape}")
+    if not math.isfinite(float(band)) or float(band) <= 0.0:
+        raise ValueError(f"band must be a finite positive number of voxels, got {band!r}")
+    near = np.abs(field) < float(band) * h
+    if not np.any(near):
+        return field.copy()
+    grad = np.sqrt(sum(g[near] ** 2 for g in np.gradient(field, h)))
+    base = float(np.median(grad))
+    if not math.isfinite(base) or base <= 0.0:
+        return field.copy()
+    return field / base
 
 
 # ---------------------------------------------------------------------------------------

@@ -135,7 +135,10 @@ def node_elastic_energy(nodes, stiffness_ratio):
 
     The node's normal stiffness is ``K = F_n / δ`` whatever rule set it (per node, or by
     node area), and the tangential one ``K_t = (ks / kn) K``, so the energy follows from
-    the forces and overlaps alone.
+    the forces and overlaps alone. Exact on a wall; between grains the normal force is
+    ``k δ |∇D|`` and the kernel's energy ``½ k δ²`` (issue 27), so this reads a
+    grain–grain spring's energy within the deviation of ``|∇D|`` from 1 on the re-distanced
+    field (1–2 % at a node).
 
     Parameters
     ----------
