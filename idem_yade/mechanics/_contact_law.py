@@ -471,16 +471,17 @@ def node_areas(particle):
     triangle is cut 3 × 3 and each ninth of its area goes to the node nearest to that
     piece's centroid: the shares add up to the surface area exactly, ``Σ_p a_p δ_p`` is a
     quadrature of ``∫ δ dA``, and each share is the node's Voronoi cell on the surface
-    within 2.5 % rms (0.75 mm sphere, 48 voxels, 2-voxel spacing; 16 % smallest / mean).
+    within 2.6 % rms of the mean share at 2-voxel spacing and 6 % at 1-voxel spacing
+    (0.75 mm sphere, 10 and 48 voxels).
 
     Strategy: one point per whole triangle (its centroid) is too coarse where the nodes
     are about as dense as the triangles (1-voxel spacing): a node nearest to no centroid
     got no share at all (16 of a 48-voxel sphere's 6,902), carried no force, and could
     sit microns deep in a wall or a grain with nothing pushing it out (issue 27: the
     oedometer's pack ended with such a node 2 µm behind a side wall). Cut into ninths,
-    every node gets a share (the smallest 18–42 % of the mean, 10–48 voxels, 1–4-voxel
+    every node gets a share (the smallest 24–53 % of the mean, 10–48 voxels, 1–2-voxel
     spacing) and the per-node error against the Voronoi cells drops from 12–34 % to
-    2.5 %.
+    2.6–6 % rms (tests/test_contact.py).
 
     Parameters
     ----------
