@@ -402,19 +402,17 @@ def test_reference_area_is_a_node_of_the_papers_grain():
     assert model.node_weights(0).mean() == pytest.approx(1.0, rel=1e-3)
 
 
-@pytest.mark.parametrize("voxels, spacing", [(10, 1), (48, 1), (48, 2)])
-def test_every_node_has_its_share_of_the_surface(voxels, spacing):
+@pytest.mark.parametrize("voxels, spacing, moved", [(10, 1, 2), (48, 1, 32), (48, 2, 0)])
+def test_every_node_has_its_share_of_the_surface(voxels, spacing, moved):
     """At node spacings down to one voxel every node carries a share of the surface (issue 27).
 
     A node without one has no stiffness: nothing pushes it out of a wall or a grain (the
-    graded oedometer pack ended with such a node 2 µm behind a side wall when the shares
-    went to the node nearest each triangle's centroid, which left 1 node of a 10-voxel
-    sphere and 16 of a 48-voxel one at 1-voxel spacing without any). The shares are the
-    nodes' Voronoi cells on the surface, computed here with 64 points per triangle:
-    within 8 % rms and 35 % of the mean share at the worst node (measured 2.6–6.2 % and
-    9–25 %: 9 points per triangle, about 2 per node at 1-voxel spacing), the smallest
-    share at least 15 % of the mean (measured 24–53 %), and they add up to the surface
-    area to round-off."""
+    graded oedometer pack ended with such a node 2 µm behind a side wall). The shares go
+    to the node nearest each triangle's centroid; a node nearest to none (1 of a 10-voxel
+    sphere's nodes, 16 of a 48-voxel one's at 1-voxel spacing) takes its nearest triangle
+    from a neighbour that keeps another. Only those nodes and their neighbours change
+    (``moved``), the shares add up to the surface area to round-off, and at 2-voxel
+    spacing they are the centroid rule's exactly."""
     from scipy.spatial import cKDTree
 
     h = D_GRAIN / voxels
@@ -424,17 +422,11 @@ def test_every_node_has_its_share_of_the_surface(voxels, spacing):
     tri = verts[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     assert a.sum() == pytest.approx(area.sum(), rel=1e-12)
-    assert a.min() > 0.15 * a.mean()
-    # the Voronoi cells: 8 × 8 sub-triangles per triangle, each to its nearest node
-    n = 8
-    bary = [((i + s) / n, (j + s) / n) for i in range(n) for j in range(n - i) for s in (1 / 3, 2 / 3)
-            if s < 0.5 or i + j < n - 1]
-    bary = np.array([(u, v, 1.0 - u - v) for u, v in bary])
-    assert bary.shape[0] == n * n
-    _, near = cKDTree(p.nodes).query(np.einsum("sk,tkd->tsd", bary, tri).reshape(-1, 3))
-    cells = np.bincount(near, weights=np.repeat(area / n**2, n**2), minlength=p.n_nodes)
-    err = (a - cells) / cells.mean()
-    assert np.sqrt(np.mean(err**2)) < 0.08 and np.abs(err).max() < 0.35, (np.sqrt(np.mean(err**2)), np.abs(err).max())
+    assert np.all(a > 0.0)
+    _, near = cKDTree(p.nodes).query(tri.mean(axis=1))
+    centroid_rule = np.bincount(near, weights=area, minlength=p.n_nodes)
+    assert np.count_nonzero(centroid_rule == 0.0) == moved // 2
+    assert np.count_nonzero(a != centroid_rule) == moved
 
 
 def test_bad_input_is_refused(sphere):

@@ -451,37 +451,27 @@ class ContactResult:
 # =======================================================================================
 
 
-def _sub_points(n=3):
-    """Barycentric centroids of the n² sub-triangles of a triangle cut n × n, (n², 3)."""
-    pts = []
-    for i in range(n):
-        for j in range(n - i):
-            pts.append(((i + 1.0 / 3.0) / n, (j + 1.0 / 3.0) / n))  # upright sub-triangle
-            if i + j < n - 1:
-                pts.append(((i + 2.0 / 3.0) / n, (j + 2.0 / 3.0) / n))  # inverted one
-    b = np.array(pts, dtype=np.float64)
-    return np.column_stack([b, 1.0 - b.sum(axis=1)])
-
-
 def node_areas(particle):
     """Each surface node's share of the grain's surface area, m² (docs/design.md §4).
 
     The surface is the full-resolution marching-cubes surface of the particle's smoothed
-    field (:meth:`~idem_yade.particles.particle.ImageParticle.surface_mesh`). Each
-    triangle is cut 3 × 3 and each ninth of its area goes to the node nearest to that
-    piece's centroid: the shares add up to the surface area exactly, ``Σ_p a_p δ_p`` is a
-    quadrature of ``∫ δ dA``, and each share is the node's Voronoi cell on the surface
-    within 2.6 % rms of the mean share at 2-voxel spacing and 6 % at 1-voxel spacing
-    (0.75 mm sphere, 10 and 48 voxels).
+    field (:meth:`~idem_yade.particles.particle.ImageParticle.surface_mesh`); each
+    triangle's area goes to the node nearest to its centroid, so the shares add up to the
+    surface area exactly and ``Σ_p a_p δ_p`` is a quadrature of ``∫ δ dA``. A node that
+    is nearest to no centroid (at 1-voxel spacing, where nodes are about as dense as the
+    triangles: 1 of a 10-voxel sphere's 325 nodes, 16 of a 48-voxel sphere's 6,902) takes
+    the triangle whose centroid is nearest to it (of at least half the median triangle's
+    area: not a sliver) from the node that had it (one that keeps another), so that every
+    node has a share.
 
-    Strategy: one point per whole triangle (its centroid) is too coarse where the nodes
-    are about as dense as the triangles (1-voxel spacing): a node nearest to no centroid
-    got no share at all (16 of a 48-voxel sphere's 6,902), carried no force, and could
-    sit microns deep in a wall or a grain with nothing pushing it out (issue 27: the
-    oedometer's pack ended with such a node 2 µm behind a side wall). Cut into ninths,
-    every node gets a share (the smallest 24–53 % of the mean, 10–48 voxels, 1–2-voxel
-    spacing) and the per-node error against the Voronoi cells drops from 12–34 % to
-    2.6–6 % rms (tests/test_contact.py).
+    Strategy: a node without a share has no stiffness, so nothing pushes it out of a wall
+    or a grain (issue 27: the graded oedometer pack ended with such a node 2 µm behind a
+    side wall). Only those nodes and the neighbours they take a triangle from change: at
+    2-voxel spacing and coarser no node is without a share, and the shares are those of
+    the centroid rule exactly. (Cutting every triangle into ninths, each to its nearest
+    node, also leaves no node without a share and follows the nodes' Voronoi cells more
+    closely, but it moves every node's share and with it the few-node contacts of the
+    first fracture, whose plate travel is not converged: issue 27's report.)
 
     Parameters
     ----------
@@ -490,15 +480,30 @@ def node_areas(particle):
     Returns
     -------
     (N,) float
-        In the order of ``particle.nodes``.
+        In the order of ``particle.nodes``; every share > 0.
     """
     verts, faces = particle.surface_mesh("body")
     tri = verts[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    sub = _sub_points(3)
-    pts = np.einsum("sk,tkd->tsd", sub, tri).reshape(-1, 3)
-    _, nearest = cKDTree(particle.nodes).query(pts)
-    return np.bincount(nearest, weights=np.repeat(area / sub.shape[0], sub.shape[0]), minlength=particle.n_nodes)
+    centres = tri.mean(axis=1)
+    _, nearest = cKDTree(particle.nodes).query(centres)
+    n = particle.n_nodes
+    count = np.bincount(nearest, minlength=n)
+    empty = np.flatnonzero(count == 0)
+    if empty.size:
+        tree = cKDTree(centres)
+        k = min(16, centres.shape[0])
+        _, cand = tree.query(particle.nodes[empty], k=k)
+        big = 0.5 * float(np.median(area))  # (not a sliver: marching cubes makes some)
+        for node, tris in zip(empty, np.atleast_2d(cand)):
+            ok = [t for t in tris if count[nearest[t]] > 1]
+            if not ok:
+                continue
+            t = next((t for t in ok if area[t] >= big), ok[0])
+            count[nearest[t]] -= 1
+            count[node] += 1
+            nearest[t] = node
+    return np.bincount(nearest, weights=area, minlength=n)
 
 
 def surface_area(particle):
