@@ -471,7 +471,7 @@ def node_areas(particle):
     the centroid rule exactly. (Cutting every triangle into ninths, each to its nearest
     node, also leaves no node without a share and follows the nodes' Voronoi cells more
     closely, but it moves every node's share and with it the few-node contacts of the
-    first fracture, whose plate travel is not converged: issue 27's report.)
+    first fracture, whose plate travel is not converged: docs/validation.md, issue 27.)
 
     Parameters
     ----------
