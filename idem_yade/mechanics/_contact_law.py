@@ -457,7 +457,21 @@ def node_areas(particle):
     The surface is the full-resolution marching-cubes surface of the particle's smoothed
     field (:meth:`~idem_yade.particles.particle.ImageParticle.surface_mesh`); each
     triangle's area goes to the node nearest to its centroid, so the shares add up to the
-    surface area exactly and ``Σ_p a_p δ_p`` is a quadrature of ``∫ δ dA``.
+    surface area exactly and ``Σ_p a_p δ_p`` is a quadrature of ``∫ δ dA``. A node that
+    is nearest to no centroid (at 1-voxel spacing, where nodes are about as dense as the
+    triangles: 1 of a 10-voxel sphere's 325 nodes, 16 of a 48-voxel sphere's 6,902) takes
+    the triangle whose centroid is nearest to it (of at least half the median triangle's
+    area: not a sliver) from the node that had it (one that keeps another), so that every
+    node has a share.
+
+    Strategy: a node without a share has no stiffness, so nothing pushes it out of a wall
+    or a grain (issue 27: the graded oedometer pack ended with such a node 2 µm behind a
+    side wall). Only those nodes and the neighbours they take a triangle from change: at
+    2-voxel spacing and coarser no node is without a share, and the shares are those of
+    the centroid rule exactly. (Cutting every triangle into ninths, each to its nearest
+    node, also leaves no node without a share and follows the nodes' Voronoi cells more
+    closely, but it moves every node's share and with it the few-node contacts of the
+    first fracture, whose plate travel is not converged: docs/validation.md, issue 27.)
 
     Parameters
     ----------
@@ -466,13 +480,37 @@ def node_areas(particle):
     Returns
     -------
     (N,) float
-        In the order of ``particle.nodes``; a node nearest to no triangle gets 0.
+        In the order of ``particle.nodes``; every share > 0.
     """
     verts, faces = particle.surface_mesh("body")
     tri = verts[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    _, nearest = cKDTree(particle.nodes).query(tri.mean(axis=1))
-    return np.bincount(nearest, weights=area, minlength=particle.n_nodes)
+    centres = tri.mean(axis=1)
+    _, nearest = cKDTree(particle.nodes).query(centres)
+    n = particle.n_nodes
+    count = np.bincount(nearest, minlength=n)
+    empty = np.flatnonzero(count == 0)
+    if empty.size:
+        tree = cKDTree(centres)
+        k = min(16, centres.shape[0])
+        _, cand = tree.query(particle.nodes[empty], k=k)
+        big = 0.5 * float(np.median(area))  # (not a sliver: marching cubes makes some)
+        for node, tris in zip(empty, np.atleast_2d(cand)):
+            ok = [t for t in tris if count[nearest[t]] > 1]
+            if not ok:
+                continue
+            t = next((t for t in ok if area[t] >= big), ok[0])
+            count[nearest[t]] -= 1
+            count[node] += 1
+            nearest[t] = node
+    return np.bincount(nearest, weights=area, minlength=n)
+
+
+def surface_area(particle):
+    """The area of the particle's marching-cubes surface, m² (the sum of :func:`node_areas`)."""
+    verts, faces = particle.surface_mesh("body")
+    tri = verts[faces]
+    return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
 
 
 def effective_mass(particle):
@@ -517,7 +555,7 @@ def critical_timestep(particles, kn, ks=None, *, stiffness="per_area", reference
     for p in particles:
         if not (p.mass > 0.0):
             raise ValueError(f"particle mass must be > 0, got {p.mass!r}")
-        w = node_areas(p).sum() / reference_area if stiffness == "per_area" else float(p.n_nodes)
+        w = surface_area(p) / reference_area if stiffness == "per_area" else float(p.n_nodes)
         dt = min(dt, math.sqrt(effective_mass(p) / (k * w)))
     return dt
 
