@@ -64,6 +64,24 @@ RATIO_STOP = 1.0 - 1e-9
 
 log = logging.getLogger(__name__)
 
+#: A quaternion whose norm is within this of 1 is unit to round-off and kept as it is by a repack
+#: (:func:`_unit_rows`); the integrator's own are within a few ulp (≈ 4e-16).
+UNIT_QUAT_TOL = 1e-12
+
+
+def _unit_rows(quat):
+    """(B, 4) orientations normalised, the rows already unit to :data:`UNIT_QUAT_TOL` kept bit for bit.
+
+    Strategy: every repack (a breakage, a callback) reads the engine's own quaternions back
+    from the scene; dividing them by their norm again would change their last bits there,
+    and the YADE host, which keeps its rows as they are across a breakage, would part from
+    this engine at the first one (issue 27's oedometer comparison: 1e-16 in two grains'
+    orientations at the breakage step, 1e-7 in the forces 1,500 steps on). A row farther
+    from unit (set from outside) is normalised; the kernel normalises every row it steps.
+    """
+    n = np.linalg.norm(quat, axis=1, keepdims=True)
+    return np.where(np.abs(n - 1.0) <= UNIT_QUAT_TOL, quat, quat / n)
+
 
 # =======================================================================================
 # integrator kernel (YADE NewtonIntegrator, 2023.02a)
@@ -489,7 +507,7 @@ class Engine:
                 k = int(np.argmax(bad))
                 raise ValueError(f"body {bodies[k].id}: {name} must be finite, got {v[k].tolist()}")
         self.pos = state["pos"]
-        self.quat = state["quat"] / np.linalg.norm(state["quat"], axis=1, keepdims=True)
+        self.quat = _unit_rows(state["quat"])
         self.vel = state["vel"]
         self.angvel = state["angvel"]
         self.angmom = np.array([b.angmom if b.angmom is not None else b.angular_momentum() for b in bodies],
