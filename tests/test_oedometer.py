@@ -553,11 +553,14 @@ def test_the_yade_script_compresses_the_same_pack(graded_pack, tmp_path):
 
 def test_the_yade_script_with_engine_motion_is_the_standalone_run(graded_pack, tmp_path):
     """``oedometer.py motion=engine mirror_every=5`` (our integrator moves the grains inside YADE) on the 27-grain
-    pack, with breakage, and the standalone engine on the same pack: the same time series to round-off (the
-    oedometer table, the grains, the walls; integers and events exactly), but for the run's own labels.
-    Not bit for bit since the intervals are in simulated time (issue 22): the YADE host's clock is ``O.time``
-    plus an offset (``O.time`` cannot be set), so the steps shortened to land on a check or row time can
-    differ from the standalone engine's in their last bits."""
+    pack, with breakage, and the standalone engine on the same pack: the same time series bit for bit (the
+    oedometer table, the grains, the walls, the events; ``compare_runs`` at rtol 0). Both do the same
+    floating-point operations: the same kernels, the same clock (``O.time += O.dt`` is the standalone
+    ``time += dt``, and a run that is not resumed has no offset), the same landing of the steps. The one
+    difference there was (main at 1487dcb: 1.2e-16 in two grains' orientations at the first breakage, step
+    500, grown by the chaotic trajectory to 1.25e-7 in the contact forces at the end) was the standalone
+    engine renormalising its own quaternions at the repack of a breakage, which the YADE host, reading its
+    rows back exactly, did not: ``Engine._pack`` now keeps a row unit to round-off as it is."""
     import os
     import subprocess
     import sys
@@ -591,7 +594,7 @@ def test_the_yade_script_with_engine_motion_is_the_standalone_run(graded_pack, t
     from idem_yade.results.analysis import load_events
 
     assert load_events(tmp_path / "y")["step"].size >= 1  # grains broke in the run compared
-    diffs, n = compare_runs.compare(tmp_path / "y", tmp_path / "s", rtol=1e-9)
+    diffs, n = compare_runs.compare(tmp_path / "y", tmp_path / "s", rtol=0.0)
     assert n > 60 and diffs == [], diffs
     ev_y, ev_s = load_events(tmp_path / "y"), load_events(tmp_path / "s")
     assert ev_y["step"].tolist() == ev_s["step"].tolist()  # the same breakages at the same steps

@@ -892,3 +892,33 @@ def test_host_kinetic_energy_from_arrays_is_the_sum_over_its_body_views(ellipsoi
     host.replace(next(iter(scene.bodies)), [])  # one grain fewer, the engine repacked
     assert len(host.bodies()) == 2
     assert host.kinetic_energy() == pytest.approx(views_kinetic_energy(host.bodies()), rel=1e-12)
+
+
+def test_a_repack_keeps_the_engine_s_own_orientations_bit_for_bit(ellipsoid, sphere):
+    # eight tumbling grains apart: after 200 steps the kernel's quaternions are unit only to a few
+    # ulp; a repack (a body added: a breakage does the same) keeps them to the bit (renormalising
+    # them changed their last bits and parted this engine from the YADE host, issue 27's comparison).
+    # A quaternion set from outside, off unit by more than UNIT_QUAT_TOL, is still normalised.
+    from idem_yade.mechanics.integrator import UNIT_QUAT_TOL
+
+    scene = Scene(dt=1e-7, damping=0.0)
+    r = ellipsoid.bounding_radius
+    rng = np.random.default_rng(3)
+    for k in range(8):
+        scene.add_body(ellipsoid, pos=(3 * r * k, 0.0, 0.0), quat=random_quat(rng), angvel=rng.normal(size=3) * 2e3)
+    engine = Engine(scene)
+    engine.step(200)
+    before = engine.quat.copy()
+    norm = np.linalg.norm(before, axis=1, keepdims=True)
+    assert np.any(before / norm != before)  # a renormalisation would change some of them
+    assert np.all(np.abs(norm - 1.0) < 1e-15)
+    engine.sync()
+    scene.add_body(sphere, pos=(0.0, 5 * r, 0.0))
+    engine.sync_from_scene()
+    assert engine.quat.shape == (9, 4) and engine.quat[:8].tobytes() == before.tobytes()
+    first = min(scene.bodies)
+    q = scene.bodies[first].quat.copy()
+    scene.bodies[first].quat = q * (1.0 + 100 * UNIT_QUAT_TOL)
+    engine.sync_from_scene()
+    assert np.linalg.norm(engine.quat[0]) == pytest.approx(1.0, abs=1e-15)
+    assert engine.quat[0] == pytest.approx(q, abs=1e-15)
