@@ -9,7 +9,9 @@ placement, velocity, Weibull-scaled strength (Pa) and mass (kg). The fragments' 
 add up to the parent's exactly, with the fines: a failing grain that cannot be cut into
 two pieces above the minimum fragment (a fraction of its original grain's volume, or a
 length, with a voxel floor) is comminuted — no fragment, all of it fines — and chips
-below the minimum leave as fines. With ``BreakageConfig(cascade=True)`` (the engines'
+below the minimum are fines. The fines stay in the mechanics as unbreakable sphere bodies
+of their exact mass (:mod:`~idem_yade.breakage.fines`; ``BreakageConfig(fines="vanish")``
+lets them leave instead). With ``BreakageConfig(cascade=True)`` (the engines'
 setting) the fragments that fail at once under their share of the parent's contacts
 break in the same call. Nothing here moves a body or touches a host.
 
@@ -21,6 +23,7 @@ Modules, in the order of the method:
   inverted cost, Dijkstra, the fracture sheet (Eq. 14).
 - :mod:`~idem_yade.breakage.fragment` — side codes, set operations (Eq. 15),
   26-connected labelling, the minimum fragment and the fines, new particles.
+- :mod:`~idem_yade.breakage.fines` — the fines' chips and their unbreakable fine bodies.
 - :mod:`~idem_yade.breakage.breaker` — :func:`break_particle`, the front door.
 
 ``idem-yade demo out.png`` draws the method on one grain

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import fines as _fn
 from . import fracture as _fr
 from . import fragment as _fg
 from . import stress as _st
@@ -76,7 +77,7 @@ class BreakageConfig:
         The minimum fragment as a fraction of the volume of the original grain a grain
         descends from, in (0, 0.5) (:func:`idem_yade.breakage.fragment.minimum_fragment`).
         Pieces below the minimum join a neighbour (Eq. 15); a failing grain that cannot
-        be cut into two pieces above it is comminuted: it leaves as fines.
+        be cut into two pieces above it is comminuted: all of it is fines.
     min_fragment_size : float or None
         The minimum fragment as a volume-equivalent diameter, m; when given it is used
         instead of ``min_fragment_fraction``.
@@ -125,6 +126,13 @@ class BreakageConfig:
         voxels; then the minimum fragment is the physical one alone (no voxel floor:
         ``min_fragment_voxels`` is not used). None (the default): every fragment at its
         parent's voxel size, and the voxel floor applies.
+    fines : {"bodies", "vanish"}
+        What the fines (chips below the minimum fragment, comminuted grains) become in
+        the engines: "bodies" (default) — one unbreakable sphere body per 26-connected
+        chip, of its exact mass, inside its voxels, carrying load
+        (:mod:`idem_yade.breakage.fines`); "vanish" — they leave the mechanics and are
+        booked in the run's fines record only (the behaviour before issue 21).
+        :func:`break_particle` returns the chips either way.
     random_strength : bool
         If True, :meth:`initial_strengths` draws σ_B per grain from a Weibull
         distribution of scale ``strength`` and modulus ``weibull_m``; off by default.
@@ -148,6 +156,7 @@ class BreakageConfig:
     cost_percentiles: tuple = (1.0, 99.0)
     cascade: bool = False
     resample_voxels: float | None = None
+    fines: str = "bodies"
     random_strength: bool = False
     seed: int | None = None
 
@@ -178,6 +187,8 @@ class BreakageConfig:
         if r is not None and not (isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
                                   and 1.0 <= r <= 64.0):
             raise ValueError(f"resample_voxels must be None or a number of voxels across in [1, 64], got {r!r}")
+        if self.fines not in _fn.FINES_MODES:
+            raise ValueError(f"fines must be one of {_fn.FINES_MODES}, got {self.fines!r}")
         if not (isinstance(self.n_angles, int) and self.n_angles >= 1):
             raise ValueError(f"n_angles must be an int >= 1, got {self.n_angles!r}")
         if self.sheet_smoothing > 0.25:
@@ -565,7 +576,7 @@ def _break(particle, *, pos, rot, vel, angvel, patch_points, patch_forces, node_
 
     def comminuted(why, **extra):
         fines = _fg.fines_of_pieces(particle, particle.voxel_centres("grid"), pos=pos, rot=rot, vel=vel,
-                                    angvel=angvel)
+                                    angvel=angvel, max_voxels=minimum.voxels)
         timings["total"] = time.perf_counter() - t0
         log.info("comminution: %s; minimum fragment %s", why, minimum.describe())
         return BreakResult(broken=True, reason=f"comminuted: {why}", mechanism="comminution", fines=fines,
@@ -664,7 +675,7 @@ def _break(particle, *, pos, rot, vel, angvel, patch_points, patch_forces, node_
         # chips below the minimum: the largest raw piece stays, the chips leave as fines
         keep = int(np.argmax(sizes)) + 1
         fines = _fg.fines_of_pieces(particle, grain.to_grid(np.argwhere((raw > 0) & (raw != keep))), pos=pos,
-                                    rot=rot, vel=vel, angvel=angvel)
+                                    rot=rot, vel=vel, angvel=angvel, max_voxels=minimum.voxels)
         labels = (raw == keep).astype(np.int32)
         log.info("chipping into fines: %d of %d voxels are below the minimum fragment, %s", fines.n_voxels,
                  particle.n_voxels, minimum.describe())

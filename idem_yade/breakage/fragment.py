@@ -2,14 +2,14 @@
 
 Contract: a split never removes or duplicates a voxel — every voxel of the parent gets
 exactly one fragment label, so the fragments' voxel counts (and masses) add up to the
-parent's exactly; the voxels that leave as fines (:class:`FinesPart`) are counted with
-them.
+parent's exactly; the voxels that are fines (:class:`FinesPart`, cut into the chips that
+become fine bodies, :mod:`idem_yade.breakage.fines`) are counted with them.
 
 The minimum fragment (:func:`minimum_fragment`) is a physical size — a fraction of the
 original grain's volume, or a volume-equivalent diameter in metres — with a voxel floor
 below which a piece is not resolved; the larger of the two applies and the result says
 which. A piece below it is not a grain: it joins a neighbour (Eq. 15's tiny pieces) or,
-when a failing grain cannot be cut into two pieces above it, leaves as fines. Labels live on the box of a :class:`~idem_yade.breakage.fracture.GrainVoxels`
+when a failing grain cannot be cut into two pieces above it, is fines. Labels live on the box of a :class:`~idem_yade.breakage.fracture.GrainVoxels`
 (0 = background, 1..n = fragments). New particles share the parent's grid frame, and
 are placed in the world by the parent's pose; what leaves this module is in SI units,
 world frame for poses and velocities.
@@ -26,6 +26,7 @@ from scipy import ndimage
 
 from ..particles import field as _field
 from ..particles.particle import ImageParticle
+from . import fines as _fn
 from . import resample as _rs
 from .stress import size_effect_strength
 
@@ -166,7 +167,7 @@ def minimum_fragment(voxel_size, *, original_volume, fraction, size=None, floor_
 
 @dataclass(frozen=True)
 class FinesPart:
-    """Material of a broken grain that leaves the simulation as fines (below the minimum fragment).
+    """Material of a broken grain below the minimum fragment: its fine bodies' chips, or what vanishes (``fines="vanish"``).
 
     Attributes
     ----------
@@ -182,6 +183,9 @@ class FinesPart:
         about it), J.
     centroid : (3,) float64
         World position of its centroid, m (the parent's centroid when empty).
+    chips : tuple of :class:`~idem_yade.breakage.fines.Chip`
+        Its 26-connected pieces, each with the place and radius of its fine body
+        (``BreakageConfig(fines="bodies")``: they stay in the mechanics).
     """
 
     n_voxels: int
@@ -190,6 +194,7 @@ class FinesPart:
     momentum: np.ndarray
     kinetic_energy: float
     centroid: np.ndarray
+    chips: tuple = ()
 
     @classmethod
     def empty(cls, pos):
@@ -201,7 +206,7 @@ class FinesPart:
         return cls(0, 0.0, 0.0, z, 0.0, c)
 
 
-def fines_of_pieces(parent, points_grid, *, pos, rot, vel, angvel):
+def fines_of_pieces(parent, points_grid, *, pos, rot, vel, angvel, max_voxels=None):
     """The fines made of some voxels of ``parent``, moving with the parent's rigid motion.
 
     Parameters
@@ -215,6 +220,9 @@ def fines_of_pieces(parent, points_grid, *, pos, rot, vel, angvel):
         Parent's body → world rotation.
     vel, angvel : (3,) float
         Parent's world velocity (m/s) and angular velocity (rad/s).
+    max_voxels : int or None
+        The minimum fragment in voxels: larger chips are cut below it
+        (:func:`~idem_yade.breakage.fines.chips_of_voxels`).
 
     Returns
     -------
@@ -244,8 +252,10 @@ def fines_of_pieces(parent, points_grid, *, pos, rot, vel, angvel):
     ke = 0.5 * mass * float(vc @ vc) + 0.5 * float(w @ inertia @ w)
     for a in (momentum, c):
         a.flags.writeable = False
+    index = np.rint((pts - parent.field_origin) / h).astype(np.int64)
+    chips = _fn.chips_of_voxels(parent, index, pos=pos, rot=rot, vel=vel, angvel=w, max_voxels=max_voxels)
     return FinesPart(n_voxels=int(n), volume=float(volume), mass=float(mass), momentum=momentum,
-                     kinetic_energy=float(ke), centroid=c)
+                     kinetic_energy=float(ke), centroid=c, chips=chips)
 
 
 def merge_fines(parts, pos):
@@ -263,7 +273,7 @@ def merge_fines(parts, pos):
         a.flags.writeable = False
     return FinesPart(n_voxels=int(sum(f.n_voxels for f in parts)), volume=float(sum(f.volume for f in parts)),
                      mass=mass, momentum=momentum, kinetic_energy=float(sum(f.kinetic_energy for f in parts)),
-                     centroid=centroid)
+                     centroid=centroid, chips=tuple(c for f in parts for c in f.chips))
 
 
 def fragment_of_points(grain, fragments, points_grid, *, sheets=()):

@@ -170,6 +170,7 @@ class _Common:
     min_fragment_size: float | None = None  # m: minimum fragment as a volume-equivalent diameter (none: the fraction)
     min_fragment_voxels: int = 64  # voxels: floor of the minimum fragment (smaller pieces are not resolved)
     resample_voxels: float | None = None  # voxels: re-sample fragments thinner than this across, finer (none: off)
+    fines: str = "bodies"  # —: below the minimum fragment: bodies (unbreakable spheres, load-carrying) or vanish
     random_strength: bool = False  # —: draw each original grain's σ_B from Weibull(strength (d/d0)^(-3/m), m)
     strength_seed: int = 0  # —: seed of those draws
     reference_diameter: float | None = None  # m: d_0, a grain of this size has σ_B = strength (none: the set-up's)
@@ -235,6 +236,8 @@ class _Common:
             if d is not None and self.min_fragment_size > d:
                 raise ValueError(f"min_fragment_size must not exceed the grain size ({d:.4g} m), got "
                                  f"{self.min_fragment_size!r}")
+        if self.fines not in ("bodies", "vanish"):
+            raise ValueError(f"fines must be 'bodies' (unbreakable fine bodies) or 'vanish', got {self.fines!r}")
         if self.resample_voxels is not None:
             r = _check_positive("resample_voxels", self.resample_voxels)
             if not 1.0 <= r <= 64.0:

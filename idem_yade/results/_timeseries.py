@@ -105,7 +105,10 @@ class Snapshot:
     dt : float or None — s, the time step in force (None → NaN)
     dt_min, dt_max : float or None — s, the smallest and largest step since the previous
         snapshot (None → NaN)
-    size : (G,) m or None — volume-equivalent diameter of each grain (for the grading)
+    size : (G,) m or None — volume-equivalent diameter of each grain (for the grading; a fine
+        body's is its chip's true size)
+    fine : (G,) bool or None — which bodies are fine bodies (unbreakable, below the minimum
+        fragment; None → none)
     min_size : float or None — m, the minimum fragment's diameter (the grading's finest
         class; the fines are below it)
     fines_mass : float — kg of fines so far (material that left as comminuted grains)
@@ -145,6 +148,7 @@ class Snapshot:
     contact_force: np.ndarray | None = None
     contact_point: np.ndarray | None = None
     size: np.ndarray | None = None
+    fine: np.ndarray | None = None
     min_size: float | None = None
     fines_mass: float = 0.0
     fines_volume: float = 0.0
@@ -248,6 +252,7 @@ class Snapshot:
             if np.any(size <= 0.0):
                 raise ValueError("Snapshot.size must be > 0 for every grain")
             s(self, "size", size)
+        s(self, "fine", _arr("fine", np.zeros(g, dtype=bool) if self.fine is None else self.fine, (), bool, g))
         if self.min_size is not None:
             v = float(self.min_size)
             if not (math.isfinite(v) and v > 0.0):

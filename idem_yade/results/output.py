@@ -80,7 +80,7 @@ checkpoint) for ``idem-yade resume <out>``.
     One XML unstructured grid (binary, zlib) per VTK frame: the marching-cubes surface
     of every grain (triangles, cached per grain id, placed by pos/quat) and each wall
     as a quad spanning the domain box. Cell data: ``body_id``, ``parent_id``,
-    ``generation``, ``original_id``, ``kind`` (0 grain, 1 wall), ``fracture`` (1 for a
+    ``generation``, ``original_id``, ``kind`` (0 grain, 1 wall, 2 fine body), ``fracture`` (1 for a
     fragment's triangles on fracture faces: more than a voxel inside its original
     grain, whose grid frame every fragment shares), ``velocity``,
     ``angular_velocity``; point data: ``velocity`` (rigid-body velocity of the
@@ -950,7 +950,7 @@ class Recorder:
             pvel.append(s.vel[k] + np.cross(s.angvel[k], world - s.pos[k]))
             nf = faces.shape[0]
             for name, v in (("body_id", gid), ("parent_id", s.parent_ids[k]), ("generation", s.generation[k]),
-                            ("original_id", s.original_ids[k]), ("kind", 0)):
+                            ("original_id", s.original_ids[k]), ("kind", 2 if s.fine[k] else 0)):
                 cd[name].append(np.full(nf, v, dtype=np.int64))
             cd["fracture"].append(fracture)
             cvel.append(np.broadcast_to(s.vel[k], (nf, 3)))

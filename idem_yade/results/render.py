@@ -103,6 +103,9 @@ class Surface:
         Triangles on fracture faces (drawn darker).
     body_id : int
         The grain's own id (-1 if unknown).
+    fine : bool
+        A fine body (unbreakable, below the minimum fragment; VTK ``kind`` 2): drawn all in
+        the fracture shade of its original grain's colour.
     """
 
     verts: np.ndarray
@@ -110,6 +113,7 @@ class Surface:
     original_id: int
     fracture: np.ndarray
     body_id: int = -1
+    fine: bool = False
 
     def __post_init__(self):
         v = np.ascontiguousarray(self.verts, dtype=np.float64)
@@ -128,6 +132,7 @@ class Surface:
         object.__setattr__(self, "fracture", fr)
         object.__setattr__(self, "original_id", int(self.original_id))
         object.__setattr__(self, "body_id", int(self.body_id))
+        object.__setattr__(self, "fine", bool(self.fine))
 
 
 @dataclass(frozen=True, eq=False)
@@ -178,11 +183,12 @@ def scene_from_vtu(path, *, box=None):
             body = np.asarray(data.get("body_id", np.full(len(tri), -1)), dtype=np.int64).reshape(-1)
             orig = np.asarray(data.get("original_id", np.zeros(len(tri))), dtype=np.int64).reshape(-1)
             frac = np.asarray(data.get("fracture", np.zeros(len(tri))), dtype=np.int64).reshape(-1) > 0
+            kind = np.asarray(data.get("kind", np.zeros(len(tri))), dtype=np.int64).reshape(-1)
             for b in np.unique(body):
                 sel = body == b
                 used, inverse = np.unique(tri[sel], return_inverse=True)
                 surfaces.append(Surface(mesh.points[used], inverse.reshape(-1, 3), int(orig[sel][0]), frac[sel],
-                                        body_id=int(b)))
+                                        body_id=int(b), fine=bool(kind[sel][0] == 2)))
         elif block.type == "quad":
             kind = np.asarray(data.get("kind", np.ones(len(block.data))), dtype=np.int64).reshape(-1)
             for quad, kd in zip(block.data, kind):
@@ -419,7 +425,7 @@ def _grain_actor(scene, colours):
         base = np.asarray(colours.get(s.original_id) if colours and s.original_id in colours
                           else grain_colour(s.original_id), dtype=np.float64)
         c = np.tile(base, (s.faces.shape[0], 1))
-        c[s.fracture] *= FRACTURE_SHADE
+        c[np.ones(len(c), dtype=bool) if s.fine else s.fracture] *= FRACTURE_SHADE
         verts.append(s.verts)
         faces.append(s.faces + n)
         rgb.append(np.clip(np.rint(255.0 * c), 0, 255))

@@ -9,10 +9,14 @@ progress. A host implements the small :class:`~idem_yade.hosts.base.Host` protoc
 shared, so the two engines break grains and write outputs identically.
 
 Past the first fracture (docs/design.md §5, §7): a failing grain that cannot be cut into two
-pieces above the minimum fragment is comminuted — the host erases it and its mass,
-volume, momentum and energy go to the :class:`Fines` record; every output row holds the
-grains' and the fines' mass (together the initial mass), the grain sizes for the grading
-and B_r, and the :class:`~idem_yade.results.analysis.EnergyAccount`.
+pieces above the minimum fragment is comminuted, and chips below the minimum are fines.
+The fines stay in the mechanics: the host replaces them by unbreakable fine bodies of
+their exact mass (:mod:`idem_yade.breakage.fines`; ``meta["kind"] == "fine"``), which are
+never checked for breakage and count in the grading and B_r at their chip's true size.
+With ``BreakageConfig(fines="vanish")`` they leave instead: their mass, volume, momentum
+and energy go to the :class:`Fines` record. Every output row holds the bodies' and the
+fines' mass (together the initial mass), the sizes for the grading and B_r, and the
+:class:`~idem_yade.results.analysis.EnergyAccount`.
 
 The assembly of a run around this loop (set-up → scene → host → programme → outputs →
 checkpoints → resume) is :mod:`idem_yade.runner.assembly`.
@@ -31,6 +35,7 @@ import numpy as np
 
 from .. import _blas
 from ..breakage import breaker as _bk
+from ..breakage import fines as _fn
 from ..hosts.base import views_kinetic_energy
 from ..mechanics.contact import spot_link_distance
 from ..mechanics.timestep import may_land, next_on_grid as _next_on_grid, reached
@@ -55,7 +60,8 @@ log = logging.getLogger(__name__)
 class BreakEvent:
     """One breakage: which grain, into which new ones (none when comminuted), with what stresses.
 
-    ``fines_mass`` (kg) is what left as fines; ``min_fragment_volume`` (m³) and
+    ``fines_mass`` (kg) is the fines (below the minimum fragment): the mass of the fine
+    bodies ``fine_bodies`` (their ids), or what left with ``fines="vanish"``; ``min_fragment_volume`` (m³) and
     ``min_fragment_limit`` ("fraction", "size" or "voxels") the minimum fragment applied
     and what set it.
     """
@@ -73,6 +79,7 @@ class BreakEvent:
     fines_mass: float = 0.0
     min_fragment_volume: float = math.nan
     min_fragment_limit: str = ""
+    fine_bodies: tuple = ()
 
 
 def _zero3():
@@ -252,7 +259,7 @@ def breakage_config(setup, **overrides):
               min_fragment_fraction=float(getattr(setup, "min_fragment_fraction", 0.005)),
               min_fragment_size=getattr(setup, "min_fragment_size", None),
               min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)), cascade=True,
-              resample_voxels=getattr(setup, "resample_voxels", None))
+              resample_voxels=getattr(setup, "resample_voxels", None), fines=getattr(setup, "fines", "bodies"))
     kw.update(overrides)
     return _bk.BreakageConfig(**kw)
 
@@ -432,7 +439,7 @@ class Simulation:
         pending = None
         candidates = self._may_fail(contacts, views)
         for view in views:
-            if view.id not in candidates:
+            if view.id not in candidates or _fn.is_fine(view.meta):  # fine bodies are unbreakable
                 continue
             try:
                 nodes = contacts.node_forces(view.id)
@@ -462,7 +469,9 @@ class Simulation:
                 pending = dict(elastic=contact_elastic_energy(contacts, ids, self._ratio),
                                kinetic=views_kinetic_energy(views), fines_elastic=0.0, fines_kinetic=0.0)
             self._report_minimum(view.id, res.minimum)
-            if res.fines is not None:
+            as_bodies = self.config.fines == "bodies"
+            fines_new = _fn.fine_bodies(res.fines, parent_id=view.id, meta=view.meta) if as_bodies else []
+            if res.fines is not None and not as_bodies:
                 springs = 0.0
                 if not res.fragments:  # the whole grain leaves: its springs go with it
                     springs = contact_elastic_energy(contacts, ids, self._ratio, body=view.id)
@@ -481,18 +490,19 @@ class Simulation:
                 )
                 for f in res.fragments
             ]
-            new_ids = self.host.replace(view.id, frags)
+            new_ids = self.host.replace(view.id, frags + fines_new)
+            new_ids, fine_ids = tuple(new_ids[:len(frags)]), tuple(new_ids[len(frags):])
             mf = res.minimum
             ev = BreakEvent(
                 step=self.host.step, time=self.host.time, parent=view.id, fragments=tuple(new_ids),
                 masses=tuple(float(f.mass) for f in res.fragments), sigma_v=float(res.stresses.von_mises),
                 sigma_T=float(res.stresses.tresca), mechanism=res.mechanism, n_couples=len(res.couples), result=res,
                 fines_mass=0.0 if res.fines is None else float(res.fines.mass),
-                min_fragment_volume=float(mf.volume), min_fragment_limit=mf.limit,
+                min_fragment_volume=float(mf.volume), min_fragment_limit=mf.limit, fine_bodies=fine_ids,
             )
             if ev.mechanism == "comminution":
-                log.info("step %d: grain %d comminuted (%.4g kg of fines): %s", ev.step, ev.parent, ev.fines_mass,
-                         res.reason)
+                log.info("step %d: grain %d comminuted (%.4g kg of fines, %d fine bodies): %s", ev.step, ev.parent,
+                         ev.fines_mass, len(fine_ids), res.reason)
             else:
                 log.info("step %d: grain %d broke (%s) into %s", ev.step, ev.parent, ev.mechanism, list(new_ids))
             new_events.append(ev)
@@ -608,7 +618,7 @@ class Simulation:
         if key != self._watch_key:
             default = self.config.strength
             self._watch_strengths = {v.id: float(v.meta.get("strength", default)) for v in self.host.bodies()
-                                     if v.id not in self._no_break}
+                                     if v.id not in self._no_break and not _fn.is_fine(v.meta)}
             self._watch_key = key
         return {"strengths": self._watch_strengths, "criterion": self.config.criterion}
 
@@ -619,8 +629,10 @@ class Simulation:
         if force or self.recorder.wants(self.host.step, self.host.time):
             particles = self.host.particles()
             snap = self.host.snapshot()
+            metas = {v.id: v.meta for v in self.host.bodies()}  # a fine body counts at its chip's true size
             snap = dataclasses.replace(
-                snap, size=np.array([particles[int(i)].equivalent_diameter for i in snap.ids]),
+                snap, size=np.array([_fn.true_diameter(particles[int(i)], metas.get(int(i))) for i in snap.ids]),
+                fine=np.array([_fn.is_fine(metas.get(int(i))) for i in snap.ids], dtype=bool),
                 min_size=self.min_size, fines_mass=self.fines.mass, fines_volume=self.fines.volume,
                 fines_momentum=self.fines.momentum, fines_by_original=self.fines.by_original,
                 energy=self.energy_account().as_dict(),

@@ -27,10 +27,12 @@ def kicked_three_particle(grain_voxels=16, dt=5e-9, **overrides):
 
 def trapped_setup(**overrides):
     """A 12-voxel sphere between the plates whose minimum fragment (0.7 mm as a length,
-    81 % of it) leaves no two pieces to cut: once it fails (σ_B = 20 MPa) it is comminuted."""
+    81 % of it) leaves no two pieces to cut: once it fails (σ_B = 20 MPa) it is comminuted
+    (``fines="vanish"``: it leaves the mechanics; the default keeps it as a fine body)."""
     from idem_yade.experiments.setups import SingleSphereSetup
 
-    kw = dict(grain_voxels=12, strength=20e6, min_fragment_size=0.7e-3, output_every=1000, vtk_every=10**6)
+    kw = dict(grain_voxels=12, strength=20e6, min_fragment_size=0.7e-3, output_every=1000, vtk_every=10**6,
+              fines="vanish")
     kw.update(overrides)
     return SingleSphereSetup(**kw)
 def squeezed_chip(dt=5e-8, travel=6e-6, speed=1.0, dt_mode="adaptive"):
