@@ -10,6 +10,7 @@ behaviour (tests/test_fines.py runs it).
 import dataclasses
 import math
 import os
+import shutil
 import signal
 import sys
 from pathlib import Path
@@ -50,9 +51,9 @@ def _world_nodes(body):
 
 
 def _depth(body, points):
-    """Signed distance (m, > 0 inside) of world ``points`` in a placed body, read as the contact law reads it."""
+    """Signed distance (m, > 0 inside) of world ``points`` in a placed body (its smoothed field)."""
     local = (points - body["pos"]) @ quat_to_matrix(body["quat"])
-    return body["particle"].distance(local)
+    return body["particle"].distance(local)[0]
 
 
 def test_chips_are_below_the_minimum_inside_their_voxels_and_keep_mass_and_momentum():
@@ -100,8 +101,8 @@ def test_chips_are_below_the_minimum_inside_their_voxels_and_keep_mass_and_momen
 def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_are_never_broken(tmp_path):
     """A 16-voxel sphere crushed to 0.15 mm (σ_B = 20 MPa, minimum fragment 8 % of it): several
     breakages make fine bodies; the mass in bodies is the initial mass to 1e-12 at every output
-    row (no fines record), no event breaks a fine body, the fine bodies carry load (have
-    contacts), and the grading counts them at their chips' size."""
+    row (no fines record), no event breaks a fine body, the grading counts them at their
+    chips' size, and the VTK frames flag them (``kind`` 2)."""
     setup = SingleSphereSetup(grain_voxels=16, strength=20e6, min_fragment_fraction=0.08, target_displacement=0.15e-3,
                               output_interval=2e-6, vtk_interval=2e-5)
     out = tmp_path / "run"
@@ -185,3 +186,37 @@ def test_fines_mode_is_checked():
         SingleSphereSetup(fines="gone")
     assert BreakageConfig().fines == "bodies" and SingleSphereSetup().fines == "bodies"
     assert dataclasses.replace(SingleSphereSetup(), fines="vanish").fines == "vanish"
+
+
+@pytest.mark.yade
+@pytest.mark.skipif(shutil.which("yade") is None, reason="the yade executable is not installed (Debian package 'yade')")
+def test_yade_keeps_the_comminuted_grain_as_fine_bodies_with_its_mass(tmp_path):
+    """The trapped grain hosted by YADE: the comminution gives YADE bodies of the chips' masses,
+    flagged fine; the mass in bodies is the initial mass to 1e-12 at every row; as in the
+    standalone engine (the same number of fine bodies, the same masses to 1e-12)."""
+    import json
+    import subprocess
+
+    out_json, out_dir = tmp_path / "fb.json", tmp_path / "yade_run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("PYTHONPATH", None)
+    proc = subprocess.run([shutil.which("yade"), "-n", "-x", str(ROOT / "tests" / "yade_cases" / "case_fine_bodies.py"),
+                           str(out_json), str(out_dir), "20000"], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=600)
+    if proc.returncode != 0 or not out_json.exists():
+        pytest.fail(f"case_fine_bodies.py failed (exit {proc.returncode})\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    y = json.loads(out_json.read_text())
+    (ev,) = y["events"]
+    assert ev["mechanism"] == "comminution" and ev["fragments"] == [] and len(ev["fine_bodies"]) >= 2
+    ids = [str(i) for i in ev["fine_bodies"]]
+    assert set(y["yade_mass"]) == set(ids) and all(y["fine"][i] for i in ids)
+    for i in ids:
+        assert y["yade_mass"][i] == pytest.approx(y["particle_mass"][i], rel=1e-12)
+    assert sum(y["yade_mass"].values()) == pytest.approx(y["initial_mass"], rel=1e-12) and y["fines_record"] == 0.0
+    ts = analysis.load_timeseries(out_dir)
+    assert np.abs(ts["mass_total"] / y["initial_mass"] - 1.0).max() <= 1e-12
+    sim = run_standalone(trapped_setup(fines="bodies"), tmp_path / "sa", progress=False, n_steps=20000, vtk=False)
+    (sev,) = sim.events
+    assert len(sev.fine_bodies) == len(ids)
+    np.testing.assert_allclose(sorted(y["particle_mass"][i] for i in ids),
+                               sorted(v.particle.mass for v in sim.host.bodies()), rtol=1e-12)

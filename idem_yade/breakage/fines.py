@@ -133,8 +133,8 @@ _CONNECT = np.ones((3, 3, 3), dtype=bool)
 
 def _pieces(box, max_voxels):
     """``(mask, start)`` of each chip of the voxels ``box`` (a bool grid with a free border): its 26-connected
-    pieces, each cut by a cubic lattice of ``max_voxels`` cells (anchored at the piece's low corner) when it is
-    larger; ``mask`` is on the piece's box grown by a voxel, whose low corner is ``start`` (int index of ``box``)."""
+    pieces, each cut by a cubic lattice of cells of a³ <= ``max_voxels`` voxels (a an integer; anchored at the
+    piece's low corner) when it is larger; ``mask`` is on the piece's box grown by a voxel, whose low corner is ``start`` (int index of ``box``)."""
     labels, _ = ndimage.label(box, structure=_CONNECT)
     for k, sl in enumerate(ndimage.find_objects(labels), start=1):
         sl = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
@@ -144,9 +144,9 @@ def _pieces(box, max_voxels):
         if max_voxels is None or n <= max_voxels:
             yield own, start
             continue
-        a = float(max_voxels) ** (1.0 / 3.0)  # the cell's side, voxels
+        a = max(1, int(math.floor(float(max_voxels) ** (1.0 / 3.0) + 1e-9)))  # the cell's side: a³ <= max_voxels
         grid = np.indices(own.shape).reshape(3, -1).T
-        cell = np.floor((grid - 1) / a).astype(np.int64)  # (the box's first row is the free border)
+        cell = (grid - 1) // a  # (the box's first row is the free border)
         key = (cell[:, 0] * 4096 + cell[:, 1]) * 4096 + cell[:, 2]
         key = key.reshape(own.shape)
         for c in np.unique(key[own]):
@@ -160,8 +160,8 @@ def chips_of_voxels(parent, index, *, pos, rot, vel, angvel, max_voxels=None):
     """The chips of some voxels of ``parent``, each with its fine body's place and radius.
 
     A chip is a 26-connected piece of the voxels; one larger than ``max_voxels`` (a
-    comminuted grain, or chips that touch) is cut by a cubic lattice of cells of
-    ``max_voxels`` voxels into pieces below the minimum fragment, so that every fine body
+    comminuted grain, or chips that touch) is cut by a cubic lattice of cells of at most
+    ``max_voxels`` voxels (a whole number across) into pieces below the minimum fragment, so that every fine body
     is at most the minimum fragment, each inside its own voxels.
 
     Parameters
