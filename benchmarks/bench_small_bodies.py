@@ -1,4 +1,5 @@
-"""What a body at the comminution limit costs (issue 21, item 4): its nodes, its contact's step time, its critical step.
+"""What a body at the comminution limit costs (issue 21, item 4): its nodes, its contact's step time, its critical step;
+and a pack with ten times more fine bodies than grains, per step, against the grains alone.
 
 Run with Debian's interpreter from the repository root::
 
@@ -13,6 +14,15 @@ tenth of the grain's voxel (1.6 µm), on the grain's outer surface (its top) and
 stiffness, Table 1's K); the timings alternate the two bodies in one process and give
 the median of each and their ratio. The critical step is the contact's own
 ``sqrt(m* / Σ k)``. Nothing is asserted; times are of this machine.
+
+The pack (``--pack``, or by default after the single bodies): 27 grains (0.75 mm
+spheres at :data:`PACK_VOXELS` voxels) on a cubic lattice, each touching its neighbours
+by 0.5 µm, in a box of six walls, and 270 fine bodies at the default comminution limit
+(d = 128 µm, :func:`idem_yade.breakage.fines.fine_body`, the bodies breakage makes) put
+at random in the voids, each touching a grain by 0.5 µm. Both scenes step in the
+standalone engine (``Engine.step``, contacts and motion, no gravity); the timings alternate
+the two in one process, blocks of :data:`PACK_STEPS` steps, and give the median per step
+and the ratio.
 """
 
 from __future__ import annotations
@@ -26,9 +36,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from idem_yade.breakage import fines as fn  # noqa: E402
 from idem_yade.breakage import resample as rs  # noqa: E402
 from idem_yade.breakage.fracture import GrainVoxels  # noqa: E402
 from idem_yade.mechanics.contact import ContactModel, ContactParams  # noqa: E402
+from idem_yade.mechanics.integrator import Engine  # noqa: E402
+from idem_yade.mechanics.scene import Material, Scene  # noqa: E402
 from idem_yade.particles import grains  # noqa: E402
 from idem_yade.particles.frames import matrix_to_quat  # noqa: E402
 from idem_yade.particles.particle import ImageParticle  # noqa: E402
@@ -36,6 +49,10 @@ from idem_yade.particles.particle import ImageParticle  # noqa: E402
 D = 0.75e-3
 VOXELS = 48
 FRACTION = 0.005
+PACK_VOXELS = 20
+PACK_SIDE = 3
+PACK_FINES = 10  # fine bodies per grain
+PACK_STEPS = 20
 
 
 def limit_body(parent):
@@ -91,5 +108,75 @@ def main():
     print(f"  step-time ratio limit body / grain: {med['limit body'] / med['grain']:.2f}")
 
 
+def pack_scenes(seed=1):
+    """``(grains alone, grains + fine bodies)``: two :class:`Scene` of the pack benchmark."""
+    h = D / PACK_VOXELS
+    grain = ImageParticle.from_mask(grains.sphere(PACK_VOXELS), h, density=2650.0, node_spacing=2 * h)
+    r_g = float(np.max(np.linalg.norm(grain.nodes, axis=1)))
+    a = 2.0 * r_g - 0.5e-6  # lattice spacing: neighbours touch by 0.5 µm
+    centres = np.array([[i, j, k] for i in range(PACK_SIDE) for j in range(PACK_SIDE) for k in range(PACK_SIDE)],
+                       dtype=np.float64) * a
+    d_lim = D * FRACTION ** (1.0 / 3.0)
+    rng = np.random.default_rng(seed)
+    fines = []
+    lo, hi = centres.min(axis=0) - r_g, centres.max(axis=0) + r_g
+    while len(fines) < PACK_FINES * len(centres):
+        chip = fn.Chip(n_voxels=1, volume=math.pi / 6 * d_lim**3, mass=2650.0 * math.pi / 6 * d_lim**3,
+                       centroid=np.zeros(3), vel=np.zeros(3), angvel=np.zeros(3), place=np.zeros(3),
+                       place_grid=np.zeros(3), grid_rotation=np.eye(3), radius=d_lim / 2, at_centroid=True)
+        body = fn.fine_body(chip)
+        r_f = body.bounding_radius
+        # a random direction from a random grain, touching it by 0.5 µm
+        g = centres[rng.integers(len(centres))]
+        u = rng.normal(size=3)
+        p = g + u / np.linalg.norm(u) * (r_g + r_f - 0.5e-6)
+        if np.any(p - r_f < lo) or np.any(p + r_f > hi):
+            continue
+        dg = np.linalg.norm(centres - p, axis=1)
+        if np.sum(dg < r_g + r_f - 0.5e-6 - 1e-9) > 0 or any(np.linalg.norm(q - p) < 2 * r_f for q, _ in fines):
+            continue
+        fines.append((p, body))
+    scenes = []
+    for with_fines in (False, True):
+        sc = Scene(material=Material(mu=0.4), dt=1e-9, damping=0.5)
+        for c in centres:
+            sc.add_body(grain, pos=c, meta={"parent": -1, "original": 0})
+        if with_fines:
+            for p, body in fines:
+                sc.add_body(body, pos=p, meta={"parent": 0, "original": 0, "kind": fn.FINE_KIND})
+        for axis in range(3):
+            for side, sign in ((lo, 1.0), (hi, -1.0)):
+                n = np.zeros(3)
+                n[axis] = sign
+                sc.add_wall(tuple(side * np.abs(n) + (lo + hi) / 2 * (1 - np.abs(n))), tuple(n))
+        scenes.append(sc)
+    return scenes, grain, fines
+
+
+def pack():
+    """Per-step cost of the pack with 10× fine bodies against the grains alone (alternating blocks)."""
+    (alone, mixed), grain, fines = pack_scenes()
+    engines = {"grains": Engine(alone, allow_overlap=True), "grains + fines": Engine(mixed, allow_overlap=True)}
+    for eng in engines.values():
+        eng.step(PACK_STEPS)  # compile and settle the pair lists
+    times = {k: [] for k in engines}
+    for _ in range(15):
+        for name, eng in engines.items():
+            t = time.perf_counter()
+            eng.step(PACK_STEPS)
+            times[name].append((time.perf_counter() - t) / PACK_STEPS)
+    body = fines[0][1]
+    print(f"pack: {len(alone.bodies)} grains ({PACK_VOXELS} voxels, {grain.nodes.shape[0]} nodes each) and "
+          f"{len(fines)} fine bodies (d = {2 * body.bounding_radius * 1e6:.0f} µm, {body.nodes.shape[0]} nodes each)")
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    for name, eng in engines.items():
+        print(f"  {name:15s}: {med[name] * 1e3:7.2f} ms/step (median of 15 blocks of {PACK_STEPS}), "
+              f"step in force {eng.dt * 1e9:.3g} ns, critical-step bound (every node in contact) "
+              f"{eng.critical_timestep() * 1e9:.3g} ns")
+    print(f"  step-time ratio grains + fines / grains: {med['grains + fines'] / med['grains']:.2f}")
+
+
 if __name__ == "__main__":
-    main()
+    if "--pack" not in sys.argv:
+        main()
+    pack()
