@@ -102,7 +102,7 @@ def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_ar
     """A 16-voxel sphere crushed to 0.15 mm (σ_B = 20 MPa, minimum fragment 8 % of it): several
     breakages make fine bodies; the mass in bodies is the initial mass to 1e-12 at every output
     row (no fines record), no event breaks a fine body, the grading counts them at their
-    chips' size, and the VTK frames flag them (``kind`` 2)."""
+    chips' size, and the VTK frames and renderings flag them (``kind`` 2)."""
     setup = SingleSphereSetup(grain_voxels=16, strength=20e6, min_fragment_fraction=0.08, target_displacement=0.15e-3,
                               output_interval=2e-6, vtk_interval=2e-5)
     out = tmp_path / "run"
@@ -137,6 +137,10 @@ def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_ar
             for b, kd in zip(bodies, m.cell_data["kind"][k].ravel()):
                 kinds[int(b)] = int(kd)
     assert {b for b, kd in kinds.items() if kd == 2} == {v.id for v in fine}
+    # and the renderings read them as fine bodies (drawn in the dark shade)
+    from idem_yade.results.render import scene_from_vtu
+
+    assert {sf.body_id for sf in scene_from_vtu(vtus[-1]).surfaces if sf.fine} == {v.id for v in fine}
 
 
 def test_a_comminuted_grain_stays_as_fine_bodies_that_carry_the_plates(tmp_path):
