@@ -56,7 +56,7 @@ from yade import wrapper as _yw
 from yade import Quaternion as _Quaternion, Vector3 as _Vector3
 
 from ..results.analysis import kinetic_energy as _kinetic_energy
-from ..results.palette import grain_colour
+from ..results.palette import body_colour
 from ._yade_bodies import YADE_NONDIAGONAL_LIMIT, level_set_shape, levelset_mass_properties, particle_body, wall_body
 from ._yade_loop import O, HostTimings, YadeHost
 from .base import BodyView, Crossing, HostBase, initial_of, overlap_tolerance, refuse_overlaps
@@ -197,8 +197,7 @@ class YadeSimHost(HostBase):
             elif i in bodies:
                 b = bodies[i]
                 got = h.add_particle(b["particle"], b["pos"], b["quat"], b["vel"], b["angvel"], angmom=b["angmom"],
-                                     meta=b["meta"], shape=shape,
-                                     color=grain_colour(int(b["meta"].get("original", i))))
+                                     meta=b["meta"], shape=shape, color=body_colour(b["meta"], i))
             else:  # an id erased during the run (a grain that broke): YADE never reuses ids
                 got = O.bodies.append(_yw.Body())
                 O.bodies.erase(got)
@@ -311,11 +310,10 @@ class YadeSimHost(HostBase):
         return self.host.friction
 
     def replace(self, parent_id, fragments):
-        """Replace a grain by its fragments, each in its original grain's colour (as the parent);
-        with none (comminution) the grain is only erased."""
+        """Replace a grain by its fragments, each in its original grain's colour (as the parent; fine bodies
+        darker); with none (comminution into vanishing fines) the grain is only erased."""
         original = int(self.host.meta[parent_id].get("original", parent_id))
-        pieces = [dict(f, shape=self.shape, color=grain_colour(int((f.get("meta") or {}).get("original", original))))
-                  for f in fragments]
+        pieces = [dict(f, shape=self.shape, color=body_colour(f.get("meta"), original)) for f in fragments]
         return self.host.replace(parent_id, pieces)
 
     def set_wall_velocity(self, id, velocity):

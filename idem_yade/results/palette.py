@@ -6,7 +6,7 @@ no imports beyond the standard library, so any module (the YADE host included) c
 
 from __future__ import annotations
 
-__all__ = ["GRAIN_PALETTE", "grain_colour"]
+__all__ = ["GRAIN_PALETTE", "FINE_SHADE", "body_colour", "grain_colour"]
 
 #: matplotlib's tab10 colours, then their light tab20 companions; ids cycle through the 20.
 GRAIN_PALETTE = (
@@ -34,3 +34,17 @@ def grain_colour(original_id):
         raise ValueError(f"original_id must be an integer >= 0, got {original_id!r}")
     code = GRAIN_PALETTE[int(original_id) % len(GRAIN_PALETTE)]
     return tuple(int(code[k:k + 2], 16) / 255.0 for k in (1, 3, 5))
+
+
+#: Shade of a fine body (unbreakable, below the minimum fragment) relative to its grain's colour.
+FINE_SHADE = 0.5
+
+
+def body_colour(meta, original_id):
+    """RGB in [0, 1] of a body of ``meta``: its original grain's colour (``meta["original"]``, else
+    ``original_id``), in :data:`FINE_SHADE` for a fine body (``meta["kind"] == "fine"``)."""
+    meta = meta or {}
+    rgb = grain_colour(int(meta.get("original", original_id)))
+    if meta.get("kind") == "fine":
+        return tuple(FINE_SHADE * c for c in rgb)
+    return rgb
