@@ -1,8 +1,8 @@
 """Material below the minimum fragment that stays in the mechanics: chips and their fine bodies (docs/design.md §5).
 
 A broken grain's voxels that end in no fragment (the chips below the minimum fragment, or
-the whole grain when it is comminuted) are cut into 26-connected **chips**
-(:func:`chips_of_voxels`). With ``BreakageConfig(fines="bodies")`` (the default) each chip
+the whole grain when it is comminuted) are cut into **chips** (:func:`chips_of_voxels`):
+26-connected pieces, the larger ones cut by a lattice below the minimum fragment. With ``BreakageConfig(fines="bodies")`` (the default) each chip
 becomes one **fine body** (:func:`fine_body`): an unbreakable sphere that carries load
 with the contact law every grain has.
 
@@ -27,8 +27,9 @@ with the contact law every grain has.
   voxel instead (``Chip.at_centroid`` False; the centroid moves by less than the chip's
   size, the momentum stays exact).
 - **True size.** A shrunk sphere is denser than the material, not smaller in the
-  accounts: :attr:`Chip.volume` (the chip's voxels, ``mass / ρ``) is what the grading,
-  B_r and the void ratio count (the bodies' ``meta["volume"]``).
+  accounts: :attr:`Chip.volume` (the chip's voxels, ``mass / ρ``) is what the grading
+  and B_r count (the bodies' ``meta["volume"]``, :func:`true_diameter`), and the void
+  ratio's solids are the initial mass over the density, now all in bodies.
 
 Nothing here knows about engines; :mod:`idem_yade.runner.loop` books the bodies.
 """
@@ -55,7 +56,7 @@ log = logging.getLogger(__name__)
 #: the fines record only).
 FINES_MODES = ("bodies", "vanish")
 
-#: Voxels across the sphere mask of a fine body (its nodes: about 40 at the default spacing
+#: Voxels across the sphere mask of a fine body (its nodes: about 50 at the default spacing
 #: of 2 of its voxels).
 FINE_VOXELS = 8
 
