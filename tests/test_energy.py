@@ -101,12 +101,14 @@ def test_energy_account_sums_and_residual():
 
 @pytest.fixture(scope="module")
 def crushed(tmp_path_factory):
-    """The single sphere at 24 voxels, 60,000 steps (0.12 mm): splits, chips and comminutions."""
+    """The single sphere at 24 voxels, 60,000 steps (0.12 mm): splits, chips and comminutions; the fines
+    vanish (``fines="vanish"``), so that the account's fines term is tested (the fine bodies' account:
+    tests/test_fine_bodies.py)."""
     from idem_yade.experiments.setups import SingleSphereSetup
     from idem_yade.runner import run_standalone
 
     out = tmp_path_factory.mktemp("crushed") / "run"
-    setup = SingleSphereSetup(grain_voxels=24, output_every=500, vtk_every=10**9)
+    setup = SingleSphereSetup(grain_voxels=24, output_every=500, vtk_every=10**9, fines="vanish")
     sim = run_standalone(setup, out, progress=False, n_steps=60000, vtk=False)
     return sim, out
 
@@ -166,7 +168,7 @@ def test_figures_of_the_grading_breakage_and_energy_account(crushed, tmp_path):
 
 
 def test_the_energy_account_closes_where_a_fragment_lands_in_an_unseen_overlap(tmp_path):
-    """The same run with one BLAS thread (as in the Docker image) takes another trajectory: at
+    """The same run (fines vanishing) with one BLAS thread (as in the Docker image) takes another trajectory: at
     step 38,400 a fragment's new node lands where its parent's surface overlapped a grain it
     had no spring with, by 12 µm between nodes. That node is moved out with the others (the
     grains around the parent, not only its contacts, are obstacles for keep_out); left in,
@@ -180,7 +182,7 @@ def test_the_energy_account_closes_where_a_fragment_lands_in_an_unseen_overlap(t
         "from idem_yade.experiments.setups import SingleSphereSetup\n"
         "from idem_yade.runner import run_standalone\n"
         "from idem_yade.results import analysis\n"
-        "setup = SingleSphereSetup(grain_voxels=24, output_every=500, vtk_every=10**9)\n"
+        "setup = SingleSphereSetup(grain_voxels=24, output_every=500, vtk_every=10**9, fines='vanish')\n"
         "run_standalone(setup, sys.argv[1], progress=False, n_steps=60000, vtk=False)\n"
         "ts = analysis.load_timeseries(sys.argv[1])\n"
         "work = ts['energy_wall_work'] + ts['energy_gravity_work']\n"

@@ -59,8 +59,9 @@ def _depth(body, points):
 def test_chips_are_below_the_minimum_inside_their_voxels_and_keep_mass_and_momentum():
     """The top third of a 20-voxel sphere as fines, cut below a 120-voxel minimum: every chip
     at most 120 voxels; its fine body has its mass exactly, its centre in its voxels, no node
-    inside a sibling (the fragment below or another fine body) and no sibling node inside it;
-    the chips' mass and momentum add up to the voxels' to 1e-12."""
+    inside a sibling (the fragment below, whose smoothed field fills the notches a little, or
+    another fine body) and no sibling node inside it; the chips' mass and momentum add up to
+    the voxels' to 1e-12, before and after fitting them outside the fragment."""
     parent = _sphere()
     idx = np.argwhere(parent.mask)
     zc = idx[:, 2].min() + 0.67 * (idx[:, 2].max() - idx[:, 2].min())
@@ -75,22 +76,25 @@ def test_chips_are_below_the_minimum_inside_their_voxels_and_keep_mass_and_momen
     assert sum(c.mass for c in part.chips) == pytest.approx(part.mass, rel=1e-12)
     mom = sum(c.mass * c.vel for c in part.chips)
     np.testing.assert_allclose(mom, part.momentum, rtol=1e-12, atol=1e-12 * np.abs(part.momentum).max())
-    bodies = fn.fine_bodies(part, parent_id=0, meta={"original": 0, "generation": 0})
-    assert len(bodies) == len(part.chips)
-    for b, c in zip(bodies, part.chips):
-        assert b["particle"].mass == c.mass and fn.is_fine(b["meta"]) and b["meta"]["strength"] == math.inf
-        assert b["meta"]["volume"] == c.volume and 0.0 < c.radius <= (3 * c.volume / (4 * np.pi)) ** (1 / 3)
-        np.testing.assert_allclose(b["pos"], c.place, rtol=0, atol=1e-9 * H)
-        if c.at_centroid:
-            np.testing.assert_allclose(b["pos"], c.centroid, rtol=0, atol=1e-9 * H)
-        np.testing.assert_array_equal(b["vel"], c.vel)
-    assert sum(c.at_centroid for c in part.chips) >= len(part.chips) // 2
     # the rest of the sphere as its sibling fragment, on the parent's grid frame, placed by its pose
     lower = np.zeros_like(parent.mask)
     lower[tuple(idx[~top].T)] = True
     frag = ImageParticle.from_mask(lower, H, density=2650.0, origin=parent.field_origin, parent=parent)
     g = rot @ parent.axes.T
     sib = dict(particle=frag, pos=pos + g @ (frag.centroid - parent.centroid), quat=matrix_to_quat(g @ frag.axes))
+    bodies = fn.fine_bodies(part, parent_id=0, meta={"original": 0, "generation": 0}, siblings=[frag])
+    chips = fn.fit_to_siblings(part.chips, [frag])
+    assert len(bodies) == len(chips) and sum(c.mass for c in chips) == pytest.approx(part.mass, rel=1e-12)
+    np.testing.assert_allclose(sum(c.mass * c.vel for c in chips), part.momentum, rtol=1e-12,
+                               atol=1e-12 * np.abs(part.momentum).max())
+    for b, c in zip(bodies, chips):
+        assert b["particle"].mass == c.mass and fn.is_fine(b["meta"]) and b["meta"]["strength"] == math.inf
+        assert b["meta"]["volume"] == c.volume and 0.0 < c.radius <= (3 * c.volume / (4 * np.pi)) ** (1 / 3)
+        np.testing.assert_allclose(b["pos"], c.place, rtol=0, atol=1e-9 * H)
+        if c.at_centroid:
+            np.testing.assert_allclose(b["pos"], c.centroid, rtol=0, atol=1e-9 * H)
+        np.testing.assert_array_equal(b["vel"], c.vel)
+    assert sum(c.at_centroid for c in chips) >= len(chips) // 2
     placed = [sib] + bodies
     for a, pa in enumerate(placed):
         for b, pb in enumerate(placed):
@@ -101,7 +105,8 @@ def test_chips_are_below_the_minimum_inside_their_voxels_and_keep_mass_and_momen
 def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_are_never_broken(tmp_path):
     """A 16-voxel sphere crushed to 0.15 mm (σ_B = 20 MPa, minimum fragment 8 % of it): several
     breakages make fine bodies; the mass in bodies is the initial mass to 1e-12 at every output
-    row (no fines record), no event breaks a fine body, the grading counts them at their
+    row (no fines record), the energy account closes without a fines term, no event breaks a
+    fine body, the grading counts them at their
     chips' size, and the VTK frames and renderings flag them (``kind`` 2)."""
     setup = SingleSphereSetup(grain_voxels=16, strength=20e6, min_fragment_fraction=0.08, target_displacement=0.15e-3,
                               output_interval=2e-6, vtk_interval=2e-5)
@@ -111,6 +116,10 @@ def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_ar
     m0 = sim.initial_mass
     assert np.abs(ts["mass_total"] / m0 - 1.0).max() <= 1e-12
     assert np.all(ts["fines_mass"] == 0.0) and sim.fines.mass == 0.0
+    # the energy account closes without a fines term: nothing leaves (5 % of the work, as with vanishing fines)
+    work = ts["energy_wall_work"] + ts["energy_gravity_work"]
+    assert np.all(ts["energy_fines"] == 0.0) and work[-1] > 0.0
+    assert np.max(np.abs(ts["energy_residual"][work > 0]) / work[work > 0]) <= 0.05
     made = [e for e in sim.events if e.fine_bodies]
     assert len(sim.events) >= 3 and len(made) >= 2
     fine_ids = {i for e in sim.events for i in e.fine_bodies}

@@ -47,7 +47,7 @@ from ..particles.frames import matrix_to_quat
 from ..particles.particle import ImageParticle
 
 __all__ = ["Chip", "FINES_MODES", "FINE_VOXELS", "FINE_MARGIN", "FINE_KIND", "chips_of_voxels", "fine_body", "fine_bodies",
-           "is_fine", "true_diameter"]
+           "fit_to_siblings", "is_fine", "true_diameter"]
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +101,10 @@ class Chip:
         The fine body's radius, m: the equal-volume radius, shrunk to fit inside the chip's voxels.
     at_centroid : bool
         Whether ``place`` is the centroid.
+    voxels_grid : (n, 3) float64 or None
+        Its voxels' centres in the parent's grid frame, m (for :func:`fit_to_siblings`).
+    voxel_size : float
+        The parent's voxel size, m.
     """
 
     n_voxels: int
@@ -114,6 +118,8 @@ class Chip:
     grid_rotation: np.ndarray
     radius: float
     at_centroid: bool
+    voxels_grid: np.ndarray | None = None
+    voxel_size: float = 0.0
 
     @property
     def diameter(self):
@@ -220,17 +226,114 @@ def chips_of_voxels(parent, index, *, pos, rot, vel, angvel, max_voxels=None):
         g_rot = rot @ parent.axes.T
         pg = grid[1].copy()
         wc = w.copy()
-        for a in (c, place, vc, pg, wc, g_rot):
+        vox = parent.field_origin + h * (off + loc)
+        for a in (c, place, vc, pg, wc, g_rot, vox):
             a.flags.writeable = False
         chips.append(Chip(n_voxels=int(nv), volume=float(nv * h**3), mass=float(parent.density * nv * h**3),
                           centroid=c, vel=vc, angvel=wc, place=place, place_grid=pg, grid_rotation=g_rot,
-                          radius=float(radius), at_centroid=at_c))
+                          radius=float(radius), at_centroid=at_c, voxels_grid=vox, voxel_size=float(h)))
     chips.sort(key=lambda ch: -ch.n_voxels)
     moved = sum(not ch.at_centroid for ch in chips)
     if moved:
         log.debug("%d of %d chips too thin at their centroid: their fine bodies sit at their deepest voxel",
                   moved, len(chips))
     return tuple(chips)
+
+
+#: Candidate centres a chip's fine body is tried at (its centroid, then its deepest voxels).
+FIT_CANDIDATES = 64
+
+#: The least radius of a fine body, in the parent's voxels; a chip with less room anywhere
+#: joins its nearest chip (mass, volume and momentum added).
+FIT_MIN_ROOM = 0.05
+
+
+def _room(ch, siblings):
+    """``(candidates (k, 3) grid m, room (k,) voxels)``: the radius a sphere may have at each candidate centre
+    of ``ch``: inside its voxels and outside every sibling's field (its distance ``-D / |∇D|``), less
+    :data:`FINE_MARGIN`."""
+    from ..particles.field import trilinear
+
+    h = ch.voxel_size
+    vox = np.asarray(ch.voxels_grid, dtype=np.float64)
+    base = vox.min(axis=0) - h
+    idx = np.rint((vox - base) / h).astype(np.int64)
+    own = np.zeros(tuple(idx.max(axis=0) + 2), dtype=bool)
+    own[tuple(idx.T)] = True
+    depth = ndimage.distance_transform_edt(own)[tuple(idx.T)]
+    cand = np.vstack([vox.mean(axis=0), vox[np.argsort(-depth, kind="stable")[:FIT_CANDIDATES]]])
+    loc = (cand - base) / h
+    cell = np.clip(np.rint(loc).astype(np.int64), 0, np.array(own.shape) - 1)
+    room = np.array([_clearance(own, q) if own[tuple(k)] else 0.0 for q, k in zip(loc, cell)])
+    for sib in siblings:
+        d, g = trilinear(sib.field, sib.field_origin, sib.voxel_size, cand)
+        room = np.minimum(room, -d / np.maximum(np.linalg.norm(g, axis=1), 0.5) / h)
+    return cand, room - FINE_MARGIN
+
+
+def fit_to_siblings(chips, siblings):
+    """The chips with their fine bodies' centres and radii fitted outside the sibling fragments' fields too.
+
+    A fragment's smoothed field reaches a little beyond its voxels where a chip left a notch
+    (a concave edge fills in), so a sphere inside the chip's voxels alone may start inside
+    it. Each chip's body goes to its centroid if the room there is at least its
+    equal-volume radius (or 0.4 voxel), else to the candidate with the most room
+    (:data:`FIT_CANDIDATES` of its deepest voxels), its radius the room there (at most the
+    equal-volume radius). A chip with less than :data:`FIT_MIN_ROOM` voxel of room
+    anywhere joins the nearest chip that has room: mass, volume and momentum add up, so
+    both stay exact.
+
+    Parameters
+    ----------
+    chips : sequence of Chip
+    siblings : sequence of ImageParticle
+        The fragments of the same breakage, on the parent's grid frame.
+
+    Returns
+    -------
+    tuple of Chip
+    """
+    import dataclasses
+
+    if not siblings:
+        return tuple(chips)
+    placed, lost = [], []
+    for ch in chips:
+        if ch.voxels_grid is None:
+            placed.append(ch)
+            continue
+        cand, room = _room(ch, siblings)
+        r_eq = (3.0 * ch.n_voxels / (4.0 * math.pi)) ** (1.0 / 3.0)
+        k = 0 if room[0] >= min(r_eq, 0.4) else int(np.argmax(room))
+        if room[k] < FIT_MIN_ROOM:
+            lost.append(ch)
+            continue
+        g = np.asarray(ch.grid_rotation)
+        pg = cand[k].copy()
+        place = np.asarray(ch.place) + g @ (pg - np.asarray(ch.place_grid))
+        for a in (pg, place):
+            a.flags.writeable = False
+        placed.append(dataclasses.replace(ch, place=place, place_grid=pg, radius=float(min(r_eq, room[k]) * ch.voxel_size),
+                                          at_centroid=k == 0))
+    if lost and not placed:  # no chip has room: the largest keeps the least radius (logged)
+        big = max(lost, key=lambda c: c.n_voxels)
+        log.warning("no chip of %d has room for a fine body outside its siblings: one of %.3g m radius",
+                    len(lost), FIT_MIN_ROOM * big.voxel_size)
+        placed.append(dataclasses.replace(big, radius=FIT_MIN_ROOM * big.voxel_size))
+        lost.remove(big)
+    for ch in lost:
+        j = int(np.argmin([np.linalg.norm(np.asarray(p.centroid) - ch.centroid) for p in placed]))
+        p = placed[j]
+        m = p.mass + ch.mass
+        c = (p.mass * np.asarray(p.centroid) + ch.mass * np.asarray(ch.centroid)) / m
+        v = (p.mass * np.asarray(p.vel) + ch.mass * np.asarray(ch.vel)) / m
+        for a in (c, v):
+            a.flags.writeable = False
+        placed[j] = dataclasses.replace(p, n_voxels=p.n_voxels + ch.n_voxels, volume=p.volume + ch.volume, mass=m,
+                                        centroid=c, vel=v, at_centroid=False, voxels_grid=None)
+    if lost:
+        log.debug("%d chips without room outside their siblings joined their nearest chip", len(lost))
+    return tuple(placed)
 
 
 _TEMPLATE = {}
@@ -279,7 +382,7 @@ def fine_body(chip, *, voxels=FINE_VOXELS):
     return p
 
 
-def fine_bodies(part, *, parent_id, meta):
+def fine_bodies(part, *, parent_id, meta, siblings=()):
     """The new bodies of a :class:`~idem_yade.breakage.fragment.FinesPart`'s chips, as hosts take them.
 
     Parameters
@@ -289,6 +392,9 @@ def fine_bodies(part, *, parent_id, meta):
         The broken grain's id.
     meta : dict
         The broken grain's meta (``original``, ``generation``, ``original_volume``).
+    siblings : sequence of ImageParticle
+        The breakage's fragments: the bodies are fitted outside their fields
+        (:func:`fit_to_siblings`).
 
     Returns
     -------
@@ -302,7 +408,7 @@ def fine_bodies(part, *, parent_id, meta):
         return []
     gen = int(meta.get("generation", 0)) + 1
     out = []
-    for ch in part.chips:
+    for ch in fit_to_siblings(part.chips, list(siblings)):
         p = fine_body(ch)
         g = np.asarray(ch.grid_rotation)
         out.append(dict(  # placed as a fragment is: the parent's grid frame carried by its pose

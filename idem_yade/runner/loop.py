@@ -470,7 +470,8 @@ class Simulation:
                                kinetic=views_kinetic_energy(views), fines_elastic=0.0, fines_kinetic=0.0)
             self._report_minimum(view.id, res.minimum)
             as_bodies = self.config.fines == "bodies"
-            fines_new = _fn.fine_bodies(res.fines, parent_id=view.id, meta=view.meta) if as_bodies else []
+            fines_new = (_fn.fine_bodies(res.fines, parent_id=view.id, meta=view.meta,
+                                         siblings=[f.particle for f in res.fragments]) if as_bodies else [])
             if res.fines is not None and not as_bodies:
                 springs = 0.0
                 if not res.fragments:  # the whole grain leaves: its springs go with it
