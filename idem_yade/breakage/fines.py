@@ -2,9 +2,11 @@
 
 A broken grain's voxels that end in no fragment (the chips below the minimum fragment, or
 the whole grain when it is comminuted) are cut into **chips** (:func:`chips_of_voxels`):
-26-connected pieces, the larger ones cut by a lattice below the minimum fragment. With ``BreakageConfig(fines="bodies")`` (the default) each chip
-becomes one **fine body** (:func:`fine_body`): an unbreakable sphere that carries load
-with the contact law every grain has.
+26-connected pieces, the larger ones cut by a lattice below the minimum fragment. With
+``BreakageConfig(fines="bodies")`` (the default) each chip becomes one **fine body**
+(:func:`fine_body`): an unbreakable sphere that carries load with the contact law every
+grain has, fitted inside its chip's voxels and outside the sibling fragments
+(:func:`fit_to_siblings`).
 
 - **Why spheres.** A fine body is never broken again, so it needs no inside to be
   resolved (no stress field, no fracture path); what it must do is touch its neighbours
@@ -21,8 +23,9 @@ with the contact law every grain has.
   in bodies, to rounding.
 - **No overlap.** The sphere sits at the chip's centroid with the chip's equal-volume
   radius, shrunk to fit inside the chip's voxels (the distance from the centroid to the
-  nearest voxel that is not the chip's, less :data:`FINE_MARGIN` voxel): it cannot reach
-  the sibling fragments or chips, which own the other voxels. A chip whose centroid is
+  nearest voxel that is not the chip's, less :data:`FINE_MARGIN` voxel) and outside the
+  sibling fragments' smoothed fields (which fill a chip's notch a little): it cannot reach
+  the sibling fragments or chips. A chip whose centroid is
   outside it or too close to its edge (a curved sliver) gets its sphere at its deepest
   voxel instead (``Chip.at_centroid`` False; the centroid moves by less than the chip's
   size, the momentum stays exact).
@@ -46,8 +49,8 @@ from scipy import ndimage
 from ..particles.frames import matrix_to_quat
 from ..particles.particle import ImageParticle
 
-__all__ = ["Chip", "FINES_MODES", "FINE_VOXELS", "FINE_MARGIN", "FINE_KIND", "chips_of_voxels", "fine_body", "fine_bodies",
-           "fit_to_siblings", "is_fine", "true_diameter"]
+__all__ = ["Chip", "FINES_MODES", "FINE_VOXELS", "FINE_MARGIN", "FINE_KIND", "chips_of_voxels", "fine_body",
+           "fine_bodies", "fit_to_siblings", "is_fine", "true_diameter"]
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +144,8 @@ _CONNECT = np.ones((3, 3, 3), dtype=bool)
 def _pieces(box, max_voxels):
     """``(mask, start)`` of each chip of the voxels ``box`` (a bool grid with a free border): its 26-connected
     pieces, each cut by a cubic lattice of cells of a³ <= ``max_voxels`` voxels (a an integer; anchored at the
-    piece's low corner) when it is larger; ``mask`` is on the piece's box grown by a voxel, whose low corner is ``start`` (int index of ``box``)."""
+    piece's low corner) when it is larger; ``mask`` is on the piece's box grown by a voxel, whose low corner is
+    ``start`` (int index of ``box``)."""
     labels, _ = ndimage.label(box, structure=_CONNECT)
     for k, sl in enumerate(ndimage.find_objects(labels), start=1):
         sl = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
@@ -313,8 +317,8 @@ def fit_to_siblings(chips, siblings):
         place = np.asarray(ch.place) + g @ (pg - np.asarray(ch.place_grid))
         for a in (pg, place):
             a.flags.writeable = False
-        placed.append(dataclasses.replace(ch, place=place, place_grid=pg, radius=float(min(r_eq, room[k]) * ch.voxel_size),
-                                          at_centroid=k == 0))
+        placed.append(dataclasses.replace(ch, place=place, place_grid=pg, at_centroid=k == 0,
+                                          radius=float(min(r_eq, room[k]) * ch.voxel_size)))
     if lost and not placed:  # no chip has room: the largest keeps the least radius (logged)
         big = max(lost, key=lambda c: c.n_voxels)
         log.warning("no chip of %d has room for a fine body outside its siblings: one of %.3g m radius",
