@@ -106,7 +106,7 @@ def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_ar
     """A 16-voxel sphere crushed to 0.15 mm (σ_B = 20 MPa, minimum fragment 8 % of it): several
     breakages make fine bodies; the mass in bodies is the initial mass to 1e-12 at every output
     row (no fines record), the energy account closes without a fines term, no event breaks a
-    fine body, the grading counts them at their
+    fine body, the series counts them apart from the grains, the grading counts them at their
     chips' size, and the VTK frames and renderings flag them (``kind`` 2)."""
     setup = SingleSphereSetup(grain_voxels=16, strength=20e6, min_fragment_fraction=0.08, target_displacement=0.15e-3,
                               output_interval=2e-6, vtk_interval=2e-5)
@@ -128,6 +128,9 @@ def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_ar
     fine = [v for v in views if fn.is_fine(v.meta)]
     assert fine and {v.id for v in fine} <= fine_ids
     assert sum(v.particle.mass for v in views) == pytest.approx(m0, rel=1e-12)
+    # the series counts grains and fine bodies apart: at the last row, as the host holds them
+    assert ts["fine_body_count"][-1] == len(fine) and ts["grain_count"][-1] == len(views) - len(fine)
+    assert ts["fine_body_count"][0] == 0 and ts["grain_count"][0] == 1
     # the grading of the last row: every body at its true size (a fine body's chip's)
     last = -1
     sizes = np.array([fn.true_diameter(v.particle, v.meta) for v in views])

@@ -428,7 +428,7 @@ _SHAPE_COLUMNS = dict(
 UNITS = {
     "series": {
         "step": "—", "time": "s", "top_displacement": "m", "top_force": "N", "bottom_force": "N",
-        "top_force_vec": "N", "bottom_force_vec": "N", "wall_pos": "m", "wall_force": "N", "grain_count": "—",
+        "top_force_vec": "N", "bottom_force_vec": "N", "wall_pos": "m", "wall_force": "N", "grain_count": "—", "fine_body_count": "—",
         "mass_total": "kg", "mass_fraction_min": "1", "mass_fraction_mean": "1", "mass_fraction_max": "1",
         "mass_share_min": "1", "mass_share_mean": "1", "mass_share_max": "1", "mean_displacement": "m",
         "original_displacement": "m", "kinetic_energy": "J", "kinetic_energy_translational": "J",
@@ -466,7 +466,7 @@ def _series_columns(n_orig, n_wall):
         "top_force": ("f8", ()), "bottom_force": ("f8", ()),
         "top_force_vec": ("f8", (3,)), "bottom_force_vec": ("f8", (3,)),
         "wall_pos": ("f8", w + (3,)), "wall_force": ("f8", w + (3,)),
-        "grain_count": ("i8", ()), "mass_total": ("f8", ()),
+        "grain_count": ("i8", ()), "fine_body_count": ("i8", ()), "mass_total": ("f8", ()),
         "mass_fraction_min": ("f8", ()), "mass_fraction_mean": ("f8", ()), "mass_fraction_max": ("f8", ()),
         "mass_share_min": ("f8", ()), "mass_share_mean": ("f8", ()), "mass_share_max": ("f8", ()),
         "mean_displacement": ("f8", ()), "original_displacement": ("f8", o + (3,)),

@@ -17,7 +17,7 @@ to a :class:`Recorder`; it records breakage events with
       ``top_displacement`` (m, travel of the top wall into the domain),
       ``top_force``/``bottom_force`` (N, compressive force the grains put on the wall,
       ``-F·n``), ``top_force_vec``/``bottom_force_vec`` (3, N), ``wall_pos``/``wall_force``
-      (W, 3), ``grain_count``, ``mass_total`` (kg), ``mass_fraction_min/mean/max``
+      (W, 3), ``grain_count`` (breakable grains), ``fine_body_count`` (unbreakable fine bodies), ``mass_total`` (kg), ``mass_fraction_min/mean/max``
       (the paper's mass fraction, grain mass / mass of its original grain, Fig. 15),
       ``mass_share_min/mean/max`` (grain mass / initial total mass), ``mean_displacement`` (m) and
       ``original_displacement`` (O, 3) (Fig. 16), ``kinetic_energy``,
@@ -807,7 +807,8 @@ class Recorder:
             "step": [s.step], "time": [s.time], "top_displacement": [top_disp],
             "top_force": [top_f], "bottom_force": [bot_f], "top_force_vec": [top_vec], "bottom_force_vec": [bot_vec],
             "wall_pos": [s.wall_pos], "wall_force": [s.wall_force],
-            "grain_count": [g], "mass_total": [float(s.mass.sum())],
+            "grain_count": [g - int(s.fine.sum())], "fine_body_count": [int(s.fine.sum())],
+            "mass_total": [float(s.mass.sum())],
             "mass_fraction_min": [mf.min], "mass_fraction_mean": [mf.mean], "mass_fraction_max": [mf.max],
             "mass_share_min": [share.min], "mass_share_mean": [share.mean], "mass_share_max": [share.max],
             "mean_displacement": [float(np.nanmean(dn)) if np.isfinite(dn).any() else math.nan],

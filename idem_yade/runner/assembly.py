@@ -57,10 +57,11 @@ def print_progress(info, stream=None):
     stream = sys.stdout if stream is None else stream
     eta = info["eta"]
     eta_s = f"{eta / 60:.1f} min" if math.isfinite(eta) and eta > 90 else f"{eta:.0f} s"
+    fines = f" (+{info['fine_bodies']} fine)" if info.get("fine_bodies") else ""
     print(
         f"step {info['step']:>9,}/{info['n_steps']:,}  t = {info['time'] * 1e6:8.2f} µs  "
         f"top wall {info['top_displacement'] * 1e3:6.4f} mm  {info['top_force']:8.3f} N  "
-        f"grains {info['grains']:3d}  breakages {info['breakages']:3d}  "
+        f"grains {info['grains']:3d}{fines}  breakages {info['breakages']:3d}  "
         f"{info['steps_per_second']:,.0f} steps/s  ETA {eta_s}",
         file=stream,
         flush=True,
