@@ -109,7 +109,7 @@ def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_ar
     fine body, the series counts them apart from the grains, the grading counts them at their
     chips' size, and the VTK frames and renderings flag them (``kind`` 2)."""
     setup = SingleSphereSetup(grain_voxels=16, strength=20e6, min_fragment_fraction=0.08, target_displacement=0.15e-3,
-                              output_interval=2e-6, vtk_interval=2e-5)
+                              output_interval=2e-6, vtk_interval=2e-5, fines="bodies")
     out = tmp_path / "run"
     sim = run_standalone(setup, out, progress=False, vtk=True)
     ts = analysis.load_timeseries(out)
@@ -156,7 +156,7 @@ def test_a_crushed_sphere_keeps_all_its_mass_in_bodies_at_every_row_and_fines_ar
 
 
 def test_a_comminuted_grain_stays_as_fine_bodies_that_carry_the_plates(tmp_path):
-    """The trapped grain of tests/test_fines.py, with fine bodies (the default): comminuted into
+    """The trapped grain of tests/test_fines.py, with fine bodies (``fines="bodies"``): comminuted into
     bodies below the 0.7 mm minimum that stay between the plates and carry them (the plate force
     rises again), where with ``fines="vanish"`` the force falls to zero for good."""
     setup = trapped_setup(fines="bodies")
@@ -200,8 +200,9 @@ def test_fines_mode_is_checked():
         BreakageConfig(fines="gone")
     with pytest.raises(ValueError, match="fines must be 'bodies'.*'gone'"):
         SingleSphereSetup(fines="gone")
-    assert BreakageConfig().fines == "bodies" and SingleSphereSetup().fines == "bodies"
-    assert dataclasses.replace(SingleSphereSetup(), fines="vanish").fines == "vanish"
+    # the default is "vanish" until fine bodies are cheap (docs/performance.md)
+    assert BreakageConfig().fines == "vanish" and SingleSphereSetup().fines == "vanish"
+    assert dataclasses.replace(SingleSphereSetup(), fines="bodies").fines == "bodies"
 
 
 @pytest.mark.yade

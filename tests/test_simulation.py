@@ -51,8 +51,8 @@ def test_single_sphere_splits_along_the_loading_axis_then_breaks_again(sphere_ru
 
 
 def test_mass_is_conserved_at_every_recorded_step(sphere_run):
-    """Bodies + fines = the initial mass, to 1e-12, at every row (the fines below the minimum fragment are fine
-    bodies)."""
+    """Grains + fines = the initial mass, to 1e-12, at every row (the default ``fines="vanish"``: the fines
+    are what left the mechanics; tests/test_fine_bodies.py runs ``fines="bodies"``)."""
     _, sim, out = sphere_run
     ts = analysis.load_timeseries(out)
     m = ts["mass_total"] + ts["fines_mass"]
@@ -63,12 +63,9 @@ def test_mass_is_conserved_at_every_recorded_step(sphere_run):
     events = analysis.load_events(out)
     grains = analysis.load_grains(out)
     assert events["parent"].size >= 2
-    # the fines of the events stay as fine bodies (the default): none in the fines record, and each
-    # event's fine bodies have its fines' mass
-    assert sim.fines.mass == 0.0 and np.sum(events["fines_mass"]) > 0.0
-    mass_grains = dict(zip(grains["id"].tolist(), grains["mass"].tolist()))
-    for ev in sim.events:
-        assert sum(mass_grains[i] for i in ev.fine_bodies) == pytest.approx(ev.fines_mass, rel=1e-12, abs=0.0)
+    # the fines of the events are the fines record, and no event made fine bodies
+    assert np.sum(events["fines_mass"]) == pytest.approx(sim.fines.mass, rel=1e-12)
+    assert all(not ev.fine_bodies for ev in sim.events)
     # each event's fragment masses and fines add up to its parent's mass: the parent's recorded mass, or
     # (a fragment that broke again before the next output row) the mass its own breakage event gave it
     mass_of = dict(zip(grains["id"].tolist(), grains["mass"].tolist()))

@@ -128,10 +128,11 @@ class BreakageConfig:
         parent's voxel size, and the voxel floor applies.
     fines : {"bodies", "vanish"}
         What the fines (chips below the minimum fragment, comminuted grains) become in
-        the engines: "bodies" (default) — one unbreakable sphere body per 26-connected
+        the engines: "bodies" — one unbreakable sphere body per 26-connected
         chip, of its exact mass, inside its voxels, carrying load
-        (:mod:`idem_yade.breakage.fines`); "vanish" — they leave the mechanics and are
-        booked in the run's fines record only (the behaviour before issue 21).
+        (:mod:`idem_yade.breakage.fines`); "vanish" (default, until fine bodies are
+        cheap: see docs/performance.md) — they leave the mechanics and are booked in the
+        run's fines record only.
         :func:`break_particle` returns the chips either way.
     random_strength : bool
         If True, :meth:`initial_strengths` draws σ_B per grain from a Weibull
@@ -156,7 +157,7 @@ class BreakageConfig:
     cost_percentiles: tuple = (1.0, 99.0)
     cascade: bool = False
     resample_voxels: float | None = None
-    fines: str = "bodies"
+    fines: str = "vanish"
     random_strength: bool = False
     seed: int | None = None
 

@@ -3,7 +3,7 @@
 A broken grain's voxels that end in no fragment (the chips below the minimum fragment, or
 the whole grain when it is comminuted) are cut into **chips** (:func:`chips_of_voxels`):
 26-connected pieces, the larger ones cut by a lattice below the minimum fragment. With
-``BreakageConfig(fines="bodies")`` (the default) each chip becomes one **fine body**
+``BreakageConfig(fines="bodies")`` (an option; the default is still ``"vanish"``, see docs/performance.md) each chip becomes one **fine body**
 (:func:`fine_body`): an unbreakable sphere that carries load with the contact law every
 grain has, fitted inside its chip's voxels and outside the sibling fragments
 (:func:`fit_to_siblings`).
@@ -55,7 +55,7 @@ __all__ = ["Chip", "FINES_MODES", "FINE_VOXELS", "FINE_MARGIN", "FINE_KIND", "ch
 log = logging.getLogger(__name__)
 
 #: What the material below the minimum fragment becomes: ``"bodies"`` (unbreakable fine
-#: bodies that carry load; the default) or ``"vanish"`` (it leaves the mechanics, booked in
+#: bodies that carry load) or ``"vanish"`` (the default: it leaves the mechanics, booked in
 #: the fines record only).
 FINES_MODES = ("bodies", "vanish")
 

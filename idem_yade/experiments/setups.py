@@ -176,7 +176,7 @@ class _Common:
     min_fragment_size: float | None = None  # m: minimum fragment as a volume-equivalent diameter (none: the fraction)
     min_fragment_voxels: int = 64  # voxels: floor of the minimum fragment (smaller pieces are not resolved)
     resample_voxels: float | None = None  # voxels: re-sample fragments thinner than this across, finer (none: off)
-    fines: str = "bodies"  # —: below the minimum fragment: bodies (unbreakable spheres, load-carrying) or vanish
+    fines: str = "vanish"  # —: below the minimum fragment: vanish (booked as fines) or bodies (unbreakable load-carrying spheres; slower)
     random_strength: bool = False  # —: draw each original grain's σ_B from Weibull(strength (d/d0)^(-3/m), m)
     strength_seed: int = 0  # —: seed of those draws
     reference_diameter: float | None = None  # m: d_0, a grain of this size has σ_B = strength (none: the set-up's)

@@ -10,10 +10,10 @@ shared, so the two engines break grains and write outputs identically.
 
 Past the first fracture (docs/design.md §5, §7): a failing grain that cannot be cut into two
 pieces above the minimum fragment is comminuted, and chips below the minimum are fines.
-The fines stay in the mechanics: the host replaces them by unbreakable fine bodies of
+With ``BreakageConfig(fines="bodies")`` the fines stay in the mechanics: the host replaces them by unbreakable fine bodies of
 their exact mass (:mod:`idem_yade.breakage.fines`; ``meta["kind"] == "fine"``), which are
 never checked for breakage and count in the grading and B_r at their chip's true size.
-With ``BreakageConfig(fines="vanish")`` they leave instead: their mass, volume, momentum
+With ``fines="vanish"`` (the default) they leave instead: their mass, volume, momentum
 and energy go to the :class:`Fines` record. Every output row holds the bodies' and the
 fines' mass (together the initial mass), the sizes for the grading and B_r, and the
 :class:`~idem_yade.results.analysis.EnergyAccount`.
@@ -262,7 +262,7 @@ def breakage_config(setup, **overrides):
               min_fragment_fraction=float(getattr(setup, "min_fragment_fraction", 0.005)),
               min_fragment_size=getattr(setup, "min_fragment_size", None),
               min_fragment_voxels=int(getattr(setup, "min_fragment_voxels", 64)), cascade=True,
-              resample_voxels=getattr(setup, "resample_voxels", None), fines=getattr(setup, "fines", "bodies"))
+              resample_voxels=getattr(setup, "resample_voxels", None), fines=getattr(setup, "fines", "vanish"))
     kw.update(overrides)
     return _bk.BreakageConfig(**kw)
 

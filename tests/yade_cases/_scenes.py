@@ -31,7 +31,7 @@ def kicked_three_particle(grain_voxels=16, dt=5e-9, **overrides):
 def trapped_setup(**overrides):
     """A 12-voxel sphere between the plates whose minimum fragment (0.7 mm as a length,
     81 % of it) leaves no two pieces to cut: once it fails (σ_B = 20 MPa) it is comminuted
-    (``fines="vanish"``: it leaves the mechanics; the default keeps it as a fine body)."""
+    (``fines="vanish"``, the default: it leaves the mechanics; ``fines="bodies"`` keeps it as fine bodies)."""
     from idem_yade.experiments.setups import SingleSphereSetup
 
     kw = dict(grain_voxels=12, strength=20e6, min_fragment_size=0.7e-3, output_every=1000, vtk_every=10**6,

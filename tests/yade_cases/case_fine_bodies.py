@@ -1,6 +1,6 @@
 """The trapped grain of tests/test_fines.py comminuted into fine bodies in YADE (issue 21, item 3).
 
-``fines="bodies"`` (the default): the comminuted grain's ``replace`` gives YADE bodies for
+``fines="bodies"``: the comminuted grain's ``replace`` gives YADE bodies for
 its chips; they must be in ``O.bodies`` with the chips' masses, flagged in the host's meta,
 and the mass in bodies must stay the initial mass at every output row.
 
