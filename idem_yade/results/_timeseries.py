@@ -105,7 +105,10 @@ class Snapshot:
     dt : float or None — s, the time step in force (None → NaN)
     dt_min, dt_max : float or None — s, the smallest and largest step since the previous
         snapshot (None → NaN)
-    size : (G,) m or None — volume-equivalent diameter of each grain (for the grading)
+    size : (G,) m or None — volume-equivalent diameter of each grain (for the grading; a fine
+        body's is its chip's true size)
+    fine : (G,) bool or None — which bodies are fine bodies (unbreakable, below the minimum
+        fragment; None → none)
     min_size : float or None — m, the minimum fragment's diameter (the grading's finest
         class; the fines are below it)
     fines_mass : float — kg of fines so far (material that left as comminuted grains)
@@ -145,6 +148,7 @@ class Snapshot:
     contact_force: np.ndarray | None = None
     contact_point: np.ndarray | None = None
     size: np.ndarray | None = None
+    fine: np.ndarray | None = None
     min_size: float | None = None
     fines_mass: float = 0.0
     fines_volume: float = 0.0
@@ -248,6 +252,7 @@ class Snapshot:
             if np.any(size <= 0.0):
                 raise ValueError("Snapshot.size must be > 0 for every grain")
             s(self, "size", size)
+        s(self, "fine", _arr("fine", np.zeros(g, dtype=bool) if self.fine is None else self.fine, (), bool, g))
         if self.min_size is not None:
             v = float(self.min_size)
             if not (math.isfinite(v) and v > 0.0):
@@ -423,7 +428,7 @@ _SHAPE_COLUMNS = dict(
 UNITS = {
     "series": {
         "step": "—", "time": "s", "top_displacement": "m", "top_force": "N", "bottom_force": "N",
-        "top_force_vec": "N", "bottom_force_vec": "N", "wall_pos": "m", "wall_force": "N", "grain_count": "—",
+        "top_force_vec": "N", "bottom_force_vec": "N", "wall_pos": "m", "wall_force": "N", "grain_count": "—", "fine_body_count": "—",
         "mass_total": "kg", "mass_fraction_min": "1", "mass_fraction_mean": "1", "mass_fraction_max": "1",
         "mass_share_min": "1", "mass_share_mean": "1", "mass_share_max": "1", "mean_displacement": "m",
         "original_displacement": "m", "kinetic_energy": "J", "kinetic_energy_translational": "J",
@@ -461,7 +466,7 @@ def _series_columns(n_orig, n_wall):
         "top_force": ("f8", ()), "bottom_force": ("f8", ()),
         "top_force_vec": ("f8", (3,)), "bottom_force_vec": ("f8", (3,)),
         "wall_pos": ("f8", w + (3,)), "wall_force": ("f8", w + (3,)),
-        "grain_count": ("i8", ()), "mass_total": ("f8", ()),
+        "grain_count": ("i8", ()), "fine_body_count": ("i8", ()), "mass_total": ("f8", ()),
         "mass_fraction_min": ("f8", ()), "mass_fraction_mean": ("f8", ()), "mass_fraction_max": ("f8", ()),
         "mass_share_min": ("f8", ()), "mass_share_mean": ("f8", ()), "mass_share_max": ("f8", ()),
         "mean_displacement": ("f8", ()), "original_displacement": ("f8", o + (3,)),
