@@ -873,14 +873,15 @@ class Simulation:
             disp = float(np.dot(pos[k] - self._top_start, normal[k]))  # along its normal, into the box
             force = float(np.dot(-wf[k], normal[k]))
         done = self.host.step - getattr(self, "_step_at_run", self._start_step)
+        n_fine = sum(_fn.is_fine(v.meta) for v in self.host.bodies())  # one pass over the views
         return {
             "step": self.host.step,
             "n_steps": end,
             "time": self.host.time,
             "top_displacement": disp,
             "top_force": force,
-            "grains": sum(not _fn.is_fine(v.meta) for v in self.host.bodies()),
-            "fine_bodies": sum(_fn.is_fine(v.meta) for v in self.host.bodies()),
+            "grains": len(self.host.particles()) - n_fine,
+            "fine_bodies": n_fine,
             "breakages": self.n_events,
             "steps_per_second": done / elapsed if elapsed > 0 else float("nan"),
             "eta": (end - self.host.step) * elapsed / done if done > 0 else float("nan"),
